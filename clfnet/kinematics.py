@@ -45,24 +45,12 @@ def as_tensor(x, name: str, trailing: tuple[int, ...], dtype=None) -> torch.Tens
     return t
 
 
-def link_constants(like: torch.Tensor) -> torch.Tensor:
-    """The constant part ``Tz(d_i) Tx(a_i) Rx(alpha_i)`` of each link transform: ``(6, 4, 4)``."""
-    M = torch.zeros(NUM_JOINTS, 4, 4, dtype=torch.float64)
-    for i, (d, a, alpha) in enumerate(zip(UR5_D, UR5_A, UR5_ALPHA, strict=True)):
-        ca, sa = math.cos(alpha), math.sin(alpha)
-        M[i] = torch.tensor(
-            [[1, 0, 0, a], [0, ca, -sa, 0], [0, sa, ca, d], [0, 0, 0, 1]], dtype=torch.float64
-        )
-    return M.to(dtype=like.dtype, device=like.device)
-
-
 def joint_poses(theta, base=None) -> torch.Tensor:
     """World poses ``W_T_i = W_T_base A_1 ... A_i`` of the six DH joint frames: ``(..., 6, 4, 4)``.
 
     ``theta``: ``(..., 6)`` rad. Frame 6 is UR's flange (no tool offset).
     """
     theta = as_tensor(theta, "theta", (NUM_JOINTS,))
-    M = link_constants(theta)
     ct, st = torch.cos(theta), torch.sin(theta)
     if base is None:
         T = torch.eye(4, dtype=theta.dtype, device=theta.device).expand(*theta.shape[:-1], 4, 4)
@@ -70,11 +58,13 @@ def joint_poses(theta, base=None) -> torch.Tensor:
         T = as_tensor(base, "base", (4, 4)).to(theta).expand(*theta.shape[:-1], 4, 4)
     frames = []
     for i in range(NUM_JOINTS):
-        # A_i = Rz(theta_i) M_i. Right-multiplying by Rz only mixes the first two columns,
-        # and M_i is shared by the batch, so each joint is a few elementwise ops and one GEMM.
+        # T A_i = T Rz(theta_i) Tz(d) Tx(a) Rx(alpha), column by column: elementwise only, so a
+        # sample's result does not depend on the batch it is computed in (reproducible datasets).
         c, s = ct[..., i, None], st[..., i, None]
-        x, y = T[..., :, 0], T[..., :, 1]
-        T = torch.stack([c * x + s * y, c * y - s * x, T[..., :, 2], T[..., :, 3]], dim=-1) @ M[i]
+        ca, sa, d, a = math.cos(UR5_ALPHA[i]), math.sin(UR5_ALPHA[i]), UR5_D[i], UR5_A[i]
+        x, y, z, o = T[..., :, 0], T[..., :, 1], T[..., :, 2], T[..., :, 3]
+        x, y = c * x + s * y, c * y - s * x  # Rz(theta_i)
+        T = torch.stack([x, ca * y + sa * z, ca * z - sa * y, o + a * x + d * z], dim=-1)
         frames.append(T)
     return torch.stack(frames, dim=-3)
 
@@ -119,3 +109,84 @@ def siamese_descriptors(theta, dtheta: float, base=None) -> torch.Tensor:
         raise ValueError(f"dtheta must be a finite non-zero step in rad, got {dtheta}")
     steps = torch.cat([torch.zeros(1, NUM_JOINTS), torch.eye(NUM_JOINTS)]).to(theta) * dtheta
     return joint_descriptor(theta.unsqueeze(-2) + steps, base)
+
+
+def _link(theta: torch.Tensor, i: int) -> torch.Tensor:
+    """The link transform ``A_{i+1}(theta)`` for a batch of angles ``(...,)``: ``(..., 4, 4)``."""
+    c, s = torch.cos(theta), torch.sin(theta)
+    ca, sa, d, a = math.cos(UR5_ALPHA[i]), math.sin(UR5_ALPHA[i]), UR5_D[i], UR5_A[i]
+    zero, one = torch.zeros_like(theta), torch.ones_like(theta)
+    rows = [
+        [c, -s * ca, s * sa, a * c],
+        [s, c * ca, -c * sa, a * s],
+        [zero, zero + sa, zero + ca, zero + d],
+        [zero, zero, zero, one],
+    ]
+    return torch.stack([torch.stack(r, -1) for r in rows], -2)
+
+
+def _rigid_inverse(T: torch.Tensor) -> torch.Tensor:
+    R, p = T[..., :3, :3], T[..., :3, 3:]
+    Rt = R.transpose(-1, -2)
+    top = torch.cat([Rt, -Rt @ p], -1)
+    return torch.cat([top, T[..., 3:, :]], -2)
+
+
+def _wrap(angle: torch.Tensor) -> torch.Tensor:
+    return torch.remainder(angle + math.pi, 2 * math.pi) - math.pi
+
+
+def inverse_kinematics(tool_pose, tol: float = 1e-6) -> tuple[torch.Tensor, torch.Tensor]:
+    """All closed-form UR5 solutions for a tool pose ``W_X_H (..., 4, 4)`` (base at the origin).
+
+    Returns ``(theta (..., 8, 6), valid (..., 8))``: the eight branches (2 shoulder x 2 wrist x
+    2 elbow), angles wrapped to [-pi, pi). A branch is valid when it exists (the pose is in reach
+    and away from the wrist singularity) and FK reproduces the pose to ``tol`` (m and rad).
+    """
+    H = as_tensor(tool_pose, "tool_pose", (4, 4))
+    T = H @ _rigid_inverse(tool_offset(H))  # flange pose W_T_6
+    d1, _, _, d4, _, d6 = UR5_D
+    a2, a3 = UR5_A[1], UR5_A[2]
+    # Shoulder: the wrist centre (origin of frame 5) lies at height d4 along z_1 = (s1, -c1, 0).
+    p05 = T[..., :3, 3] - d6 * T[..., :3, 2]
+    r = torch.hypot(p05[..., 0], p05[..., 1]).clamp_min(1e-12)
+    psi = torch.atan2(p05[..., 1], p05[..., 0])
+    off = torch.asin((d4 / r).clamp(-1, 1))
+    theta1 = torch.stack([psi + off, psi + math.pi - off], -1)  # (..., 2)
+    T16 = _rigid_inverse(_link(theta1, 0)) @ T[..., None, :, :]  # (..., 2, 4, 4)
+    # Wrist: R_16 = Rz(theta2 + theta3 + theta4) Ry(-theta5) Rz(theta6), a ZYZ decomposition.
+    R = T16[..., None, :3, :3]  # (..., 2, 1, 3, 3)
+    sign = torch.tensor([1.0, -1.0], dtype=H.dtype, device=H.device)
+    s_beta = sign * torch.sqrt((1 - R[..., 2, 2] ** 2).clamp_min(0))  # (..., 2, 2)
+    safe = torch.where(s_beta.abs() < 1e-9, torch.ones_like(s_beta), s_beta)
+    beta = torch.atan2(s_beta, R[..., 2, 2])
+    phi = torch.atan2(R[..., 1, 2] / safe, R[..., 0, 2] / safe)
+    theta6 = torch.atan2(R[..., 2, 1] / safe, -R[..., 2, 0] / safe)
+    theta5 = -beta
+    # Elbow: frame 3's origin in frame 1 solves a planar two-link problem.
+    T14 = T16[..., None, :, :] @ _rigid_inverse(_link(theta5, 4) @ _link(theta6, 5))
+    x, y = T14[..., 0, 3], T14[..., 1, 3]
+    c3 = (x**2 + y**2 - a2**2 - a3**2) / (2 * a2 * a3)
+    theta3 = sign * torch.acos(c3.clamp(-1, 1))[..., None]  # (..., 2, 2, 2)
+    theta2 = torch.atan2(y, x)[..., None] - torch.atan2(a3 * torch.sin(theta3), a2 + a3 * torch.cos(theta3))
+    theta4 = phi[..., None] - theta2 - theta3
+    shape = theta3.shape
+    theta = torch.stack(
+        [
+            theta1[..., :, None, None].expand(shape),
+            theta2,
+            theta3,
+            theta4,
+            theta5[..., None].expand(shape),
+            theta6[..., None].expand(shape),
+        ],
+        -1,
+    ).flatten(-4, -2)  # (..., 8, 6)
+    theta = _wrap(theta)
+    reached = tcp_pose(theta)
+    err = (reached - H[..., None, :, :]).abs().amax((-1, -2))
+    # Out of reach, the clamps above give wrong angles that the FK check rejects; at the wrist
+    # singularity (sin theta5 = 0) the split between theta4 and theta6 is arbitrary: rejected too.
+    nonsingular = (s_beta.abs() > 1e-6)[..., None].expand(shape).flatten(-3)
+    valid = (err < tol) & nonsingular
+    return theta, valid

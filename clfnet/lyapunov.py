@@ -94,7 +94,7 @@ def _frame_gradient(poses: torch.Tensor, H: torch.Tensor, G: torch.Tensor, base,
     z, o = prev[..., :3, 2], prev[..., :3, 3]  # (..., 6, 3) joint axes and points
     R_H, t_H = H[..., :3, :3], H[..., :3, 3]
     R_G, g = G[..., :3, :3], G[..., :3, 3]
-    M = R_G @ R_H.transpose(-1, -2)
+    M = (R_G[..., :, None, :] * R_H[..., None, :, :]).sum(-1)  # R_G R_H^T, elementwise
     a_world = _vee(M - M.transpose(-1, -2))  # (..., 3)
     tool_velocity = torch.linalg.cross(z, t_H[..., None, :] - o)  # (..., 6, 3)
     rot = (z * a_world[..., None, :]).sum(-1)

@@ -1,0 +1,5 @@
+import sys
+
+from clfnet.cli import main
+
+sys.exit(main())

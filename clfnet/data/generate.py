@@ -1,0 +1,261 @@
+"""Generate a dataset into a zarr store with several processes, resumably.
+
+Work is cut into blocks of ``block_size`` consecutive samples. A block belongs to one process
+at a time, which draws, renders and labels its samples and writes them as one slice; the
+``done`` flags are written last, so a sample is either complete or not marked done. Blocks are
+split between processes (and between ``--shard K/M`` jobs on several machines) by index, so
+processes never write the same file.
+
+Interruption (Ctrl-C, SIGTERM): each process finishes its current sample, writes the finished
+part of its block and stops; the next run of the same command generates only what is missing.
+A process killed outright loses the unwritten part of its current block, nothing else. Since
+every sample is a pure function of (seed, index), the final store is the same array for array
+whatever the interruptions, the process count and the shard split.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import signal
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from clfnet.data import store as store_mod
+from clfnet.data.config import DatasetConfig
+from clfnet.data.sampling import Draw, check_reachable, draw_sample
+from clfnet.kinematics import siamese_descriptors
+from clfnet.lyapunov import cube_clf
+
+
+@dataclass
+class Timing:
+    """Seconds spent per stage (for ``make bench-data``)."""
+
+    sample: float = 0.0  # cube layout, tool pose, IK and collision checks
+    render: float = 0.0
+    labels: float = 0.0
+    write: float = 0.0
+    samples: int = 0
+
+    def add(self, other: Timing) -> None:
+        for k in ("sample", "render", "labels", "write", "samples"):
+            setattr(self, k, getattr(self, k) + getattr(other, k))
+
+
+@dataclass
+class BlockBuffer:
+    """The finished samples of one block, in index order, before they are written."""
+
+    start: int
+    rows: dict[str, list] = field(default_factory=dict)
+
+    def add(self, **values) -> None:
+        for k, v in values.items():
+            self.rows.setdefault(k, []).append(v)
+
+    def __len__(self) -> int:
+        return len(self.rows.get("joints", []))
+
+
+def parse_shard(text: str | None) -> tuple[int, int]:
+    if text is None:
+        return 0, 1
+    try:
+        k, m = (int(v) for v in text.split("/"))
+    except ValueError:
+        raise ValueError(f"--shard must look like K/M (for example 0/4), got {text!r}") from None
+    if not (m >= 1 and 0 <= k < m):
+        raise ValueError(f"--shard {text}: need 0 <= K < M")
+    return k, m
+
+
+def labels(draws: list[Draw], config: DatasetConfig) -> dict[str, np.ndarray]:
+    """Exact labels (SPEC §3) for a list of draws, batched, float64."""
+    joints = torch.from_numpy(np.stack([d.joints for d in draws]))
+    cubes = torch.from_numpy(np.stack([d.cubes for d in draws]))
+    present = torch.from_numpy(np.stack([d.present for d in draws]))
+    res = cube_clf(joints, cubes, present, position_scale=config.position_scale)
+    return {
+        "clf": res.V.numpy(),
+        "clf_grad": res.dV.numpy(),
+        "clf_per_target": res.V_j.numpy(),
+        "target": res.target.numpy().astype(np.int8),
+        "margin": res.margin.numpy(),
+        "descriptors": siamese_descriptors(joints, config.dtheta).float().numpy(),
+    }
+
+
+def write_block(group, buffer: BlockBuffer, draws: list[Draw], config: DatasetConfig, timing: Timing) -> None:
+    if not len(buffer):
+        return
+    t0 = time.perf_counter()
+    data = {k: np.stack(v) for k, v in buffer.rows.items()}
+    data.update(labels(draws, config))
+    t1 = time.perf_counter()
+    sl = slice(buffer.start, buffer.start + len(buffer))
+    for name in store_mod.SCHEMA:
+        if name != "done":
+            group[name][sl] = data[name]
+    group["done"][sl] = True  # last: a sample marked done is complete
+    timing.labels += t1 - t0
+    timing.write += time.perf_counter() - t1
+
+
+class _Stop:
+    """Set by SIGINT/SIGTERM in a worker: finish the sample, write the block, exit."""
+
+    requested = False
+
+    @classmethod
+    def install(cls) -> None:
+        def handler(signum, frame):
+            cls.requested = True
+
+        signal.signal(signal.SIGINT, handler)
+        signal.signal(signal.SIGTERM, handler)
+
+
+def generate_blocks(path: str, blocks: list[int], config: DatasetConfig, progress=None, scene=None) -> Timing:
+    """Fill ``blocks`` of the store at ``path`` (skipping samples already done). Returns timings."""
+    from clfnet.sim.scene import Scene
+
+    group = store_mod.open_store(path, mode="r+", expect=config)
+    done = group["done"]
+    own_scene = scene is None
+    scene = scene or Scene(config.sim)
+    timing = Timing()
+    try:
+        for b in blocks:
+            start, stop = b * config.block, min((b + 1) * config.block, config.samples)
+            flags = done[start:stop]
+            if flags.all():
+                continue
+            # Samples are written in index order, so what is missing is a suffix of the block.
+            first = start + int(np.argmin(flags))
+            buffer, draws = BlockBuffer(first), []
+            for index in range(first, stop):
+                if _Stop.requested:
+                    break
+                t0 = time.perf_counter()
+                draw = draw_sample(config.seed, index, scene, config.sampling)
+                t1 = time.perf_counter()
+                left, seg_left = scene.render("left")
+                right, seg_right = scene.render("right")
+                visibility = scene.visibility(
+                    {"left": seg_left, "right": seg_right}, draw.cubes, draw.present
+                )
+                timing.sample += t1 - t0
+                timing.render += time.perf_counter() - t1
+                timing.samples += 1
+                draws.append(draw)
+                buffer.add(
+                    left=left, right=right, joints=draw.joints, cubes=draw.cubes, present=draw.present,
+                    visibility=visibility, anchor=np.int8(draw.anchor), attempts=np.int32(draw.attempts),
+                    rejected_ik=np.int32(draw.rejected_ik), rejected_collision=np.int32(draw.rejected_collision),
+                )  # fmt: skip
+                if progress is not None:
+                    with progress.get_lock():
+                        progress.value += 1
+            write_block(group, buffer, draws, config, timing)
+            if _Stop.requested:
+                break
+    finally:
+        if own_scene:
+            scene.close()
+    return timing
+
+
+def _worker(path, blocks, config_dict, progress, timings):
+    _Stop.install()
+    torch.set_num_threads(1)
+    config = DatasetConfig.from_dict(config_dict)
+    timing = generate_blocks(path, blocks, config, progress)
+    timings.put(timing)
+
+
+def prepare(path: str | os.PathLike, config: DatasetConfig):
+    """Open the store at ``path`` for ``config`` (resuming) or create it. Bad input raises ValueError."""
+    config.check()
+    check_reachable(config.sim.scene, config.sampling)
+    path = Path(path)
+    if path.exists():
+        return store_mod.open_store(path, mode="r+", expect=config)
+    if not path.parent.exists():
+        raise store_mod.StoreError(f"cannot create {path}: the folder {path.parent} does not exist")
+    return store_mod.create(path, config)
+
+
+def generate(
+    path: str | os.PathLike,
+    config: DatasetConfig,
+    workers: int = 1,
+    shard: tuple[int, int] = (0, 1),
+    show_progress=True,
+) -> Timing:
+    """Generate (or resume) the dataset at ``path``. Raises KeyboardInterrupt after a clean stop."""
+    if workers < 1:
+        raise ValueError(f"--workers must be at least 1, got {workers}")
+    group = prepare(path, config)
+    k, m = shard
+    done = group["done"][:]
+    todo = [
+        b for b in range(config.blocks)
+        if b % m == k and not done[b * config.block : (b + 1) * config.block].all()
+    ]  # fmt: skip
+    mine = sum(
+        min(config.block, config.samples - b * config.block) for b in range(config.blocks) if b % m == k
+    )
+    already = mine - sum(np.count_nonzero(~done[b * config.block : (b + 1) * config.block]) for b in todo)
+    timing = Timing()
+    if not todo:
+        return timing
+    ctx = mp.get_context("spawn")
+    progress, timings = ctx.Value("q", 0), ctx.Queue()
+    procs = [
+        ctx.Process(target=_worker, args=(str(path), todo[w::workers], config.to_dict(), progress, timings))
+        for w in range(min(workers, len(todo)))
+    ]
+    bar = None
+    if show_progress:
+        from tqdm import tqdm
+
+        bar = tqdm(
+            total=mine, initial=already, unit="sample", desc=f"generate {Path(path).name}", smoothing=0.1
+        )
+    interrupted = False
+    try:
+        for p in procs:
+            p.start()
+        while any(p.is_alive() for p in procs):
+            time.sleep(0.2)
+            if bar is not None:
+                bar.n = already + progress.value
+                bar.refresh()
+    except KeyboardInterrupt:
+        interrupted = True
+        for p in procs:  # they got SIGINT from the terminal too; SIGTERM covers a kill of us alone
+            if p.is_alive():
+                os.kill(p.pid, signal.SIGTERM)
+        for p in procs:
+            p.join()
+    finally:
+        if bar is not None:
+            bar.n = already + progress.value
+            bar.close()
+    while not timings.empty():
+        timing.add(timings.get())
+    for p in procs:
+        p.join()
+    failed = [p.exitcode for p in procs if p.exitcode not in (0, None)]
+    if interrupted:
+        raise KeyboardInterrupt
+    if failed:
+        raise RuntimeError(
+            f"{len(failed)} generator process(es) failed (exit codes {failed}); rerun to resume"
+        )
+    return timing

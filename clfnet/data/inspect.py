@@ -1,0 +1,143 @@
+"""Reading a dataset for people: summary statistics, a picture of one sample, HDF5 conversion."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+from clfnet.data import store as store_mod
+from clfnet.sim.scene import CUBE_NAMES
+
+
+def _quantiles(x: np.ndarray, qs=(0, 5, 50, 95, 100)) -> str:
+    if x.size == 0:
+        return "n/a"
+    return " ".join(f"p{q}={v:.3g}" for q, v in zip(qs, np.percentile(x, qs), strict=True))
+
+
+def summary(path: str | os.PathLike) -> str:
+    """The text of ``clfnet info``: counts, completion, labels, rejection, visibility, margins."""
+    group = store_mod.open_store(path)
+    attrs = group.attrs.asdict()
+    config = store_mod.config_of(group)
+    done = group["done"][:]
+    n, k = done.size, int(done.sum())
+    cam = config.sim.camera
+    lines = [
+        f"dataset       {path}",
+        f"schema        {attrs['format']} v{attrs['schema_version']}, config {attrs['config_hash'][:12]}, "
+        f"clfnet {attrs['clfnet_version']}, created {attrs['created']}",
+        f"samples       {k} of {n} done ({100 * k / n:.1f}%), {config.blocks} blocks of {config.block}",
+        f"images        {cam.width}x{cam.height} stereo, baseline {cam.baseline} m, seed {config.seed}",
+    ]
+    if k == 0:
+        return "\n".join(lines)
+    idx = np.flatnonzero(done)
+
+    def read(name):
+        return group[name][:][idx]
+
+    V, grad, margin, target = read("clf"), read("clf_grad"), read("margin"), read("target")
+    present, vis = read("present"), read("visibility")
+    attempts, rik, rcol = read("attempts"), read("rejected_ik"), read("rejected_collision")
+    total = attempts.sum()
+    lines += [
+        f"cubes present {' '.join(f'{c}={p:.2f}' for c, p in zip(CUBE_NAMES, present.mean(0), strict=True))}; "
+        f"per sample {' '.join(f'{j}:{np.mean(present.sum(1) == j):.2f}' for j in (1, 2, 3))}",
+        f"clf V         {_quantiles(V)}",
+        f"|dV/dtheta|   {_quantiles(np.linalg.norm(grad, axis=1))}",
+        f"target        {' '.join(f'{c}={np.mean(target == i):.2f}' for i, c in enumerate(CUBE_NAMES))}",
+        f"margin        {_quantiles(margin[np.isfinite(margin)])}; single cube (inf) {np.mean(~np.isfinite(margin)):.2f}"
+        f"; < 0.1: {np.mean(margin < 0.1):.3f}",
+        f"rejection     {1 - k / total:.3f} of {total} tool poses drawn (IK {rik.sum() / total:.3f}, "
+        f"collision {rcol.sum() / total:.3f})",
+    ]
+    seen = vis[present[:, :, None].repeat(2, axis=2)]
+    lines.append(f"visibility    present cubes: {_quantiles(seen)}; fully hidden {np.mean(seen == 0):.3f}")
+    target_vis = vis[np.arange(len(idx)), target].min(1)
+    lines.append(f"target seen   min over cameras: {_quantiles(target_vis)}")
+    return "\n".join(lines)
+
+
+def show(path: str | os.PathLike, index: int, out: str | os.PathLike) -> None:
+    """Save the stereo pair of sample ``index`` side by side with its labels written on it."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    group = store_mod.open_store(path)
+    n = group["done"].shape[0]
+    if not 0 <= index < n:
+        raise ValueError(f"--index {index} is out of range: the dataset has samples 0..{n - 1}")
+    if not group["done"][index]:
+        raise ValueError(f"sample {index} has not been generated yet (run clfnet generate to finish)")
+    left, right = group["left"][index], group["right"][index]
+    V, grad, target, margin = (group[k][index] for k in ("clf", "clf_grad", "target", "margin"))
+    vis, present, joints = group["visibility"][index], group["present"][index], group["joints"][index]
+    fig, axes = plt.subplots(1, 2, figsize=(2 * left.shape[1] / 80, left.shape[0] / 80 + 1.3), dpi=100)
+    for ax, img, name, m in ((axes[0], left, "left", 0), (axes[1], right, "right", 1)):
+        ax.imshow(img)
+        ax.set_axis_off()
+        seen = ", ".join(f"{c} {vis[j, m]:.2f}" for j, c in enumerate(CUBE_NAMES) if present[j])
+        ax.set_title(f"{name}: visible {seen}", fontsize=8)
+    fig.suptitle(
+        f"sample {index}: V={V:.3f}  target={CUBE_NAMES[target]}  margin={margin:.3g}\n"
+        f"theta={np.array2string(joints, precision=2)}  dV={np.array2string(grad, precision=2)}",
+        fontsize=8,
+    )
+    fig.tight_layout()
+    fig.savefig(out)
+    plt.close(fig)
+
+
+def export_hdf5(path: str | os.PathLike, out: str | os.PathLike, chunk: int = 1024) -> None:
+    """Write the dataset to one HDF5 file: same array names, dtypes and values; attributes as JSON."""
+    import h5py
+
+    group = store_mod.open_store(path)
+    out = Path(out)
+    if out.exists():
+        raise ValueError(f"{out} exists; clfnet export-hdf5 never overwrites a file")
+    tmp = out.with_name(f".{out.name}.partial")
+    with h5py.File(tmp, "w") as h5:
+        h5.attrs["zarr_attrs"] = json.dumps(group.attrs.asdict(), sort_keys=True)
+        for name in store_mod.SCHEMA:
+            arr = group[name]
+            dset = h5.create_dataset(name, shape=arr.shape, dtype=arr.dtype, chunks=(1, *arr.shape[1:]) if
+                                     arr.ndim > 2 else None, compression="gzip", compression_opts=4)  # fmt: skip
+            dset.attrs["zarr_attrs"] = json.dumps(arr.attrs.asdict(), sort_keys=True)
+            for s in range(0, arr.shape[0], chunk):
+                dset[s : s + chunk] = arr[s : s + chunk]
+    os.replace(tmp, out)
+
+
+def import_hdf5(source: str | os.PathLike, path: str | os.PathLike, chunk: int = 1024) -> None:
+    """Rebuild a zarr dataset from an HDF5 export (the inverse of :func:`export_hdf5`)."""
+    import h5py
+
+    from clfnet.data.config import DatasetConfig
+
+    source, path = Path(source), Path(path)
+    if not source.exists():
+        raise ValueError(f"no HDF5 file at {source}")
+    if path.exists():
+        raise ValueError(f"{path} exists; clfnet import-hdf5 never overwrites a dataset")
+    with h5py.File(source, "r") as h5:
+        if "zarr_attrs" not in h5.attrs:
+            raise ValueError(f"{source} is not a clfnet HDF5 export (no zarr_attrs attribute)")
+        attrs = json.loads(h5.attrs["zarr_attrs"])
+        if attrs.get("schema_version") != store_mod.SCHEMA_VERSION:
+            raise ValueError(
+                f"{source} has schema version {attrs.get('schema_version')}, not {store_mod.SCHEMA_VERSION}"
+            )
+        config = DatasetConfig.from_dict(attrs["config"])
+        group = store_mod.create(path, config)
+        group.attrs.update(attrs)  # keep the original creation time and versions
+        for name in store_mod.SCHEMA:
+            dset = h5[name]
+            for s in range(0, dset.shape[0], chunk):
+                group[name][s : s + chunk] = dset[s : s + chunk]

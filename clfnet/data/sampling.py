@@ -1,0 +1,156 @@
+"""Drawing one sample (SPEC §5): a cube layout, a tool pose near one cube, IK, rejection.
+
+Every sample is a pure function of ``(dataset seed, sample index)``: its random stream is
+``numpy.random.default_rng([seed, index])``, so a dataset can be generated in any order, in
+shards and by any number of processes, with identical results.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from clfnet.kinematics import inverse_kinematics
+from clfnet.sim.scene import PARKED_POSE, Scene
+
+NUM_CUBES = 3
+
+
+@dataclass
+class Draw:
+    """One accepted configuration and how it was found."""
+
+    joints: np.ndarray  # (6,) rad
+    cubes: np.ndarray  # (3, 7) x, y, z, qx, qy, qz, qw (world); absent cubes parked
+    present: np.ndarray  # (3,) bool
+    anchor: int  # the cube the tool pose was drawn around
+    attempts: int  # tool poses drawn, the accepted one included
+    rejected_ik: int  # ... that IK could not reach
+    rejected_collision: int  # ... whose configuration collided
+
+
+def sample_rng(seed: int, index: int) -> np.random.Generator:
+    return np.random.default_rng([seed, index])
+
+
+def euler_to_matrix(roll: float, pitch: float, yaw: float) -> np.ndarray:
+    """``Rz(yaw) Ry(pitch) Rx(roll)`` (pybullet's Euler convention)."""
+    cr, sr, cp, sp, cy, sy = (
+        math.cos(roll),
+        math.sin(roll),
+        math.cos(pitch),
+        math.sin(pitch),
+        math.cos(yaw),
+        math.sin(yaw),
+    )
+    return np.array(
+        [
+            [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+            [-sp, cp * sr, cp * cr],
+        ]
+    )
+
+
+def draw_cubes(rng: np.random.Generator, scene, sampling) -> tuple[np.ndarray, np.ndarray]:
+    """Cube poses ``(3, 7)`` and presence ``(3,)``: each present with p_present, at least one, no overlap."""
+    while True:
+        present = rng.random(NUM_CUBES) < sampling.p_present
+        if present.any():
+            break
+    min_distance = scene.cube_size * math.sqrt(2) + sampling.cube_gap
+    cubes = np.tile(np.array(PARKED_POSE), (NUM_CUBES, 1))
+    placed: list[np.ndarray] = []
+    for k in range(NUM_CUBES):
+        if not present[k]:
+            continue
+        while True:
+            xy = np.array([rng.uniform(*scene.workspace_x), rng.uniform(*scene.workspace_y)])
+            if all(np.linalg.norm(xy - other) >= min_distance for other in placed):
+                break
+        placed.append(xy)
+        yaw = rng.uniform(-math.pi, math.pi)
+        cubes[k] = [
+            *xy,
+            scene.table_top_z + scene.cube_size / 2,
+            0.0,
+            0.0,
+            math.sin(yaw / 2),
+            math.cos(yaw / 2),
+        ]
+    return cubes, present
+
+
+def draw_tool_pose(rng: np.random.Generator, centre: np.ndarray, sampling) -> np.ndarray:
+    """A tool pose (4 x 4) on the upper hemisphere around ``centre``, gripper pointing down."""
+    if rng.random() < 0.5:
+        radius = abs(rng.normal(0.0, sampling.sigma))
+    else:
+        radius = rng.uniform(0.0, sampling.r_max)
+    z = rng.uniform(0.0, 1.0)  # uniform direction on the upper unit hemisphere
+    phi = rng.uniform(0.0, 2 * math.pi)
+    direction = np.array([math.sqrt(1 - z * z) * math.cos(phi), math.sqrt(1 - z * z) * math.sin(phi), z])
+    H = np.eye(4)
+    H[:3, :3] = euler_to_matrix(
+        rng.uniform(*sampling.roll), rng.uniform(*sampling.pitch), rng.uniform(*sampling.yaw)
+    )
+    H[:3, 3] = centre + radius * direction
+    return H
+
+
+def nearest_ik(H: np.ndarray, reference) -> np.ndarray | None:
+    """The IK solution nearest (wrapped joint distance) to ``reference``, or None out of reach."""
+    theta, valid = inverse_kinematics(torch.from_numpy(H))
+    if not valid.any():
+        return None
+    ref = torch.tensor(reference, dtype=theta.dtype)
+    diff = torch.remainder(theta - ref + math.pi, 2 * math.pi) - math.pi
+    distance = diff.norm(dim=-1).masked_fill(~valid, math.inf)
+    best = int(distance.argmin())
+    return (ref + diff[best]).numpy()  # the representative nearest the reference
+
+
+def draw_sample(seed: int, index: int, scene: Scene, sampling) -> Draw:
+    """Draw sample ``index`` of the dataset with ``seed``; leaves ``scene`` in that state."""
+    rng = sample_rng(seed, index)
+    attempts = rejected_ik = rejected_collision = 0
+    while True:
+        cubes, present = draw_cubes(rng, scene.config.scene, sampling)
+        scene.set_cubes(cubes, present)
+        for _ in range(sampling.max_attempts):
+            anchor = int(rng.choice(np.flatnonzero(present)))
+            H = draw_tool_pose(rng, cubes[anchor, :3], sampling)
+            attempts += 1
+            theta = nearest_ik(H, sampling.ik_reference)
+            if theta is None:
+                rejected_ik += 1
+                continue
+            scene.set_joints(theta, sampling.half_opening)
+            if scene.collisions():
+                rejected_collision += 1
+                continue
+            return Draw(theta, cubes, present, anchor, attempts, rejected_ik, rejected_collision)
+
+
+def check_reachable(scene_config, sampling, grid: int = 5) -> None:
+    """Refuse a workspace the gripper cannot reach from above (a grid over it, any of 8 yaws)."""
+    unreachable = []
+    z = scene_config.table_top_z + scene_config.cube_size / 2
+    for x in np.linspace(*scene_config.workspace_x, grid):
+        for y in np.linspace(*scene_config.workspace_y, grid):
+            for yaw in np.linspace(-math.pi, math.pi, 8, endpoint=False):
+                H = np.eye(4)
+                H[:3, :3] = euler_to_matrix(math.pi, 0.0, yaw)
+                H[:3, 3] = (x, y, z)
+                if nearest_ik(H, sampling.ik_reference) is not None:
+                    break
+            else:
+                unreachable.append(f"({x:.2f}, {y:.2f})")
+    if unreachable:
+        raise ValueError(
+            f"cube workspace out of reach: the gripper cannot point down at {', '.join(unreachable)} "
+            f"(table top z = {z - scene_config.cube_size / 2} m); move or shrink scene.workspace_x/y"
+        )

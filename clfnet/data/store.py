@@ -1,0 +1,197 @@
+"""The zarr v3 dataset store: a versioned schema, created atomically, opened with checks.
+
+Layout: one zarr group; one array per field of :data:`SCHEMA`, all indexed by sample along
+axis 0. The samples are cut into *blocks* (``attrs['block_size']`` samples): a block is the
+unit of work of the generator and one file per array (images: one shard per block with one
+inner chunk per image, so a random read decodes a single image). Chunk keys are flat
+(``0.0.0.0``), not nested folders.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import os
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import zarr
+from zarr.codecs import ZstdCodec
+
+import clfnet
+from clfnet.data.config import DatasetConfig
+
+SCHEMA_VERSION = 1
+FORMAT_NAME = "clfnet-stereo-clf"
+
+
+class StoreError(ValueError):
+    """A dataset path that cannot be used as asked (missing, another schema or config)."""
+
+
+@dataclass(frozen=True)
+class Field:
+    dtype: str
+    shape: str  # per-sample shape, symbolic: H, W from the camera config
+    meaning: str
+    units: str
+    frame: str = ""
+
+    def per_sample(self, config: DatasetConfig) -> tuple[int, ...]:
+        cam = config.sim.camera
+        dims = {"H": cam.height, "W": cam.width}
+        return tuple(dims[d] if d in dims else int(d) for d in self.shape.split()) if self.shape else ()
+
+
+#: The dataset schema (version 1). Infinity appears only where stated; NaN never.
+SCHEMA: dict[str, Field] = {
+    "left": Field("uint8", "H W 3", "left camera image, RGB", "", "left camera"),
+    "right": Field("uint8", "H W 3", "right camera image, RGB, same instant", "", "right camera"),
+    "joints": Field("float64", "6", "UR5 joint angles theta_1..theta_6", "rad"),
+    "cubes": Field(
+        "float64",
+        "3 7",
+        "cube poses (red, green, blue): x, y, z, qx, qy, qz, qw; absent cubes parked at z = -10",
+        "m",
+        "world",
+    ),
+    "present": Field("bool", "3", "cube is on the table (a target)", ""),
+    "clf": Field("float64", "", "compound cLf V = min_j V_j", "1"),
+    "clf_grad": Field("float64", "6", "exact dV/dtheta of the minimising cube", "1/rad"),
+    "clf_per_target": Field("float64", "3", "V_j per cube (best of its 4 grasp frames); +inf if absent", "1"),
+    "target": Field("int8", "", "index of the minimising cube", ""),
+    "margin": Field("float64", "", "second smallest V_j minus V; +inf with one present cube", "1"),
+    "visibility": Field("float32", "3 2", "fraction of each cube's silhouette seen in (left, right)", "1"),
+    "descriptors": Field(
+        "float32", "7 72", "Siamese joint descriptors at the dataset's dtheta", "m, 1", "world"
+    ),
+    "anchor": Field("int8", "", "cube the tool pose was sampled around", ""),
+    "attempts": Field("int32", "", "tool poses drawn for this sample, the accepted one included", ""),
+    "rejected_ik": Field("int32", "", "of those, rejected as out of reach", ""),
+    "rejected_collision": Field("int32", "", "of those, rejected for a collision", ""),
+    "done": Field("bool", "", "sample written and complete", ""),
+}
+IMAGE_FIELDS = ("left", "right")
+
+
+def _create_arrays(group: zarr.Group, config: DatasetConfig) -> None:
+    n, block = config.samples, config.block
+    flat_keys = {"name": "v2", "separator": "."}
+    for name, f in SCHEMA.items():
+        per = f.per_sample(config)
+        attrs = {"meaning": f.meaning, "units": f.units, "frame": f.frame}
+        if name in IMAGE_FIELDS:
+            group.create_array(
+                name, shape=(n, *per), dtype=f.dtype, chunks=(1, *per), shards=(block, *per),
+                compressors=ZstdCodec(level=3), fill_value=0, attributes=attrs,
+            )  # fmt: skip
+        else:
+            fill = False if f.dtype == "bool" else 0
+            group.create_array(
+                name, shape=(n, *per), dtype=f.dtype, chunks=(block, *per), compressors=ZstdCodec(level=3),
+                fill_value=fill, chunk_key_encoding=flat_keys, attributes=attrs,
+            )  # fmt: skip
+
+
+def create(path: str | os.PathLike, config: DatasetConfig) -> zarr.Group:
+    """Create an empty store for ``config`` at ``path`` (which must not exist).
+
+    The group is built beside ``path`` and renamed into place, so a crash never leaves a
+    half-made store, and two processes creating the same store (shards of one job on shared
+    storage) cannot both win: the loser opens the winner's store and checks its config.
+    """
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.creating-{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    group = zarr.open_group(tmp, mode="w-", zarr_format=3)
+    group.attrs.update(
+        {
+            "format": FORMAT_NAME,
+            "schema_version": SCHEMA_VERSION,
+            "config": config.to_dict(),
+            "config_hash": config.fingerprint(),
+            "block_size": config.block,
+            "clfnet_version": clfnet.__version__,
+            "created": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
+            "camera": camera_attrs(config),
+            "fields": {k: {"dtype": f.dtype, "shape": f.shape, "units": f.units} for k, f in SCHEMA.items()},
+        }
+    )
+    _create_arrays(group, config)
+    try:
+        os.rename(tmp, path)
+    except OSError:
+        shutil.rmtree(tmp, ignore_errors=True)
+        if not path.exists():
+            raise
+    return open_store(path, mode="r+", expect=config)
+
+
+def camera_attrs(config: DatasetConfig) -> dict:
+    from clfnet.sim.scene import camera_poses
+
+    poses = camera_poses(config.sim.scene, config.sim.camera)
+    return {
+        "intrinsics": config.sim.camera.intrinsics().tolist(),
+        "world_from_left": poses["left"].tolist(),
+        "world_from_right": poses["right"].tolist(),
+        "convention": "camera x right, y down, z forward; pixel (0, 0) is the top-left corner",
+    }
+
+
+def open_store(path: str | os.PathLike, mode: str = "r", expect: DatasetConfig | None = None) -> zarr.Group:
+    """Open a dataset, checking that it is one and of this schema (and of ``expect``'s config)."""
+    path = Path(path)
+    if not path.exists():
+        raise StoreError(f"no dataset at {path}: the path does not exist")
+    try:
+        group = zarr.open_group(path, mode=mode, zarr_format=3)
+    except Exception as err:  # zarr raises several kinds for a folder that is not a group
+        raise StoreError(f"{path} is not a zarr v3 dataset ({type(err).__name__}: {err})") from None
+    attrs = group.attrs.asdict()
+    if attrs.get("format") != FORMAT_NAME:
+        raise StoreError(f"{path} is a zarr group but not a clfnet dataset (no format '{FORMAT_NAME}')")
+    version = attrs.get("schema_version")
+    if version != SCHEMA_VERSION:
+        raise StoreError(
+            f"{path} has schema version {version}; this clfnet reads version {SCHEMA_VERSION}. "
+            "Regenerate it, or use the clfnet release that wrote it."
+        )
+    missing = [k for k in SCHEMA if k not in group]
+    if missing:
+        raise StoreError(f"{path} lacks the array(s) {', '.join(missing)} of schema {SCHEMA_VERSION}")
+    if expect is not None and attrs.get("config_hash") != expect.fingerprint():
+        stored = DatasetConfig.from_dict(attrs["config"]).to_dict()
+        diff = _diff(stored, expect.to_dict())
+        raise StoreError(
+            f"{path} was made with another config ({diff}); resume with the same settings, or pick a new --out"
+        )
+    return group
+
+
+def config_of(group: zarr.Group) -> DatasetConfig:
+    return DatasetConfig.from_dict(group.attrs["config"])
+
+
+def fingerprint(group: zarr.Group) -> dict:
+    """What identifies a dataset in a run record: schema, config hash, samples, completed samples."""
+    return {
+        "schema_version": group.attrs["schema_version"],
+        "config_hash": group.attrs["config_hash"],
+        "samples": int(group["done"].shape[0]),
+        "done": int(np.count_nonzero(group["done"][:])),
+    }
+
+
+def _diff(a: dict, b: dict, prefix: str = "") -> str:
+    out = []
+    for key in sorted(set(a) | set(b)):
+        va, vb = a.get(key), b.get(key)
+        if isinstance(va, dict) and isinstance(vb, dict):
+            sub = _diff(va, vb, f"{prefix}{key}.")
+            if sub:
+                out.append(sub)
+        elif va != vb:
+            out.append(f"{prefix}{key}: stored {va!r}, asked {vb!r}")
+    return "; ".join(out)

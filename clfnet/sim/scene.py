@@ -1,0 +1,386 @@
+"""The pybullet scene of the UR5 lab set-up (SPEC §5): robot, pedestal, table, cubes, stereo camera.
+
+World frame = the robot's base frame (DH frame 0): z up, the arm works at negative x (UR's
+convention: at zero angles and at the home pose the arm stretches along -x). The table top is
+at ``table_top_z``, the floor at ``floor_z``; the stereo camera stands beyond the table at
+negative x, looking back at the robot along +x, pitched down.
+
+One :class:`Scene` owns one ``BulletClient`` in DIRECT mode: make one per process.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import tempfile
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+import pybullet
+from pybullet_utils.bullet_client import BulletClient
+
+from clfnet.sim.robot import ARM_LINKS, GRIPPER, ur5_urdf
+
+CUBE_COLOURS = {"red": (0.85, 0.1, 0.1, 1.0), "green": (0.1, 0.7, 0.15, 1.0), "blue": (0.1, 0.2, 0.85, 1.0)}
+CUBE_NAMES = tuple(CUBE_COLOURS)
+#: Where absent cubes are parked: far below the floor, out of every view (pose x, y, z, qx, qy, qz, qw).
+PARKED_POSE = (0.0, 0.0, -10.0, 0.0, 0.0, 0.0, 1.0)
+
+
+@dataclass(frozen=True)
+class SceneConfig:
+    """Static layout, in metres in the world (= robot base) frame."""
+
+    table_top_z: float = 0.0
+    table_x: tuple[float, float] = (-1.05, -0.16)
+    table_y: tuple[float, float] = (-0.85, 0.85)
+    floor_z: float = -0.75
+    pedestal_radius: float = 0.09
+    wall_x: float = 0.9  # a plain wall behind the robot
+    cube_size: float = 0.05
+    workspace_x: tuple[float, float] = (-0.65, -0.25)  # 0.4 m deep ...
+    workspace_y: tuple[float, float] = (-0.55, 0.45)  # ... and 1.0 m wide, all of it reachable from above
+    cube_mass: float = 0.1
+    shadows: bool = False
+
+    def check(self) -> None:
+        (x0, x1), (y0, y1) = self.workspace_x, self.workspace_y
+        if not (
+            self.table_x[0] <= x0 < x1 <= self.table_x[1] and self.table_y[0] <= y0 < y1 <= self.table_y[1]
+        ):
+            raise ValueError(f"cube workspace x {self.workspace_x}, y {self.workspace_y} is not on the table")
+        if math.hypot(min(abs(x0), abs(x1)), 0) < self.pedestal_radius + self.cube_size:
+            raise ValueError("cube workspace overlaps the robot pedestal")
+        if self.cube_size <= 0 or self.cube_size > 2 * GRIPPER.max_half_opening:
+            raise ValueError(f"cube_size {self.cube_size} m does not fit the gripper")
+        if not self.floor_z < self.table_top_z:
+            raise ValueError("the floor must lie below the table top")
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """The stereo pair: both cameras share orientation and intrinsics, offset along their x axis."""
+
+    height_above_floor: float = 1.6
+    distance: float = 1.7  # horizontal distance from the robot base, along -x
+    lateral: float = -0.1  # y of the rig's centre
+    pitch_deg: float = 21.0  # downwards
+    baseline: float = 0.12
+    fov_deg: float = 50.0  # vertical field of view
+    width: int = 320
+    height: int = 240
+    near: float = 0.05
+    far: float = 6.0
+
+    def check(self, scene: SceneConfig) -> None:
+        if self.width < 16 or self.height < 16:
+            raise ValueError(f"camera resolution {self.width}x{self.height} is too small (16 px minimum)")
+        if not 5 < self.fov_deg < 170:
+            raise ValueError(f"camera fov_deg {self.fov_deg} must be within (5, 170)")
+        if self.baseline <= 0:
+            raise ValueError("camera baseline must be positive")
+        if not 0 < self.near < self.far:
+            raise ValueError("camera near and far planes must satisfy 0 < near < far")
+        z = scene.floor_z + self.height_above_floor
+        x = -self.distance
+        on_table = scene.table_x[0] - 0.05 <= x <= scene.table_x[1] + 0.05
+        if z <= scene.floor_z or (on_table and z <= scene.table_top_z + 0.05):
+            raise ValueError(f"camera at x={x:.2f} m, z={z:.2f} m is inside the table or the floor")
+        if x > -0.2:
+            raise ValueError(f"camera distance {self.distance} m puts it at the robot")
+
+    @property
+    def centre(self) -> np.ndarray:
+        return np.array([-self.distance, self.lateral, 0.0])  # z is filled in by Scene
+
+    def intrinsics(self) -> np.ndarray:
+        """Pinhole matrix K (pixels; u right, v down, origin at the top-left pixel corner)."""
+        f = (self.height / 2) / math.tan(math.radians(self.fov_deg) / 2)
+        return np.array([[f, 0, self.width / 2], [0, f, self.height / 2], [0, 0, 1.0]])
+
+
+@dataclass(frozen=True)
+class RenderConfig:
+    renderer: str = "tiny"  # "tiny" (TinyRenderer, CPU, deterministic) or "egl" (GPU plugin)
+    light_direction: tuple[float, float, float] = (-1.0, -0.4, 2.0)
+
+    def check(self) -> None:
+        if self.renderer not in ("tiny", "egl"):
+            raise ValueError(f"renderer must be 'tiny' or 'egl', got {self.renderer!r}")
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    scene: SceneConfig = field(default_factory=SceneConfig)
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    render: RenderConfig = field(default_factory=RenderConfig)
+
+    def check(self) -> None:
+        self.scene.check()
+        self.camera.check(self.scene)
+        self.render.check()
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def camera_poses(scene: SceneConfig, camera: CameraConfig) -> dict[str, np.ndarray]:
+    """World-from-camera poses (4 x 4) of the left and right cameras.
+
+    Camera axes follow the computer-vision convention: x right, y down, z forward (optical axis).
+    """
+    pitch = math.radians(camera.pitch_deg)
+    forward = np.array([math.cos(pitch), 0.0, -math.sin(pitch)])  # towards the robot (+x), down
+    right = np.array([0.0, -1.0, 0.0])  # looking along +x, the image's right is world -y
+    down = np.cross(forward, right)
+    centre = np.array([-camera.distance, camera.lateral, scene.floor_z + camera.height_above_floor])
+    poses = {}
+    for name, offset in (("left", -camera.baseline / 2), ("right", camera.baseline / 2)):
+        T = np.eye(4)
+        T[:3, :3] = np.stack([right, down, forward], axis=1)
+        T[:3, 3] = centre + offset * right
+        poses[name] = T
+    return poses
+
+
+class Scene:
+    """The simulated lab: one pybullet client with the robot, the table and three cubes."""
+
+    def __init__(self, config: SimConfig | None = None):
+        self.config = config or SimConfig()
+        self.config.check()
+        self.client = BulletClient(connection_mode=pybullet.DIRECT)
+        self._egl = None
+        if self.config.render.renderer == "egl":
+            self._load_egl()
+        c = self.client
+        c.setGravity(0, 0, -9.81)
+        s = self.config.scene
+        self.floor = self._box((0, 0, s.floor_z - 0.05), (6, 6, 0.1), (0.35, 0.35, 0.36, 1))
+        tx, ty = s.table_x, s.table_y
+        table_thickness = 0.04
+        self.table = self._box(
+            ((tx[0] + tx[1]) / 2, (ty[0] + ty[1]) / 2, s.table_top_z - table_thickness / 2),
+            (tx[1] - tx[0], ty[1] - ty[0], table_thickness),
+            (0.78, 0.76, 0.72, 1),
+        )
+        pedestal_height = -s.floor_z
+        shape = c.createCollisionShape(c.GEOM_CYLINDER, radius=s.pedestal_radius, height=pedestal_height)
+        visual = c.createVisualShape(
+            c.GEOM_CYLINDER, radius=s.pedestal_radius, length=pedestal_height, rgbaColor=(0.3, 0.3, 0.32, 1)
+        )
+        self.pedestal = c.createMultiBody(0, shape, visual, (0, 0, s.floor_z / 2))
+        self.wall = self._box((s.wall_x + 0.05, 0, s.floor_z + 1.5), (0.1, 6, 3), (0.9, 0.9, 0.88, 1))
+        with tempfile.TemporaryDirectory() as tmp:
+            path = os.path.join(tmp, "ur5.urdf")
+            with open(path, "w") as f:
+                f.write(ur5_urdf())
+            self.robot = c.loadURDF(path, (0, 0, 0), useFixedBase=True, flags=c.URDF_USE_INERTIA_FROM_FILE)
+        self.joint_index = {
+            c.getJointInfo(self.robot, j)[1].decode(): j for j in range(c.getNumJoints(self.robot))
+        }
+        self.link_index = {
+            c.getJointInfo(self.robot, j)[12].decode(): j for j in range(c.getNumJoints(self.robot))
+        }
+        self.arm_joints = [self.link_index[name] for name in ARM_LINKS]
+        self.finger_joints = [self.joint_index["finger_left_joint"], self.joint_index["finger_right_joint"]]
+        self.tcp_link = self.link_index["tcp"]
+        self.cubes = [self._cube(rgba) for rgba in CUBE_COLOURS.values()]
+        self._self_pairs = self._non_adjacent_pairs()
+        self._cameras = camera_poses(s, self.config.camera)
+        self._view = {name: self._view_matrix(T) for name, T in self._cameras.items()}
+        cam = self.config.camera
+        self._projection = c.computeProjectionMatrixFOV(
+            cam.fov_deg, cam.width / cam.height, cam.near, cam.far
+        )
+
+    # --- building -------------------------------------------------------------------------
+    def _box(self, centre, size, rgba, mass=0.0):
+        c = self.client
+        half = [v / 2 for v in size]
+        shape = c.createCollisionShape(c.GEOM_BOX, halfExtents=half)
+        visual = c.createVisualShape(c.GEOM_BOX, halfExtents=half, rgbaColor=rgba)
+        return c.createMultiBody(mass, shape, visual, centre)
+
+    def _cube(self, rgba):
+        s = self.config.scene
+        body = self._box(PARKED_POSE[:3], (s.cube_size,) * 3, rgba, mass=s.cube_mass)
+        self.client.changeDynamics(body, -1, lateralFriction=1.0, spinningFriction=0.001, rollingFriction=0.0)
+        return body
+
+    def _load_egl(self):
+        import pkgutil
+
+        egl = pkgutil.get_loader("eglRenderer")
+        if egl is None:
+            raise RuntimeError("the pybullet EGL renderer plugin is not available; use renderer='tiny'")
+        self._egl = self.client.loadPlugin(egl.get_filename(), "_eglRendererPlugin")
+        if self._egl < 0:
+            raise RuntimeError("the pybullet EGL renderer plugin did not load here; use renderer='tiny'")
+
+    def _non_adjacent_pairs(self) -> list[tuple[int, int]]:
+        """Robot link pairs that can collide: neither is the other's parent, not both in the gripper."""
+        c = self.client
+        parent = {j: c.getJointInfo(self.robot, j)[16] for j in range(c.getNumJoints(self.robot))}
+        links = [-1, *self.arm_joints, self.link_index["flange"], *self.finger_joints]
+        gripper = {self.link_index["flange"], *self.finger_joints}
+        gripper_mount = {self.link_index["wrist_3_link"]}  # the palm is bolted to it
+        pairs = []
+        for i, a in enumerate(links):
+            for b in links[i + 1 :]:
+                if parent.get(b) == a or parent.get(a) == b:
+                    continue
+                if {a, b} <= gripper or (a in gripper_mount and b in gripper):
+                    continue
+                pairs.append((a, b))
+        return pairs
+
+    @staticmethod
+    def _view_matrix(T: np.ndarray) -> list[float]:
+        # OpenGL's camera looks along its -z with y up: flip our y (down) and z (forward).
+        view = np.linalg.inv(T @ np.diag([1.0, -1.0, -1.0, 1.0]))
+        return view.T.reshape(-1).tolist()  # column-major
+
+    # --- state ----------------------------------------------------------------------------
+    def set_joints(self, theta, half_opening: float | None = None) -> None:
+        """Teleport the arm to ``theta`` (rad, 6) and the fingers to a half opening (m)."""
+        c = self.client
+        for j, t in zip(self.arm_joints, theta, strict=True):
+            c.resetJointState(self.robot, j, float(t), 0.0)
+        if half_opening is not None:
+            for j in self.finger_joints:
+                c.resetJointState(self.robot, j, float(half_opening), 0.0)
+
+    def joints(self) -> np.ndarray:
+        return np.array([self.client.getJointState(self.robot, j)[0] for j in self.arm_joints])
+
+    def set_cubes(self, poses, present) -> None:
+        """Place the cubes (``(3, 7)`` x, y, z, qx, qy, qz, qw) or park the absent ones."""
+        c = self.client
+        for body, pose, here in zip(self.cubes, poses, present, strict=True):
+            pose = pose if here else PARKED_POSE
+            c.resetBasePositionAndOrientation(body, pose[:3], pose[3:])
+            c.resetBaseVelocity(body, (0, 0, 0), (0, 0, 0))
+
+    def cube_poses(self) -> np.ndarray:
+        out = []
+        for body in self.cubes:
+            pos, quat = self.client.getBasePositionAndOrientation(body)
+            out.append([*pos, *quat])
+        return np.array(out)
+
+    def tcp_pose(self) -> np.ndarray:
+        """The tool link's frame (the URDF link frame, not its centre of mass) in the world."""
+        state = self.client.getLinkState(self.robot, self.tcp_link, computeForwardKinematics=True)
+        T = np.eye(4)
+        T[:3, :3] = np.array(self.client.getMatrixFromQuaternion(state[5])).reshape(3, 3)
+        T[:3, 3] = state[4]
+        return T
+
+    # --- collision --------------------------------------------------------------------------
+    def collisions(self, clearance: float = 0.0) -> list[str]:
+        """What the robot touches (closer than ``clearance`` m): 'table', 'cube:red', 'self:a-b', ..."""
+        c = self.client
+        c.performCollisionDetection()
+        found = []
+        ground = {"table": self.table, "floor": self.floor, "wall": self.wall, "pedestal": self.pedestal}
+        for name, body in ground.items():
+            for pt in c.getClosestPoints(self.robot, body, clearance):
+                if name == "pedestal" and pt[3] in (-1, self.arm_joints[0]):
+                    continue  # the base and the turning shoulder stand on the pedestal
+                found.append(name)
+                break
+        for name, body in zip(CUBE_NAMES, self.cubes, strict=True):
+            if c.getClosestPoints(self.robot, body, clearance):
+                found.append(f"cube:{name}")
+        for a, b in self._self_pairs:
+            if c.getClosestPoints(self.robot, self.robot, clearance, linkIndexA=a, linkIndexB=b):
+                found.append(f"self:{a}-{b}")
+        return found
+
+    # --- cameras ------------------------------------------------------------------------------
+    @property
+    def camera_poses(self) -> dict[str, np.ndarray]:
+        return self._cameras
+
+    def render(self, camera: str) -> tuple[np.ndarray, np.ndarray]:
+        """RGB image ``(H, W, 3) uint8`` and the segmentation mask ``(H, W) int32`` (body ids)."""
+        cam, c = self.config.camera, self.client
+        renderer = c.ER_TINY_RENDERER if self._egl is None else c.ER_BULLET_HARDWARE_OPENGL
+        _, _, rgba, _, seg = c.getCameraImage(
+            cam.width,
+            cam.height,
+            self._view[camera],
+            self._projection,
+            shadow=int(self.config.scene.shadows),
+            lightDirection=self.config.render.light_direction,
+            renderer=renderer,
+        )
+        rgb = np.asarray(rgba, dtype=np.uint8).reshape(cam.height, cam.width, 4)[..., :3]
+        return np.ascontiguousarray(rgb), np.asarray(seg, dtype=np.int32).reshape(cam.height, cam.width)
+
+    def cube_silhouette_area(self, camera: str, pose) -> float:
+        """Area (px) the whole cube would cover in the image, in or out of the frame, unoccluded.
+
+        The silhouette of a convex body under perspective is the convex hull of its projected
+        corners. Returns 0 for a cube behind the camera.
+        """
+        half = self.config.scene.cube_size / 2
+        corners = np.array([[x, y, z] for x in (-half, half) for y in (-half, half) for z in (-half, half)])
+        R = np.array(self.client.getMatrixFromQuaternion(pose[3:])).reshape(3, 3)
+        world = corners @ R.T + np.asarray(pose[:3])
+        T = self._cameras[camera]
+        local = (world - T[:3, 3]) @ T[:3, :3]
+        if (local[:, 2] <= self.config.camera.near).any():
+            return 0.0
+        uv = (local @ self.config.camera.intrinsics().T)[:, :2] / local[:, 2:]
+        return _convex_hull_area(uv)
+
+    def visibility(self, segmentation: dict[str, np.ndarray], poses, present) -> np.ndarray:
+        """Per cube and camera, the fraction of the cube's silhouette seen: ``(3, len(cameras))``.
+
+        Seen pixels come from the segmentation mask (occlusion by the arm, leaving the frame);
+        absent cubes have 0.
+        """
+        out = np.zeros((len(self.cubes), len(segmentation)), dtype=np.float32)
+        for k, (body, pose, here) in enumerate(zip(self.cubes, poses, present, strict=True)):
+            if not here:
+                continue
+            for m, (name, seg) in enumerate(segmentation.items()):
+                area = self.cube_silhouette_area(name, pose)
+                if area > 0:
+                    out[k, m] = min(1.0, float(np.count_nonzero(seg == body)) / area)
+        return out
+
+    def close(self) -> None:
+        if self.client is not None:
+            self.client.disconnect()
+            self.client = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def _convex_hull_area(points: np.ndarray) -> float:
+    """Area of the convex hull of 2-D points (Andrew's monotone chain, then the shoelace formula)."""
+    pts = sorted(map(tuple, points))
+
+    def half(seq):
+        hull = []
+        for p in seq:
+            while len(hull) >= 2:
+                (x1, y1), (x2, y2) = hull[-2], hull[-1]
+                if (x2 - x1) * (p[1] - y1) - (y2 - y1) * (p[0] - x1) > 0:
+                    break
+                hull.pop()
+            hull.append(p)
+        return hull[:-1]
+
+    hull = np.array(half(pts) + half(pts[::-1]))
+    if len(hull) < 3:
+        return 0.0
+    x, y = hull[:, 0], hull[:, 1]
+    return float(abs(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))) / 2)
