@@ -27,3 +27,31 @@ def random_cubes(gen, batch, n=3, dtype=torch.float64):
     zero = torch.zeros_like(yaw)
     quat = torch.stack([zero, zero, torch.sin(yaw / 2), torch.cos(yaw / 2)], -1)
     return torch.cat([pos, quat], -1)
+
+
+@pytest.fixture(scope="session")
+def tiny_config():
+    """12 samples in 3 blocks of 4 at 64x48: small enough to generate in seconds."""
+    from clfnet.data.config import DatasetConfig, SimConfig
+    from clfnet.sim.scene import CameraConfig
+
+    return DatasetConfig(
+        samples=12, seed=5, block_size=4, sim=SimConfig(camera=CameraConfig(width=64, height=48))
+    )
+
+
+@pytest.fixture(scope="session")
+def tiny_store(tiny_config, tmp_path_factory):
+    """A complete tiny dataset, generated once with two processes."""
+    from clfnet.data.generate import generate
+
+    path = tmp_path_factory.mktemp("data") / "tiny.zarr"
+    generate(path, tiny_config, workers=2, show_progress=False)
+    return path
+
+
+def store_arrays(path):
+    import zarr
+
+    group = zarr.open_group(path, mode="r")
+    return {name: arr[:] for name, arr in group.arrays()}

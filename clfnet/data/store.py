@@ -84,7 +84,7 @@ def _create_arrays(group: zarr.Group, config: DatasetConfig) -> None:
         if name in IMAGE_FIELDS:
             group.create_array(
                 name, shape=(n, *per), dtype=f.dtype, chunks=(1, *per), shards=(block, *per),
-                compressors=ZstdCodec(level=3), fill_value=0, attributes=attrs,
+                compressors=ZstdCodec(level=3), fill_value=0, chunk_key_encoding=flat_keys, attributes=attrs,
             )  # fmt: skip
         else:
             fill = False if f.dtype == "bool" else 0

@@ -1,0 +1,73 @@
+import numpy as np
+import pytest
+import torch
+
+from clfnet import kinematics as K
+from clfnet.sim.scene import CUBE_COLOURS, Scene, SceneConfig, SimConfig, _convex_hull_area
+
+
+@pytest.fixture(scope="module")
+def scene():
+    with Scene() as s:
+        yield s
+
+
+def test_pybullet_tcp_link_frame_equals_dh_tool_frame(scene, rng):
+    for _ in range(100):
+        theta = rng.uniform(-np.pi, np.pi, 6)
+        scene.set_joints(theta)
+        T = scene.tcp_pose()
+        expected = K.tcp_pose(torch.from_numpy(theta)).numpy()
+        assert np.abs(T[:3, 3] - expected[:3, 3]).max() < 1e-5
+        # Rotation error angle between the two frames.
+        cos = (np.trace(T[:3, :3].T @ expected[:3, :3]) - 1) / 2
+        assert np.arccos(np.clip(cos, -1, 1)) < 1e-5
+
+
+def test_home_pose_is_free_and_arm_on_the_table_collides(scene):
+    scene.set_cubes(np.zeros((3, 7)), [False] * 3)
+    scene.set_joints(K.UR5_HOME, 0.04)
+    assert scene.collisions() == []
+    scene.set_joints(np.zeros(6), 0.04)  # stretched along -x at base height: through the table
+    assert "table" in scene.collisions()
+
+
+def test_both_cameras_see_the_cubes_from_different_viewpoints(scene):
+    cubes = np.array(
+        [[-0.45, 0.2, 0.025, 0, 0, 0, 1], [-0.5, -0.3, 0.025, 0, 0, 0, 1], [0, 0, -10, 0, 0, 0, 1.0]]
+    )
+    present = np.array([True, True, False])
+    scene.set_cubes(cubes, present)
+    scene.set_joints(K.UR5_HOME, 0.04)
+    left, seg_left = scene.render("left")
+    right, seg_right = scene.render("right")
+    assert left.shape == (240, 320, 3) and left.dtype == np.uint8
+    assert not np.array_equal(left, right)
+    vis = scene.visibility({"left": seg_left, "right": seg_right}, cubes, present)
+    assert (vis[:2] > 0.8).all() and (vis[2] == 0).all()
+    red_body = scene.cubes[0]
+    cols_left = np.flatnonzero((seg_left == red_body).any(0)).mean()
+    cols_right = np.flatnonzero((seg_right == red_body).any(0)).mean()
+    assert cols_left > cols_right + 1  # disparity: the left camera sees it further right
+    red = (left[..., 0] > 150) & (left[..., 1] < 80) & (left[..., 2] < 80)
+    assert red[seg_left == red_body].mean() > 0.5  # the segmented pixels are the red cube's colour
+    assert CUBE_COLOURS["red"][0] > 0.5
+
+
+def test_hidden_cube_has_zero_visibility(scene):
+    # A cube under the table top is present in the state but cannot be seen.
+    cubes = np.array([[-0.45, 0.2, -0.2, 0, 0, 0, 1], [0, 0, -10, 0, 0, 0, 1], [0, 0, -10, 0, 0, 0, 1.0]])
+    present = np.array([True, False, False])
+    scene.set_cubes(cubes, present)
+    segs = {name: scene.render(name)[1] for name in ("left", "right")}
+    assert (scene.visibility(segs, cubes, present) == 0).all()
+
+
+def test_convex_hull_area():
+    square = np.array([[0, 0], [2, 0], [2, 2], [0, 2], [1, 1], [1, 0.5]], dtype=float)
+    assert _convex_hull_area(square) == pytest.approx(4.0)
+
+
+def test_impossible_scene_is_refused():
+    with pytest.raises(ValueError, match="not on the table"):
+        SimConfig(scene=SceneConfig(workspace_x=(-1.5, -0.3))).check()
