@@ -6,6 +6,11 @@ STAMP  := $(VENV)/.installed
 
 .PHONY: setup test lint demo data bench-labels bench-data clean
 
+# The default dataset: the thesis's size (140,000 training + 10,000 validation samples).
+SAMPLES ?= 150000
+WORKERS ?= $(shell nproc)
+DATA    ?= data/default.zarr
+
 setup: $(STAMP)
 
 # pip, not uv: pip finds the torch wheels kept on this platform's local disk.
@@ -24,6 +29,21 @@ lint: $(STAMP)
 
 bench-labels: $(STAMP)
 	$(PY) -m clfnet.bench labels
+
+bench-data: $(STAMP)
+	$(PY) -m clfnet.bench data
+
+# Generate (or resume) the default dataset; rerun after an interruption to continue.
+data: $(STAMP)
+	mkdir -p $(dir $(DATA))
+	$(PY) -m clfnet generate --out $(DATA) --samples $(SAMPLES) --seed 0 --workers $(WORKERS)
+
+# The main job on an embedded default: a small dataset, then its summary.
+demo: $(STAMP)
+	mkdir -p runs/demo
+	$(PY) -m clfnet generate --out runs/demo/data.zarr --samples 64 --seed 0 --workers $(WORKERS)
+	$(PY) -m clfnet info runs/demo/data.zarr
+	$(PY) -m clfnet show runs/demo/data.zarr --index 0 --out runs/demo/sample0.png
 
 clean:
 	rm -rf $(VENV) .pytest_cache

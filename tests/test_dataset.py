@@ -250,3 +250,29 @@ def test_stop_mid_block_keeps_the_finished_samples_and_resume_completes(
     gen.generate_blocks(str(path), [0, 1, 2], tiny_config)
     assert calls == list(range(6, 12))  # only the missing samples are drawn again
     assert_same_store(path, tiny_store)
+
+
+def test_readme_documents_every_schema_field():
+    from pathlib import Path
+
+    readme = (Path(__file__).parent.parent / "README.md").read_text()
+    section = readme[readme.index(f"### Dataset schema (version {store_mod.SCHEMA_VERSION})") :]
+    for name, field in store_mod.SCHEMA.items():
+        assert f"`{name}`" in section, name
+        assert field.dtype in section, name
+
+
+@pytest.mark.slow
+def test_full_thesis_resolution_works(tmp_path):
+    from clfnet.data.config import DatasetConfig, SimConfig
+    from clfnet.data.generate import generate_blocks, prepare
+    from clfnet.sim.scene import CameraConfig
+
+    config = DatasetConfig(samples=2, seed=1, sim=SimConfig(camera=CameraConfig(width=1024, height=768)))
+    assert config.block == 16  # about 128 MB of images per block
+    path = tmp_path / "big.zarr"
+    prepare(path, config)
+    generate_blocks(str(path), [0], config)
+    data = store_arrays(path)
+    assert data["left"].shape == (2, 768, 1024, 3) and data["done"].all()
+    assert (data["visibility"][data["present"]] > 0).any()

@@ -71,3 +71,22 @@ def test_convex_hull_area():
 def test_impossible_scene_is_refused():
     with pytest.raises(ValueError, match="not on the table"):
         SimConfig(scene=SceneConfig(workspace_x=(-1.5, -0.3))).check()
+
+
+def test_egl_renderer_sees_the_same_scene():
+    from clfnet.sim.scene import RenderConfig
+
+    try:
+        egl = Scene(SimConfig(render=RenderConfig(renderer="egl")))
+    except RuntimeError as err:
+        pytest.skip(f"EGL plugin not available here: {err}")
+    cubes = np.array(
+        [[-0.45, 0.2, 0.025, 0, 0, 0, 1], [-0.5, -0.3, 0.025, 0, 0, 0, 1], [-0.6, 0.0, 0.025, 0, 0, 0, 1]]
+    )
+    segs = []
+    for s in (egl, Scene()):
+        s.set_cubes(cubes, [True] * 3)
+        s.set_joints(K.UR5_HOME, 0.04)
+        segs.append(s.render("left")[1])
+        s.close()
+    assert (segs[0] == segs[1]).mean() > 0.98  # same geometry, same camera

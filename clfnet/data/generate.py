@@ -19,7 +19,7 @@ import multiprocessing as mp
 import os
 import signal
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -41,25 +41,31 @@ class Timing:
     labels: float = 0.0
     write: float = 0.0
     samples: int = 0
+    busy: float = 0.0  # wall time from a process's first sample to its last write (max over processes)
 
     def add(self, other: Timing) -> None:
         for k in ("sample", "render", "labels", "write", "samples"):
             setattr(self, k, getattr(self, k) + getattr(other, k))
+        self.busy = max(self.busy, other.busy)
 
 
-@dataclass
 class BlockBuffer:
-    """The finished samples of one block, in index order, before they are written."""
+    """The finished samples of one block, in index order, in preallocated arrays until written."""
 
-    start: int
-    rows: dict[str, list] = field(default_factory=dict)
+    def __init__(self, start: int, capacity: int):
+        self.start, self.capacity, self.count = start, capacity, 0
+        self.arrays: dict[str, np.ndarray] = {}
 
     def add(self, **values) -> None:
         for k, v in values.items():
-            self.rows.setdefault(k, []).append(v)
+            v = np.asarray(v)
+            if k not in self.arrays:
+                self.arrays[k] = np.empty((self.capacity, *v.shape), dtype=v.dtype)
+            self.arrays[k][self.count] = v
+        self.count += 1
 
     def __len__(self) -> int:
-        return len(self.rows.get("joints", []))
+        return self.count
 
 
 def parse_shard(text: str | None) -> tuple[int, int]:
@@ -94,7 +100,7 @@ def write_block(group, buffer: BlockBuffer, draws: list[Draw], config: DatasetCo
     if not len(buffer):
         return
     t0 = time.perf_counter()
-    data = {k: np.stack(v) for k, v in buffer.rows.items()}
+    data = {k: v[: len(buffer)] for k, v in buffer.arrays.items()}
     data.update(labels(draws, config))
     t1 = time.perf_counter()
     sl = slice(buffer.start, buffer.start + len(buffer))
@@ -129,6 +135,7 @@ def generate_blocks(path: str, blocks: list[int], config: DatasetConfig, progres
     own_scene = scene is None
     scene = scene or Scene(config.sim)
     timing = Timing()
+    began = time.perf_counter()
     try:
         for b in blocks:
             start, stop = b * config.block, min((b + 1) * config.block, config.samples)
@@ -137,7 +144,7 @@ def generate_blocks(path: str, blocks: list[int], config: DatasetConfig, progres
                 continue
             # Samples are written in index order, so what is missing is a suffix of the block.
             first = start + int(np.argmin(flags))
-            buffer, draws = BlockBuffer(first), []
+            buffer, draws = BlockBuffer(first, stop - first), []
             for index in range(first, stop):
                 if _Stop.requested:
                     break
@@ -146,11 +153,12 @@ def generate_blocks(path: str, blocks: list[int], config: DatasetConfig, progres
                 t1 = time.perf_counter()
                 left, seg_left = scene.render("left")
                 right, seg_right = scene.render("right")
-                visibility = scene.visibility(
-                    {"left": seg_left, "right": seg_right}, draw.cubes, draw.present
-                )
+                t2 = time.perf_counter()
+                segmentation = {"left": seg_left, "right": seg_right}
+                visibility = scene.visibility(segmentation, draw.cubes, draw.present)
                 timing.sample += t1 - t0
-                timing.render += time.perf_counter() - t1
+                timing.render += t2 - t1
+                timing.labels += time.perf_counter() - t2
                 timing.samples += 1
                 draws.append(draw)
                 buffer.add(
@@ -165,6 +173,7 @@ def generate_blocks(path: str, blocks: list[int], config: DatasetConfig, progres
             if _Stop.requested:
                 break
     finally:
+        timing.busy = time.perf_counter() - began
         if own_scene:
             scene.close()
     return timing

@@ -101,16 +101,20 @@ def draw_tool_pose(rng: np.random.Generator, centre: np.ndarray, sampling) -> np
     return H
 
 
-def nearest_ik(H: np.ndarray, reference) -> np.ndarray | None:
-    """The IK solution nearest (wrapped joint distance) to ``reference``, or None out of reach."""
+def nearest_ik(H: np.ndarray, reference) -> list[np.ndarray | None]:
+    """For tool poses ``H (k, 4, 4)``, the IK solution nearest (wrapped joint distance) to
+    ``reference`` for each, or None where the pose is out of reach."""
     theta, valid = inverse_kinematics(torch.from_numpy(H))
-    if not valid.any():
-        return None
     ref = torch.tensor(reference, dtype=theta.dtype)
     diff = torch.remainder(theta - ref + math.pi, 2 * math.pi) - math.pi
-    distance = diff.norm(dim=-1).masked_fill(~valid, math.inf)
-    best = int(distance.argmin())
-    return (ref + diff[best]).numpy()  # the representative nearest the reference
+    best = diff.norm(dim=-1).masked_fill(~valid, math.inf).argmin(-1)
+    nearest = (ref + diff[torch.arange(len(H)), best]).numpy()  # the representative nearest the reference
+    reachable = valid.any(-1).tolist()
+    return [nearest[i] if reachable[i] else None for i in range(len(H))]
+
+
+#: Tool poses drawn (and solved by IK in one batched call) per round; the first valid one wins.
+CANDIDATES_PER_ROUND = 4
 
 
 def draw_sample(seed: int, index: int, scene: Scene, sampling) -> Draw:
@@ -120,19 +124,20 @@ def draw_sample(seed: int, index: int, scene: Scene, sampling) -> Draw:
     while True:
         cubes, present = draw_cubes(rng, scene.config.scene, sampling)
         scene.set_cubes(cubes, present)
-        for _ in range(sampling.max_attempts):
-            anchor = int(rng.choice(np.flatnonzero(present)))
-            H = draw_tool_pose(rng, cubes[anchor, :3], sampling)
-            attempts += 1
-            theta = nearest_ik(H, sampling.ik_reference)
-            if theta is None:
-                rejected_ik += 1
-                continue
-            scene.set_joints(theta, sampling.half_opening)
-            if scene.collisions():
-                rejected_collision += 1
-                continue
-            return Draw(theta, cubes, present, anchor, attempts, rejected_ik, rejected_collision)
+        tried = 0
+        while tried < sampling.max_attempts:
+            anchors = [int(rng.choice(np.flatnonzero(present))) for _ in range(CANDIDATES_PER_ROUND)]
+            poses = np.stack([draw_tool_pose(rng, cubes[a, :3], sampling) for a in anchors])
+            for anchor, theta in zip(anchors, nearest_ik(poses, sampling.ik_reference), strict=True):
+                attempts, tried = attempts + 1, tried + 1
+                if theta is None:
+                    rejected_ik += 1
+                    continue
+                scene.set_joints(theta, sampling.half_opening)
+                if scene.collisions():
+                    rejected_collision += 1
+                    continue
+                return Draw(theta, cubes, present, anchor, attempts, rejected_ik, rejected_collision)
 
 
 def check_reachable(scene_config, sampling, grid: int = 5) -> None:
@@ -145,7 +150,7 @@ def check_reachable(scene_config, sampling, grid: int = 5) -> None:
                 H = np.eye(4)
                 H[:3, :3] = euler_to_matrix(math.pi, 0.0, yaw)
                 H[:3, 3] = (x, y, z)
-                if nearest_ik(H, sampling.ik_reference) is not None:
+                if nearest_ik(H[None], sampling.ik_reference)[0] is not None:
                     break
             else:
                 unreachable.append(f"({x:.2f}, {y:.2f})")

@@ -175,7 +175,12 @@ class Scene:
             path = os.path.join(tmp, "ur5.urdf")
             with open(path, "w") as f:
                 f.write(ur5_urdf())
-            self.robot = c.loadURDF(path, (0, 0, 0), useFixedBase=True, flags=c.URDF_USE_INERTIA_FROM_FILE)
+            flags = (
+                c.URDF_USE_INERTIA_FROM_FILE
+                | c.URDF_USE_SELF_COLLISION
+                | c.URDF_USE_SELF_COLLISION_EXCLUDE_PARENT
+            )
+            self.robot = c.loadURDF(path, (0, 0, 0), useFixedBase=True, flags=flags)
         self.joint_index = {
             c.getJointInfo(self.robot, j)[1].decode(): j for j in range(c.getNumJoints(self.robot))
         }
@@ -185,8 +190,10 @@ class Scene:
         self.arm_joints = [self.link_index[name] for name in ARM_LINKS]
         self.finger_joints = [self.joint_index["finger_left_joint"], self.joint_index["finger_right_joint"]]
         self.tcp_link = self.link_index["tcp"]
-        self.cubes = [self._cube(rgba) for rgba in CUBE_COLOURS.values()]
-        self._self_pairs = self._non_adjacent_pairs()
+        self.cubes = [
+            self._cube(rgba) for rgba in CUBE_COLOURS.values()
+        ]  # made last: visibility relies on it
+        self._self_pairs = set(self._non_adjacent_pairs())
         self._cameras = camera_poses(s, self.config.camera)
         self._view = {name: self._view_matrix(T) for name, T in self._cameras.items()}
         cam = self.config.camera
@@ -278,25 +285,29 @@ class Scene:
         return T
 
     # --- collision --------------------------------------------------------------------------
-    def collisions(self, clearance: float = 0.0) -> list[str]:
-        """What the robot touches (closer than ``clearance`` m): 'table', 'cube:red', 'self:a-b', ..."""
+    def collisions(self) -> list[str]:
+        """What the robot penetrates now: 'table', 'floor', 'wall', 'pedestal', 'cube:red', 'self:a-b'.
+
+        One collision pass; contacts closer than 0 (penetration) count, touching does not.
+        """
         c = self.client
         c.performCollisionDetection()
-        found = []
-        ground = {"table": self.table, "floor": self.floor, "wall": self.wall, "pedestal": self.pedestal}
-        for name, body in ground.items():
-            for pt in c.getClosestPoints(self.robot, body, clearance):
-                if name == "pedestal" and pt[3] in (-1, self.arm_joints[0]):
-                    continue  # the base and the turning shoulder stand on the pedestal
-                found.append(name)
-                break
-        for name, body in zip(CUBE_NAMES, self.cubes, strict=True):
-            if c.getClosestPoints(self.robot, body, clearance):
-                found.append(f"cube:{name}")
-        for a, b in self._self_pairs:
-            if c.getClosestPoints(self.robot, self.robot, clearance, linkIndexA=a, linkIndexB=b):
-                found.append(f"self:{a}-{b}")
-        return found
+        names = {self.table: "table", self.floor: "floor", self.wall: "wall", self.pedestal: "pedestal"}
+        names.update({body: f"cube:{name}" for name, body in zip(CUBE_NAMES, self.cubes, strict=True)})
+        found = set()
+        for pt in c.getContactPoints(bodyA=self.robot):
+            other, link_a, link_b, distance = pt[2], pt[3], pt[4], pt[8]
+            if distance >= 0:
+                continue
+            if other == self.robot:
+                pair = (min(link_a, link_b), max(link_a, link_b))
+                if pair in self._self_pairs:
+                    found.add(f"self:{pair[0]}-{pair[1]}")
+            elif other == self.pedestal and link_a in (-1, self.arm_joints[0]):
+                continue  # the base and the turning shoulder stand on the pedestal
+            elif other in names:
+                found.add(names[other])
+        return sorted(found)
 
     # --- cameras ------------------------------------------------------------------------------
     @property
@@ -343,13 +354,14 @@ class Scene:
         absent cubes have 0.
         """
         out = np.zeros((len(self.cubes), len(segmentation)), dtype=np.float32)
-        for k, (body, pose, here) in enumerate(zip(self.cubes, poses, present, strict=True)):
-            if not here:
-                continue
-            for m, (name, seg) in enumerate(segmentation.items()):
-                area = self.cube_silhouette_area(name, pose)
+        first, top = min(self.cubes), max(self.cubes) + 1
+        for m, (name, seg) in enumerate(segmentation.items()):
+            cube_pixels = seg[seg >= first]  # the cubes are the last bodies made: ids first..top-1
+            counts = np.bincount(cube_pixels - first, minlength=top - first)
+            for k, (body, pose, here) in enumerate(zip(self.cubes, poses, present, strict=True)):
+                area = self.cube_silhouette_area(name, pose) if here else 0.0
                 if area > 0:
-                    out[k, m] = min(1.0, float(np.count_nonzero(seg == body)) / area)
+                    out[k, m] = min(1.0, counts[body - first] / area)
         return out
 
     def close(self) -> None:
@@ -383,4 +395,5 @@ def _convex_hull_area(points: np.ndarray) -> float:
     if len(hull) < 3:
         return 0.0
     x, y = hull[:, 0], hull[:, 1]
-    return float(abs(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))) / 2)
+    x1, y1 = np.concatenate([x[1:], x[:1]]), np.concatenate([y[1:], y[:1]])
+    return float(abs(np.dot(x, y1) - np.dot(y, x1)) / 2)
