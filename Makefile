@@ -4,7 +4,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: setup test lint demo data bench-labels bench-data clean
+.PHONY: setup test lint demo data data-cpu train overfit ui bench-labels bench-data bench-train clean
 
 # The default dataset: the thesis's size (140,000 training + 10,000 validation samples).
 SAMPLES ?= 150000
@@ -33,17 +33,38 @@ bench-labels: $(STAMP)
 bench-data: $(STAMP)
 	$(PY) -m clfnet.bench data
 
+bench-train: $(STAMP)
+	$(PY) -m clfnet.bench train
+
 # Generate (or resume) the default dataset; rerun after an interruption to continue.
 data: $(STAMP)
 	mkdir -p $(dir $(DATA))
 	$(PY) -m clfnet generate --out $(DATA) --samples $(SAMPLES) --seed 0 --workers $(WORKERS)
 
-# The main job on an embedded default: a small dataset, then its summary.
+# A CPU-sized dataset for configs/cpu-*.yaml.
+data-cpu: $(STAMP)
+	mkdir -p data
+	$(PY) -m clfnet generate --out data/cpu.zarr --samples 2000 --seed 0 --width 160 --height 120 --workers $(WORKERS)
+
+# Train the default stereo config on the default dataset (rerun to resume).
+train: $(STAMP)
+	$(PY) -m clfnet fit --config configs/stereo.yaml
+
+# Sanity check: on 256 samples without augmentation the training loss must fall 100-fold.
+overfit: $(STAMP)
+	mkdir -p data
+	$(PY) -m clfnet generate --out data/overfit.zarr --samples 256 --seed 0 --width 80 --height 60 --workers $(WORKERS)
+	$(PY) -m clfnet overfit --config configs/overfit-stereo.yaml
+	$(PY) -m clfnet overfit --config configs/overfit-mono.yaml
+
+# The MLflow UI over the embedded store, on this machine only.
+ui: $(STAMP)
+	$(VENV)/bin/mlflow ui --backend-store-uri sqlite:///$(CURDIR)/runs/mlflow.db --host 127.0.0.1 --port 5000
+
+# The main job on an embedded default: a small dataset, its summary, a few CPU epochs of training.
 demo: $(STAMP)
 	mkdir -p runs/demo
-	$(PY) -m clfnet generate --out runs/demo/data.zarr --samples 64 --seed 0 --workers $(WORKERS)
+	$(PY) -m clfnet generate --out runs/demo/data.zarr --samples 256 --seed 0 --width 160 --height 120 --workers $(WORKERS)
 	$(PY) -m clfnet info runs/demo/data.zarr
 	$(PY) -m clfnet show runs/demo/data.zarr --index 0 --out runs/demo/sample0.png
-
-clean:
-	rm -rf $(VENV) .pytest_cache
+	$(PY) -m clfnet fit --config configs/demo.yaml --set trainer.progress_bar=false

@@ -102,6 +102,104 @@ def bench_data(samples: int, out_dir: str | None) -> None:
         shutil.rmtree(root, ignore_errors=True)
 
 
+def bench_train(steps: int, batch: int, out_dir: str | None) -> None:
+    """Training samples/s (stereo, mono, naive 7-pass Siamese), loader samples/s, batch-1 latency."""
+    import shutil
+    import tempfile
+    from pathlib import Path
+
+    from clfnet.data.augment import AugmentConfig, prepare_images
+    from clfnet.data.config import DatasetConfig
+    from clfnet.data.datamodule import ClfDataModule, DataConfig
+    from clfnet.data.generate import generate
+    from clfnet.kinematics import siamese_descriptors
+    from clfnet.lit.loss import clf_loss
+    from clfnet.models.regressor import ClfRegressor
+
+    class NaiveSiamese(ClfRegressor):
+        """What SPEC §6 forbids, for comparison: the backbone runs once per descriptor row."""
+
+        def forward(self, images, descriptors):
+            outs = []
+            for r in range(descriptors.shape[1]):
+                feats = self.image_features(images)
+                outs.append(self.head(torch.cat([feats, descriptors[:, r]], -1)))
+            return torch.stack(outs, 1)
+
+    device = "cuda" if torch.cuda.is_available() else "cpu"
+    gen = torch.Generator().manual_seed(0)
+
+    def train_rate(model, views):
+        model.to(device).train()
+        opt = torch.optim.Adam(model.parameters(), lr=1e-4)
+        images = torch.randn(batch, views, 3, 224, 224, generator=gen).to(device)
+        rows = (
+            siamese_descriptors(torch.rand(batch, 6, generator=gen, dtype=torch.float64), 0.05)
+            .float()
+            .to(device)
+        )
+        V, dV = torch.rand(batch, device=device), torch.randn(batch, 6, device=device)
+
+        def step():
+            with torch.autocast(device, dtype=torch.bfloat16, enabled=device == "cuda"):
+                out = model(images, rows)
+            loss = clf_loss(out.float(), V, dV, alpha=1, beta=6, gamma=0.5, dtheta=0.05)["loss"].mean()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            if device == "cuda":
+                torch.cuda.synchronize()
+
+        seconds = best_of(lambda: [step() for _ in range(steps)], repeats=2) / steps
+        return batch / seconds
+
+    def latency(model, views):
+        model.eval()
+        images = torch.randn(1, views, 3, 224, 224).to(device)
+        rows = siamese_descriptors(torch.zeros(1, 6, dtype=torch.float64), 0.05).float().to(device)
+        with torch.no_grad():
+            return best_of(lambda: model(images, rows), repeats=10)
+
+    print(f"train: device {device}, batch {batch}, 224x224, channels-last, {torch.get_num_threads()} threads")
+    print("| model | training samples/s | batch-1 inference ms |")
+    print("|---|---|---|")
+    rates = {}
+    for name, cls, mode in (("stereo", ClfRegressor, "stereo"), ("mono", ClfRegressor, "mono"),
+                            ("stereo, naive 7-pass Siamese", NaiveSiamese, "stereo")):  # fmt: skip
+        model = cls(mode, init="none", channels_last=True)
+        views = 2 if mode == "stereo" else 1
+        rates[name] = train_rate(model, views)
+        print(f"| {name} | {rates[name]:.2f} | {1000 * latency(model, views):.1f} |")
+    print(
+        f"shared-feature Siamese vs naive: {rates['stereo'] / rates['stereo, naive 7-pass Siamese']:.1f}x faster"
+    )
+
+    root = Path(tempfile.mkdtemp(prefix="clfnet-bench-", dir=out_dir))
+    try:
+        path = root / "loader.zarr"
+        generate(path, DatasetConfig(samples=256, seed=0), workers=2, show_progress=False)
+        dm = ClfDataModule(DataConfig(path=str(path), val_fraction=0.1, batch_size=batch * 4, num_workers=2))
+        cfg = AugmentConfig()
+
+        def load_all():
+            n = 0
+            for b in dm.train_dataloader():
+                prepare_images(b["images"].to(device), cfg, train=True)
+                n += len(b["index"])
+            return n
+
+        load_all()  # start the workers, open the store
+        start = time.perf_counter()
+        n = load_all() + load_all()
+        loader = n / (time.perf_counter() - start)
+    finally:
+        shutil.rmtree(root, ignore_errors=True)
+    print(
+        f"loader with augmentation (2 workers, batched augmentation on {device}): {loader:.0f} samples/s "
+        f"= {loader / rates['stereo']:.1f}x what the stereo training step consumes"
+    )
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(prog="python -m clfnet.bench")
     sub = parser.add_subparsers(dest="what", required=True)
@@ -110,11 +208,17 @@ def main(argv=None) -> None:
     p = sub.add_parser("data")
     p.add_argument("--samples", type=int, default=1024)
     p.add_argument("--dir", default=None, help="where the temporary stores go")
+    p = sub.add_parser("train")
+    p.add_argument("--steps", type=int, default=3)
+    p.add_argument("--batch", type=int, default=8)
+    p.add_argument("--dir", default=None)
     args = parser.parse_args(argv)
     if args.what == "labels":
         bench_labels(args.samples)
     elif args.what == "data":
         bench_data(args.samples, args.dir)
+    elif args.what == "train":
+        bench_train(args.steps, args.batch, args.dir)
 
 
 if __name__ == "__main__":

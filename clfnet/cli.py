@@ -90,6 +90,67 @@ def cmd_import(args) -> int:
     return 0
 
 
+def parse_overrides(items: list[str] | None) -> dict:
+    """``["trainer.max_epochs=3", "data.path=x.zarr"]`` -> nested dict (values parsed as YAML)."""
+    import yaml
+
+    out: dict = {}
+    for item in items or []:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise ValueError(f"--set takes key=value (for example trainer.max_epochs=3), got {item!r}")
+        node = out
+        *parents, leaf = key.split(".")
+        for part in parents:
+            node = node.setdefault(part, {})
+        node[leaf] = yaml.safe_load(value)
+    return out
+
+
+def _train_config(args):
+    from clfnet.lit.run import load_config
+
+    return load_config(args.config, parse_overrides(args.set))
+
+
+def cmd_fit(args) -> int:
+    from clfnet.lit.run import fit
+
+    result = fit(_train_config(args))
+    if result.global_rank != 0:
+        return 0
+    print(f"run {result.run_name}: MLflow run id {result.run_id}")
+    print(f"checkpoints: best {result.best_checkpoint}, last {result.last_checkpoint}")
+    print(f"tracking: {result.tracking_uri}  (open it with `make ui`: http://127.0.0.1:5000)")
+    return 0
+
+
+def cmd_overfit(args) -> int:
+    from clfnet.lit.run import OverfitConfig, fit
+
+    config = _train_config(args)
+    if config.overfit is None:
+        config.overfit = OverfitConfig()
+    result = fit(config)
+    if result.global_rank != 0:
+        return 0
+    curve = result.curve or []
+    if not curve:
+        raise RuntimeError("the overfit run logged no training loss")
+    drop = curve[0] / max(curve[-1], 1e-30)
+    print(
+        f"overfit {config.data.mode}: training loss {curve[0]:.4g} (epoch 0) -> {curve[-1]:.4g} "
+        f"(epoch {len(curve) - 1}), {drop:.0f}-fold; run id {result.run_id}"
+    )
+    if drop < config.overfit.factor:
+        print(
+            f"overfit FAILED: the loss fell {drop:.1f}-fold, less than {config.overfit.factor:g}-fold",
+            file=sys.stderr,
+        )
+        return 1
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="clfnet", description="stereo cLf learning for UR5 reaching")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -123,6 +184,17 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("path")
     e.add_argument("out")
     e.set_defaults(func=cmd_export)
+
+    for name, func, text in (
+        ("fit", cmd_fit, "train a cLf regressor (resumes the same run when rerun)"),
+        ("overfit", cmd_overfit, "sanity run: the training loss on a small set must fall 100-fold"),
+    ):
+        f = sub.add_parser(name, help=text)
+        f.add_argument("--config", help="YAML with data/model/loss/optim/trainer/run sections")
+        f.add_argument(
+            "--set", action="append", metavar="KEY=VALUE", help="override a config key (repeatable)"
+        )
+        f.set_defaults(func=func)
 
     m = sub.add_parser("import-hdf5", help="rebuild a dataset from an HDF5 export")
     m.add_argument("source")

@@ -111,6 +111,9 @@ def _build(cls, data, where: str):
     kwargs = {}
     for name, value in data.items():
         hint = hints[name]
+        options = [h for h in typing.get_args(hint) if dataclasses.is_dataclass(h)]  # Optional[dataclass]
+        if options and isinstance(value, dict):
+            hint = options[0]
         if dataclasses.is_dataclass(hint):
             kwargs[name] = _build(hint, value, f"{where}.{name}")
         elif typing.get_origin(hint) is tuple:

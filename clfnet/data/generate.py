@@ -179,12 +179,18 @@ def generate_blocks(path: str, blocks: list[int], config: DatasetConfig, progres
     return timing
 
 
+#: Exit code of a worker that stopped early on a signal (as a shell reports SIGINT).
+STOPPED = 130
+
+
 def _worker(path, blocks, config_dict, progress, timings):
     _Stop.install()
     torch.set_num_threads(1)
     config = DatasetConfig.from_dict(config_dict)
     timing = generate_blocks(path, blocks, config, progress)
     timings.put(timing)
+    if _Stop.requested:
+        raise SystemExit(STOPPED)
 
 
 def prepare(path: str | os.PathLike, config: DatasetConfig):
@@ -237,6 +243,7 @@ def generate(
             total=mine, initial=already, unit="sample", desc=f"generate {Path(path).name}", smoothing=0.1
         )
     interrupted = False
+    previous = signal.signal(signal.SIGTERM, signal.default_int_handler)  # `kill` stops cleanly too
     try:
         for p in procs:
             p.start()
@@ -253,6 +260,7 @@ def generate(
         for p in procs:
             p.join()
     finally:
+        signal.signal(signal.SIGTERM, previous)
         if bar is not None:
             bar.n = already + progress.value
             bar.close()
@@ -260,8 +268,9 @@ def generate(
         timing.add(timings.get())
     for p in procs:
         p.join()
-    failed = [p.exitcode for p in procs if p.exitcode not in (0, None)]
-    if interrupted:
+    stopped = [p.exitcode == STOPPED for p in procs]
+    failed = [p.exitcode for p in procs if p.exitcode not in (0, STOPPED, None)]
+    if interrupted or any(stopped):  # a worker may see the signal before this process does
         raise KeyboardInterrupt
     if failed:
         raise RuntimeError(

@@ -1,0 +1,142 @@
+"""Batched image augmentation on the training device (SPEC §8).
+
+One call transforms a whole batch of stereo pairs ``(B, V, 3, H, W)`` (V = 2 views, or 1 for
+mono) with per-sample random parameters. Geometry and photometry are drawn once per sample and
+shared by its views by default (independent draws would break the geometry the second camera
+adds); both are configurable. Everything runs as tensor ops, so it runs on the GPU when the
+batch is there; there is no per-image Python loop and no transform that silently applies to
+the first image only.
+
+Geometry (train and validation): pad ``pad_rows`` rows (scaled from the thesis's 20 rows of
+768) at top and bottom, then resize the whole padded frame to ``size x size``. Training adds a
+random rotation (+-3 degrees) and scale (0.95-1.05) about the image centre. The padded frame
+is resized whole rather than centre-cropped: a 4:3 crop would cut off the sides of the cube
+workspace. Photometry (training only): brightness, contrast, saturation and hue, each at most
+10 %.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+THESIS_PAD_ROWS, THESIS_HEIGHT = 20, 768
+
+
+@dataclass(frozen=True)
+class AugmentConfig:
+    size: int = 224  # network input, square
+    rotation_deg: float = 3.0
+    scale: tuple[float, float] = (0.95, 1.05)
+    brightness: float = 0.1
+    contrast: float = 0.1
+    saturation: float = 0.1
+    hue: float = 0.1  # fraction of the hue circle
+    share_geometry: bool = True  # one draw per stereo pair
+    share_photometric: bool = True
+
+
+def _draw(shape, low, high, generator, device):
+    return torch.rand(shape, generator=generator, device=device) * (high - low) + low
+
+
+def _per_view(values: torch.Tensor, views: int, shared: bool, draw) -> torch.Tensor:
+    """``(B, V)`` parameters: one draw per sample repeated over views, or one per view."""
+    return values[:, None].expand(-1, views) if shared else draw()
+
+
+def geometry(images: torch.Tensor, size: int, angle: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
+    """Pad, rotate/scale about the centre and resize ``(N, 3, H, W)`` to ``(N, 3, size, size)``.
+
+    ``angle`` (rad) and ``scale`` are ``(N,)``. One ``affine_grid`` + ``grid_sample``.
+    """
+    n, _, h, w = images.shape
+    pad = round(THESIS_PAD_ROWS * h / THESIS_HEIGHT)
+    # Normalised output coordinates span the padded frame: y reaches (h + 2 pad) / h of the image.
+    stretch = (h + 2 * pad) / h
+    cos, sin = torch.cos(angle) / scale, torch.sin(angle) / scale
+    aspect = w / h  # rotate in pixel units, not in the anisotropic normalised square
+    theta = torch.zeros(n, 2, 3, dtype=images.dtype, device=images.device)
+    theta[:, 0, 0] = cos
+    theta[:, 0, 1] = -sin * stretch / aspect
+    theta[:, 1, 0] = sin * aspect
+    theta[:, 1, 1] = cos * stretch
+    grid = F.affine_grid(theta, (n, 3, size, size), align_corners=False)
+    return F.grid_sample(images, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+
+
+def _grey(x: torch.Tensor) -> torch.Tensor:
+    return (0.299 * x[:, 0] + 0.587 * x[:, 1] + 0.114 * x[:, 2])[:, None]
+
+
+def _hue_shift(x: torch.Tensor, turn: torch.Tensor) -> torch.Tensor:
+    """Rotate the chroma plane (YIQ) by ``turn`` of a full circle: a hue shift keeping luma."""
+    to_yiq = torch.tensor(
+        [[0.299, 0.587, 0.114], [0.596, -0.274, -0.322], [0.211, -0.523, 0.312]],
+        dtype=x.dtype,
+        device=x.device,
+    )
+    yiq = torch.einsum("ij,njhw->nihw", to_yiq, x)
+    a = 2 * math.pi * turn[:, None, None]
+    c, s = torch.cos(a), torch.sin(a)
+    i, q = yiq[:, 1], yiq[:, 2]
+    yiq = torch.stack([yiq[:, 0], c * i - s * q, s * i + c * q], 1)
+    return torch.einsum("ij,njhw->nihw", torch.linalg.inv(to_yiq), yiq)
+
+
+def photometric(x, brightness, contrast, saturation, hue) -> torch.Tensor:
+    """Colour jitter of ``(N, 3, H, W)`` in [0, 1] with per-image factors ``(N,)``."""
+    x = (x * brightness[:, None, None, None]).clamp(0, 1)
+    mean = _grey(x).mean((2, 3), keepdim=True)
+    x = (mean + contrast[:, None, None, None] * (x - mean)).clamp(0, 1)
+    grey = _grey(x)
+    x = (grey + saturation[:, None, None, None] * (x - grey)).clamp(0, 1)
+    return _hue_shift(x, hue).clamp(0, 1)
+
+
+def normalise(x: torch.Tensor) -> torch.Tensor:
+    mean = torch.tensor(IMAGENET_MEAN, dtype=x.dtype, device=x.device)[:, None, None]
+    std = torch.tensor(IMAGENET_STD, dtype=x.dtype, device=x.device)[:, None, None]
+    return (x - mean) / std
+
+
+def prepare_images(
+    images: torch.Tensor, config: AugmentConfig, train: bool, generator: torch.Generator | None = None
+) -> torch.Tensor:
+    """uint8 ``(B, V, H, W, 3)`` (as stored) to normalised float ``(B, V, 3, size, size)``.
+
+    ``train=False`` applies only the deterministic pad-and-resize.
+    """
+    b, v, h, w, _ = images.shape
+    dev = images.device
+    x = images.permute(0, 1, 4, 2, 3).reshape(b * v, 3, h, w).float() / 255
+    if not train:
+        ones = torch.ones(b * v, device=dev)
+        return normalise(geometry(x, config.size, ones * 0, ones)).reshape(b, v, 3, config.size, config.size)
+
+    def sample(low, high, shared):
+        return _per_view(
+            _draw((b,), low, high, generator, dev),
+            v,
+            shared,
+            lambda: _draw((b, v), low, high, generator, dev),
+        ).reshape(b * v)
+
+    rot = math.radians(config.rotation_deg)
+    angle = sample(-rot, rot, config.share_geometry)
+    scale = sample(*config.scale, config.share_geometry)
+    x = geometry(x, config.size, angle, scale)
+    shared = config.share_photometric
+    x = photometric(
+        x,
+        sample(1 - config.brightness, 1 + config.brightness, shared),
+        sample(1 - config.contrast, 1 + config.contrast, shared),
+        sample(1 - config.saturation, 1 + config.saturation, shared),
+        sample(-config.hue, config.hue, shared),
+    )
+    return normalise(x).reshape(b, v, 3, config.size, config.size)

@@ -1,0 +1,192 @@
+"""The Lightning module: the compound loss around a ``ClfRegressor``, and per-sample validation.
+
+Every epoch logs, for train and val: ``loss`` (L), ``l_d``, ``l_d_V``, ``l_d_grad``, ``l_c`` and
+the unweighted ``mse_V``, ``mse_dV``, ``cosine`` and ``descent_fraction``. Every validation
+epoch also writes one table of every validation sample (``per_sample/epoch_NNN.parquet``), its
+loss percentiles, and the indices of its worst samples (``per_sample/worst_epoch_NNN.json``).
+Under DDP the rows of all ranks are gathered and de-duplicated by sample index.
+"""
+
+from __future__ import annotations
+
+import json
+import tempfile
+from pathlib import Path
+
+import lightning.pytorch as pl
+import numpy as np
+import torch
+
+from clfnet.kinematics import siamese_descriptors, tcp_pose
+from clfnet.lit.loss import clf_loss
+from clfnet.models.regressor import ClfRegressor
+
+EPOCH_METRICS = ("loss", "l_d", "l_d_V", "l_d_grad", "l_c", "mse_V", "mse_dV", "cosine", "descent")
+PER_SAMPLE = (
+    "loss",
+    "l_d",
+    "l_d_V",
+    "l_d_grad",
+    "l_c",
+    "mse_V",
+    "mse_dV",
+    "cosine",
+    "descent",
+    "V_pred",
+    "grad_error",
+)
+
+
+class NonFiniteLoss(RuntimeError):
+    pass
+
+
+class ClfLitModule(pl.LightningModule):
+    def __init__(
+        self,
+        mode: str = "stereo",
+        init: str = "auto",
+        weights_path: str | None = None,
+        alpha: float = 1.0,
+        beta: float = 6.0,
+        gamma: float = 0.5,
+        dtheta: float = 0.05,
+        lr: float = 5e-4,
+        plateau_factor: float = 0.5,
+        plateau_patience: int = 5,
+        plateau_monitor: str = "val/loss",
+        top_k: int = 20,
+        channels_last: bool = True,
+    ):
+        super().__init__()
+        self.save_hyperparameters()
+        self.model = ClfRegressor(mode, init, weights_path, channels_last)
+        self._val_rows: list[dict] = []
+        self.per_sample_dir: Path | None = None  # where tables go when the logger is not MLflow
+
+    # --- forward and loss -----------------------------------------------------------------
+    def forward(self, images: torch.Tensor, joints: torch.Tensor) -> torch.Tensor:
+        """images ``(B, V, 3, H, W)``, joints ``(B, 6)`` rad -> outputs ``(B, 7, 7)``."""
+        rows = siamese_descriptors(joints.double(), self.hparams.dtheta).to(images.dtype)
+        return self.model(images, rows)
+
+    def _terms(self, batch) -> dict:
+        out = self(batch["images"], batch["joints"])
+        h = self.hparams
+        terms = clf_loss(
+            out.float(), batch["V"], batch["dV"], alpha=h.alpha, beta=h.beta, gamma=h.gamma, dtheta=h.dtheta
+        )
+        if not torch.isfinite(terms["loss"]).all():
+            bad = batch["index"][~torch.isfinite(terms["loss"])].tolist()
+            raise NonFiniteLoss(
+                f"non-finite loss for sample(s) {bad[:10]}: check the dataset and the learning rate"
+            )
+        return terms
+
+    def _log_epoch(self, stage: str, terms: dict, batch_size: int) -> None:
+        metrics = {
+            f"{stage}/{'descent_fraction' if k == 'descent' else k}": terms[k].mean() for k in EPOCH_METRICS
+        }
+        self.log_dict(metrics, on_step=False, on_epoch=True, batch_size=batch_size, sync_dist=True)
+
+    def training_step(self, batch, batch_idx):
+        terms = self._terms(batch)
+        self._log_epoch("train", terms, len(batch["V"]))
+        return terms["loss"].mean()
+
+    def validation_step(self, batch, batch_idx):
+        terms = self._terms(batch)
+        self._log_epoch("val", terms, len(batch["V"]))
+        row = {k: terms[k].detach() for k in PER_SAMPLE}
+        row["index"] = batch["index"]
+        row["V_true"], row["target"], row["margin"] = batch["V"], batch["target"].long(), batch["margin"]
+        row["visibility"] = batch["visibility"].flatten(1)  # (B, 3 cubes x 2 cameras)
+        target_xyz = batch["cubes"][torch.arange(len(batch["V"])), batch["target"].long(), :3]
+        row["distance"] = (tcp_pose(batch["joints"].double())[:, :3, 3].float() - target_xyz).norm(dim=-1)
+        self._val_rows.append(row)
+
+    # --- per-sample tables ---------------------------------------------------------------
+    def _gather_rows(self) -> dict[str, np.ndarray]:
+        rows = {k: torch.cat([r[k] for r in self._val_rows]) for k in self._val_rows[0]}
+        self._val_rows.clear()
+        if self.trainer.world_size > 1:
+            n = torch.tensor([len(rows["index"])], device=self.device)
+            sizes = self.all_gather(n).flatten().tolist()
+            top = max(sizes)
+            gathered = {}
+            for k, v in rows.items():
+                pad = torch.zeros((top - len(v), *v.shape[1:]), dtype=v.dtype, device=v.device)
+                full = self.all_gather(torch.cat([v, pad]))  # (world, top, ...)
+                gathered[k] = torch.cat([full[r, : sizes[r]] for r in range(len(sizes))])
+            rows = gathered
+        rows = {
+            k: v.float().cpu().numpy() if v.is_floating_point() else v.cpu().numpy() for k, v in rows.items()
+        }
+        # The distributed sampler repeats samples to even out ranks: keep each index once.
+        _, first = np.unique(rows["index"], return_index=True)
+        return {k: v[first] for k, v in rows.items()}
+
+    def on_validation_epoch_end(self) -> None:
+        if not self._val_rows:
+            return
+        rows = self._gather_rows()
+        if self.trainer.sanity_checking:
+            return
+        loss = rows["loss"]
+        self.log_dict(
+            {
+                "val/loss_p50": float(np.percentile(loss, 50)),
+                "val/loss_p95": float(np.percentile(loss, 95)),
+                "val/loss_max": float(loss.max()),
+            },
+            rank_zero_only=True,
+        )
+        if self.trainer.is_global_zero:
+            self._write_table(rows)
+
+    def _write_table(self, rows: dict[str, np.ndarray]) -> None:
+        import pandas as pd
+
+        epoch = self.current_epoch
+        vis = rows.pop("visibility")
+        table = pd.DataFrame({k: v for k, v in rows.items()})
+        cameras = ("left", "right")
+        for j, cube in enumerate(("red", "green", "blue")):
+            for m, cam in enumerate(cameras):
+                table[f"vis_{cube}_{cam}"] = vis[:, 2 * j + m]
+        table["target_visibility"] = vis.reshape(-1, 3, 2)[np.arange(len(table)), table["target"]].min(1)
+        table.insert(0, "epoch", epoch)
+        worst = table.nlargest(self.hparams.top_k, "loss")[["index", "loss", "margin", "target_visibility"]]
+        worst_json = {"epoch": epoch, "worst": worst.to_dict(orient="records")}
+        logger = self.logger
+        with tempfile.TemporaryDirectory() as tmp:
+            table_path = Path(tmp) / f"epoch_{epoch:03d}.parquet"
+            worst_path = Path(tmp) / f"worst_epoch_{epoch:03d}.json"
+            table.to_parquet(table_path, index=False)
+            worst_path.write_text(json.dumps(worst_json, indent=1))
+            if (
+                logger is not None
+                and hasattr(logger, "run_id")
+                and hasattr(logger.experiment, "log_artifact")
+            ):
+                for path in (table_path, worst_path):
+                    logger.experiment.log_artifact(logger.run_id, str(path), artifact_path="per_sample")
+                worst_ids = ",".join(str(int(i)) for i in worst["index"])
+                logger.experiment.set_tag(logger.run_id, "worst_val_samples", worst_ids)
+            else:
+                out = self.per_sample_dir or Path(self.trainer.default_root_dir) / "per_sample"
+                out.mkdir(parents=True, exist_ok=True)
+                for path in (table_path, worst_path):
+                    (out / path.name).write_bytes(path.read_bytes())
+
+    # --- optimisation ----------------------------------------------------------------------
+    def configure_optimizers(self):
+        h = self.hparams
+        optimizer = torch.optim.Adam(self.parameters(), lr=h.lr)
+        scheduler = torch.optim.lr_scheduler.ReduceLROnPlateau(
+            optimizer, mode="min", factor=h.plateau_factor, patience=h.plateau_patience
+        )
+        return {
+            "optimizer": optimizer,
+            "lr_scheduler": {"scheduler": scheduler, "monitor": h.plateau_monitor},
+        }

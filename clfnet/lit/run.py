@@ -1,0 +1,361 @@
+"""Training runs: a YAML config, an MLflow-tracked Lightning fit that resumes, the overfit check.
+
+``fit(config)`` validates everything first (dataset, tracking server, checkpoint), so a bad
+input fails before anything is written to the tracking store. A run's name is derived from its
+config unless given, so running the same command again resumes the same run from its
+``last.ckpt`` and logs into the same MLflow run.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import subprocess
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+
+import clfnet
+from clfnet.data.config import _build, merge
+from clfnet.data.datamodule import ClfDataModule, DataConfig
+
+DEFAULT_ROOT = "runs"
+
+
+@dataclass
+class ModelConfig:
+    init: str = "auto"  # imagenet | none | auto
+    weights_path: str | None = None
+
+
+@dataclass
+class LossConfig:
+    alpha: float = 1.0
+    beta: float = 6.0
+    gamma: float = 0.5
+    dtheta: float = 0.05
+
+
+@dataclass
+class OptimConfig:
+    lr: float = 5e-4
+    plateau_factor: float = 0.5
+    plateau_patience: int = 5
+
+
+@dataclass
+class TrainerConfig:
+    max_epochs: int = 50
+    accelerator: str = "auto"
+    devices: int | str = 1
+    strategy: str = "auto"
+    num_nodes: int = 1
+    precision: str | None = None  # None: bf16-mixed on a GPU, 32-true on the CPU
+    seed: int = 0
+    channels_last: bool = True
+    limit_train_batches: float | int | None = None
+    limit_val_batches: float | int | None = None
+    progress_bar: bool = True
+
+
+@dataclass
+class RunConfig:
+    experiment: str = "clfnet"
+    name: str | None = None  # default: <mode>-<hash of the config>
+    root: str = DEFAULT_ROOT  # checkpoints and (for the embedded store) the MLflow database and artifacts
+    tracking_uri: str | None = None  # default: $MLFLOW_TRACKING_URI, else sqlite:///<root>/mlflow.db
+    top_k: int = 20  # worst validation samples recorded per epoch
+    resume: bool = True
+
+
+@dataclass
+class OverfitConfig:
+    factor: float = 100.0  # the training loss must fall this much from its first-epoch value
+
+
+@dataclass
+class TrainConfig:
+    data: DataConfig = field(default_factory=DataConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    trainer: TrainerConfig = field(default_factory=TrainerConfig)
+    run: RunConfig = field(default_factory=RunConfig)
+    overfit: OverfitConfig | None = None
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    def fingerprint(self) -> str:
+        d = self.to_dict()
+        d["run"] = {
+            k: v for k, v in d["run"].items() if k in ("experiment",)
+        }  # where it goes is not what it is
+        return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()
+
+    @property
+    def run_name(self) -> str:
+        return self.run.name or f"{self.data.mode}-{self.fingerprint()[:10]}"
+
+
+def load_config(path: str | os.PathLike | None = None, overrides: dict | None = None) -> TrainConfig:
+    import yaml
+
+    data: dict = {}
+    if path is not None:
+        p = Path(path)
+        if not p.is_file():
+            raise ValueError(f"no config file at {path}")
+        data = yaml.safe_load(p.read_text()) or {}
+        if not isinstance(data, dict):
+            raise ValueError(f"{path} must hold a mapping with data/model/loss/optim/trainer/run sections")
+    return _build(TrainConfig, merge(data, overrides or {}), "config")
+
+
+def flatten(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def git_commit() -> str:
+    here = Path(__file__).resolve().parent
+    try:
+        sha = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, timeout=5
+        )
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain"], cwd=here, capture_output=True, text=True, timeout=5
+        )
+    except (OSError, subprocess.TimeoutExpired):
+        return "unknown"
+    if sha.returncode != 0:
+        return "unknown"
+    return sha.stdout.strip() + ("-dirty" if dirty.stdout.strip() else "")
+
+
+# --- tracking ----------------------------------------------------------------------------------
+def tracking_uri(config: TrainConfig) -> str:
+    uri = config.run.tracking_uri or os.environ.get("MLFLOW_TRACKING_URI")
+    if uri:
+        return uri
+    root = Path(config.run.root).resolve()
+    return f"sqlite:///{root / 'mlflow.db'}"
+
+
+def check_tracking(uri: str, timeout: float = 5.0) -> None:
+    """Fail fast (seconds, not minutes of retries) when a tracking server does not answer."""
+    if not uri.startswith(("http://", "https://")):
+        return
+    import urllib.error
+    import urllib.request
+
+    try:
+        urllib.request.urlopen(f"{uri.rstrip('/')}/health", timeout=timeout)
+    except (urllib.error.URLError, OSError) as err:
+        raise ValueError(
+            f"the MLflow tracking server {uri} does not answer ({err}); start it or unset MLFLOW_TRACKING_URI"
+        ) from None
+
+
+def make_logger(config: TrainConfig, run_id: str | None):
+    from lightning.pytorch.loggers import MLFlowLogger
+
+    os.environ.setdefault("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "2")
+    os.environ.setdefault("MLFLOW_HTTP_REQUEST_TIMEOUT", "20")
+    uri = tracking_uri(config)
+    check_tracking(uri)
+    artifacts = None
+    if uri.startswith("sqlite:"):
+        artifacts = (Path(config.run.root).resolve() / "artifacts").as_uri()
+        Path(config.run.root).mkdir(parents=True, exist_ok=True)
+    return MLFlowLogger(
+        experiment_name=config.run.experiment,
+        run_name=config.run_name,
+        tracking_uri=uri,
+        artifact_location=artifacts,
+        run_id=run_id,
+        log_model=True,
+    )
+
+
+# --- checkpoints ----------------------------------------------------------------------------------
+def read_checkpoint(path: str | os.PathLike) -> dict:
+    """A Lightning checkpoint read safely (``weights_only=True``)."""
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"no checkpoint at {path}")
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:
+        raise ValueError(
+            f"{path} is not a readable clfnet checkpoint ({type(err).__name__}: {err})"
+        ) from None
+
+
+def load_module(path: str | os.PathLike, mode: str | None = None):
+    """The ``ClfLitModule`` of a checkpoint, refusing one of another mode than ``mode``."""
+    from clfnet.lit.module import ClfLitModule
+
+    ckpt = read_checkpoint(path)
+    hparams = ckpt.get("hyper_parameters")
+    if not isinstance(hparams, dict) or "mode" not in hparams:
+        raise ValueError(f"{path} has no clfnet hyperparameters: not a ClfLitModule checkpoint")
+    if mode is not None and hparams["mode"] != mode:
+        raise ValueError(f"{path} is a {hparams['mode']} checkpoint; a {mode} model was asked for")
+    module = ClfLitModule(**{**hparams, "init": "none", "weights_path": None})
+    module.load_state_dict(ckpt["state_dict"])
+    return module
+
+
+# --- fit ----------------------------------------------------------------------------------
+class OverfitCheck:
+    """Stops when the epoch training loss has fallen ``factor``-fold; fails loudly otherwise."""
+
+    def __new__(cls, factor: float):
+        import lightning.pytorch as pl
+
+        class _OverfitCheck(pl.Callback):
+            def __init__(self):
+                self.factor, self.curve = factor, []
+
+            def on_train_epoch_end(self, trainer, module):
+                loss = trainer.callback_metrics.get("train/loss")
+                if loss is None:
+                    return
+                self.curve.append(float(loss))
+                if self.curve[-1] * self.factor <= self.curve[0]:
+                    trainer.should_stop = True
+
+            @property
+            def passed(self) -> bool:
+                return len(self.curve) > 1 and self.curve[-1] * self.factor <= self.curve[0]
+
+        return _OverfitCheck()
+
+
+@dataclass
+class FitResult:
+    run_id: str
+    run_name: str
+    checkpoint_dir: Path
+    best_checkpoint: str | None
+    last_checkpoint: str | None
+    tracking_uri: str
+    global_rank: int = 0  # under DDP every process returns; only rank 0 reports
+    curve: list[float] | None = None  # overfit runs: the epoch training losses
+
+
+def fit(config: TrainConfig) -> FitResult:
+    import lightning.pytorch as pl
+    from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint
+    from lightning.pytorch.utilities import rank_zero_only
+
+    from clfnet.lit.module import ClfLitModule
+
+    datamodule = ClfDataModule(config.data)  # checks the dataset before anything is logged
+    run_dir = Path(config.run.root) / "checkpoints" / config.run_name
+    state_file = run_dir / "run.json"
+    last = run_dir / "last.ckpt"
+    resume = config.run.resume and last.is_file()
+    run_id = None
+    if resume:
+        load_module(last, mode=config.data.mode)  # refuses a checkpoint of another mode, early
+        run_id = json.loads(state_file.read_text())["mlflow_run_id"] if state_file.is_file() else None
+    pl.seed_everything(config.trainer.seed, workers=True, verbose=False)
+    module = ClfLitModule(
+        mode=config.data.mode,
+        init=config.model.init,
+        weights_path=config.model.weights_path,
+        **dataclasses.asdict(config.loss),
+        **dataclasses.asdict(config.optim),
+        plateau_monitor="train/loss" if config.overfit else "val/loss",
+        top_k=config.run.top_k,
+        channels_last=config.trainer.channels_last,
+    )
+    logger = make_logger(config, run_id)
+    gpu = torch.cuda.is_available() and config.trainer.accelerator in ("auto", "gpu", "cuda")
+    precision = config.trainer.precision or ("bf16-mixed" if gpu else "32-true")
+    callbacks = [
+        ModelCheckpoint(
+            dirpath=run_dir, filename="best-{epoch:03d}", monitor="val/mse_dV", mode="min", save_last=True
+        )
+        if not config.overfit
+        else ModelCheckpoint(dirpath=run_dir, save_last=True, save_top_k=0),
+        LearningRateMonitor(logging_interval="epoch"),
+    ]
+    overfit = OverfitCheck(config.overfit.factor) if config.overfit else None
+    if overfit is not None:
+        callbacks.append(overfit)
+    limits = {k: v for k, v in (("limit_train_batches", config.trainer.limit_train_batches),
+                                ("limit_val_batches", config.trainer.limit_val_batches)) if v is not None}  # fmt: skip
+    if config.overfit:
+        limits["limit_val_batches"] = 0
+    trainer = pl.Trainer(
+        max_epochs=config.trainer.max_epochs,
+        accelerator=config.trainer.accelerator,
+        devices=config.trainer.devices,
+        num_nodes=config.trainer.num_nodes,
+        strategy=config.trainer.strategy,
+        precision=precision,
+        logger=logger,
+        callbacks=callbacks,
+        default_root_dir=str(run_dir),
+        enable_progress_bar=config.trainer.progress_bar,
+        log_every_n_steps=1,
+        deterministic=False,
+        **limits,
+    )
+    if trainer.is_global_zero:
+        record = flatten(config.to_dict())
+        record.update(
+            {
+                "dataset.path": str(Path(config.data.path).resolve()),
+                **{f"dataset.{k}": v for k, v in datamodule.fingerprint.items()},
+                "dataset.position_scale": datamodule.dataset_config.position_scale,
+                "dataset.train_samples": len(datamodule.train_indices),
+                "dataset.val_samples": len(datamodule.val_indices),
+                "backbone_init": module.model.init_used,
+                "device": torch.cuda.get_device_name() if gpu else "cpu",
+                "precision": precision,
+                "git_commit": git_commit(),
+                "clfnet_version": clfnet.__version__,
+                "torch_version": torch.__version__,
+                "world_size": trainer.world_size,
+            }
+        )
+        if not resume:
+            logger.log_hyperparams({k: ("None" if v is None else v) for k, v in record.items()})
+        run_dir.mkdir(parents=True, exist_ok=True)
+        state_file.write_text(
+            json.dumps({"mlflow_run_id": logger.run_id, "tracking_uri": tracking_uri(config)})
+        )
+        logger.experiment.set_tag(logger.run_id, "checkpoint_dir", str(run_dir.resolve()))
+    try:
+        trainer.fit(module, datamodule=datamodule, ckpt_path=str(last) if resume else None)
+    except BaseException:
+        if trainer.is_global_zero:
+            logger.experiment.set_terminated(logger.run_id, status="FAILED")
+        raise
+    best = callbacks[0].best_model_path or None
+    result = FitResult(
+        logger.run_id,
+        config.run_name,
+        run_dir,
+        best,
+        str(last) if last.is_file() else None,
+        tracking_uri(config),
+        rank_zero_only.rank,  # this process's global rank (set by Lightning's launcher)
+    )
+    if overfit is not None:
+        result.curve = overfit.curve
+        if trainer.is_global_zero and not overfit.passed:
+            logger.experiment.set_tag(logger.run_id, "overfit", "failed")
+    return result

@@ -1,0 +1,22 @@
+# Sanity run, mono (`make overfit`): 256 samples, no augmentation; the training loss must fall 100-fold
+# from its first-epoch value. Small images (80x60 stored, 32x32 network input) keep it to minutes
+# on a CPU; the learning rate halves when the training loss stalls for 3 epochs.
+data:
+  path: data/overfit.zarr       # `make overfit` generates it: 256 samples at 80x60
+  mode: mono
+  val_fraction: 0.0
+  val_path: data/overfit.zarr   # unused: overfit runs skip validation
+  limit_train: 256
+  batch_size: 32
+  num_workers: 0
+  in_memory: true
+  augment: false
+  augment_config: {size: 32}
+model: {init: none}
+optim: {lr: 1.0e-3, plateau_patience: 3}
+trainer:
+  max_epochs: 200
+  accelerator: cpu
+run:
+  experiment: clfnet-overfit
+overfit: {factor: 100}

@@ -1,0 +1,283 @@
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+import zarr
+
+from clfnet.data.augment import AugmentConfig, prepare_images
+from clfnet.data.datamodule import ClfDataModule, DataConfig
+from clfnet.lit.loss import clf_loss
+from clfnet.lit.run import fit, load_config, load_module
+from clfnet.models.regressor import ClfRegressor
+
+
+def test_loss_terms_against_a_hand_computed_example():
+    # Two samples. Output rows: row 0 at theta, rows 1..6 at theta + dtheta e_i (only V-hat used).
+    out = torch.zeros(2, 7, 7)
+    out[0, 0, 0], out[0, 0, 1:] = 1.0, torch.tensor([1.0, 0, 0, 0, 0, 0])
+    out[0, 1:, 0] = 1.0 + 0.1 * torch.tensor(
+        [1.0, 0, 0, 0, 0, 2]
+    )  # finite differences 1, 0, ..., 2 (dtheta 0.1)
+    out[1, 0, 0], out[1, 0, 1:] = 3.0, torch.tensor([0.0, 0, 0, 0, 0, -1])
+    out[1, 1:, 0] = 3.0
+    V = torch.tensor([2.0, 3.0])
+    dV = torch.tensor([[1.0, 0, 0, 0, 0, 0], [0, 0, 0, 0, 0, 1.0]])
+    t = clf_loss(out, V, dV, alpha=1.0, beta=6.0, gamma=0.5, dtheta=0.1)
+    # Sample 0: (1-2)^2 = 1; gradient exact; Siamese: (1-1)^2 + (0-2)^2 over 6 = 4/6.
+    # Sample 1: V exact; gradient (-1-1)^2 / 6 = 4/6; Siamese (-1-0)^2 / 6 = 1/6.
+    torch.testing.assert_close(t["mse_V"], torch.tensor([1.0, 0.0]))
+    torch.testing.assert_close(t["mse_dV"], torch.tensor([0.0, 4 / 6]))
+    torch.testing.assert_close(t["l_c"], torch.tensor([4 / 6, 1 / 6]))
+    torch.testing.assert_close(t["l_d"], torch.tensor([1.0, 6 * 4 / 6]))
+    torch.testing.assert_close(t["loss"], torch.tensor([1.0 + 0.5 * 4 / 6, 4.0 + 0.5 / 6]))
+    torch.testing.assert_close(t["cosine"], torch.tensor([1.0, -1.0]))
+    torch.testing.assert_close(t["descent"], torch.tensor([1.0, 0.0]))
+    # The batch loss is SPEC §7's L: alpha/m sum (dV)^2 + beta/(6m) sum sum + gamma l_c.
+    L = 1.0 / 2 * (1 + 0) + 6.0 / 12 * (0 + 4) + 0.5 * (4 + 1) / 12
+    torch.testing.assert_close(t["loss"].mean(), torch.tensor(L))
+
+
+@pytest.mark.parametrize("mode,views,width", [("stereo", 2, 1096), ("mono", 1, 584)])
+def test_backbone_runs_once_per_image_and_shapes(mode, views, width):
+    model = ClfRegressor(mode, init="none")
+    assert model.head[0].in_features == width and model.head[-1].out_features == 7
+    calls = []
+    model.backbone.register_forward_hook(lambda m, inp, out: calls.append(inp[0].shape[0]))
+    images = torch.randn(3, views, 3, 64, 64)
+    out = model(images, torch.randn(3, 7, 72))
+    assert out.shape == (3, 7, 7)
+    assert calls == [3 * views]  # one batched call over every view of every sample, not 7 per sample
+    with pytest.raises(ValueError, match="view"):
+        model(torch.randn(3, 3 - views, 3, 64, 64), torch.randn(3, 7, 72))
+
+
+def test_image_features_are_shared_by_the_seven_rows():
+    model = ClfRegressor("stereo", init="none").eval()
+    images, rows = torch.randn(2, 2, 3, 64, 64), torch.randn(2, 7, 72)
+    out = model(images, rows)
+    with torch.no_grad():
+        feats = model.image_features(images)
+        for r in range(7):
+            expected = model.head(torch.cat([feats, rows[:, r]], -1))
+            torch.testing.assert_close(out[:, r], expected)
+
+
+def test_augmentation_is_batched_and_shared_by_the_stereo_pair():
+    gen = torch.Generator().manual_seed(0)
+    img = (torch.rand(4, 1, 60, 80, 3, generator=gen) * 255).to(torch.uint8)
+    pair = img.expand(4, 2, 60, 80, 3).contiguous()  # identical left and right
+    cfg = AugmentConfig(size=32)
+    shared = prepare_images(pair, cfg, train=True, generator=torch.Generator().manual_seed(1))
+    assert shared.shape == (4, 2, 3, 32, 32)
+    torch.testing.assert_close(shared[:, 0], shared[:, 1])  # one draw per pair
+    indep = prepare_images(pair, AugmentConfig(size=32, share_geometry=False, share_photometric=False), True,
+                           torch.Generator().manual_seed(1))  # fmt: skip
+    assert not torch.allclose(indep[:, 0], indep[:, 1])
+    assert not torch.allclose(shared[0, 0], shared[1, 0])  # each sample draws its own parameters
+    val1, val2 = prepare_images(pair, cfg, train=False), prepare_images(pair, cfg, train=False)
+    torch.testing.assert_close(val1, val2)  # validation is deterministic
+    black = -torch.tensor([0.485, 0.456, 0.406]) / torch.tensor([0.229, 0.224, 0.225])
+    torch.testing.assert_close(val1[0, 0, :, 0, 16], black)  # the padded top row
+    assert not torch.allclose(val1[0, 0, :, 16, 16], black)
+
+
+def data_config(path, **kw):
+    base = dict(
+        path=str(path),
+        val_fraction=5 / 12,
+        batch_size=4,
+        num_workers=0,
+        augment_config=AugmentConfig(size=32),
+    )
+    return DataConfig(**{**base, **kw})
+
+
+def test_batches_trace_back_to_their_samples(tiny_store):
+    dm = ClfDataModule(data_config(tiny_store))
+    assert list(dm.train_indices) == list(range(7)) and list(dm.val_indices) == list(range(7, 12))
+    batch = next(iter(dm.val_dataloader()))
+    group = zarr.open_group(tiny_store, mode="r")
+    idx = batch["index"].numpy()
+    np.testing.assert_allclose(batch["V"].numpy(), group["clf"][:][idx], rtol=1e-6)
+    np.testing.assert_array_equal(batch["images"][:, 1].numpy(), group["right"][:][idx])
+    np.testing.assert_array_equal(batch["target"].numpy(), group["target"][:][idx])
+    for key in ("margin", "visibility", "joints", "dV"):
+        assert key in batch
+    mono = ClfDataModule(data_config(tiny_store, mode="mono"))
+    assert next(iter(mono.train_dataloader()))["images"].shape[1] == 1
+
+
+def tiny_train_config(store, root, **sections):
+    data = {
+        "path": str(store),
+        "val_fraction": 5 / 12,
+        "batch_size": 4,
+        "num_workers": 0,
+        "augment_config": {"size": 32},
+    }
+    cfg = {
+        "data": {**data, **sections.pop("data", {})},
+        "model": {"init": "none"},
+        "trainer": {
+            "max_epochs": 2,
+            "accelerator": "cpu",
+            "progress_bar": False,
+            **sections.pop("trainer", {}),
+        },
+        "run": {"root": str(root), "experiment": "test", **sections.pop("run", {})},
+        **sections,
+    }
+    return cfg
+
+
+def mlflow_client(root):
+    from mlflow.tracking import MlflowClient
+
+    return MlflowClient(tracking_uri=f"sqlite:///{root}/mlflow.db")
+
+
+def per_sample_table(client, run_id, epoch):
+    import mlflow
+
+    path = mlflow.artifacts.download_artifacts(
+        run_id=run_id, artifact_path=f"per_sample/epoch_{epoch:03d}.parquet", tracking_uri=client.tracking_uri
+    )
+    return pd.read_parquet(path)
+
+
+@pytest.mark.slow
+def test_fit_tracks_metrics_params_per_sample_tables_and_resumes(tiny_store, tmp_path, monkeypatch):
+    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
+    cfg = load_config(overrides=tiny_train_config(tiny_store, tmp_path, trainer={"max_epochs": 1}))
+    first = fit(cfg)
+    client = mlflow_client(tmp_path)
+    run = client.get_run(first.run_id)
+    for key in ("train/loss", "train/l_c", "val/loss", "val/l_d", "val/l_d_V", "val/l_d_grad", "val/mse_V",
+                "val/mse_dV", "val/cosine", "val/descent_fraction", "val/loss_p95", "val/loss_max"):  # fmt: skip
+        assert key in run.data.metrics, key
+    params = run.data.params
+    assert params["dataset.config_hash"] == zarr.open_group(tiny_store, mode="r").attrs["config_hash"]
+    assert params["backbone_init"] == "random" and params["device"] == "cpu"
+    assert params["loss.beta"] == "6.0" and params["dataset.val_samples"] == "5"
+    assert len(params["git_commit"]) >= 7
+    table = per_sample_table(client, first.run_id, 0)
+    assert sorted(table["index"]) == list(range(7, 12))
+    for col in ("loss", "l_d", "l_c", "V_true", "V_pred", "grad_error", "cosine", "target", "margin",
+                "vis_red_left", "target_visibility", "distance"):  # fmt: skip
+        assert col in table, col
+    group = zarr.open_group(tiny_store, mode="r")
+    np.testing.assert_allclose(table.sort_values("index")["V_true"], group["clf"][7:12], rtol=1e-6)
+    worst = json.loads(
+        open(client.download_artifacts(first.run_id, "per_sample/worst_epoch_000.json")).read()
+    )
+    assert worst["worst"][0]["loss"] == pytest.approx(table["loss"].max(), rel=1e-5)
+    assert first.best_checkpoint and first.last_checkpoint
+    artifacts = [a.path for a in client.list_artifacts(first.run_id)]
+    assert "per_sample" in artifacts
+    # Rerunning with a larger budget resumes the same run from last.ckpt.
+    cfg2 = load_config(
+        overrides=tiny_train_config(
+            tiny_store, tmp_path, trainer={"max_epochs": 2}, run={"name": first.run_name}
+        )
+    )
+    second = fit(cfg2)
+    assert second.run_id == first.run_id
+    history = client.get_metric_history(first.run_id, "val/mse_dV")
+    assert len(history) == 2
+    assert sorted(per_sample_table(client, first.run_id, 1)["index"]) == list(range(7, 12))
+    module = load_module(second.last_checkpoint, mode="stereo")
+    assert module.hparams.mode == "stereo"
+    with pytest.raises(ValueError, match="stereo checkpoint; a mono model"):
+        load_module(second.last_checkpoint, mode="mono")
+
+
+@pytest.mark.slow
+def test_ddp_two_processes_log_each_validation_sample_once(tiny_store, tmp_path):
+    import yaml
+
+    cfg = tiny_train_config(tiny_store, tmp_path, trainer={"max_epochs": 1, "devices": 2, "strategy": "ddp"})
+    path = tmp_path / "ddp.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    env = {**os.environ, "MLFLOW_TRACKING_URI": ""}
+    result = subprocess.run([sys.executable, "-m", "clfnet", "fit", "--config", str(path)], capture_output=True,
+                            text=True, timeout=600, env=env)  # fmt: skip
+    assert result.returncode == 0, result.stderr[-3000:]
+    run_id = next(line.split()[-1] for line in result.stdout.splitlines() if "MLflow run id" in line)
+    client = mlflow_client(tmp_path)
+    assert client.get_run(run_id).data.params["world_size"] == "2"
+    table = per_sample_table(client, run_id, 0)
+    assert sorted(table["index"]) == list(range(7, 12))  # 5 samples over 2 ranks: one was repeated
+
+
+def run_fit(cfg, tmp_path, env=None, timeout=120):
+    import yaml
+
+    path = tmp_path / "cfg.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    env = {**os.environ, **(env or {})}
+    start = time.time()
+    result = subprocess.run([sys.executable, "-m", "clfnet", "fit", "--config", str(path)], capture_output=True,
+                            text=True, timeout=timeout, env=env)  # fmt: skip
+    return result, time.time() - start
+
+
+def test_bad_training_inputs_fail_clearly(tiny_store, tmp_path):
+    root = tmp_path / "runs"
+    env = {"MLFLOW_TRACKING_URI": ""}
+    cases = [
+        (tiny_train_config(tmp_path / "missing.zarr", root), "does not exist"),
+        (tiny_train_config(tiny_store, root, data={"val_fraction": 0.0}), "validation split is empty"),
+        (tiny_train_config(tiny_store, root, data={"mode": "both"}), "mode must be"),
+        (tiny_train_config(tiny_store, root, trainer={"max_epoch": 1}), "unknown key"),
+    ]
+    for cfg, message in cases:
+        result, _ = run_fit(cfg, tmp_path, env)
+        assert result.returncode == 2 and message in result.stderr, (message, result.stderr[-2000:])
+        assert "Traceback" not in result.stderr
+    assert not (root / "mlflow.db").exists()  # nothing reached the tracking store
+    result, seconds = run_fit(
+        tiny_train_config(tiny_store, root), tmp_path, {"MLFLOW_TRACKING_URI": "http://127.0.0.1:9"}
+    )
+    assert result.returncode == 2 and "does not answer" in result.stderr
+    assert seconds < 60
+
+
+def test_wrong_schema_and_nan_labels_fail_clearly(tiny_store, tmp_path):
+    bad = tmp_path / "bad.zarr"
+    shutil.copytree(tiny_store, bad)
+    zarr.open_group(bad, mode="r+").attrs["schema_version"] = 0
+    with pytest.raises(ValueError, match="schema version 0"):
+        ClfDataModule(data_config(bad))
+    nan = tmp_path / "nan.zarr"
+    shutil.copytree(tiny_store, nan)
+    group = zarr.open_group(nan, mode="r+")
+    clf = group["clf"][:]
+    clf[2] = np.nan
+    group["clf"][:] = clf
+    root = tmp_path / "runs"
+    result, _ = run_fit(
+        tiny_train_config(nan, root, trainer={"max_epochs": 1}), tmp_path, {"MLFLOW_TRACKING_URI": ""}
+    )
+    assert result.returncode == 2 and "non-finite loss for sample(s) [2]" in result.stderr
+    runs = mlflow_client(root).search_runs(
+        experiment_ids=[mlflow_client(root).get_experiment_by_name("test").experiment_id]
+    )
+    assert [r.info.status for r in runs] == ["FAILED"]
+
+
+def test_resume_refuses_a_checkpoint_of_another_mode(tiny_store, tmp_path, monkeypatch):
+    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
+    cfg = tiny_train_config(
+        tiny_store, tmp_path, trainer={"max_epochs": 1, "limit_train_batches": 1}, run={"name": "fixed"}
+    )
+    fit(load_config(overrides=cfg))
+    cfg["data"]["mode"] = "mono"
+    with pytest.raises(ValueError, match="stereo checkpoint; a mono model"):
+        fit(load_config(overrides=cfg))
