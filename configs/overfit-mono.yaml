@@ -15,7 +15,7 @@ data:
 model: {init: none}
 optim: {lr: 1.0e-3, plateau_patience: 3}
 trainer:
-  max_epochs: 200
+  max_epochs: 150
   accelerator: cpu
 run:
   experiment: clfnet-overfit
