@@ -4,25 +4,12 @@ from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
-
-
-def _load_yaml(path: str) -> dict:
-    import yaml
-
-    p = Path(path)
-    if not p.is_file():
-        raise ValueError(f"no config file at {path}")
-    data = yaml.safe_load(p.read_text()) or {}
-    if not isinstance(data, dict):
-        raise ValueError(f"{path} must hold a mapping of config keys")
-    return data
 
 
 def dataset_config(args) -> object:
-    from clfnet.data.config import DatasetConfig, merge
+    from clfnet.data.config import DatasetConfig, load_yaml, merge
 
-    data = _load_yaml(args.config) if args.config else {}
+    data = load_yaml(args.config) if args.config else {}
     override: dict = {}
     if args.samples is not None:
         override["samples"] = args.samples

@@ -10,8 +10,10 @@ import dataclasses
 import hashlib
 import json
 import math
+import os
 import typing
 from dataclasses import dataclass, field
+from pathlib import Path
 
 from clfnet.kinematics import UR5_HOME
 from clfnet.lyapunov import DEFAULT_POSITION_SCALE
@@ -96,10 +98,10 @@ class DatasetConfig:
 
     @classmethod
     def from_dict(cls, data: dict) -> DatasetConfig:
-        return _build(cls, data, "config")
+        return build(cls, data)
 
 
-def _build(cls, data, where: str):
+def build(cls, data, where: str = "config"):
     """Build a (nested, frozen) dataclass from plain data, refusing unknown keys by name."""
     if not isinstance(data, dict):
         raise ValueError(f"{where} must be a mapping, got {type(data).__name__}")
@@ -115,7 +117,7 @@ def _build(cls, data, where: str):
         if options and isinstance(value, dict):
             hint = options[0]
         if dataclasses.is_dataclass(hint):
-            kwargs[name] = _build(hint, value, f"{where}.{name}")
+            kwargs[name] = build(hint, value, f"{where}.{name}")
         elif typing.get_origin(hint) is tuple:
             kwargs[name] = tuple(value)
         elif hint is float and isinstance(value, int):
@@ -123,6 +125,19 @@ def _build(cls, data, where: str):
         else:
             kwargs[name] = value
     return cls(**kwargs)
+
+
+def load_yaml(path: str | os.PathLike) -> dict:
+    """A YAML config file as a mapping (safe_load: a config cannot run code)."""
+    import yaml
+
+    p = Path(path)
+    if not p.is_file():
+        raise ValueError(f"no config file at {path}")
+    data = yaml.safe_load(p.read_text()) or {}
+    if not isinstance(data, dict):
+        raise ValueError(f"{path} must hold a mapping of config keys")
+    return data
 
 
 def merge(base: dict, override: dict) -> dict:

@@ -58,10 +58,9 @@ class ClfDataset(Dataset):
         index = int(self.indices[i])
         item = {"index": index, "images": torch.from_numpy(np.stack([images[v][index] for v in self.views]))}
         for key, values in self._labels.items():
-            value = values[index]
-            item[key] = torch.as_tensor(value if np.ndim(value) else np.asarray(value))
-        for key in ("joints", "V", "dV", "margin", "cubes"):
-            item[key] = item[key].float() if key != "joints" else item[key]
+            item[key] = torch.as_tensor(np.asarray(values[index]))
+        for key in ("V", "dV", "margin", "cubes"):  # labels in float32; joints stay float64 for exact FK
+            item[key] = item[key].float()
         return item
 
 

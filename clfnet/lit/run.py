@@ -16,10 +16,11 @@ import subprocess
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import lightning.pytorch as pl
 import torch
 
 import clfnet
-from clfnet.data.config import _build, merge
+from clfnet.data.config import build, load_yaml, merge
 from clfnet.data.datamodule import ClfDataModule, DataConfig
 
 DEFAULT_ROOT = "runs"
@@ -102,17 +103,9 @@ class TrainConfig:
 
 
 def load_config(path: str | os.PathLike | None = None, overrides: dict | None = None) -> TrainConfig:
-    import yaml
-
-    data: dict = {}
-    if path is not None:
-        p = Path(path)
-        if not p.is_file():
-            raise ValueError(f"no config file at {path}")
-        data = yaml.safe_load(p.read_text()) or {}
-        if not isinstance(data, dict):
-            raise ValueError(f"{path} must hold a mapping with data/model/loss/optim/trainer/run sections")
-    return _build(TrainConfig, merge(data, overrides or {}), "config")
+    """A TrainConfig from a YAML file (optional) with nested ``overrides`` applied on top."""
+    data = load_yaml(path) if path is not None else {}
+    return build(TrainConfig, merge(data, overrides or {}))
 
 
 def flatten(d: dict, prefix: str = "") -> dict:
@@ -216,29 +209,23 @@ def load_module(path: str | os.PathLike, mode: str | None = None):
 
 
 # --- fit ----------------------------------------------------------------------------------
-class OverfitCheck:
-    """Stops when the epoch training loss has fallen ``factor``-fold; fails loudly otherwise."""
+class OverfitCheck(pl.Callback):
+    """Stops when the epoch training loss has fallen ``factor``-fold; ``passed`` says if it did."""
 
-    def __new__(cls, factor: float):
-        import lightning.pytorch as pl
+    def __init__(self, factor: float):
+        self.factor, self.curve = factor, []
 
-        class _OverfitCheck(pl.Callback):
-            def __init__(self):
-                self.factor, self.curve = factor, []
+    def on_train_epoch_end(self, trainer, module):
+        loss = trainer.callback_metrics.get("train/loss")
+        if loss is None:
+            return
+        self.curve.append(float(loss))
+        if self.passed:
+            trainer.should_stop = True
 
-            def on_train_epoch_end(self, trainer, module):
-                loss = trainer.callback_metrics.get("train/loss")
-                if loss is None:
-                    return
-                self.curve.append(float(loss))
-                if self.curve[-1] * self.factor <= self.curve[0]:
-                    trainer.should_stop = True
-
-            @property
-            def passed(self) -> bool:
-                return len(self.curve) > 1 and self.curve[-1] * self.factor <= self.curve[0]
-
-        return _OverfitCheck()
+    @property
+    def passed(self) -> bool:
+        return len(self.curve) > 1 and self.curve[-1] * self.factor <= self.curve[0]
 
 
 @dataclass
@@ -254,7 +241,6 @@ class FitResult:
 
 
 def fit(config: TrainConfig) -> FitResult:
-    import lightning.pytorch as pl
     from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint
     from lightning.pytorch.utilities import rank_zero_only
 
