@@ -218,14 +218,11 @@ def generate(
     group = prepare(path, config)
     k, m = shard
     done = group["done"][:]
+    ours = (np.arange(config.samples) // config.block) % m == k  # samples of this shard's blocks
     todo = [
-        b for b in range(config.blocks)
-        if b % m == k and not done[b * config.block : (b + 1) * config.block].all()
-    ]  # fmt: skip
-    mine = sum(
-        min(config.block, config.samples - b * config.block) for b in range(config.blocks) if b % m == k
-    )
-    already = mine - sum(np.count_nonzero(~done[b * config.block : (b + 1) * config.block]) for b in todo)
+        b for b in range(k, config.blocks, m) if not done[b * config.block : (b + 1) * config.block].all()
+    ]
+    mine, already = int(ours.sum()), int((done & ours).sum())
     timing = Timing()
     if not todo:
         return timing
