@@ -49,7 +49,7 @@ class SceneConfig:
             self.table_x[0] <= x0 < x1 <= self.table_x[1] and self.table_y[0] <= y0 < y1 <= self.table_y[1]
         ):
             raise ValueError(f"cube workspace x {self.workspace_x}, y {self.workspace_y} is not on the table")
-        if math.hypot(min(abs(x0), abs(x1)), 0) < self.pedestal_radius + self.cube_size:
+        if min(abs(x0), abs(x1)) < self.pedestal_radius + self.cube_size:
             raise ValueError("cube workspace overlaps the robot pedestal")
         if self.cube_size <= 0 or self.cube_size > 2 * GRIPPER.max_half_opening:
             raise ValueError(f"cube_size {self.cube_size} m does not fit the gripper")
@@ -216,12 +216,12 @@ class Scene:
         return body
 
     def _load_egl(self):
-        import pkgutil
+        import importlib.util
 
-        egl = pkgutil.get_loader("eglRenderer")
-        if egl is None:
+        spec = importlib.util.find_spec("eglRenderer")  # shipped with pybullet's wheels
+        if spec is None or spec.origin is None:
             raise RuntimeError("the pybullet EGL renderer plugin is not available; use renderer='tiny'")
-        self._egl = self.client.loadPlugin(egl.get_filename(), "_eglRendererPlugin")
+        self._egl = self.client.loadPlugin(spec.origin, "_eglRendererPlugin")
         if self._egl < 0:
             raise RuntimeError("the pybullet EGL renderer plugin did not load here; use renderer='tiny'")
 
