@@ -145,7 +145,7 @@ def inverse_kinematics(tool_pose, tol: float = 1e-6) -> tuple[torch.Tensor, torc
     """
     H = as_tensor(tool_pose, "tool_pose", (4, 4))
     T = H @ _rigid_inverse(tool_offset(H))  # flange pose W_T_6
-    d1, _, _, d4, _, d6 = UR5_D
+    d4, d6 = UR5_D[3], UR5_D[5]
     a2, a3 = UR5_A[1], UR5_A[2]
     # Shoulder: the wrist centre (origin of frame 5) lies at height d4 along z_1 = (s1, -c1, 0).
     p05 = T[..., :3, 3] - d6 * T[..., :3, 2]

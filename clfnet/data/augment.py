@@ -45,11 +45,6 @@ def _draw(shape, low, high, generator, device):
     return torch.rand(shape, generator=generator, device=device) * (high - low) + low
 
 
-def _per_view(values: torch.Tensor, views: int, shared: bool, draw) -> torch.Tensor:
-    """``(B, V)`` parameters: one draw per sample repeated over views, or one per view."""
-    return values[:, None].expand(-1, views) if shared else draw()
-
-
 def geometry(images: torch.Tensor, size: int, angle: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
     """Pad, rotate/scale about the centre and resize ``(N, 3, H, W)`` to ``(N, 3, size, size)``.
 
@@ -120,12 +115,8 @@ def prepare_images(
         return normalise(geometry(x, config.size, ones * 0, ones)).reshape(b, v, 3, config.size, config.size)
 
     def sample(low, high, shared):
-        return _per_view(
-            _draw((b,), low, high, generator, dev),
-            v,
-            shared,
-            lambda: _draw((b, v), low, high, generator, dev),
-        ).reshape(b * v)
+        """``(B * V,)`` parameters: one draw per sample repeated over its views, or one per view."""
+        return _draw((b, 1) if shared else (b, v), low, high, generator, dev).expand(b, v).reshape(b * v)
 
     rot = math.radians(config.rotation_deg)
     angle = sample(-rot, rot, config.share_geometry)

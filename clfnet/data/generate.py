@@ -27,7 +27,7 @@ import torch
 
 from clfnet.data import store as store_mod
 from clfnet.data.config import DatasetConfig
-from clfnet.data.sampling import Draw, check_reachable, draw_sample
+from clfnet.data.sampling import check_reachable, draw_sample
 from clfnet.kinematics import siamese_descriptors
 from clfnet.lyapunov import cube_clf
 
@@ -80,11 +80,11 @@ def parse_shard(text: str | None) -> tuple[int, int]:
     return k, m
 
 
-def labels(draws: list[Draw], config: DatasetConfig) -> dict[str, np.ndarray]:
-    """Exact labels (SPEC §3) for a list of draws, batched, float64."""
-    joints = torch.from_numpy(np.stack([d.joints for d in draws]))
-    cubes = torch.from_numpy(np.stack([d.cubes for d in draws]))
-    present = torch.from_numpy(np.stack([d.present for d in draws]))
+def labels(
+    joints: np.ndarray, cubes: np.ndarray, present: np.ndarray, config: DatasetConfig
+) -> dict[str, np.ndarray]:
+    """Exact labels (SPEC §3) for a block of samples, batched, float64."""
+    joints, cubes, present = torch.from_numpy(joints), torch.from_numpy(cubes), torch.from_numpy(present)
     res = cube_clf(joints, cubes, present, position_scale=config.position_scale)
     return {
         "clf": res.V.numpy(),
@@ -96,12 +96,12 @@ def labels(draws: list[Draw], config: DatasetConfig) -> dict[str, np.ndarray]:
     }
 
 
-def write_block(group, buffer: BlockBuffer, draws: list[Draw], config: DatasetConfig, timing: Timing) -> None:
+def write_block(group, buffer: BlockBuffer, config: DatasetConfig, timing: Timing) -> None:
     if not len(buffer):
         return
     t0 = time.perf_counter()
     data = {k: v[: len(buffer)] for k, v in buffer.arrays.items()}
-    data.update(labels(draws, config))
+    data.update(labels(data["joints"], data["cubes"], data["present"], config))
     t1 = time.perf_counter()
     sl = slice(buffer.start, buffer.start + len(buffer))
     for name in store_mod.SCHEMA:
@@ -144,7 +144,7 @@ def generate_blocks(path: str, blocks: list[int], config: DatasetConfig, progres
                 continue
             # Samples are written in index order, so what is missing is a suffix of the block.
             first = start + int(np.argmin(flags))
-            buffer, draws = BlockBuffer(first, stop - first), []
+            buffer = BlockBuffer(first, stop - first)
             for index in range(first, stop):
                 if _Stop.requested:
                     break
@@ -160,7 +160,6 @@ def generate_blocks(path: str, blocks: list[int], config: DatasetConfig, progres
                 timing.render += t2 - t1
                 timing.labels += time.perf_counter() - t2
                 timing.samples += 1
-                draws.append(draw)
                 buffer.add(
                     left=left, right=right, joints=draw.joints, cubes=draw.cubes, present=draw.present,
                     visibility=visibility, anchor=np.int8(draw.anchor), attempts=np.int32(draw.attempts),
@@ -169,7 +168,7 @@ def generate_blocks(path: str, blocks: list[int], config: DatasetConfig, progres
                 if progress is not None:
                     with progress.get_lock():
                         progress.value += 1
-            write_block(group, buffer, draws, config, timing)
+            write_block(group, buffer, config, timing)
             if _Stop.requested:
                 break
     finally:

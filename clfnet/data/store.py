@@ -21,6 +21,7 @@ from zarr.codecs import ZstdCodec
 
 import clfnet
 from clfnet.data.config import DatasetConfig
+from clfnet.sim.scene import camera_poses
 
 SCHEMA_VERSION = 1
 FORMAT_NAME = "clfnet-stereo-clf"
@@ -129,8 +130,6 @@ def create(path: str | os.PathLike, config: DatasetConfig) -> zarr.Group:
 
 
 def camera_attrs(config: DatasetConfig) -> dict:
-    from clfnet.sim.scene import camera_poses
-
     poses = camera_poses(config.sim.scene, config.sim.camera)
     return {
         "intrinsics": config.sim.camera.intrinsics().tolist(),

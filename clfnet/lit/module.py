@@ -62,7 +62,6 @@ class ClfLitModule(pl.LightningModule):
         self.save_hyperparameters()
         self.model = ClfRegressor(mode, init, weights_path, channels_last)
         self._val_rows: list[dict] = []
-        self.per_sample_dir: Path | None = None  # where tables go when the logger is not MLflow
 
     # --- forward and loss -----------------------------------------------------------------
     def forward(self, images: torch.Tensor, joints: torch.Tensor) -> torch.Tensor:
@@ -174,7 +173,7 @@ class ClfLitModule(pl.LightningModule):
                 worst_ids = ",".join(str(int(i)) for i in worst["index"])
                 logger.experiment.set_tag(logger.run_id, "worst_val_samples", worst_ids)
             else:
-                out = self.per_sample_dir or Path(self.trainer.default_root_dir) / "per_sample"
+                out = Path(self.trainer.default_root_dir) / "per_sample"  # no MLflow logger
                 out.mkdir(parents=True, exist_ok=True)
                 for path in (table_path, worst_path):
                     (out / path.name).write_bytes(path.read_bytes())

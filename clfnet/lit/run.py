@@ -158,12 +158,11 @@ def check_tracking(uri: str, timeout: float = 5.0) -> None:
         ) from None
 
 
-def make_logger(config: TrainConfig, run_id: str | None):
+def make_logger(config: TrainConfig, uri: str, run_id: str | None):
     from lightning.pytorch.loggers import MLFlowLogger
 
     os.environ.setdefault("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "2")
     os.environ.setdefault("MLFLOW_HTTP_REQUEST_TIMEOUT", "20")
-    uri = tracking_uri(config)
     check_tracking(uri)
     artifacts = None
     if uri.startswith("sqlite:"):
@@ -193,16 +192,22 @@ def read_checkpoint(path: str | os.PathLike) -> dict:
         ) from None
 
 
-def load_module(path: str | os.PathLike, mode: str | None = None):
-    """The ``ClfLitModule`` of a checkpoint, refusing one of another mode than ``mode``."""
-    from clfnet.lit.module import ClfLitModule
-
-    ckpt = read_checkpoint(path)
+def checkpoint_hparams(ckpt: dict, path, mode: str | None = None) -> dict:
+    """A checkpoint's ClfLitModule hyperparameters, refusing one of another mode than ``mode``."""
     hparams = ckpt.get("hyper_parameters")
     if not isinstance(hparams, dict) or "mode" not in hparams:
         raise ValueError(f"{path} has no clfnet hyperparameters: not a ClfLitModule checkpoint")
     if mode is not None and hparams["mode"] != mode:
         raise ValueError(f"{path} is a {hparams['mode']} checkpoint; a {mode} model was asked for")
+    return hparams
+
+
+def load_module(path: str | os.PathLike, mode: str | None = None):
+    """The ``ClfLitModule`` of a checkpoint, refusing one of another mode than ``mode``."""
+    from clfnet.lit.module import ClfLitModule
+
+    ckpt = read_checkpoint(path)
+    hparams = checkpoint_hparams(ckpt, path, mode)
     module = ClfLitModule(**{**hparams, "init": "none", "weights_path": None})
     module.load_state_dict(ckpt["state_dict"])
     return module
@@ -253,7 +258,7 @@ def fit(config: TrainConfig) -> FitResult:
     resume = config.run.resume and last.is_file()
     run_id = None
     if resume:
-        load_module(last, mode=config.data.mode)  # refuses a checkpoint of another mode, early
+        checkpoint_hparams(read_checkpoint(last), last, mode=config.data.mode)  # another mode: refused now
         run_id = json.loads(state_file.read_text())["mlflow_run_id"] if state_file.is_file() else None
     pl.seed_everything(config.trainer.seed, workers=True, verbose=False)
     module = ClfLitModule(
@@ -266,7 +271,8 @@ def fit(config: TrainConfig) -> FitResult:
         top_k=config.run.top_k,
         channels_last=config.trainer.channels_last,
     )
-    logger = make_logger(config, run_id)
+    uri = tracking_uri(config)
+    logger = make_logger(config, uri, run_id)
     gpu = torch.cuda.is_available() and config.trainer.accelerator in ("auto", "gpu", "cuda")
     precision = config.trainer.precision or ("bf16-mixed" if gpu else "32-true")
     callbacks = [
@@ -320,9 +326,7 @@ def fit(config: TrainConfig) -> FitResult:
         if not resume:
             logger.log_hyperparams({k: ("None" if v is None else v) for k, v in record.items()})
         run_dir.mkdir(parents=True, exist_ok=True)
-        state_file.write_text(
-            json.dumps({"mlflow_run_id": logger.run_id, "tracking_uri": tracking_uri(config)})
-        )
+        state_file.write_text(json.dumps({"mlflow_run_id": logger.run_id, "tracking_uri": uri}))
         logger.experiment.set_tag(logger.run_id, "checkpoint_dir", str(run_dir.resolve()))
     try:
         trainer.fit(module, datamodule=datamodule, ckpt_path=str(last) if resume else None)
@@ -337,7 +341,7 @@ def fit(config: TrainConfig) -> FitResult:
         run_dir,
         best,
         str(last) if last.is_file() else None,
-        tracking_uri(config),
+        uri,
         rank_zero_only.rank,  # this process's global rank (set by Lightning's launcher)
     )
     if overfit is not None:

@@ -193,7 +193,7 @@ class Scene:
         self.cubes = [
             self._cube(rgba) for rgba in CUBE_COLOURS.values()
         ]  # made last: visibility relies on it
-        self._self_pairs = set(self._non_adjacent_pairs())
+        self._self_pairs = self._non_adjacent_pairs()
         self._cameras = camera_poses(s, self.config.camera)
         self._view = {name: self._view_matrix(T) for name, T in self._cameras.items()}
         cam = self.config.camera
@@ -225,21 +225,21 @@ class Scene:
         if self._egl < 0:
             raise RuntimeError("the pybullet EGL renderer plugin did not load here; use renderer='tiny'")
 
-    def _non_adjacent_pairs(self) -> list[tuple[int, int]]:
+    def _non_adjacent_pairs(self) -> set[tuple[int, int]]:
         """Robot link pairs that can collide: neither is the other's parent, not both in the gripper."""
         c = self.client
         parent = {j: c.getJointInfo(self.robot, j)[16] for j in range(c.getNumJoints(self.robot))}
         links = [-1, *self.arm_joints, self.link_index["flange"], *self.finger_joints]
         gripper = {self.link_index["flange"], *self.finger_joints}
         gripper_mount = {self.link_index["wrist_3_link"]}  # the palm is bolted to it
-        pairs = []
+        pairs = set()  # (a, b) with a < b: link indices ascend along `links`
         for i, a in enumerate(links):
             for b in links[i + 1 :]:
                 if parent.get(b) == a or parent.get(a) == b:
                     continue
                 if {a, b} <= gripper or (a in gripper_mount and b in gripper):
                     continue
-                pairs.append((a, b))
+                pairs.add((a, b))
         return pairs
 
     @staticmethod
@@ -258,9 +258,6 @@ class Scene:
             for j in self.finger_joints:
                 c.resetJointState(self.robot, j, float(half_opening), 0.0)
 
-    def joints(self) -> np.ndarray:
-        return np.array([self.client.getJointState(self.robot, j)[0] for j in self.arm_joints])
-
     def set_cubes(self, poses, present) -> None:
         """Place the cubes (``(3, 7)`` x, y, z, qx, qy, qz, qw) or park the absent ones."""
         c = self.client
@@ -268,13 +265,6 @@ class Scene:
             pose = pose if here else PARKED_POSE
             c.resetBasePositionAndOrientation(body, pose[:3], pose[3:])
             c.resetBaseVelocity(body, (0, 0, 0), (0, 0, 0))
-
-    def cube_poses(self) -> np.ndarray:
-        out = []
-        for body in self.cubes:
-            pos, quat = self.client.getBasePositionAndOrientation(body)
-            out.append([*pos, *quat])
-        return np.array(out)
 
     def tcp_pose(self) -> np.ndarray:
         """The tool link's frame (the URDF link frame, not its centre of mass) in the world."""
@@ -310,10 +300,6 @@ class Scene:
         return sorted(found)
 
     # --- cameras ------------------------------------------------------------------------------
-    @property
-    def camera_poses(self) -> dict[str, np.ndarray]:
-        return self._cameras
-
     def render(self, camera: str) -> tuple[np.ndarray, np.ndarray]:
         """RGB image ``(H, W, 3) uint8`` and the segmentation mask ``(H, W) int32`` (body ids)."""
         cam, c = self.config.camera, self.client
