@@ -4,7 +4,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: setup test lint demo data data-cpu train overfit ui bench-labels bench-data bench-train clean
+.PHONY: setup test lint demo data data-cpu train train-cpu evaluate overfit ui bench-labels bench-data bench-train bench-control
 
 # The default dataset: the thesis's size (140,000 training + 10,000 validation samples).
 SAMPLES ?= 150000
@@ -36,6 +36,9 @@ bench-data: $(STAMP)
 bench-train: $(STAMP)
 	$(PY) -m clfnet.bench train
 
+bench-control: $(STAMP)
+	$(PY) -m clfnet.bench control
+
 # Generate (or resume) the default dataset; rerun after an interruption to continue.
 data: $(STAMP)
 	mkdir -p $(dir $(DATA))
@@ -50,6 +53,15 @@ data-cpu: $(STAMP)
 train: $(STAMP)
 	$(PY) -m clfnet fit --config configs/stereo.yaml
 
+# The CPU-sized stereo run on data/cpu.zarr (make data-cpu), 10 epochs.
+train-cpu: $(STAMP)
+	$(PY) -m clfnet fit --config configs/cpu-stereo.yaml
+
+# The last trained checkpoint and the oracle, on the same held-out scenes, side by side.
+EPISODES ?= 100
+evaluate: $(STAMP)
+	$(PY) -m clfnet evaluate --controller oracle --controller learned --checkpoint latest --episodes $(EPISODES)
+
 # Sanity check: on 256 samples without augmentation the training loss must fall 100-fold.
 overfit: $(STAMP)
 	mkdir -p data
@@ -61,10 +73,13 @@ overfit: $(STAMP)
 ui: $(STAMP)
 	$(VENV)/bin/mlflow ui --backend-store-uri sqlite:///$(CURDIR)/runs/mlflow.db --host 127.0.0.1 --port 5000
 
-# The main job on an embedded default: a small dataset, its summary, a few CPU epochs of training.
+# The main job on an embedded default: a small dataset, its summary, a few CPU epochs of training,
+# then the oracle and the model just trained in a few closed-loop episodes.
 demo: $(STAMP)
 	mkdir -p runs/demo
 	$(PY) -m clfnet generate --out runs/demo/data.zarr --samples 256 --seed 0 --width 160 --height 120 --workers $(WORKERS)
 	$(PY) -m clfnet info runs/demo/data.zarr
 	$(PY) -m clfnet show runs/demo/data.zarr --index 0 --out runs/demo/sample0.png
 	$(PY) -m clfnet fit --config configs/demo.yaml --set trainer.progress_bar=false
+	$(PY) -m clfnet evaluate --controller oracle --controller learned --checkpoint latest --episodes 5 \
+		--set time_limit=5 --out runs/demo/evaluate

@@ -1,6 +1,6 @@
 """Benchmarks behind ``make bench-*``. Timings are best-of-N wall clock on this machine.
 
-python -m clfnet.bench labels [--samples N]
+python -m clfnet.bench labels|data|train|control [options]
 """
 
 from __future__ import annotations
@@ -200,6 +200,45 @@ def bench_train(steps: int, batch: int, out_dir: str | None) -> None:
     )
 
 
+def bench_control(episodes: int, seconds: float, out_dir: str | None) -> None:
+    """Closed-loop rate of the learned stereo and mono controllers at batch 1, split by stage.
+
+    Random-initialised networks at the default 224x224 input and the default 320x240 cameras:
+    the rate does not depend on the weights.
+    """
+    import shutil
+    import tempfile
+
+    from clfnet.control.controllers import LearnedController
+    from clfnet.control.episode import EpisodeConfig
+    from clfnet.control.evaluate import evaluate
+    from clfnet.data.config import DatasetConfig
+    from clfnet.lit.module import ClfLitModule
+
+    dataset = DatasetConfig(samples=1)
+    devices = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
+    cam = dataset.sim.camera
+    print(f"control: {episodes} episodes x {seconds} s simulated, cameras {cam.width}x{cam.height} "
+          f"({dataset.sim.render.renderer} renderer), network input 224x224, {torch.get_num_threads()} threads")  # fmt: skip
+    print("| controller | device | render ms | inference ms | physics ms | loop Hz | render + inference Hz |")
+    print("|---|---|---|---|---|---|---|")
+    root = tempfile.mkdtemp(prefix="clfnet-bench-", dir=out_dir)
+    try:
+        for mode in ("stereo", "mono"):
+            module = ClfLitModule(mode=mode, init="none", image_size=224)
+            for device in devices:
+                controller = LearnedController(module, dataset, device)
+                s = evaluate(
+                    controller, dataset, episodes, 0, "heldout", f"{root}/{mode}-{device}",
+                    EpisodeConfig(time_limit=seconds), record=0, progress=False,
+                )  # fmt: skip
+                ms = s["step_ms"]
+                print(f"| {mode} | {device} | {ms['render']:.1f} | {ms['inference']:.1f} | {ms['physics']:.1f} | "
+                      f"{s['control_rate_hz']:.1f} | {s['control_rate_without_physics_hz']:.1f} |")  # fmt: skip
+    finally:
+        shutil.rmtree(root, ignore_errors=True)
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(prog="python -m clfnet.bench")
     sub = parser.add_subparsers(dest="what", required=True)
@@ -212,6 +251,10 @@ def main(argv=None) -> None:
     p.add_argument("--steps", type=int, default=3)
     p.add_argument("--batch", type=int, default=8)
     p.add_argument("--dir", default=None)
+    p = sub.add_parser("control")
+    p.add_argument("--episodes", type=int, default=3)
+    p.add_argument("--seconds", type=float, default=2.0, help="simulated seconds per episode")
+    p.add_argument("--dir", default=None)
     args = parser.parse_args(argv)
     if args.what == "labels":
         bench_labels(args.samples)
@@ -219,6 +262,8 @@ def main(argv=None) -> None:
         bench_data(args.samples, args.dir)
     elif args.what == "train":
         bench_train(args.steps, args.batch, args.dir)
+    elif args.what == "control":
+        bench_control(args.episodes, args.seconds, args.dir)
 
 
 if __name__ == "__main__":

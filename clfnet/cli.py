@@ -138,6 +138,101 @@ def cmd_overfit(args) -> int:
     return 0
 
 
+def latest_checkpoint(root: str = "runs") -> str:
+    """The most recently written ``last.ckpt`` under ``<root>/checkpoints``."""
+    from pathlib import Path
+
+    found = sorted(Path(root, "checkpoints").glob("*/last.ckpt"), key=lambda p: p.stat().st_mtime)
+    if not found:
+        raise ValueError(f"no checkpoint under {root}/checkpoints: train one first (make train-cpu)")
+    return str(found[-1])
+
+
+#: Rows of the side-by-side table of ``clfnet evaluate``: (label, summary key, format).
+EVALUATE_ROWS = (
+    ("episodes", "episodes", "{}"),
+    ("reach", "reach_rate", "{:.1%}"),
+    ("reach 95% CI", "reach_ci95", "{0[0]:.1%}-{0[1]:.1%}"),
+    ("grasp", "grasp_rate", "{:.1%}"),
+    ("grasp 95% CI", "grasp_ci95", "{0[0]:.1%}-{0[1]:.1%}"),
+    ("time to reach, median (s)", "time_to_reach_median_s", "{:.2f}"),
+    ("final position error, median (m)", "final_position_error_median_m", "{:.3f}"),
+    ("final angle error, median (deg)", "final_angle_error_median_deg", "{:.1f}"),
+    ("reached the smallest-V cube", "reached_smallest_V_cube", "{:.1%}"),
+    ("steps where the true V fell", "V_decrease_fraction", "{:.2%}"),
+    ("failures", "failures", "{}"),
+    (
+        "render / inference / physics (ms/step)",
+        "step_ms",
+        "{0[render]:.1f} / {0[inference]:.1f} / {0[physics]:.1f}",
+    ),
+    ("control rate without physics (Hz)", "control_rate_without_physics_hz", "{:.0f}"),
+)
+
+
+def evaluate_table(summaries: list[dict]) -> str:
+    def cell(fmt, value):
+        return "-" if value is None else fmt.format(value)
+
+    rows = [["", *[s["controller"] for s in summaries]]]
+    rows += [[label, *[cell(fmt, s.get(key)) for s in summaries]] for label, key, fmt in EVALUATE_ROWS]
+    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    return "\n".join("  ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)) for r in rows)
+
+
+def cmd_evaluate(args) -> int:
+    from pathlib import Path
+
+    from clfnet.control.controllers import LearnedController, OracleController
+    from clfnet.control.episode import EpisodeConfig
+    from clfnet.control.evaluate import evaluate, log_to_mlflow
+    from clfnet.data.config import DatasetConfig, build
+    from clfnet.data.store import config_of, open_store
+    from clfnet.lit.run import resolve_tracking_uri
+
+    names = args.controller or ["oracle"]
+    if args.episodes < 1:
+        raise ValueError(f"--episodes must be at least 1, got {args.episodes}")
+    learned = None
+    if "learned" in names:
+        if not args.checkpoint:
+            raise ValueError("--controller learned needs --checkpoint PATH (or 'latest')")
+        path = latest_checkpoint() if args.checkpoint == "latest" else args.checkpoint
+        learned = LearnedController.load(path, device=args.device, mode=args.mode)
+    if args.dataset:
+        dataset = config_of(open_store(args.dataset))
+    elif learned is not None and learned.dataset is not None:
+        dataset = learned.dataset  # the cameras and the gripper opening the network was trained with
+    else:
+        dataset = DatasetConfig(samples=1)
+    episode = build(EpisodeConfig, parse_overrides(args.set), where="episode")
+    root = Path(args.out or f"runs/evaluate/{args.scenes}-seed{args.seed}")
+    uri = None if args.no_mlflow else resolve_tracking_uri(args.tracking_uri)
+    summaries = []
+    for name in names:
+        controller = learned if name == "learned" else OracleController(dataset.position_scale)
+        tag = (
+            controller.name
+            if name == "oracle"
+            else f"{controller.name}-{Path(learned.checkpoint).parent.name}"
+        )
+        out = root / f"{tag}-n{args.episodes}"
+        summary = evaluate(
+            controller, dataset, args.episodes, args.seed, args.scenes, out, episode,
+            record=args.record, progress=not args.quiet,
+        )  # fmt: skip
+        if uri is not None:
+            training = learned.training_run_id if name == "learned" else None
+            summary["mlflow_run_id"] = log_to_mlflow(summary, out, uri, training)
+        print(
+            f"{controller.name}: {out}/summary.json"
+            + (f", MLflow run {summary.get('mlflow_run_id')}" if uri else "")
+        )
+        summaries.append(summary)
+    print(evaluate_table(summaries))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="clfnet", description="stereo cLf learning for UR5 reaching")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -182,6 +277,27 @@ def build_parser() -> argparse.ArgumentParser:
             "--set", action="append", metavar="KEY=VALUE", help="override a config key (repeatable)"
         )
         f.set_defaults(func=func)
+
+    v = sub.add_parser("evaluate", help="closed-loop reaching and grasping episodes in pybullet")
+    v.add_argument("--controller", action="append", choices=("oracle", "learned"),
+                   help="repeat to compare several on the same scenes (default oracle)")  # fmt: skip
+    v.add_argument("--checkpoint", help="a training checkpoint, or 'latest' (under runs/checkpoints)")
+    v.add_argument("--mode", choices=("stereo", "mono"), help="refuse a checkpoint of the other mode")
+    v.add_argument("--episodes", type=int, default=200)
+    v.add_argument("--seed", type=int, default=0)
+    v.add_argument("--scenes", choices=("train", "heldout"), default="heldout")
+    v.add_argument("--dataset", help="take the scene (cameras, workspace, gripper) from this dataset")
+    v.add_argument("--device", default="cpu", help="torch device of the learned controller")
+    v.add_argument("--record", type=int, default=3, help="GIFs of the first N episodes")
+    v.add_argument("--out", help="output folder (default runs/evaluate/<scenes>-seed<S>)")
+    v.add_argument(
+        "--tracking-uri", help="MLflow tracking URI (default $MLFLOW_TRACKING_URI or runs/mlflow.db)"
+    )
+    v.add_argument("--no-mlflow", action="store_true", help="write the files only")
+    v.add_argument("--quiet", action="store_true", help="no progress bar")
+    v.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help="episode setting, for example time_limit=5 (repeatable)")  # fmt: skip
+    v.set_defaults(func=cmd_evaluate)
 
     m = sub.add_parser("import-hdf5", help="rebuild a dataset from an HDF5 export")
     m.add_argument("source")

@@ -17,6 +17,8 @@ from clfnet.kinematics import inverse_kinematics
 from clfnet.sim.scene import PARKED_POSE, Scene
 
 NUM_CUBES = 3
+#: Positions drawn for one cube before its layout is declared impossible.
+MAX_PLACEMENT_TRIES = 1000
 
 
 @dataclass
@@ -67,10 +69,15 @@ def draw_cubes(rng: np.random.Generator, scene, sampling) -> tuple[np.ndarray, n
     for k in range(NUM_CUBES):
         if not present[k]:
             continue
-        while True:
+        for _ in range(MAX_PLACEMENT_TRIES):
             xy = np.array([rng.uniform(*scene.workspace_x), rng.uniform(*scene.workspace_y)])
             if all(np.linalg.norm(xy - other) >= min_distance for other in placed):
                 break
+        else:
+            raise ValueError(
+                f"cannot place {int(present.sum())} cubes {min_distance:.3f} m apart in the workspace "
+                f"x {scene.workspace_x}, y {scene.workspace_y}: enlarge it or reduce sampling.cube_gap"
+            )
         placed.append(xy)
         yaw = rng.uniform(-math.pi, math.pi)
         cubes[k] = [

@@ -57,7 +57,12 @@ class ClfLitModule(pl.LightningModule):
         plateau_monitor: str = "val/loss",
         top_k: int = 20,
         channels_last: bool = True,
+        image_size: int = 224,
+        dataset: dict | None = None,
     ):
+        """``image_size`` (the network's input side) and ``dataset`` (the training dataset's config,
+        cameras and position scale included) are stored so that a checkpoint can be deployed in
+        the scene it was trained for (``clfnet.control``)."""
         super().__init__()
         self.save_hyperparameters()
         self.model = ClfRegressor(mode, init, weights_path, channels_last)

@@ -97,9 +97,11 @@ class TrainConfig:
         }  # where it goes is not what it is
         return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()
 
-    @property
-    def run_name(self) -> str:
-        return self.run.name or f"{self.data.mode}-{self.fingerprint()[:10]}"
+    def run_name(self, dataset_hash: str = "") -> str:
+        """``run.name``, else ``<mode>-<hash of this config and of the dataset's config>``: a run
+        resumes only with the same config on the same data (a regenerated dataset starts anew)."""
+        digest = hashlib.sha256((self.fingerprint() + dataset_hash).encode()).hexdigest()
+        return self.run.name or f"{self.data.mode}-{digest[:10]}"
 
 
 def load_config(path: str | os.PathLike | None = None, overrides: dict | None = None) -> TrainConfig:
@@ -135,12 +137,16 @@ def git_commit() -> str:
 
 
 # --- tracking ----------------------------------------------------------------------------------
-def tracking_uri(config: TrainConfig) -> str:
-    uri = config.run.tracking_uri or os.environ.get("MLFLOW_TRACKING_URI")
+def resolve_tracking_uri(explicit: str | None = None, root: str | os.PathLike = DEFAULT_ROOT) -> str:
+    """``explicit``, else ``$MLFLOW_TRACKING_URI``, else the embedded ``sqlite:///<root>/mlflow.db``."""
+    uri = explicit or os.environ.get("MLFLOW_TRACKING_URI")
     if uri:
         return uri
-    root = Path(config.run.root).resolve()
-    return f"sqlite:///{root / 'mlflow.db'}"
+    return f"sqlite:///{Path(root).resolve() / 'mlflow.db'}"
+
+
+def tracking_uri(config: TrainConfig) -> str:
+    return resolve_tracking_uri(config.run.tracking_uri, config.run.root)
 
 
 def check_tracking(uri: str, timeout: float = 5.0) -> None:
@@ -158,7 +164,7 @@ def check_tracking(uri: str, timeout: float = 5.0) -> None:
         ) from None
 
 
-def make_logger(config: TrainConfig, uri: str, run_id: str | None):
+def make_logger(config: TrainConfig, uri: str, run_id: str | None, run_name: str):
     from lightning.pytorch.loggers import MLFlowLogger
 
     os.environ.setdefault("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "2")
@@ -170,7 +176,7 @@ def make_logger(config: TrainConfig, uri: str, run_id: str | None):
         Path(config.run.root).mkdir(parents=True, exist_ok=True)
     return MLFlowLogger(
         experiment_name=config.run.experiment,
-        run_name=config.run_name,
+        run_name=run_name,
         tracking_uri=uri,
         artifact_location=artifacts,
         run_id=run_id,
@@ -252,7 +258,8 @@ def fit(config: TrainConfig) -> FitResult:
     from clfnet.lit.module import ClfLitModule
 
     datamodule = ClfDataModule(config.data)  # checks the dataset before anything is logged
-    run_dir = Path(config.run.root) / "checkpoints" / config.run_name
+    run_name = config.run_name(datamodule.fingerprint["config_hash"])
+    run_dir = Path(config.run.root) / "checkpoints" / run_name
     state_file = run_dir / "run.json"
     last = run_dir / "last.ckpt"
     resume = config.run.resume and last.is_file()
@@ -270,9 +277,11 @@ def fit(config: TrainConfig) -> FitResult:
         plateau_monitor="train/loss" if config.overfit else "val/loss",
         top_k=config.run.top_k,
         channels_last=config.trainer.channels_last,
+        image_size=config.data.augment_config.size,
+        dataset=datamodule.dataset_config.to_dict(),
     )
     uri = tracking_uri(config)
-    logger = make_logger(config, uri, run_id)
+    logger = make_logger(config, uri, run_id, run_name)
     gpu = torch.cuda.is_available() and config.trainer.accelerator in ("auto", "gpu", "cuda")
     precision = config.trainer.precision or ("bf16-mixed" if gpu else "32-true")
     callbacks = [
@@ -337,7 +346,7 @@ def fit(config: TrainConfig) -> FitResult:
     best = callbacks[0].best_model_path or None
     result = FitResult(
         logger.run_id,
-        config.run_name,
+        run_name,
         run_dir,
         best,
         str(last) if last.is_file() else None,

@@ -36,10 +36,12 @@ class GripperGeometry:
 
     palm_length: float = 0.145
     palm_radius: float = 0.042
-    finger_length: float = 0.07  # along z; the tool point lies between the finger pads
+    finger_length: float = 0.07  # along z; the fingertips end at the tool point
     finger_width: float = 0.03  # along x
     finger_thickness: float = 0.012  # along the closing direction y
-    finger_centre_z: float = TCP_OFFSET_M - 0.0175
+    # Fingertips at the tool point: at a grasp frame (the cube centroid) they clear the table by
+    # half a cube; tips further out hit the table more often on the oracle's approach (issue 5).
+    finger_centre_z: float = TCP_OFFSET_M - 0.035
     max_half_opening: float = 0.07  # a 140 mm stroke
     finger_mass: float = 0.08
     palm_mass: float = 0.9

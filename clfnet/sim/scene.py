@@ -154,6 +154,7 @@ class Scene:
         if self.config.render.renderer == "egl":
             self._load_egl()
         c = self.client
+        c.setPhysicsEngineParameter(deterministicOverlappingPairs=1)
         c.setGravity(0, 0, -9.81)
         s = self.config.scene
         self.floor = self._box((0, 0, s.floor_z - 0.05), (6, 6, 0.1), (0.35, 0.35, 0.36, 1))
@@ -266,6 +267,56 @@ class Scene:
             c.resetBasePositionAndOrientation(body, pose[:3], pose[3:])
             c.resetBaseVelocity(body, (0, 0, 0), (0, 0, 0))
 
+    def joint_angles(self) -> np.ndarray:
+        """The arm's measured joint angles (rad, 6)."""
+        return np.array([s[0] for s in self.client.getJointStates(self.robot, self.arm_joints)])
+
+    def finger_openings(self) -> np.ndarray:
+        """Each finger's distance from the tool axis (m, 2)."""
+        return np.array([s[0] for s in self.client.getJointStates(self.robot, self.finger_joints)])
+
+    def cube_poses(self) -> np.ndarray:
+        """The cubes' current poses ``(3, 7)`` (x, y, z, qx, qy, qz, qw)."""
+        return np.array([sum(self.client.getBasePositionAndOrientation(b), ()) for b in self.cubes])
+
+    # --- actuation (dynamic simulation) ---------------------------------------------------------
+    def drive_arm(self, velocities, force: float = 500.0) -> None:
+        """Command the arm's joint velocities (rad/s); each motor exerts at most ``force`` N m."""
+        c = self.client
+        c.setJointMotorControlArray(
+            self.robot,
+            self.arm_joints,
+            c.VELOCITY_CONTROL,
+            targetVelocities=[float(v) for v in velocities],
+            forces=[force] * len(self.arm_joints),
+        )
+
+    def hold_arm(self, positions, force: float = 500.0) -> None:
+        """Servo the arm to joint ``positions`` (rad)."""
+        c = self.client
+        c.setJointMotorControlArray(
+            self.robot,
+            self.arm_joints,
+            c.POSITION_CONTROL,
+            targetPositions=[float(p) for p in positions],
+            forces=[force] * len(self.arm_joints),
+        )
+
+    def drive_fingers(self, half_opening: float, force: float) -> None:
+        """Move both fingers towards ``half_opening`` (m from the tool axis), pushing at most ``force`` N."""
+        c = self.client
+        c.setJointMotorControlArray(
+            self.robot,
+            self.finger_joints,
+            c.POSITION_CONTROL,
+            targetPositions=[float(half_opening)] * 2,
+            forces=[force] * 2,
+        )
+
+    def step(self, substeps: int = 1) -> None:
+        for _ in range(substeps):
+            self.client.stepSimulation()
+
     def tcp_pose(self) -> np.ndarray:
         """The tool link's frame (the URDF link frame, not its centre of mass) in the world."""
         state = self.client.getLinkState(self.robot, self.tcp_link, computeForwardKinematics=True)
@@ -325,13 +376,16 @@ class Scene:
         half = self.config.scene.cube_size / 2
         corners = np.array([[x, y, z] for x in (-half, half) for y in (-half, half) for z in (-half, half)])
         R = np.array(self.client.getMatrixFromQuaternion(pose[3:])).reshape(3, 3)
-        world = corners @ R.T + np.asarray(pose[:3])
+        uv = self.project(camera, corners @ R.T + np.asarray(pose[:3]))
+        return 0.0 if np.isnan(uv).any() else _convex_hull_area(uv)
+
+    def project(self, camera: str, points) -> np.ndarray:
+        """Pixel coordinates ``(n, 2)`` (u right, v down) of world points ``(n, 3)``; NaN behind the camera."""
         T = self._cameras[camera]
-        local = (world - T[:3, 3]) @ T[:3, :3]
-        if (local[:, 2] <= self.config.camera.near).any():
-            return 0.0
+        local = (np.asarray(points, dtype=float) - T[:3, 3]) @ T[:3, :3]
         uv = (local @ self.config.camera.intrinsics().T)[:, :2] / local[:, 2:]
-        return _convex_hull_area(uv)
+        uv[local[:, 2] <= self.config.camera.near] = np.nan
+        return uv
 
     def visibility(self, segmentation: dict[str, np.ndarray], poses, present) -> np.ndarray:
         """Per cube and camera, the fraction of the cube's silhouette seen: ``(3, len(cameras))``.

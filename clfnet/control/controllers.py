@@ -1,0 +1,69 @@
+"""Controllers for closed-loop episodes: each returns V and dV/dtheta for an observation.
+
+``OracleController`` differentiates the true cLf of the true state (``clfnet.lyapunov``): the
+upper bound. ``LearnedController`` runs a trained checkpoint on the rendered images and the
+joint angles, exactly as in validation (deterministic pad-and-resize, then the network).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from clfnet.control.episode import Observation
+from clfnet.data.augment import AugmentConfig, prepare_images
+from clfnet.data.config import DatasetConfig
+from clfnet.lyapunov import DEFAULT_POSITION_SCALE, cube_clf
+
+
+class OracleController:
+    name = "oracle"
+    views: tuple[str, ...] = ()
+
+    def __init__(self, position_scale: float = DEFAULT_POSITION_SCALE):
+        self.position_scale = position_scale
+
+    def __call__(self, obs: Observation) -> tuple[float, np.ndarray]:
+        r = cube_clf(obs.theta, obs.cubes, obs.present, position_scale=self.position_scale)
+        return float(r.V), r.dV.numpy()
+
+
+class LearnedController:
+    """A trained ``ClfLitModule`` in the loop; ``dataset`` is the config it was trained on."""
+
+    def __init__(self, module, dataset: DatasetConfig | None = None, device: str = "cpu", checkpoint=None):
+        self.device = torch.device(device)
+        self.module = module.eval().to(self.device)
+        hp = module.hparams
+        self.mode = hp["mode"]
+        self.name = f"learned-{self.mode}"
+        self.views = ("left", "right") if self.mode == "stereo" else ("left",)
+        self.augment = AugmentConfig(size=int(hp.get("image_size", 224)))
+        self.dataset = dataset
+        self.checkpoint = checkpoint
+        self.training_run_id = None
+
+    @classmethod
+    def load(cls, checkpoint: str | Path, device: str = "cpu", mode: str | None = None) -> LearnedController:
+        """From a checkpoint; ``mode`` (if given) must match the checkpoint's."""
+        from clfnet.lit.run import load_module
+
+        checkpoint = Path(checkpoint)
+        module = load_module(checkpoint, mode)
+        dataset = module.hparams.get("dataset")
+        self = cls(module, DatasetConfig.from_dict(dataset) if dataset else None, device, checkpoint)
+        state = checkpoint.parent / "run.json"
+        if state.is_file():
+            self.training_run_id = json.loads(state.read_text()).get("mlflow_run_id")
+        return self
+
+    @torch.inference_mode()
+    def __call__(self, obs: Observation) -> tuple[float, np.ndarray]:
+        images = np.stack([obs.images[v] for v in self.views])[None]  # (1, views, H, W, 3)
+        x = prepare_images(torch.from_numpy(images).to(self.device), self.augment, train=False)
+        joints = torch.from_numpy(np.asarray(obs.theta, dtype=np.float64))[None].to(self.device)
+        out = self.module(x, joints)[0, 0].double().cpu()
+        return float(out[0]), out[1:].numpy()

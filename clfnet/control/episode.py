@@ -1,0 +1,310 @@
+"""Closed-loop episodes in the pybullet scene: reach a cube by following a cLf gradient, then grasp it.
+
+An episode (SPEC §4):
+
+1. A *scenario* drawn from ``(seed, index)``: the cube layout and a start configuration of the
+   arm, collision-free and with the tool point in view of both cameras.
+2. Reach: every control period (default 1/30 s of simulated time) the controller sees the
+   observation (the stereo pair, the joint angles; the oracle also the true cube poses) and
+   returns V and dV/dtheta; the arm is commanded ``-min(1/V, 1) dV`` (clipped) and the physics
+   steps. The reach succeeds when the tool frame is within ``reach_position`` m and
+   ``reach_angle_deg`` of a grasp frame of a present cube, and fails on a time-out, a collision
+   of the robot with the table (or the floor, the wall, the pedestal, itself), a joint limit, or
+   a cube knocked over.
+3. Grasp, after a reach: the fingers close, the arm lifts the tool ``lift_height`` m; the grasp
+   succeeds when the cube rose with the gripper by at least ``lift_success`` m.
+
+Scenes come in two kinds: ``train`` uses the cube layout of dataset sample ``index`` of a
+dataset with this seed (layouts the network saw), ``heldout`` layouts from a random stream no
+dataset uses. Both draw the start from their own stream, so the same seed gives the same
+scenes for every controller.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Protocol
+
+import numpy as np
+import torch
+
+from clfnet.data.config import DatasetConfig
+from clfnet.data.sampling import draw_cubes, euler_to_matrix, nearest_ik, sample_rng
+from clfnet.kinematics import UR5_HOME
+from clfnet.lyapunov import cube_clf, grasp_frames, velocity_command
+from clfnet.sim.scene import Scene
+
+SCENE_KINDS = ("train", "heldout")
+_HELDOUT_STREAM, _START_STREAM = 1, 2  # dataset samples use default_rng([seed, index]): 2 entries
+#: Joint limits of the UR5 (and of the URDF): +-2 pi on every joint.
+JOINT_LIMIT = 2 * math.pi
+#: What the robot must not hit; touching cubes is allowed (knocking one over is not).
+FORBIDDEN = ("table", "floor", "wall", "pedestal", "self")
+
+
+@dataclass(frozen=True)
+class EpisodeConfig:
+    control_period: float = 1 / 30  # s of simulated time between commands
+    physics_substeps: int = 8  # physics steps per control period (8 x 1/240 s)
+    time_limit: float = 10.0  # s of simulated time to reach
+    max_speed: float = 1.0  # rad/s per joint
+    reach_position: float = 0.02  # m
+    reach_angle_deg: float = 10.0
+    lift_height: float = 0.10  # m the tool rises after closing
+    lift_success: float = 0.05  # m the cube must rise with it
+    grip_force: float = 40.0  # N per finger
+    close_time: float = 0.5  # s to close the fingers
+    lift_time: float = 1.0  # s to lift
+    hold_time: float = 0.3  # s held at the top before the grasp is judged
+    tilt_limit_deg: float = 30.0  # a cube tilted more than this is knocked over
+    start_height: tuple[float, float] = (0.15, 0.40)  # tool height above the table at the start (m)
+    start_border: float = 0.05  # the tool point lies this fraction of the image away from its border
+    start_attempts: int = 200
+
+    def check(self) -> None:
+        if not (self.control_period > 0 and self.physics_substeps >= 1 and self.time_limit > 0):
+            raise ValueError("control_period, physics_substeps and time_limit must be positive")
+        if not (self.reach_position > 0 and self.reach_angle_deg > 0 and self.max_speed > 0):
+            raise ValueError("reach thresholds and max_speed must be positive")
+        if not 0 < self.lift_success <= self.lift_height:
+            raise ValueError("lift_success must be positive and at most lift_height")
+        lo, hi = self.start_height
+        if not 0 < lo <= hi:
+            raise ValueError(f"start_height {self.start_height} must be a positive range")
+
+    @property
+    def physics_dt(self) -> float:
+        return self.control_period / self.physics_substeps
+
+
+@dataclass
+class Scenario:
+    index: int
+    cubes: np.ndarray  # (3, 7)
+    present: np.ndarray  # (3,) bool
+    start: np.ndarray  # (6,) rad
+
+
+@dataclass
+class Observation:
+    """What a controller may use. ``cubes`` and ``present`` are the true state: only the oracle reads them."""
+
+    theta: np.ndarray  # (6,) measured joint angles
+    images: dict[str, np.ndarray]  # camera name -> (H, W, 3) uint8, the cameras the controller asked for
+    cubes: np.ndarray
+    present: np.ndarray
+
+
+class Controller(Protocol):
+    name: str
+    views: tuple[str, ...]  # cameras rendered for it every step; () renders nothing
+
+    def __call__(self, obs: Observation) -> tuple[float, np.ndarray]:
+        """V and dV/dtheta (6,) at the observed state."""
+
+
+@dataclass
+class EpisodeResult:
+    index: int
+    outcome: str  # "reached" or the failure: "timeout", "collision:<what>", "joint_limit", "cube_knocked"
+    reached: bool
+    grasped: bool
+    time_to_reach: float | None  # s simulated
+    position_error: float  # m, at the end of the reach phase, to the nearest present cube's grasp frame
+    angle_error_deg: float
+    reached_cube: int | None
+    smallest_V_cube: int  # the cube of smallest true V at the start
+    steps: int
+    decreasing_steps: int  # control steps in which the true V fell
+    lift: float | None  # m the reached cube rose
+    V: list[float] = field(default_factory=list)  # true V at every control step
+    V_pred: list[float] = field(default_factory=list)  # the controller's V
+    timing: dict[str, float] = field(default_factory=dict)  # s in total: render, inference, physics
+    frames: list[np.ndarray] = field(default_factory=list)  # left images, when recorded
+
+    def summary(self) -> dict:
+        d = asdict(self)
+        d.pop("frames")
+        return d
+
+
+def scenario_config(dataset: DatasetConfig | None) -> DatasetConfig:
+    return dataset if dataset is not None else DatasetConfig(samples=1)
+
+
+def draw_scenario(
+    seed: int, index: int, kind: str, scene: Scene, dataset: DatasetConfig, config: EpisodeConfig
+):
+    """Scenario ``index`` of kind ``train`` or ``heldout``; leaves ``scene`` in its start state."""
+    if kind not in SCENE_KINDS:
+        raise ValueError(f"scenes must be one of {SCENE_KINDS}, got {kind!r}")
+    layout = (
+        sample_rng(seed, index) if kind == "train" else np.random.default_rng([seed, _HELDOUT_STREAM, index])
+    )
+    s, sampling = scene.config.scene, dataset.sampling
+    cubes, present = draw_cubes(layout, s, sampling)
+    scene.set_cubes(cubes, present)
+    rng = np.random.default_rng([seed, _START_STREAM, index])
+    cam = scene.config.camera
+    border = config.start_border * np.array([cam.width, cam.height])
+    for _ in range(config.start_attempts):
+        H = np.eye(4)
+        H[:3, :3] = euler_to_matrix(
+            rng.uniform(*sampling.roll), rng.uniform(*sampling.pitch), rng.uniform(*sampling.yaw)
+        )
+        H[:3, 3] = (
+            rng.uniform(*s.workspace_x),
+            rng.uniform(*s.workspace_y),
+            s.table_top_z + rng.uniform(*config.start_height),
+        )
+        theta = nearest_ik(H[None], UR5_HOME)[0]
+        if theta is None:
+            continue
+        scene.set_joints(theta, sampling.half_opening)
+        if scene.collisions():
+            continue
+        uv = np.concatenate([scene.project(name, H[None, :3, 3]) for name in ("left", "right")])
+        if (
+            np.isnan(uv).any()
+            or (uv < border).any()
+            or (uv > np.array([cam.width, cam.height]) - border).any()
+        ):
+            continue
+        return Scenario(index, cubes, present, theta)
+    raise ValueError(
+        f"no collision-free start in view found for scenario {index} in {config.start_attempts} tries: "
+        f"check episode.start_height {config.start_height} and the workspace"
+    )
+
+
+def grasp_errors(H: np.ndarray, cubes: np.ndarray, present: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per cube, the tool's distance (m) to its centroid and the angle (deg) to its nearest grasp frame."""
+    G = grasp_frames(torch.from_numpy(cubes)).numpy()  # (3, 4, 4, 4)
+    position = np.linalg.norm(cubes[:, :3] - H[:3, 3], axis=-1)
+    cos = (np.einsum("ij,ckij->ck", H[:3, :3], G[..., :3, :3]) - 1) / 2  # trace(R_H^T R_G)
+    angle = np.degrees(np.arccos(np.clip(cos, -1, 1))).min(-1)
+    position[~present], angle[~present] = np.inf, np.inf
+    return position, angle
+
+
+def _tilt_deg(quaternion) -> float:
+    """Angle (deg) between a cube's z axis and the vertical."""
+    x, y, _, _ = quaternion
+    return math.degrees(math.acos(max(-1.0, min(1.0, 1 - 2 * (x * x + y * y)))))
+
+
+def _failure(scene: Scene, theta: np.ndarray, cubes: np.ndarray, present: np.ndarray, config) -> str | None:
+    hits = [h for h in scene.collisions() if h.split(":")[0] in FORBIDDEN]
+    if hits:
+        return f"collision:{hits[0].split(':')[0]}"
+    if (np.abs(theta) > JOINT_LIMIT).any():
+        return "joint_limit"
+    top = scene.config.scene.table_top_z
+    for pose, here in zip(cubes, present, strict=True):
+        if here and (_tilt_deg(pose[3:]) > config.tilt_limit_deg or pose[2] < top):
+            return "cube_knocked"
+    return None
+
+
+def run_episode(
+    scene: Scene,
+    scenario: Scenario,
+    controller: Controller,
+    config: EpisodeConfig,
+    position_scale: float,
+    half_opening: float,
+    record: bool = False,
+) -> EpisodeResult:
+    """Run one episode from ``scenario``; ``record`` keeps the left image of every step."""
+    scene.set_cubes(scenario.cubes, scenario.present)
+    scene.set_joints(scenario.start, half_opening)
+    scene.drive_fingers(half_opening, config.grip_force)
+    present = scenario.present
+    start = cube_clf(scenario.start, scenario.cubes, present, position_scale=position_scale)
+    timing = {"render": 0.0, "inference": 0.0, "physics": 0.0}
+    V_true, V_pred, frames = [], [], []
+    steps = int(round(config.time_limit / config.control_period))
+    outcome, reached_at = "timeout", None
+    for step in range(steps + 1):
+        theta, cubes = scene.joint_angles(), scene.cube_poses()
+        V_true.append(float(cube_clf(theta, cubes, present, position_scale=position_scale).V))
+        position, angle = grasp_errors(scene.tcp_pose(), cubes, present)
+        close = (position <= config.reach_position) & (angle <= config.reach_angle_deg)
+        if close.any():
+            outcome, reached_at = "reached", step
+            break
+        failure = _failure(scene, theta, cubes, present, config)
+        if failure is not None or step == steps:
+            outcome = failure or "timeout"
+            break
+        t0 = time.perf_counter()
+        images = {name: scene.render(name)[0] for name in controller.views}
+        t1 = time.perf_counter()
+        V, dV = controller(Observation(theta, images, cubes, present))
+        t2 = time.perf_counter()
+        if record:  # not timed: the oracle renders nothing otherwise
+            frames.append(images["left"] if "left" in images else scene.render("left")[0])
+        V_pred.append(float(V))
+        velocity = velocity_command(torch.tensor(max(float(V), 0.0)), torch.as_tensor(dV), config.max_speed)
+        scene.drive_arm(velocity.numpy())
+        scene.step(config.physics_substeps)
+        timing["render"] += t1 - t0
+        timing["inference"] += t2 - t1
+        timing["physics"] += time.perf_counter() - t2
+    decreasing = int((np.diff(V_true) < 0).sum())
+    cubes = scene.cube_poses()
+    position, angle = grasp_errors(scene.tcp_pose(), cubes, present)
+    nearest = int(np.argmin(position / config.reach_position + angle / config.reach_angle_deg))
+    result = EpisodeResult(
+        index=scenario.index,
+        outcome=outcome,
+        reached=outcome == "reached",
+        grasped=False,
+        time_to_reach=None if reached_at is None else reached_at * config.control_period,
+        position_error=float(position[nearest]),
+        angle_error_deg=float(angle[nearest]),
+        reached_cube=nearest if outcome == "reached" else None,
+        smallest_V_cube=int(start.target),
+        steps=len(V_true) - 1,
+        decreasing_steps=decreasing,
+        lift=None,
+        V=V_true,
+        V_pred=V_pred,
+        timing=timing,
+        frames=frames,
+    )
+    if result.reached:
+        result.lift = grasp_and_lift(scene, nearest, config, record, frames)
+        result.grasped = result.lift >= config.lift_success
+    return result
+
+
+def grasp_and_lift(scene: Scene, cube: int, config: EpisodeConfig, record: bool, frames: list) -> float:
+    """Close the fingers on ``cube``, lift the tool; how far (m) the cube rose while held."""
+    dt = config.control_period
+    theta = scene.joint_angles()
+    z0 = scene.cube_poses()[cube, 2]
+
+    def hold(seconds, reference):
+        for _ in range(max(1, int(round(seconds / dt)))):
+            scene.hold_arm(reference)
+            scene.step(config.physics_substeps)
+            if record:
+                frames.append(scene.render("left")[0])
+
+    scene.drive_fingers(0.0, config.grip_force)
+    hold(config.close_time, theta)
+    H = scene.tcp_pose()
+    H[2, 3] += config.lift_height
+    top = nearest_ik(H[None], theta)[0]
+    if top is None:
+        return 0.0
+    n = max(1, int(round(config.lift_time / dt)))
+    for k in range(1, n + 1):
+        hold(dt, theta + (top - theta) * k / n)
+    hold(config.hold_time, top)
+    pose = scene.cube_poses()[cube]
+    held = np.linalg.norm(pose[:3] - scene.tcp_pose()[:3, 3]) < scene.config.scene.cube_size
+    return float(pose[2] - z0) if held else 0.0

@@ -1,0 +1,261 @@
+"""Evaluate controllers over a list of closed-loop episodes: success rates, errors, Lyapunov check, timing.
+
+Every episode runs in a fresh pybullet world (reset state in pybullet is not bit-exact), so a
+seed gives the same scenes and, for the oracle, the same results. Episodes are appended to
+``episodes.jsonl`` as they finish: an interrupted evaluation resumes where it stopped.
+
+Outputs in the evaluation's folder: ``episodes.jsonl``, ``summary.json``, ``V_t.png`` (true V
+against time for every episode) and ``episode_NNN.gif`` (left camera, V(t) beside it) for the
+first few episodes. The summary and the files go to MLflow as a run of their own, tagged with
+the training run of the checkpoint.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+
+from clfnet.control.episode import EpisodeConfig, EpisodeResult, draw_scenario, run_episode
+from clfnet.data.config import DatasetConfig
+from clfnet.data.sampling import check_reachable
+from clfnet.sim.scene import Scene
+
+
+def wilson(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
+    """95% Wilson score interval of a binomial proportion."""
+    if n == 0:
+        return (math.nan, math.nan)
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def summarise(rows: list[dict], config: EpisodeConfig) -> dict:
+    """The metrics of issue 5 from per-episode rows (``EpisodeResult.summary()``)."""
+    n = len(rows)
+    reached = [r for r in rows if r["reached"]]
+    grasped = sum(r["grasped"] for r in rows)
+    steps = sum(r["steps"] for r in rows)
+    timing = {k: sum(r["timing"][k] for r in rows) for k in ("render", "inference", "physics")}
+    failures: dict[str, int] = {}
+    for r in rows:
+        if not r["reached"]:
+            failures[r["outcome"]] = failures.get(r["outcome"], 0) + 1
+    per_step_ms = {k: 1000 * v / max(steps, 1) for k, v in timing.items()}
+    loop_s = sum(timing.values()) / max(steps, 1)
+    return {
+        "episodes": n,
+        "reach_rate": len(reached) / n if n else math.nan,
+        "reach_ci95": wilson(len(reached), n),
+        "grasp_rate": grasped / n if n else math.nan,
+        "grasp_ci95": wilson(grasped, n),
+        "grasp_given_reach": grasped / len(reached) if reached else math.nan,
+        "time_to_reach_median_s": float(np.median([r["time_to_reach"] for r in reached]))
+        if reached
+        else None,
+        "time_to_reach_mean_s": float(np.mean([r["time_to_reach"] for r in reached])) if reached else None,
+        "final_position_error_median_m": float(np.median([r["position_error"] for r in rows])),
+        "final_angle_error_median_deg": float(np.median([r["angle_error_deg"] for r in rows])),
+        "reached_smallest_V_cube": (
+            sum(r["reached_cube"] == r["smallest_V_cube"] for r in reached) / len(reached)
+            if reached
+            else None
+        ),
+        "failures": failures,
+        "control_steps": steps,
+        "V_decrease_fraction": sum(r["decreasing_steps"] for r in rows) / max(steps, 1),
+        "V_decrease_fraction_reached": (
+            sum(r["decreasing_steps"] for r in reached) / max(sum(r["steps"] for r in reached), 1)
+            if reached
+            else None
+        ),
+        "step_ms": per_step_ms,
+        "control_rate_hz": 1 / loop_s if loop_s > 0 else None,
+        "control_rate_without_physics_hz": (
+            1000 / (per_step_ms["render"] + per_step_ms["inference"])
+            if per_step_ms["render"] + per_step_ms["inference"] > 0
+            else None
+        ),
+    }
+
+
+def _gif(path: Path, result: EpisodeResult, period: float) -> None:
+    """The left camera with V(t) drawn beside it, one frame per control step (then the grasp)."""
+    from PIL import Image, ImageDraw
+
+    frames = result.frames
+    if not frames:
+        return
+    h, w, _ = frames[0].shape
+    V = np.maximum(np.asarray(result.V, dtype=float), 1e-4)
+    logs = np.log10(V)
+    lo, hi = min(logs.min(), -2.0), max(logs.max(), 0.5)
+    pw, pad = max(w, 160), 12
+    xs = pad + (pw - 2 * pad) * np.arange(len(V)) / max(len(V) - 1, 1)
+    ys = pad + (h - 2 * pad) * (hi - logs) / (hi - lo)
+    images = []
+    for k, frame in enumerate(frames):
+        canvas = Image.new("RGB", (w + pw, h), "white")
+        canvas.paste(Image.fromarray(frame), (0, 0))
+        draw = ImageDraw.Draw(canvas)
+        draw.line([(w + pad, pad), (w + pad, h - pad), (w + pw - pad, h - pad)], fill="grey")
+        draw.line([(w + x, y) for x, y in zip(xs, ys, strict=True)], fill="steelblue", width=2)
+        j = min(k, len(V) - 1)
+        draw.ellipse([w + xs[j] - 3, ys[j] - 3, w + xs[j] + 3, ys[j] + 3], fill="red")
+        phase = "reach" if k < len(V) - 1 else ("grasp" if result.reached else result.outcome)
+        draw.text(
+            (w + pad + 4, 2), f"t={min(k, len(V) - 1) * period:.2f}s V={V[j]:.3f} {phase}", fill="black"
+        )
+        images.append(canvas)
+    images[0].save(path, save_all=True, append_images=images[1:], duration=int(1000 * period), loop=0)
+
+
+def _plot_V(path: Path, rows: list[dict], period: float, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    colours = {"reached": "tab:green", "timeout": "tab:orange"}
+    for r in rows:
+        t = np.arange(len(r["V"])) * period
+        ax.plot(t, np.maximum(r["V"], 1e-5), lw=0.8, alpha=0.6, color=colours.get(r["outcome"], "tab:red"))
+    ax.set_yscale("log")
+    ax.set_xlabel("time (s, simulated)")
+    ax.set_ylabel("true V")
+    ax.set_title(f"{title}: green reached, orange timed out, red failed")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _read_done(path: Path, header: dict) -> list[dict]:
+    if not path.is_file():
+        return []
+    lines = path.read_text().splitlines()
+    if not lines or json.loads(lines[0]) != header:
+        raise ValueError(
+            f"{path} holds an evaluation with other settings; give another --out or delete the folder"
+        )
+    rows = []
+    for line in lines[1:]:
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError:
+            break  # a line cut by an interruption: that episode runs again
+    return rows
+
+
+def evaluate(
+    controller,
+    dataset: DatasetConfig,
+    episodes: int,
+    seed: int,
+    scenes: str,
+    out_dir: str | Path,
+    config: EpisodeConfig | None = None,
+    record: int = 3,
+    progress: bool = True,
+) -> dict:
+    """Run ``episodes`` episodes; returns the summary (also written to ``out_dir/summary.json``)."""
+    config = config or EpisodeConfig()
+    config.check()
+    if not isinstance(episodes, int) or episodes < 1:
+        raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
+    dataset.check()
+    check_reachable(dataset.sim.scene, dataset.sampling)
+    with Scene(dataset.sim) as scene:
+        draw_scenario(seed, 0, scenes, scene, dataset, config)  # a layout that cannot be drawn fails now
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    header = {
+        "controller": controller.name,
+        "checkpoint": str(getattr(controller, "checkpoint", "")),
+        "scenes": scenes,
+        "seed": seed,
+        "dataset_config_hash": dataset.fingerprint(),
+        "episode": dataclasses.asdict(config),
+    }
+    log = out / "episodes.jsonl"
+    rows = _read_done(log, json.loads(json.dumps(header)))
+    if not rows:
+        log.write_text(json.dumps(header) + "\n")
+    from tqdm import tqdm
+
+    bar = tqdm(total=episodes, initial=min(len(rows), episodes), desc=f"evaluate {controller.name}",
+               unit="episode", disable=not progress)  # fmt: skip
+    with log.open("a") as f:
+        for index in range(len(rows), episodes):
+            with Scene(dataset.sim) as scene:
+                scenario = draw_scenario(seed, index, scenes, scene, dataset, config)
+                result = run_episode(
+                    scene, scenario, controller, config, dataset.position_scale,
+                    dataset.sampling.half_opening, record=index < record,
+                )  # fmt: skip
+            if result.frames:
+                _gif(out / f"episode_{index:03d}.gif", result, config.control_period)
+            row = result.summary()
+            f.write(json.dumps(row) + "\n")
+            f.flush()
+            rows.append(row)
+            bar.update(1)
+            bar.set_postfix(reached=sum(r["reached"] for r in rows), grasped=sum(r["grasped"] for r in rows))
+    bar.close()
+    rows = rows[:episodes]
+    summary = {**header, **summarise(rows, config)}
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    _plot_V(out / "V_t.png", rows, config.control_period, f"{controller.name}, {scenes} scenes")
+    return summary
+
+
+def log_to_mlflow(summary: dict, out_dir: str | Path, uri: str, training_run_id: str | None) -> str:
+    """One MLflow run for one evaluation, tagged with (and so linked to) the training run."""
+    import mlflow
+
+    from clfnet.lit.run import check_tracking, flatten
+
+    check_tracking(uri)
+    client = mlflow.MlflowClient(uri)
+    name = "clfnet-evaluate"
+    experiment = client.get_experiment_by_name(name)
+    if experiment is None:
+        artifacts = None
+        if uri.startswith("sqlite:///"):
+            artifacts = (Path(uri[len("sqlite:///") :]).parent / "artifacts").as_uri()
+        experiment_id = client.create_experiment(name, artifact_location=artifacts)
+    else:
+        experiment_id = experiment.experiment_id
+    tags = {"mlflow.runName": f"evaluate-{summary['controller']}-{summary['scenes']}"}
+    if training_run_id:
+        tags["clfnet.training_run_id"] = training_run_id
+    run = client.create_run(experiment_id, tags=tags)
+    params = {k: v for k, v in flatten(summary).items() if isinstance(v, str) or k.startswith("episode.")}
+    params.update(episodes=summary["episodes"], seed=summary["seed"])
+    metrics = {
+        k: float(v)
+        for k, v in flatten(summary).items()
+        if isinstance(v, int | float)
+        and not isinstance(v, bool)
+        and k not in params
+        and not k.startswith("episode.")
+    }
+    metrics.update({"reach_ci95_low": summary["reach_ci95"][0], "reach_ci95_high": summary["reach_ci95"][1]})
+    metrics.update({"grasp_ci95_low": summary["grasp_ci95"][0], "grasp_ci95_high": summary["grasp_ci95"][1]})
+    now = int(time.time() * 1000)
+    from mlflow.entities import Metric, Param
+
+    client.log_batch(
+        run.info.run_id,
+        metrics=[Metric(k, v, now, 0) for k, v in metrics.items() if v is not None and math.isfinite(v)],
+        params=[Param(k, str(v)) for k, v in params.items()],
+    )
+    client.log_artifacts(run.info.run_id, str(out_dir))
+    client.set_terminated(run.info.run_id)
+    return run.info.run_id

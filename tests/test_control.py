@@ -1,0 +1,206 @@
+import json
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from clfnet.control.controllers import LearnedController, OracleController
+from clfnet.control.episode import EpisodeConfig, Scenario, draw_scenario, run_episode
+from clfnet.control.evaluate import evaluate, log_to_mlflow, wilson
+from clfnet.data.config import DatasetConfig
+from clfnet.data.sampling import euler_to_matrix, nearest_ik
+from clfnet.kinematics import UR5_HOME
+from clfnet.sim.scene import PARKED_POSE, CameraConfig, Scene, SceneConfig, SimConfig
+
+DATASET = DatasetConfig(samples=1, sim=SimConfig(camera=CameraConfig(width=64, height=48)))
+
+
+def above_cube(height=0.15, tilt=0.2, yaw_offset=0.4):
+    """One red cube on the table; the tool ``height`` m above it, tilted and turned."""
+    cubes = np.tile(np.array(PARKED_POSE), (3, 1))
+    yaw = 0.3
+    cubes[0] = [-0.45, -0.1, 0.025, 0, 0, math.sin(yaw / 2), math.cos(yaw / 2)]
+    H = np.eye(4)
+    H[:3, :3] = euler_to_matrix(math.pi + tilt, 0.0, yaw + yaw_offset)
+    H[:3, 3] = cubes[0, :3] + [0.05, 0.03, height]
+    start = nearest_ik(H[None], UR5_HOME)[0]
+    return Scenario(0, cubes, np.array([True, False, False]), start)
+
+
+def test_oracle_reaches_grasps_and_v_falls_at_every_step():
+    config = EpisodeConfig()
+    with Scene(DATASET.sim) as scene:
+        r = run_episode(scene, above_cube(), OracleController(), config, 0.25, DATASET.sampling.half_opening)
+    assert r.outcome == "reached" and r.reached_cube == 0
+    assert r.position_error <= config.reach_position and r.angle_error_deg <= config.reach_angle_deg
+    assert r.time_to_reach < 3.0
+    assert r.decreasing_steps == r.steps > 10  # the Lyapunov check: the true V falls at every step
+    assert r.V[-1] < 0.1 * r.V[0]
+    assert r.grasped and r.lift >= config.lift_success
+
+
+def test_without_a_grasp_the_cube_stays_and_a_timeout_is_recorded():
+    # Too little time to reach: a time-out, no grasp, the cube where it was.
+    config = EpisodeConfig(time_limit=0.2)
+    scenario = above_cube(height=0.3)
+    with Scene(DATASET.sim) as scene:
+        r = run_episode(scene, scenario, OracleController(), config, 0.25, DATASET.sampling.half_opening)
+        cube_after = scene.cube_poses()[0]
+    assert r.outcome == "timeout" and not r.reached and not r.grasped and r.lift is None
+    assert r.steps == 6
+    np.testing.assert_allclose(cube_after[:3], scenario.cubes[0, :3], atol=1e-3)
+
+
+def test_failures_are_recorded_by_kind():
+    config = EpisodeConfig()
+    into_table = above_cube(height=-0.04, tilt=0.0)
+    into_table.cubes[0, :2] += [0.0, 0.15]  # the cube is beside the tool, which is in the table
+    knocked = above_cube()
+    knocked.cubes[0, 3:] = [math.sin(math.pi / 8), 0, 0, math.cos(math.pi / 8)]  # tilted 45 degrees
+    outcomes = []
+    for scenario in (into_table, knocked):
+        with Scene(DATASET.sim) as scene:
+            r = run_episode(scene, scenario, OracleController(), config, 0.25, DATASET.sampling.half_opening)
+        outcomes.append((r.outcome, r.steps, r.reached))
+    assert outcomes == [("collision:table", 0, False), ("cube_knocked", 0, False)]
+
+
+def test_same_seed_same_scenes_and_same_oracle_result(tmp_path):
+    config = EpisodeConfig(time_limit=1.5)
+    a = evaluate(
+        OracleController(), DATASET, 3, 7, "heldout", tmp_path / "a", config, record=0, progress=False
+    )
+    b = evaluate(
+        OracleController(), DATASET, 3, 7, "heldout", tmp_path / "b", config, record=0, progress=False
+    )
+    rows = [(tmp_path / d / "episodes.jsonl").read_text().splitlines()[1:] for d in ("a", "b")]
+    strip = [[{k: v for k, v in json.loads(x).items() if k != "timing"} for x in r] for r in rows]
+    assert strip[0] == strip[1]
+    assert a["reach_rate"] == b["reach_rate"]
+    with Scene(DATASET.sim) as scene:
+        s7 = [draw_scenario(7, i, "heldout", scene, DATASET, config) for i in range(2)]
+        s8 = draw_scenario(8, 0, "heldout", scene, DATASET, config)
+        train = draw_scenario(7, 0, "train", scene, DATASET, config)
+    assert not np.allclose(s7[0].cubes, s7[1].cubes) and not np.allclose(s7[0].cubes, s8.cubes)
+    assert not np.allclose(s7[0].cubes, train.cubes)
+
+
+def test_train_scenes_use_the_dataset_layouts(tiny_store, tiny_config):
+    import zarr
+
+    group = zarr.open_group(tiny_store, mode="r")
+    with Scene(tiny_config.sim) as scene:
+        for i in (0, 5):
+            s = draw_scenario(tiny_config.seed, i, "train", scene, tiny_config, EpisodeConfig())
+            np.testing.assert_array_equal(s.present, group["present"][i])
+            np.testing.assert_allclose(s.cubes[s.present], group["cubes"][i][s.present], atol=1e-6)
+
+
+def test_summary_resume_and_mlflow_run(tmp_path):
+    config = EpisodeConfig(time_limit=1.0)
+    out = tmp_path / "eval"
+    evaluate(OracleController(), DATASET, 1, 3, "heldout", out, config, record=1, progress=False)
+    first = (out / "episodes.jsonl").read_text().splitlines()
+    summary = evaluate(OracleController(), DATASET, 2, 3, "heldout", out, config, record=0, progress=False)
+    lines = (out / "episodes.jsonl").read_text().splitlines()
+    assert lines[:2] == first and len(lines) == 3  # the first episode was kept, one was added
+    assert summary["episodes"] == 2 and (out / "V_t.png").is_file() and (out / "episode_000.gif").is_file()
+    rows = [json.loads(x) for x in lines[1:]]
+    assert summary["reach_rate"] == sum(r["reached"] for r in rows) / 2
+    assert summary["control_steps"] == sum(r["steps"] for r in rows)
+    with pytest.raises(ValueError, match="other settings"):
+        evaluate(OracleController(), DATASET, 2, 4, "heldout", out, config, progress=False)
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    run_id = log_to_mlflow(summary, out, uri, training_run_id="abc123")
+    import mlflow
+
+    run = mlflow.MlflowClient(uri).get_run(run_id)
+    assert run.data.tags["clfnet.training_run_id"] == "abc123"
+    assert run.data.metrics["reach_rate"] == summary["reach_rate"]
+    assert run.data.params["controller"] == "oracle" and run.data.params["episode.time_limit"] == "1.0"
+    names = {a.path for a in mlflow.MlflowClient(uri).list_artifacts(run_id)}
+    assert {"summary.json", "episodes.jsonl", "V_t.png", "episode_000.gif"} <= names
+
+
+def test_wilson_interval():
+    lo, hi = wilson(5, 10)
+    assert lo == pytest.approx(0.2366, abs=1e-4) and hi == pytest.approx(0.7634, abs=1e-4)
+    assert wilson(0, 10) == (0.0, pytest.approx(0.2775, abs=1e-4))
+    assert wilson(10, 10) == (pytest.approx(0.7225, abs=1e-4), pytest.approx(1.0))
+
+
+@pytest.fixture(scope="module")
+def tiny_checkpoint(tiny_store, tmp_path_factory):
+    from clfnet.lit.run import fit, load_config
+
+    root = tmp_path_factory.mktemp("ckpt")
+    cfg = {
+        "data": {
+            "path": str(tiny_store),
+            "val_fraction": 5 / 12,
+            "batch_size": 4,
+            "num_workers": 0,
+            "augment_config": {"size": 32},
+        },  # fmt: skip
+        "model": {"init": "none"},
+        "trainer": {"max_epochs": 1, "accelerator": "cpu", "progress_bar": False, "limit_train_batches": 1},
+        "run": {"root": str(root), "experiment": "test", "tracking_uri": f"sqlite:///{root}/mlflow.db"},
+    }
+    return fit(load_config(overrides=cfg))
+
+
+def test_learned_controller_runs_end_to_end(tiny_checkpoint, tiny_config, tmp_path):
+    controller = LearnedController.load(tiny_checkpoint.last_checkpoint, mode="stereo")
+    assert controller.views == ("left", "right") and controller.augment.size == 32
+    assert controller.dataset == tiny_config  # the checkpoint knows the scene it was trained in
+    assert controller.training_run_id == tiny_checkpoint.run_id
+    config = EpisodeConfig(time_limit=0.3)
+    summary = evaluate(
+        controller, controller.dataset, 1, 0, "heldout", tmp_path, config, record=1, progress=False
+    )
+    assert summary["controller"] == "learned-stereo" and summary["control_steps"] > 0
+    assert summary["step_ms"]["render"] > 0 and summary["step_ms"]["inference"] > 0
+    row = json.loads((tmp_path / "episodes.jsonl").read_text().splitlines()[1])
+    assert len(row["V_pred"]) == row["steps"] and all(math.isfinite(v) for v in row["V_pred"])
+
+
+def run_cli(*args, cwd=None):
+    return subprocess.run(
+        [sys.executable, "-m", "clfnet", "evaluate", *args],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=cwd,
+    )
+
+
+def test_bad_evaluation_inputs_fail_clearly(tiny_checkpoint, tmp_path):
+    cases = [
+        (["--controller", "learned", "--checkpoint", tiny_checkpoint.last_checkpoint, "--mode", "mono"],
+         "stereo checkpoint; a mono model"),
+        (["--controller", "learned", "--checkpoint", str(tmp_path / "missing.ckpt")], "no checkpoint at"),
+        (["--controller", "learned"], "needs --checkpoint"),
+        (["--episodes", "0"], "at least 1"),
+        (["--set", "time_limt=3"], "unknown key"),
+    ]  # fmt: skip
+    junk = tmp_path / "junk.ckpt"
+    junk.write_bytes(b"not a checkpoint")
+    cases.append((["--controller", "learned", "--checkpoint", str(junk)], "not a readable clfnet checkpoint"))
+    for args, message in cases:
+        result = run_cli(*args, "--no-mlflow", "--out", str(tmp_path / "out"))
+        assert result.returncode == 2, (args, result.stderr)
+        assert message in result.stderr, (args, result.stderr)
+    assert not (tmp_path / "out").exists()
+
+
+def test_cubes_that_cannot_be_placed_fail_before_anything_is_written(tmp_path):
+    cramped = DatasetConfig(
+        samples=1,
+        sim=SimConfig(scene=SceneConfig(workspace_x=(-0.5, -0.44), workspace_y=(0.0, 0.06))),
+    )
+    cramped = DatasetConfig.from_dict({**cramped.to_dict(), "sampling": {"p_present": 1.0}})
+    with pytest.raises(ValueError, match="cannot place 3 cubes"):
+        evaluate(OracleController(), cramped, 2, 0, "heldout", tmp_path / "out", progress=False)
+    assert not (tmp_path / "out").exists()
