@@ -21,7 +21,7 @@ def above_cube(height=0.15, tilt=0.2, yaw_offset=0.4):
     """One red cube on the table; the tool ``height`` m above it, tilted and turned."""
     cubes = np.tile(np.array(PARKED_POSE), (3, 1))
     yaw = 0.3
-    cubes[0] = [-0.45, -0.1, 0.025, 0, 0, math.sin(yaw / 2), math.cos(yaw / 2)]
+    cubes[0] = [-0.45, -0.1, SceneConfig().table_top_z + 0.025, 0, 0, math.sin(yaw / 2), math.cos(yaw / 2)]
     H = np.eye(4)
     H[:3, :3] = euler_to_matrix(math.pi + tilt, 0.0, yaw + yaw_offset)
     H[:3, 3] = cubes[0, :3] + [0.05, 0.03, height]

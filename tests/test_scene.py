@@ -28,13 +28,15 @@ def test_home_pose_is_free_and_arm_on_the_table_collides(scene):
     scene.set_cubes(np.zeros((3, 7)), [False] * 3)
     scene.set_joints(K.UR5_HOME, 0.04)
     assert scene.collisions() == []
-    scene.set_joints(np.zeros(6), 0.04)  # stretched along -x at base height: through the table
+    scene.set_joints(np.zeros(6), 0.04)  # stretched along -x at base height: above the table
+    assert scene.collisions() == []
+    scene.set_joints([0, 0.6, 0, 0, 0, 0], 0.04)  # the upper arm pointing down: through the table
     assert "table" in scene.collisions()
 
 
 def test_both_cameras_see_the_cubes_from_different_viewpoints(scene):
     cubes = np.array(
-        [[-0.45, 0.2, 0.025, 0, 0, 0, 1], [-0.5, -0.3, 0.025, 0, 0, 0, 1], [0, 0, -10, 0, 0, 0, 1.0]]
+        [[-0.45, 0.2, -0.075, 0, 0, 0, 1], [-0.5, -0.3, -0.075, 0, 0, 0, 1], [0, 0, -10, 0, 0, 0, 1.0]]
     )
     present = np.array([True, True, False])
     scene.set_cubes(cubes, present)
@@ -81,7 +83,7 @@ def test_egl_renderer_sees_the_same_scene():
     except RuntimeError as err:
         pytest.skip(f"EGL plugin not available here: {err}")
     cubes = np.array(
-        [[-0.45, 0.2, 0.025, 0, 0, 0, 1], [-0.5, -0.3, 0.025, 0, 0, 0, 1], [-0.6, 0.0, 0.025, 0, 0, 0, 1]]
+        [[-0.45, 0.2, -0.075, 0, 0, 0, 1], [-0.5, -0.3, -0.075, 0, 0, 0, 1], [-0.6, 0.0, -0.075, 0, 0, 0, 1]]
     )
     segs = []
     for s in (egl, Scene()):

@@ -60,6 +60,7 @@ class EpisodeConfig:
     hold_time: float = 0.3  # s held at the top before the grasp is judged
     tilt_limit_deg: float = 30.0  # a cube tilted more than this is knocked over
     start_height: tuple[float, float] = (0.15, 0.40)  # tool height above the table at the start (m)
+    start_elbow: tuple[float, float] = (0.5, 2.6)  # rad: bent up, as at home (pi/2), not straight
     start_border: float = 0.05  # the tool point lies this fraction of the image away from its border
     start_attempts: int = 200
 
@@ -160,7 +161,7 @@ def draw_scenario(
             s.table_top_z + rng.uniform(*config.start_height),
         )
         theta = nearest_ik(H[None], UR5_HOME)[0]
-        if theta is None:
+        if theta is None or not _upright(theta, config):
             continue
         scene.set_joints(theta, sampling.half_opening)
         if scene.collisions():
@@ -177,6 +178,12 @@ def draw_scenario(
         f"no collision-free start in view found for scenario {index} in {config.start_attempts} tries: "
         f"check episode.start_height {config.start_height} and the workspace"
     )
+
+
+def _upright(theta: np.ndarray, config: EpisodeConfig) -> bool:
+    """The posture of the home pose: upper arm above the horizontal, elbow bent up (not nearly straight)."""
+    shoulder = (theta[1] + math.pi) % (2 * math.pi) - math.pi
+    return -math.pi < shoulder < 0 and config.start_elbow[0] <= theta[2] <= config.start_elbow[1]
 
 
 def grasp_errors(H: np.ndarray, cubes: np.ndarray, present: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -31,9 +31,9 @@ class SamplingConfig:
     roll: tuple[float, float] = (math.pi - 0.5, math.pi + 0.5)  # tool Euler angles, R = Rz Ry Rx
     pitch: tuple[float, float] = (-0.5, 0.5)
     yaw: tuple[float, float] = (-math.pi, math.pi)
-    # Gripper open while reaching (m, each finger from the axis): a 130 mm gap leaves a 5 cm cube
-    # 40 mm of lateral slack; with 90 mm the oracle's fingers often land on the cube (issue 5).
-    half_opening: float = 0.065
+    # Gripper open while reaching (m, each finger from the axis): fully open, a 140 mm gap; at 90 mm
+    # the oracle's fingers often land on the cube and knock it over (issue 5).
+    half_opening: float = 0.07
     ik_reference: tuple[float, ...] = UR5_HOME  # the IK branch nearest this configuration is used
     max_attempts: int = 100  # tool poses tried per cube layout before the layout is redrawn
 

@@ -49,6 +49,11 @@ class GripperGeometry:
 
 GRIPPER = GripperGeometry()
 
+#: Lateral offsets (m, along each link's joint axis) of the real UR5's upper arm and forearm. The
+#: DH table folds them into d4 (0.13585 - 0.1197 + 0.093 = 0.10915); the geometry keeps them, so
+#: that, as on the real robot, the upper arm passes beside the base instead of through it.
+BEAM_OFFSET = (0.0, 0.13585, 0.01615, 0.0, 0.0, 0.0)
+
 _GREY = '<material name="grey"><color rgba="0.72 0.73 0.76 1"/></material>'
 _DARK = '<material name="dark"><color rgba="0.22 0.24 0.28 1"/></material>'
 
@@ -84,8 +89,10 @@ def _cylinder_between(z0: float, z1: float, radius: float, along: str = "z", hei
     return _shape(geometry, f"{mid:.6f} 0 {height:.6f}", f"0 {math.pi / 2:.6f} 0", "grey")
 
 
-def _housing(radius: float, length: float) -> str:
-    return _shape(f'<cylinder radius="{radius}" length="{length}"/>', "0 0 0", "0 0 0", "dark")
+def _housing(radius: float, z0: float, z1: float) -> str:
+    """A joint housing along the joint axis (the link's z) from ``z0`` to ``z1``."""
+    length, mid = z1 - z0, (z0 + z1) / 2
+    return _shape(f'<cylinder radius="{radius}" length="{length:.6f}"/>', f"0 0 {mid:.6f}", "0 0 0", "dark")
 
 
 def ur5_urdf(gripper: GripperGeometry = GRIPPER) -> str:
@@ -104,11 +111,17 @@ def ur5_urdf(gripper: GripperGeometry = GRIPPER) -> str:
     parent, origin = "base_link", ("0 0 0", "0 0 0")
     for i, (joint, link) in enumerate(zip(ARM_JOINTS, ARM_LINKS, strict=True)):
         d, a, alpha = UR5_D[i], UR5_A[i], UR5_ALPHA[i]
-        # The link carries Tz(d) Tx(a): a column along its z up to d, then a beam along x at z = d.
-        body = _housing(housing[i], 2 * housing[i]) if i > 0 else ""
+        # The link carries Tz(d) Tx(a): a column along its z up to d, then a beam along x at
+        # z = d + its lateral offset; the housing at its joint spans from the parent's beam to its own.
+        offset, previous = BEAM_OFFSET[i], BEAM_OFFSET[i - 1] if i in (2, 3) else 0.0
+        body = ""
+        if i > 0:
+            body += _housing(
+                housing[i], min(previous, offset) - housing[i], max(previous, offset) + housing[i]
+            )
         start = housing[i] if i > 0 else 0.0
         body += _cylinder_between(start if d > 0 else 0.0, d, limb[i])
-        body += _cylinder_between(0.0, a, limb[i], along="x", height=d)
+        body += _cylinder_between(0.0, a, limb[i], along="x", height=d + offset)
         length = max(abs(a), abs(d), 0.05)
         parts.append(f'<link name="{link}">{body}{_inertial(UR5_MASSES[i], limb[i], length)}</link>')
         parts.append(

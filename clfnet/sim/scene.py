@@ -31,7 +31,9 @@ PARKED_POSE = (0.0, 0.0, -10.0, 0.0, 0.0, 0.0, 1.0)
 class SceneConfig:
     """Static layout, in metres in the world (= robot base) frame."""
 
-    table_top_z: float = 0.0
+    # The pedestal holds the base 0.1 m above the table: at table height the upper arm and the
+    # forearm of the oracle's reaches hit the table (issue 5).
+    table_top_z: float = -0.1
     table_x: tuple[float, float] = (-1.05, -0.16)
     table_y: tuple[float, float] = (-0.85, 0.85)
     floor_z: float = -0.75
