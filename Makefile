@@ -4,7 +4,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: setup test lint demo data data-cpu train train-cpu evaluate overfit ui bench-labels bench-data bench-train bench-control
+.PHONY: setup test lint demo data data-cpu train train-cpu evaluate overfit ui bench-labels bench-data bench-train bench-control sweep sweep-ui
 
 # The default dataset: the thesis's size (140,000 training + 10,000 validation samples).
 SAMPLES ?= 150000
@@ -68,6 +68,15 @@ overfit: $(STAMP)
 	$(PY) -m clfnet generate --out data/overfit.zarr --samples 256 --seed 0 --width 80 --height 60 --workers $(WORKERS)
 	$(PY) -m clfnet overfit --config configs/overfit-stereo.yaml
 	$(PY) -m clfnet overfit --config configs/overfit-mono.yaml
+
+# Optuna search (sweeps/default.yaml) on data/cpu.zarr; rerun to resume. SWEEP_WORKERS processes share the journal.
+SWEEP_WORKERS ?= 1
+sweep: $(STAMP)
+	$(PY) -m clfnet sweep --config sweeps/default.yaml --workers $(SWEEP_WORKERS)
+
+# optuna-dashboard over the default journal storage, on this machine only.
+sweep-ui: $(STAMP)
+	$(VENV)/bin/optuna-dashboard runs/optuna/journal.log --host 127.0.0.1 --port 8080
 
 # The MLflow UI over the embedded store, on this machine only.
 ui: $(STAMP)

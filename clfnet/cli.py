@@ -233,6 +233,30 @@ def cmd_evaluate(args) -> int:
     return 0
 
 
+def cmd_sweep(args) -> int:
+    from clfnet.sweep import load_sweep, sweep
+
+    overrides = parse_overrides(args.set)
+    if args.trials is not None:
+        overrides["trials"] = args.trials
+    summary = sweep(
+        load_sweep(args.config, overrides), args.workers, args.storage, args.study, args.tracking_uri
+    )
+    print(f"study {summary['study']} ({summary['storage']}): trials {summary['trials']}")
+    if "best_value" not in summary:
+        print("no trial completed: see the failed trials' runs in MLflow", file=sys.stderr)
+        return 1
+    print(f"best {summary['objective']} = {summary['best_value']:.4g} (trial {summary['best_trial']}, "
+          f"MLflow run {summary['best_mlflow_run_id']})")  # fmt: skip
+    print(f"best params: {summary['best_params']}")
+    for name, value in summary["importance"].items():
+        print(f"  importance {name}: {value:.3f}")
+    print(
+        f"parent MLflow run {summary['mlflow_parent_run_id']}: best_params.json, importance.md, history.png"
+    )
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="clfnet", description="stereo cLf learning for UR5 reaching")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -298,6 +322,18 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="episode setting, for example time_limit=5 (repeatable)")  # fmt: skip
     v.set_defaults(func=cmd_evaluate)
+
+    w = sub.add_parser("sweep", help="Optuna search over loss weights, dtheta and learning rate")
+    w.add_argument("--config", default="sweeps/default.yaml", help="sweep file (see sweeps/default.yaml)")
+    w.add_argument("--trials", type=int, help="the study's trial budget (rerun to resume up to it)")
+    w.add_argument("--workers", type=int, default=1, help="worker processes on this machine")
+    w.add_argument("--storage", help="journal file path (default runs/optuna/journal.log) or an RDB URL")
+    w.add_argument("--study", help="study name (default: the sweep file's)")
+    w.add_argument(
+        "--tracking-uri", help="MLflow tracking URI (default $MLFLOW_TRACKING_URI or runs/mlflow.db)"
+    )
+    w.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a sweep-file key")
+    w.set_defaults(func=cmd_sweep)
 
     m = sub.add_parser("import-hdf5", help="rebuild a dataset from an HDF5 export")
     m.add_argument("source")

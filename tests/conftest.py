@@ -55,3 +55,10 @@ def store_arrays(path):
 
     group = zarr.open_group(path, mode="r")
     return {name: arr[:] for name, arr in group.arrays()}
+
+
+@pytest.fixture(autouse=True)
+def _own_tracking_store(monkeypatch):
+    """mlflow.set_tracking_uri (called by Lightning's logger) exports MLFLOW_TRACKING_URI; a test
+    must not inherit the store of the test before it."""
+    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)

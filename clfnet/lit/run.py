@@ -70,6 +70,7 @@ class RunConfig:
     tracking_uri: str | None = None  # default: $MLFLOW_TRACKING_URI, else sqlite:///<root>/mlflow.db
     top_k: int = 20  # worst validation samples recorded per epoch
     resume: bool = True
+    run_id: str | None = None  # log into this existing MLflow run (a sweep's child run)
 
 
 @dataclass
@@ -249,9 +250,12 @@ class FitResult:
     tracking_uri: str
     global_rank: int = 0  # under DDP every process returns; only rank 0 reports
     curve: list[float] | None = None  # overfit runs: the epoch training losses
+    metrics: dict[str, float] = field(default_factory=dict)  # the last epoch's logged metrics
+    best_score: float | None = None  # the best val/mse_dV (the checkpointed one)
 
 
-def fit(config: TrainConfig) -> FitResult:
+def fit(config: TrainConfig, extra_callbacks: list | None = None) -> FitResult:
+    """Train (or resume) the run of ``config``; ``extra_callbacks`` join Lightning's."""
     from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint
     from lightning.pytorch.utilities import rank_zero_only
 
@@ -263,10 +267,11 @@ def fit(config: TrainConfig) -> FitResult:
     state_file = run_dir / "run.json"
     last = run_dir / "last.ckpt"
     resume = config.run.resume and last.is_file()
-    run_id = None
+    run_id = config.run.run_id
     if resume:
         checkpoint_hparams(read_checkpoint(last), last, mode=config.data.mode)  # another mode: refused now
-        run_id = json.loads(state_file.read_text())["mlflow_run_id"] if state_file.is_file() else None
+        if state_file.is_file():
+            run_id = json.loads(state_file.read_text())["mlflow_run_id"]
     pl.seed_everything(config.trainer.seed, workers=True, verbose=False)
     module = ClfLitModule(
         mode=config.data.mode,
@@ -292,6 +297,7 @@ def fit(config: TrainConfig) -> FitResult:
         else ModelCheckpoint(dirpath=run_dir, save_last=True, save_top_k=0),
         LearningRateMonitor(logging_interval="epoch"),
     ]
+    callbacks.extend(extra_callbacks or [])
     overfit = OverfitCheck(config.overfit.factor) if config.overfit else None
     if overfit is not None:
         callbacks.append(overfit)
@@ -353,6 +359,9 @@ def fit(config: TrainConfig) -> FitResult:
         uri,
         rank_zero_only.rank,  # this process's global rank (set by Lightning's launcher)
     )
+    result.metrics = {k: float(v) for k, v in trainer.callback_metrics.items() if v.numel() == 1}
+    score = callbacks[0].best_model_score
+    result.best_score = float(score) if score is not None else None
     if overfit is not None:
         result.curve = overfit.curve
         if trainer.is_global_zero and not overfit.passed:

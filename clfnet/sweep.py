@@ -1,0 +1,423 @@
+"""Optuna sweeps over the loss weights, dtheta and the learning rate (``clfnet sweep``, ``make sweep``).
+
+A sweep file (``sweeps/default.yaml``) names the training config every trial starts from, the
+search space, the sampler, the pruner, the per-trial budget and the objective. The objective is
+a metric that means the same in every trial (validation gradient MSE by default, the gradient
+cosine, or closed-loop reach), never the weighted loss L that alpha, beta and gamma change.
+
+Storage: Optuna's journal file by default (``runs/optuna/journal.log``; safe for several worker
+processes on one machine or on a shared file system), or any RDB URL for workers on many
+machines, with heartbeats so that a killed worker's trial is failed and retried once. With the
+journal file a worker that starts fails the trials of dead worker processes on its own host
+and retries them once. Rerunning the same command resumes the study up to its trial budget.
+
+Tracking: one MLflow parent run per study, one child run per trial (params, objective, Optuna
+state and trial number); the child's run id is the trial's ``mlflow_run_id`` user attribute.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import multiprocessing
+import os
+import socket
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from clfnet.data.config import build, load_yaml, merge
+
+#: Objectives and the direction that is better.
+OBJECTIVES = {"val/mse_dV": "minimize", "val/mse_V": "minimize", "val/cosine": "maximize",
+              "val/descent_fraction": "maximize", "closed_loop_reach": "maximize"}  # fmt: skip
+RETRY_KEY = "retry_of"
+
+
+@dataclass(frozen=True)
+class Param:
+    low: float
+    high: float
+    log: bool = True
+
+
+@dataclass(frozen=True)
+class SweepConfig:
+    study: str = "clfnet-default"
+    base_config: str = "configs/cpu-stereo.yaml"  # the training config each trial starts from
+    objective: str = "val/mse_dV"
+    trials: int = 20
+    max_epochs: int = 5  # the per-trial budget ...
+    limit_train: int | None = None  # ... in epochs and training samples (None: all)
+    sampler: str = "tpe"  # tpe | random
+    seed: int = 0
+    pruner: str = "median"  # median | threshold | none
+    pruner_startup_trials: int = 3
+    pruner_warmup_epochs: int = 1
+    pruner_upper: float | None = None  # threshold pruner: prune when the objective is above this
+    episodes: int = 20  # closed-loop objective: held-out episodes on the best checkpoint
+    space: dict[str, Param] = field(default_factory=dict)  # dotted training-config key -> range
+    overrides: dict = field(default_factory=dict)  # training-config keys set in every trial
+    root: str = "runs"
+
+    def check(self) -> None:
+        if self.objective not in OBJECTIVES:
+            raise ValueError(
+                f"objective must be one of {', '.join(OBJECTIVES)} (never the weighted loss L, which "
+                f"alpha, beta and gamma change), got {self.objective!r}"
+            )
+        if self.trials < 1 or self.max_epochs < 1:
+            raise ValueError("trials and max_epochs must be at least 1")
+        if self.sampler not in ("tpe", "random") or self.pruner not in ("median", "threshold", "none"):
+            raise ValueError(f"unknown sampler {self.sampler!r} or pruner {self.pruner!r}")
+        if self.pruner == "threshold" and self.pruner_upper is None:
+            raise ValueError("the threshold pruner needs pruner_upper")
+        if not self.space:
+            raise ValueError("the sweep's space is empty: give at least one parameter range")
+        for name, p in self.space.items():
+            if not (p.low < p.high) or (p.log and p.low <= 0):
+                raise ValueError(f"space.{name}: need 0 < low < high for a log range, low < high otherwise")
+
+    @property
+    def direction(self) -> str:
+        return OBJECTIVES[self.objective]
+
+
+def load_sweep(path: str | os.PathLike, overrides: dict | None = None) -> SweepConfig:
+    data = merge(load_yaml(path), overrides or {})
+    space = data.pop("space", {}) or {}
+    if not isinstance(space, dict):
+        raise ValueError(f"{path}: space must map config keys to {{low, high, log}}")
+    config = build(SweepConfig, data, where=str(path))
+    config = dataclasses.replace(
+        config, space={k: build(Param, v, where=f"space.{k}") for k, v in space.items()}
+    )
+    config.check()
+    return config
+
+
+# --- storage -----------------------------------------------------------------------------------
+def default_storage(config: SweepConfig) -> str:
+    return str(Path(config.root) / "optuna" / "journal.log")
+
+
+def open_storage(url: str):
+    """A journal file path (the default) or an RDB URL (with heartbeats and one retry)."""
+    import optuna
+    from optuna.storages import JournalStorage, RDBStorage, RetryFailedTrialCallback
+    from optuna.storages.journal import JournalFileBackend, JournalFileOpenLock
+
+    if "://" in url:
+        return RDBStorage(
+            url,
+            heartbeat_interval=30,
+            grace_period=120,
+            failed_trial_callback=RetryFailedTrialCallback(max_retry=1),
+        )
+    path = Path(url)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    return JournalStorage(JournalFileBackend(str(path), lock_obj=JournalFileOpenLock(str(path))))
+
+
+def _worker_id() -> str:
+    return f"{socket.gethostname()}:{os.getpid()}"
+
+
+def _alive(worker: str) -> bool:
+    host, _, pid = worker.rpartition(":")
+    if host != socket.gethostname():
+        return True  # another machine's worker: its own heartbeat (RDB) decides
+    try:
+        os.kill(int(pid), 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, ValueError):
+        return True
+    return True
+
+
+def fail_dead_trials(study, storage) -> list[int]:
+    """Journal storage has no heartbeat: fail the RUNNING trials of dead workers on this host and
+    enqueue each one's parameters again (once)."""
+    from optuna.trial import TrialState
+
+    failed = []
+    for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
+        worker = t.user_attrs.get("worker")
+        if worker and not _alive(worker):
+            storage.set_trial_state_values(t._trial_id, TrialState.FAIL)
+            failed.append(t.number)
+            if RETRY_KEY not in t.user_attrs and t.params:
+                study.enqueue_trial(t.params, user_attrs={RETRY_KEY: t.number})
+    return failed
+
+
+# --- tracking ------------------------------------------------------------------------------------
+def _client(uri: str):
+    from mlflow import MlflowClient
+
+    return MlflowClient(uri)
+
+
+def _experiment(client, name: str, uri: str) -> str:
+    experiment = client.get_experiment_by_name(name)
+    if experiment is not None:
+        return experiment.experiment_id
+    artifacts = None
+    if uri.startswith("sqlite:///"):
+        artifacts = (Path(uri[len("sqlite:///") :]).parent / "artifacts").as_uri()
+    return client.create_experiment(name, artifact_location=artifacts)
+
+
+def parent_run(study, config: SweepConfig, uri: str) -> str:
+    """The study's MLflow parent run: made once, found again through a study user attribute."""
+    run_id = study.user_attrs.get("mlflow_parent_run_id")
+    if run_id:
+        return run_id
+    client = _client(uri)
+    run = client.create_run(
+        _experiment(client, config.study, uri),
+        tags={"mlflow.runName": f"sweep-{config.study}", "optuna.study": config.study},
+    )
+    from mlflow.entities import Param as MlflowParam
+
+    flat = {"objective": config.objective, "direction": config.direction, "trials": config.trials,
+            "max_epochs": config.max_epochs, "limit_train": config.limit_train, "sampler": config.sampler,
+            "pruner": config.pruner, "base_config": config.base_config,
+            **{f"space.{k}": f"{p.low}..{p.high}{' log' if p.log else ''}" for k, p in config.space.items()}}  # fmt: skip
+    client.log_batch(run.info.run_id, params=[MlflowParam(k, str(v)) for k, v in flat.items()])
+    study.set_user_attr("mlflow_parent_run_id", run.info.run_id)
+    return run.info.run_id
+
+
+# --- the objective -------------------------------------------------------------------------------
+def trial_config(config: SweepConfig, params: dict, number: int, run_id: str, uri: str):
+    from clfnet.cli import parse_overrides
+    from clfnet.lit.run import load_config
+
+    overrides = merge(
+        config.overrides,
+        {
+            "trainer": {"max_epochs": config.max_epochs, "progress_bar": False},
+            "run": {
+                "name": f"{config.study}-trial{number:04d}",
+                "experiment": config.study,
+                "resume": False,
+                "run_id": run_id,
+                "tracking_uri": uri,
+                "root": config.root,
+            },  # fmt: skip
+        },
+    )
+    if config.limit_train is not None:
+        overrides = merge(overrides, {"data": {"limit_train": config.limit_train}})
+    overrides = merge(overrides, parse_overrides([f"{k}={v}" for k, v in params.items()]))
+    return load_config(config.base_config, overrides)
+
+
+def closed_loop_reach(checkpoint: str, episodes: int, out_dir: Path) -> float:
+    from clfnet.control.controllers import LearnedController
+    from clfnet.control.evaluate import evaluate
+
+    controller = LearnedController.load(checkpoint)
+    summary = evaluate(
+        controller, controller.dataset, episodes, 0, "heldout", out_dir, record=0, progress=False
+    )
+    return summary["reach_rate"]
+
+
+def objective(trial, config: SweepConfig, uri: str, parent: str) -> float:
+    from optuna_integration import PyTorchLightningPruningCallback
+
+    from clfnet.lit.run import fit
+
+    params = {k: trial.suggest_float(k, p.low, p.high, log=p.log) for k, p in config.space.items()}
+    client = _client(uri)
+    run = client.create_run(
+        _experiment(client, config.study, uri),
+        tags={
+            "mlflow.parentRunId": parent,
+            "mlflow.runName": f"trial-{trial.number:04d}",
+            "optuna.study": config.study,
+            "optuna.trial": str(trial.number),
+        },  # fmt: skip
+    )
+    run_id = run.info.run_id
+    trial.set_user_attr("mlflow_run_id", run_id)
+    trial.set_user_attr("worker", _worker_id())
+    state, value = "FAIL", None
+    try:
+        train = trial_config(config, params, trial.number, run_id, uri)
+        metric = config.objective if config.objective.startswith("val/") else "val/mse_dV"
+        pruning = [] if config.pruner == "none" else [PyTorchLightningPruningCallback(trial, monitor=metric)]
+        result = fit(train, extra_callbacks=pruning)
+        if config.objective == "closed_loop_reach":
+            checkpoint = result.best_checkpoint or result.last_checkpoint
+            with tempfile.TemporaryDirectory() as tmp:
+                value = closed_loop_reach(checkpoint, config.episodes, Path(tmp))
+        else:
+            value = result.metrics.get(config.objective)
+        if value is None or not math.isfinite(value):
+            raise RuntimeError(f"trial {trial.number}: objective {config.objective} is {value}")
+        state = "COMPLETE"
+        return value
+    except BaseException as err:
+        import optuna
+
+        state = "PRUNED" if isinstance(err, optuna.TrialPruned) else "FAIL"
+        raise
+    finally:
+        client.set_tag(run_id, "optuna.state", state)
+        if value is not None and math.isfinite(value):
+            client.log_metric(run_id, "objective", value)
+        client.set_terminated(run_id, {"COMPLETE": "FINISHED", "PRUNED": "KILLED"}.get(state, "FAILED"))
+
+
+def make_study(config: SweepConfig, storage, study_name: str):
+    import optuna
+
+    sampler = (
+        optuna.samplers.TPESampler(seed=config.seed, n_startup_trials=min(5, config.trials))
+        if config.sampler == "tpe"
+        else optuna.samplers.RandomSampler(seed=config.seed)
+    )
+    if config.pruner == "median":
+        pruner = optuna.pruners.MedianPruner(config.pruner_startup_trials, config.pruner_warmup_epochs)
+    elif config.pruner == "threshold":
+        bound = (
+            {"upper": config.pruner_upper}
+            if config.direction == "minimize"
+            else {"lower": config.pruner_upper}
+        )
+        pruner = optuna.pruners.ThresholdPruner(**bound)
+    else:
+        pruner = optuna.pruners.NopPruner()
+    return optuna.create_study(
+        storage=storage,
+        study_name=study_name,
+        direction=config.direction,
+        sampler=sampler,
+        pruner=pruner,
+        load_if_exists=True,
+    )
+
+
+def _counted(study) -> int:
+    from optuna.trial import TrialState
+
+    done = (TrialState.COMPLETE, TrialState.PRUNED, TrialState.FAIL, TrialState.RUNNING)
+    return len(study.get_trials(deepcopy=False, states=done))
+
+
+def run_worker(config: SweepConfig, storage_url: str, study_name: str, uri: str, threads: int = 0) -> None:
+    """One worker process: trials until the study has ``config.trials`` of them."""
+    import torch
+    from optuna.study import MaxTrialsCallback
+    from optuna.trial import TrialState
+
+    if threads:
+        torch.set_num_threads(threads)
+    storage = open_storage(storage_url)
+    study = make_study(config, storage, study_name)
+    fail_dead_trials(study, storage)
+    parent = parent_run(study, config, uri)
+    if _counted(study) >= config.trials:
+        return
+    states = (TrialState.COMPLETE, TrialState.PRUNED, TrialState.FAIL, TrialState.RUNNING)
+    study.optimize(
+        lambda trial: objective(trial, config, uri, parent),
+        callbacks=[MaxTrialsCallback(config.trials, states=states)],
+        catch=(Exception,),
+        gc_after_trial=True,
+    )
+
+
+def sweep(config: SweepConfig, workers: int = 1, storage: str | None = None, study_name: str | None = None,
+          tracking_uri: str | None = None) -> dict:  # fmt: skip
+    """Run (or resume) the study with ``workers`` local processes; returns its summary."""
+    from clfnet.lit.run import check_tracking, resolve_tracking_uri
+
+    if workers < 1:
+        raise ValueError(f"workers must be at least 1, got {workers}")
+    if not Path(config.base_config).is_file():
+        raise ValueError(f"the sweep's base_config {config.base_config} does not exist")
+    uri = resolve_tracking_uri(tracking_uri, config.root)
+    check_tracking(uri)
+    storage_url = storage or default_storage(config)
+    name = study_name or config.study
+    config = dataclasses.replace(config, study=name)
+    # The study and its parent run are made here once, before the workers race for them.
+    parent_run(make_study(config, open_storage(storage_url), name), config, uri)
+    if workers == 1:
+        run_worker(config, storage_url, name, uri)
+    else:
+        threads = max(1, (os.cpu_count() or 1) // workers)
+        ctx = multiprocessing.get_context("spawn")
+        procs = [
+            ctx.Process(target=run_worker, args=(config, storage_url, name, uri, threads))
+            for _ in range(workers)
+        ]
+        for p in procs:
+            p.start()
+        try:
+            for p in procs:
+                p.join()
+        except KeyboardInterrupt:
+            for p in procs:
+                p.terminate()
+            raise
+    return report(config, storage_url, name, uri)
+
+
+def report(config: SweepConfig, storage_url: str, name: str, uri: str) -> dict:
+    """Best params, parameter importances and the optimisation history, logged to the parent run."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import optuna
+    from optuna.trial import TrialState
+
+    study = optuna.load_study(study_name=name, storage=open_storage(storage_url))
+    trials = study.get_trials(deepcopy=False)
+    counts = {s.name: sum(t.state == s for t in trials) for s in TrialState}
+    complete = [t for t in trials if t.state == TrialState.COMPLETE]
+    summary = {"study": name, "storage": storage_url, "objective": config.objective,
+               "direction": config.direction, "trials": counts}  # fmt: skip
+    if complete:
+        summary["best_value"] = study.best_value
+        summary["best_params"] = study.best_params
+        summary["best_trial"] = study.best_trial.number
+        summary["best_mlflow_run_id"] = study.best_trial.user_attrs.get("mlflow_run_id")
+    importance = {}
+    if len(complete) >= 2:
+        try:
+            importance = optuna.importance.get_param_importances(study)
+        except (RuntimeError, ValueError) as err:  # too few distinct values
+            summary["importance_error"] = str(err)
+    summary["importance"] = importance
+    client = _client(uri)
+    parent = study.user_attrs.get("mlflow_parent_run_id")
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp)
+        (out / "best_params.json").write_text(json.dumps(summary, indent=2))
+        rows = ["| parameter | importance |", "|---|---|"] + [
+            f"| {k} | {v:.3f} |" for k, v in importance.items()
+        ]
+        (out / "importance.md").write_text("\n".join(rows) + "\n")
+        study.trials_dataframe().to_csv(out / "trials.csv", index=False)
+        if complete:
+            ax = optuna.visualization.matplotlib.plot_optimization_history(study)
+            ax.figure.tight_layout()
+            ax.figure.savefig(out / "history.png", dpi=110)
+            plt.close(ax.figure)
+        if parent:
+            client.log_artifacts(parent, str(out))
+            if complete:
+                client.log_metric(parent, "best_value", study.best_value)
+            for state, n in counts.items():
+                client.log_metric(parent, f"trials_{state.lower()}", n)
+    summary["mlflow_parent_run_id"] = parent
+    return summary

@@ -1,0 +1,148 @@
+import subprocess
+import sys
+
+import optuna
+import pytest
+import yaml
+from mlflow import MlflowClient
+from optuna.trial import TrialState
+
+from clfnet.sweep import fail_dead_trials, load_sweep, open_storage, sweep
+
+pytestmark = pytest.mark.slow
+
+
+def write_sweep(tmp_path, tiny_store, name="s.yaml", **extra):
+    base = {
+        "data": {
+            "path": str(tiny_store),
+            "val_fraction": 5 / 12,
+            "batch_size": 4,
+            "num_workers": 0,
+            "augment_config": {"size": 32},
+        },  # fmt: skip
+        "model": {"init": "none"},
+        "trainer": {"accelerator": "cpu", "limit_train_batches": 1},
+    }
+    (tmp_path / "base.yaml").write_text(yaml.safe_dump(base))
+    spec = {
+        "study": "tiny",
+        "base_config": str(tmp_path / "base.yaml"),
+        "trials": 3,
+        "max_epochs": 2,
+        "pruner_startup_trials": 1,
+        "pruner_warmup_epochs": 0,
+        "root": str(tmp_path / "runs"),
+        "space": {"loss.alpha": {"low": 0.5, "high": 2.0}, "optim.lr": {"low": 1e-4, "high": 1e-3}},
+        **extra,
+    }
+    path = tmp_path / name
+    path.write_text(yaml.safe_dump(spec))
+    return path
+
+
+def study_of(tmp_path, name="tiny"):
+    return optuna.load_study(study_name=name, storage=open_storage(str(tmp_path / "runs/optuna/journal.log")))
+
+
+def test_sweep_logs_parent_and_child_runs_reports_to_the_pruner_and_resumes(tiny_store, tmp_path):
+    config = load_sweep(write_sweep(tmp_path, tiny_store))
+    summary = sweep(config)
+    study = study_of(tmp_path)
+    trials = study.get_trials()
+    assert [t.number for t in trials] == [0, 1, 2]
+    assert {t.state for t in trials} <= {TrialState.COMPLETE, TrialState.PRUNED}
+    assert trials[0].state == TrialState.COMPLETE  # the median pruner waits for one finished trial
+    assert summary["trials"]["COMPLETE"] + summary["trials"]["PRUNED"] == 3
+    for t in trials:
+        assert set(t.params) == {"loss.alpha", "optim.lr"} and 0.5 <= t.params["loss.alpha"] <= 2.0
+        # Every epoch reports to the pruner; a pruned trial stops at the epoch it was pruned.
+        expected = [0, 1] if t.state == TrialState.COMPLETE else [0]
+        assert sorted(t.intermediate_values) == expected
+    client = MlflowClient(f"sqlite:///{tmp_path}/runs/mlflow.db")
+    parent = summary["mlflow_parent_run_id"]
+    assert parent == study.user_attrs["mlflow_parent_run_id"]
+    for t in trials:
+        run = client.get_run(t.user_attrs["mlflow_run_id"])
+        assert run.data.tags["mlflow.parentRunId"] == parent and run.data.tags["optuna.trial"] == str(
+            t.number
+        )
+        assert run.data.tags["optuna.state"] == t.state.name
+        assert run.info.status == ("FINISHED" if t.state == TrialState.COMPLETE else "KILLED")
+        assert float(run.data.params["loss.alpha"]) == pytest.approx(t.params["loss.alpha"])
+    complete = [t for t in trials if t.state == TrialState.COMPLETE]
+    for t in complete:
+        assert client.get_run(t.user_attrs["mlflow_run_id"]).data.metrics["objective"] == pytest.approx(
+            t.value
+        )
+    assert summary["best_value"] == min(t.value for t in complete)
+    names = {a.path for a in client.list_artifacts(parent)}
+    assert {"best_params.json", "importance.md", "trials.csv", "history.png"} <= names
+    # The same command again: the study is complete, nothing runs; a larger budget resumes it.
+    assert sum(sweep(config)["trials"].values()) == 3
+    more = load_sweep(write_sweep(tmp_path, tiny_store), {"trials": 4})
+    assert sum(sweep(more)["trials"].values()) == 4 and len(study_of(tmp_path).trials) == 4
+
+
+def test_pruned_and_failing_trials_do_not_stop_the_study(tiny_store, tmp_path):
+    # A threshold no trial can meet prunes every trial at its first epoch.
+    pruned = sweep(load_sweep(write_sweep(tmp_path, tiny_store, pruner="threshold", pruner_upper=1e-9)))
+    assert pruned["trials"]["PRUNED"] == 3 and "best_value" not in pruned
+    study = study_of(tmp_path)
+    client = MlflowClient(f"sqlite:///{tmp_path}/runs/mlflow.db")
+    for t in study.trials:
+        assert list(t.intermediate_values) == [0]
+        assert client.get_run(t.user_attrs["mlflow_run_id"]).data.tags["optuna.state"] == "PRUNED"
+    # A learning rate that blows the loss up: every trial fails, the study still runs all three.
+    path = write_sweep(
+        tmp_path, tiny_store, name="nan.yaml", study="nan", space={"optim.lr": {"low": 1e8, "high": 1e9}}
+    )
+    result = subprocess.run(
+        [sys.executable, "-m", "clfnet", "sweep", "--config", str(path)], capture_output=True, text=True,
+        timeout=300,
+    )  # fmt: skip
+    assert result.returncode == 1 and "no trial completed" in result.stderr
+    failed = study_of(tmp_path, "nan").trials
+    assert [t.state for t in failed] == [TrialState.FAIL] * 3
+    assert {client.get_run(t.user_attrs["mlflow_run_id"]).info.status for t in failed} == {"FAILED"}
+
+
+def test_two_workers_share_one_journal(tiny_store, tmp_path):
+    summary = sweep(load_sweep(write_sweep(tmp_path, tiny_store), {"trials": 4, "pruner": "none"}), workers=2)
+    trials = study_of(tmp_path).trials
+    assert sorted(t.number for t in trials) == [0, 1, 2, 3] and summary["trials"]["COMPLETE"] == 4
+    assert len({t.user_attrs["worker"] for t in trials}) == 2  # both processes took trials
+
+
+def test_a_dead_workers_trial_is_failed_and_retried(tmp_path):
+    storage = open_storage(str(tmp_path / "journal.log"))
+    study = optuna.create_study(study_name="x", storage=storage)
+    trial = study.ask({"lr": optuna.distributions.FloatDistribution(1e-4, 1e-2, log=True)})
+    trial.set_user_attr("worker", f"{__import__('socket').gethostname()}:999999999")  # no such process
+    alive = study.ask()
+    alive.set_user_attr("worker", f"{__import__('socket').gethostname()}:{__import__('os').getpid()}")
+    assert fail_dead_trials(study, storage) == [trial.number]
+    states = {t.number: t.state for t in study.get_trials()}
+    assert states[trial.number] == TrialState.FAIL and states[alive.number] == TrialState.RUNNING
+    waiting = study.get_trials(states=(TrialState.WAITING,))
+    assert (
+        len(waiting) == 1 and waiting[0].system_attrs["fixed_params"] == trial.params
+    )  # enqueued for a retry
+    assert fail_dead_trials(study, storage) == []  # once
+
+
+def test_bad_sweep_files_fail_clearly(tmp_path, tiny_store):
+    cases = [
+        ({"objective": "val/loss"}, "never the weighted loss"),
+        ({"space": {}}, "space is empty"),
+        ({"space": {"loss.beta": {"low": 0, "high": 1}}}, "0 < low < high"),
+        ({"samplr": "tpe"}, "unknown key"),
+        ({"base_config": str(tmp_path / "missing.yaml")}, "does not exist"),
+    ]
+    for extra, message in cases:
+        path = write_sweep(tmp_path, tiny_store, name="bad.yaml", **extra)
+        result = subprocess.run(
+            [sys.executable, "-m", "clfnet", "sweep", "--config", str(path)], capture_output=True, text=True,
+            timeout=120,
+        )  # fmt: skip
+        assert result.returncode == 2 and message in result.stderr, (extra, result.stderr)
