@@ -257,6 +257,21 @@ def cmd_sweep(args) -> int:
     return 0
 
 
+def cmd_inspect(args) -> int:
+    from clfnet.lit.report import inspect_run
+    from clfnet.lit.run import resolve_tracking_uri
+
+    out = args.out or f"runs/reports/{args.run_id}.html"
+    path = inspect_run(
+        args.run_id, resolve_tracking_uri(args.tracking_uri), out, args.top_k, log=not args.no_log
+    )
+    print(
+        f"wrote {path}"
+        + ("" if args.no_log else f" (and report/per_sample_report.html in run {args.run_id})")
+    )
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="clfnet", description="stereo cLf learning for UR5 reaching")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -334,6 +349,16 @@ def build_parser() -> argparse.ArgumentParser:
     )
     w.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a sweep-file key")
     w.set_defaults(func=cmd_sweep)
+
+    n = sub.add_parser("inspect", help="HTML report of a training run's per-sample validation losses")
+    n.add_argument("run_id")
+    n.add_argument("--out", help="HTML file (default runs/reports/RUN_ID.html)")
+    n.add_argument("--top-k", type=int, default=20, help="worst samples per epoch that count as outliers")
+    n.add_argument(
+        "--tracking-uri", help="MLflow tracking URI (default $MLFLOW_TRACKING_URI or runs/mlflow.db)"
+    )
+    n.add_argument("--no-log", action="store_true", help="do not attach the report to the run")
+    n.set_defaults(func=cmd_inspect)
 
     m = sub.add_parser("import-hdf5", help="rebuild a dataset from an HDF5 export")
     m.add_argument("source")
