@@ -4,7 +4,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: setup test lint demo data data-cpu train train-cpu evaluate overfit ui bench-labels bench-data bench-train bench-control sweep sweep-ui
+.PHONY: setup test lint demo data data-cpu train train-cpu evaluate overfit ui bench-labels bench-data bench-train bench-control sweep sweep-ui compare
 
 # The default dataset: the thesis's size (140,000 training + 10,000 validation samples).
 SAMPLES ?= 150000
@@ -73,6 +73,11 @@ overfit: $(STAMP)
 SWEEP_WORKERS ?= 1
 sweep: $(STAMP)
 	$(PY) -m clfnet sweep --config sweeps/default.yaml --workers $(SWEEP_WORKERS)
+
+# Stereo versus mono on data/cpu.zarr: same data, config, budget and seeds; closed-loop episodes each.
+SEEDS ?= 2
+compare: $(STAMP)
+	$(PY) -m clfnet compare --config configs/cpu-stereo.yaml --seeds $(SEEDS) --episodes 20
 
 # optuna-dashboard over the default journal storage, on this machine only.
 sweep-ui: $(STAMP)

@@ -272,6 +272,18 @@ def cmd_inspect(args) -> int:
     return 0
 
 
+def cmd_compare(args) -> int:
+    from clfnet.compare import compare
+
+    result = compare(
+        args.config, args.seeds, args.episodes, parse_overrides(args.set), parse_overrides(args.episode_set),
+        args.out, args.tracking_uri,
+    )  # fmt: skip
+    print(result["report"])
+    print(f"wrote {result['path']}; MLflow parent run {result['mlflow_parent_run_id']}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="clfnet", description="stereo cLf learning for UR5 reaching")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -349,6 +361,18 @@ def build_parser() -> argparse.ArgumentParser:
     )
     w.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a sweep-file key")
     w.set_defaults(func=cmd_sweep)
+
+    c = sub.add_parser("compare", help="train and evaluate stereo and mono on the same data and seeds")
+    c.add_argument("--config", required=True, help="training config (its data.mode is set to each variant)")
+    c.add_argument("--seeds", type=int, default=2)
+    c.add_argument("--episodes", type=int, default=20, help="held-out closed-loop episodes per model")
+    c.add_argument("--out", default="runs/compare", help="report folder")
+    c.add_argument(
+        "--tracking-uri", help="MLflow tracking URI (default $MLFLOW_TRACKING_URI or runs/mlflow.db)"
+    )
+    c.add_argument("--set", action="append", metavar="KEY=VALUE", help="training config override")
+    c.add_argument("--episode-set", action="append", metavar="KEY=VALUE", help="episode setting")
+    c.set_defaults(func=cmd_compare)
 
     n = sub.add_parser("inspect", help="HTML report of a training run's per-sample validation losses")
     n.add_argument("run_id")
