@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Protocol
 
 import numpy as np
@@ -126,13 +126,8 @@ class EpisodeResult:
     frames: list[np.ndarray] = field(default_factory=list)  # left images, when recorded
 
     def summary(self) -> dict:
-        d = asdict(self)
-        d.pop("frames")
-        return d
-
-
-def scenario_config(dataset: DatasetConfig | None) -> DatasetConfig:
-    return dataset if dataset is not None else DatasetConfig(samples=1)
+        """Everything but the frames, JSON-ready."""
+        return {f.name: getattr(self, f.name) for f in fields(self) if f.name != "frames"}
 
 
 def draw_scenario(

@@ -251,7 +251,6 @@ class FitResult:
     global_rank: int = 0  # under DDP every process returns; only rank 0 reports
     curve: list[float] | None = None  # overfit runs: the epoch training losses
     metrics: dict[str, float] = field(default_factory=dict)  # the last epoch's logged metrics
-    best_score: float | None = None  # the best val/mse_dV (the checkpointed one)
 
 
 def fit(config: TrainConfig, extra_callbacks: list | None = None) -> FitResult:
@@ -360,8 +359,6 @@ def fit(config: TrainConfig, extra_callbacks: list | None = None) -> FitResult:
         rank_zero_only.rank,  # this process's global rank (set by Lightning's launcher)
     )
     result.metrics = {k: float(v) for k, v in trainer.callback_metrics.items() if v.numel() == 1}
-    score = callbacks[0].best_model_score
-    result.best_score = float(score) if score is not None else None
     if overfit is not None:
         result.curve = overfit.curve
         if trainer.is_global_zero and not overfit.passed:
