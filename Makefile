@@ -88,9 +88,9 @@ ui: $(STAMP)
 	$(VENV)/bin/mlflow ui --backend-store-uri sqlite:///$(CURDIR)/runs/mlflow.db --host 127.0.0.1 --port 5000
 
 # The main job on an embedded default: a small dataset, its summary, a few CPU epochs of training,
-# then the oracle and the model just trained in a few closed-loop episodes.
+# then the oracle and the model just trained in a few closed-loop episodes. Starts afresh in runs/demo.
 demo: $(STAMP)
-	mkdir -p runs/demo
+	rm -rf runs/demo && mkdir -p runs/demo
 	$(PY) -m clfnet generate --out runs/demo/data.zarr --samples 256 --seed 0 --width 160 --height 120 --workers $(WORKERS)
 	$(PY) -m clfnet info runs/demo/data.zarr
 	$(PY) -m clfnet show runs/demo/data.zarr --index 0 --out runs/demo/sample0.png

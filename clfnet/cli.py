@@ -139,10 +139,12 @@ def cmd_overfit(args) -> int:
 
 
 def latest_checkpoint(root: str = "runs") -> str:
-    """The most recently written ``last.ckpt`` under ``<root>/checkpoints``."""
+    """``last.ckpt`` of the training run started last under ``<root>/checkpoints`` (every start,
+    a resume of a finished run included, rewrites the run's ``run.json``)."""
     from pathlib import Path
 
-    found = sorted(Path(root, "checkpoints").glob("*/last.ckpt"), key=lambda p: p.stat().st_mtime)
+    runs = sorted(Path(root, "checkpoints").glob("*/run.json"), key=lambda p: p.stat().st_mtime)
+    found = [p.parent / "last.ckpt" for p in runs if (p.parent / "last.ckpt").is_file()]
     if not found:
         raise ValueError(f"no checkpoint under {root}/checkpoints: train one first (make train-cpu)")
     return str(found[-1])
