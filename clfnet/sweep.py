@@ -208,7 +208,7 @@ def trial_config(config: SweepConfig, params: dict, number: int, run_id: str, ur
                 "run_id": run_id,
                 "tracking_uri": uri,
                 "root": config.root,
-            },  # fmt: skip
+            },
         },
     )
     if config.limit_train is not None:
@@ -242,7 +242,7 @@ def objective(trial, config: SweepConfig, uri: str, parent: str) -> float:
             "mlflow.runName": f"trial-{trial.number:04d}",
             "optuna.study": config.study,
             "optuna.trial": str(trial.number),
-        },  # fmt: skip
+        },
     )
     run_id = run.info.run_id
     trial.set_user_attr("mlflow_run_id", run_id)
@@ -250,8 +250,9 @@ def objective(trial, config: SweepConfig, uri: str, parent: str) -> float:
     state, value = "FAIL", None
     try:
         train = trial_config(config, params, trial.number, run_id, uri)
-        metric = config.objective if config.objective.startswith("val/") else "val/mse_dV"
-        pruning = [] if config.pruner == "none" else [PyTorchLightningPruningCallback(trial, monitor=metric)]
+        # The pruner compares per-epoch values in the study's direction: only a val/ objective has them.
+        prunable = config.pruner != "none" and config.objective.startswith("val/")
+        pruning = [PyTorchLightningPruningCallback(trial, monitor=config.objective)] if prunable else []
         result = fit(train, extra_callbacks=pruning)
         if config.objective == "closed_loop_reach":
             checkpoint = result.best_checkpoint or result.last_checkpoint

@@ -228,14 +228,14 @@ def run_episode(
     timing = {"render": 0.0, "inference": 0.0, "physics": 0.0}
     V_true, V_pred, frames = [], [], []
     steps = int(round(config.time_limit / config.control_period))
-    outcome, reached_at = "timeout", None
+    outcome, reached_at, reached_cube = "timeout", None, None
     for step in range(steps + 1):
         theta, cubes = scene.joint_angles(), scene.cube_poses()
         V_true.append(float(cube_clf(theta, cubes, present, position_scale=position_scale).V))
         position, angle = grasp_errors(scene.tcp_pose(), cubes, present)
         close = (position <= config.reach_position) & (angle <= config.reach_angle_deg)
         if close.any():
-            outcome, reached_at = "reached", step
+            outcome, reached_at, reached_cube = "reached", step, int(np.flatnonzero(close)[0])
             break
         failure = _failure(scene, theta, cubes, present, config)
         if failure is not None or step == steps:
@@ -258,7 +258,9 @@ def run_episode(
     decreasing = int((np.diff(V_true) < 0).sum())
     cubes = scene.cube_poses()
     position, angle = grasp_errors(scene.tcp_pose(), cubes, present)
-    nearest = int(np.argmin(position / config.reach_position + angle / config.reach_angle_deg))
+    nearest = reached_cube
+    if nearest is None:  # the present cube closest in reach-threshold units
+        nearest = int(np.argmin(position / config.reach_position + angle / config.reach_angle_deg))
     result = EpisodeResult(
         index=scenario.index,
         outcome=outcome,
@@ -267,7 +269,7 @@ def run_episode(
         time_to_reach=None if reached_at is None else reached_at * config.control_period,
         position_error=float(position[nearest]),
         angle_error_deg=float(angle[nearest]),
-        reached_cube=nearest if outcome == "reached" else None,
+        reached_cube=reached_cube,
         smallest_V_cube=int(start.target),
         steps=len(V_true) - 1,
         decreasing_steps=decreasing,
