@@ -1,6 +1,7 @@
 # Sanity run (`make overfit`): 256 samples, no augmentation; the training loss must fall 100-fold
 # from its first-epoch value. Small images (80x60 stored, 32x32 network input) keep it to minutes
-# on a CPU; the learning rate halves when the training loss stalls for 3 epochs.
+# on a CPU; the learning rate halves when the training loss stalls for 10 epochs (with 3 it had
+# decayed to 1e-6 by epoch 100 and the loss stalled at 84-fold).
 data:
   path: data/overfit.zarr       # `make overfit` generates it: 256 samples at 80x60
   mode: stereo
@@ -13,9 +14,9 @@ data:
   augment: false
   augment_config: {size: 32}
 model: {init: none}
-optim: {lr: 1.0e-3, plateau_patience: 3}
+optim: {lr: 1.0e-3, plateau_patience: 10}
 trainer:
-  max_epochs: 150
+  max_epochs: 200
   accelerator: cpu
 run:
   experiment: clfnet-overfit
