@@ -218,7 +218,7 @@ def cmd_evaluate(args) -> int:
             if name == "oracle"
             else f"{controller.name}-{Path(learned.checkpoint).parent.name}"
         )
-        out = root / f"{tag}-n{args.episodes}"
+        out = root / f"{tag}-scene{dataset.fingerprint()[:8]}-n{args.episodes}"  # one folder per setting
         summary = evaluate(
             controller, dataset, args.episodes, args.seed, args.scenes, out, episode,
             record=args.record, progress=not args.quiet,
