@@ -161,24 +161,16 @@ def _client(uri: str):
     return MlflowClient(uri)
 
 
-def _experiment(client, name: str, uri: str) -> str:
-    experiment = client.get_experiment_by_name(name)
-    if experiment is not None:
-        return experiment.experiment_id
-    artifacts = None
-    if uri.startswith("sqlite:///"):
-        artifacts = (Path(uri[len("sqlite:///") :]).parent / "artifacts").as_uri()
-    return client.create_experiment(name, artifact_location=artifacts)
-
-
 def parent_run(study, config: SweepConfig, uri: str) -> str:
     """The study's MLflow parent run: made once, found again through a study user attribute."""
+    from clfnet.lit.run import experiment_id
+
     run_id = study.user_attrs.get("mlflow_parent_run_id")
     if run_id:
         return run_id
     client = _client(uri)
     run = client.create_run(
-        _experiment(client, config.study, uri),
+        experiment_id(client, config.study, uri),
         tags={"mlflow.runName": f"sweep-{config.study}", "optuna.study": config.study},
     )
     from mlflow.entities import Param as MlflowParam
@@ -231,12 +223,12 @@ def closed_loop_reach(checkpoint: str, episodes: int, out_dir: Path) -> float:
 def objective(trial, config: SweepConfig, uri: str, parent: str) -> float:
     from optuna_integration import PyTorchLightningPruningCallback
 
-    from clfnet.lit.run import fit
+    from clfnet.lit.run import experiment_id, fit
 
     params = {k: trial.suggest_float(k, p.low, p.high, log=p.log) for k, p in config.space.items()}
     client = _client(uri)
     run = client.create_run(
-        _experiment(client, config.study, uri),
+        experiment_id(client, config.study, uri),
         tags={
             "mlflow.parentRunId": parent,
             "mlflow.runName": f"trial-{trial.number:04d}",

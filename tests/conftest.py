@@ -40,6 +40,30 @@ def tiny_config():
     )
 
 
+def tiny_train_config(store, root, **sections):
+    """A training config (as overrides) for the tiny store: CPU, 32x32 input, random weights."""
+    data = {
+        "path": str(store),
+        "val_fraction": 5 / 12,
+        "batch_size": 4,
+        "num_workers": 0,
+        "augment_config": {"size": 32},
+    }
+    cfg = {
+        "data": {**data, **sections.pop("data", {})},
+        "model": {"init": "none"},
+        "trainer": {
+            "max_epochs": 2,
+            "accelerator": "cpu",
+            "progress_bar": False,
+            **sections.pop("trainer", {}),
+        },
+        "run": {"root": str(root), "experiment": "test", **sections.pop("run", {})},
+        **sections,
+    }
+    return cfg
+
+
 @pytest.fixture(scope="session")
 def tiny_store(tiny_config, tmp_path_factory):
     """A complete tiny dataset, generated once with two processes."""

@@ -5,6 +5,7 @@ import sys
 
 import numpy as np
 import pytest
+from conftest import tiny_train_config
 
 from clfnet.control.controllers import LearnedController, OracleController
 from clfnet.control.episode import EpisodeConfig, Scenario, draw_scenario, run_episode
@@ -136,18 +137,12 @@ def tiny_checkpoint(tiny_store, tmp_path_factory):
     from clfnet.lit.run import fit, load_config
 
     root = tmp_path_factory.mktemp("ckpt")
-    cfg = {
-        "data": {
-            "path": str(tiny_store),
-            "val_fraction": 5 / 12,
-            "batch_size": 4,
-            "num_workers": 0,
-            "augment_config": {"size": 32},
-        },  # fmt: skip
-        "model": {"init": "none"},
-        "trainer": {"max_epochs": 1, "accelerator": "cpu", "progress_bar": False, "limit_train_batches": 1},
-        "run": {"root": str(root), "experiment": "test", "tracking_uri": f"sqlite:///{root}/mlflow.db"},
-    }
+    cfg = tiny_train_config(
+        tiny_store,
+        root,
+        trainer={"max_epochs": 1, "limit_train_batches": 1},
+        run={"tracking_uri": f"sqlite:///{root}/mlflow.db"},
+    )
     return fit(load_config(overrides=cfg))
 
 

@@ -9,6 +9,7 @@ import mlflow
 import numpy as np
 import pandas as pd
 import pytest
+from conftest import tiny_train_config
 
 from clfnet.lit.report import correlations, inspect_run, persistent_outliers
 
@@ -47,18 +48,12 @@ def tiny_run(tiny_store, tmp_path_factory):
 
     root = tmp_path_factory.mktemp("report")
     uri = f"sqlite:///{root}/mlflow.db"
-    cfg = {
-        "data": {
-            "path": str(tiny_store),
-            "val_fraction": 5 / 12,
-            "batch_size": 4,
-            "num_workers": 0,
-            "augment_config": {"size": 32},
-        },  # fmt: skip
-        "model": {"init": "none"},
-        "trainer": {"max_epochs": 3, "accelerator": "cpu", "progress_bar": False, "limit_train_batches": 1},
-        "run": {"root": str(root), "experiment": "test", "tracking_uri": uri, "top_k": 2},
-    }
+    cfg = tiny_train_config(
+        tiny_store,
+        root,
+        trainer={"max_epochs": 3, "limit_train_batches": 1},
+        run={"tracking_uri": uri, "top_k": 2},
+    )
     result = fit(load_config(overrides=cfg))
     return result.run_id, uri, root
 

@@ -4,6 +4,7 @@ import sys
 import optuna
 import pytest
 import yaml
+from conftest import tiny_train_config
 from mlflow import MlflowClient
 from optuna.trial import TrialState
 
@@ -13,17 +14,7 @@ pytestmark = pytest.mark.slow
 
 
 def write_sweep(tmp_path, tiny_store, name="s.yaml", **extra):
-    base = {
-        "data": {
-            "path": str(tiny_store),
-            "val_fraction": 5 / 12,
-            "batch_size": 4,
-            "num_workers": 0,
-            "augment_config": {"size": 32},
-        },  # fmt: skip
-        "model": {"init": "none"},
-        "trainer": {"accelerator": "cpu", "limit_train_batches": 1},
-    }
+    base = tiny_train_config(tiny_store, tmp_path / "runs", trainer={"limit_train_batches": 1})
     (tmp_path / "base.yaml").write_text(yaml.safe_dump(base))
     spec = {
         "study": "tiny",

@@ -10,6 +10,7 @@ import pandas as pd
 import pytest
 import torch
 import zarr
+from conftest import tiny_train_config
 
 from clfnet.data.augment import AugmentConfig, prepare_images
 from clfnet.data.datamodule import ClfDataModule, DataConfig
@@ -112,29 +113,6 @@ def test_batches_trace_back_to_their_samples(tiny_store):
         assert key in batch
     mono = ClfDataModule(data_config(tiny_store, mode="mono"))
     assert next(iter(mono.train_dataloader()))["images"].shape[1] == 1
-
-
-def tiny_train_config(store, root, **sections):
-    data = {
-        "path": str(store),
-        "val_fraction": 5 / 12,
-        "batch_size": 4,
-        "num_workers": 0,
-        "augment_config": {"size": 32},
-    }
-    cfg = {
-        "data": {**data, **sections.pop("data", {})},
-        "model": {"init": "none"},
-        "trainer": {
-            "max_epochs": 2,
-            "accelerator": "cpu",
-            "progress_bar": False,
-            **sections.pop("trainer", {}),
-        },
-        "run": {"root": str(root), "experiment": "test", **sections.pop("run", {})},
-        **sections,
-    }
-    return cfg
 
 
 def mlflow_client(root):

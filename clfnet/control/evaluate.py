@@ -219,23 +219,14 @@ def log_to_mlflow(summary: dict, out_dir: str | Path, uri: str, training_run_id:
     """One MLflow run for one evaluation, tagged with (and so linked to) the training run."""
     import mlflow
 
-    from clfnet.lit.run import check_tracking, flatten
+    from clfnet.lit.run import check_tracking, experiment_id, flatten
 
     check_tracking(uri)
     client = mlflow.MlflowClient(uri)
-    name = "clfnet-evaluate"
-    experiment = client.get_experiment_by_name(name)
-    if experiment is None:
-        artifacts = None
-        if uri.startswith("sqlite:///"):
-            artifacts = (Path(uri[len("sqlite:///") :]).parent / "artifacts").as_uri()
-        experiment_id = client.create_experiment(name, artifact_location=artifacts)
-    else:
-        experiment_id = experiment.experiment_id
     tags = {"mlflow.runName": f"evaluate-{summary['controller']}-{summary['scenes']}"}
     if training_run_id:
         tags["clfnet.training_run_id"] = training_run_id
-    run = client.create_run(experiment_id, tags=tags)
+    run = client.create_run(experiment_id(client, "clfnet-evaluate", uri), tags=tags)
     params = {k: v for k, v in flatten(summary).items() if isinstance(v, str) or k.startswith("episode.")}
     params.update(episodes=summary["episodes"], seed=summary["seed"])
     metrics = {

@@ -165,6 +165,17 @@ def check_tracking(uri: str, timeout: float = 5.0) -> None:
         ) from None
 
 
+def experiment_id(client, name: str, uri: str) -> str:
+    """The id of MLflow experiment ``name``, made if missing (artifacts beside an SQLite store)."""
+    experiment = client.get_experiment_by_name(name)
+    if experiment is not None:
+        return experiment.experiment_id
+    artifacts = None
+    if uri.startswith("sqlite:///"):
+        artifacts = (Path(uri[len("sqlite:///") :]).parent / "artifacts").as_uri()
+    return client.create_experiment(name, artifact_location=artifacts)
+
+
 def make_logger(config: TrainConfig, uri: str, run_id: str | None, run_name: str):
     from lightning.pytorch.loggers import MLFlowLogger
 
