@@ -34,6 +34,22 @@ def test_home_pose_is_free_and_arm_on_the_table_collides(scene):
     assert "table" in scene.collisions()
 
 
+def test_velocity_motors_track_their_commands():
+    # The shoulder rests on the pedestal; while they were in contact the lift and wrist joints
+    # drifted at up to 0.4 rad/s against these commands (issue 5). A fresh world: no other test's
+    # motor settings.
+    theta = np.array([-0.71, -0.33, 0.24, -1.05, -1.65, -2.11])  # low over the table, tilted
+    command = np.array([0.0, -0.2, 0.0, 0.0, 0.1, 0.0])
+    with Scene() as scene:
+        scene.set_cubes(np.zeros((3, 7)), [False] * 3)
+        scene.set_joints(theta, 0.07)
+        for _ in range(30):  # 1 s in control periods of 8 x 1/240 s
+            scene.drive_arm(command)
+            scene.step(8)
+        moved = scene.joint_angles() - theta
+    np.testing.assert_allclose(moved, command, atol=0.01)
+
+
 def test_both_cameras_see_the_cubes_from_different_viewpoints(scene):
     cubes = np.array(
         [[-0.45, 0.2, -0.075, 0, 0, 0, 1], [-0.5, -0.3, -0.075, 0, 0, 0, 1], [0, 0, -10, 0, 0, 0, 1.0]]

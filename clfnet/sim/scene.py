@@ -193,6 +193,11 @@ class Scene:
         self.arm_joints = [self.link_index[name] for name in ARM_LINKS]
         self.finger_joints = [self.joint_index["finger_left_joint"], self.joint_index["finger_right_joint"]]
         self.tcp_link = self.link_index["tcp"]
+        # The base is bolted to the pedestal and the shoulder turns on it: no contacts between them.
+        # Left on, the shoulder's resting contact (1 mm deep) pushed the arm: under zero-velocity
+        # commands the lift and wrist joints drifted at up to 0.4 rad/s (issue 5).
+        for link in (-1, self.arm_joints[0]):
+            c.setCollisionFilterPair(self.robot, self.pedestal, link, -1, 0)
         self.cubes = [
             self._cube(rgba) for rgba in CUBE_COLOURS.values()
         ]  # made last: visibility relies on it
@@ -346,8 +351,6 @@ class Scene:
                 pair = (min(link_a, link_b), max(link_a, link_b))
                 if pair in self._self_pairs:
                     found.add(f"self:{pair[0]}-{pair[1]}")
-            elif other == self.pedestal and link_a in (-1, self.arm_joints[0]):
-                continue  # the base and the turning shoulder stand on the pedestal
             elif other in names:
                 found.add(names[other])
         return sorted(found)
