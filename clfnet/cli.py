@@ -212,7 +212,7 @@ def cmd_evaluate(args) -> int:
     uri = None if args.no_mlflow else resolve_tracking_uri(args.tracking_uri)
     summaries = []
     for name in names:
-        controller = learned if name == "learned" else OracleController(dataset.position_scale)
+        controller = learned if name == "learned" else OracleController(**dataset.clf_scales)
         tag = (
             controller.name
             if name == "oracle"

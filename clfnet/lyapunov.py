@@ -3,19 +3,27 @@
 For a tool frame ``H = W_X_H(theta)`` and a grasp frame ``G``, with ``H_X_G = H^-1 G =
 [[R, p], [0, 1]]``::
 
-    V_G = ||R - I||_F^2 + ||p||^2 / lambda^2            (lambda = position_scale, metres)
+    V_G = ||R - I||_F^2 + (p_x^2 + p_y^2) / lambda^2 + p_z^2 / lambda_a^2
 
-and the compound cLf is the minimum over the present targets. ``position_scale=1.0`` is the
-thesis's literal formula; the default 0.25 m balances rotation and translation (SPEC §3).
+with lambda = ``position_scale`` and lambda_a = ``approach_scale`` (metres), and the compound
+cLf is the minimum over the present targets. ``position_scale=approach_scale=1.0`` is the
+thesis's literal formula; 0.25 m balances rotation and translation (SPEC §3). ``p`` is in the
+tool frame, so p_z is the error along the gripper's approach axis. Weighting it less
+(lambda_a = 0.5 m) makes the lateral error vanish first and the gripper come down along its own
+axis: with the isotropic form the vertical error decays fastest along the joint-space gradient,
+the last centimetres run sideways at cube height, and the open fingers land on the cube or the
+table (issue 5). ``approach_scale=position_scale`` gives the isotropic form of SPEC §3.
 
 The gradient is analytic and exact. With joint i turning about the world axis ``z_{i-1}``
 through ``o_{i-1}`` (the origin and z axis of DH frame i-1; frame 0 is the base)::
 
-    dV/dtheta_i = -2 [ z_{i-1} . vee(R_G R_H^T - R_H R_G^T)
-                       + (g - t_H) . (z_{i-1} x (t_H - o_{i-1})) / lambda^2 ]
+    dV/dtheta_i = -2 [ z_{i-1} . vee(R_G R_H^T - R_H R_G^T) + d . v_i / lambda^2
+                       + c (a . d) (a . v_i - (z_{i-1} x a) . d) ]
 
-where ``R_H, t_H`` and ``R_G, g`` are the world rotations and origins of H and G and
-``vee`` maps a skew matrix to its axial vector. Derived from ``dH/dtheta_i = xi_i^ H``;
+where ``R_H, t_H`` and ``R_G, g`` are the world rotations and origins of H and G, ``vee`` maps
+a skew matrix to its axial vector, ``d = g - t_H``, ``v_i = z_{i-1} x (t_H - o_{i-1})`` is the
+tool point's velocity per unit joint speed, ``a`` is the tool's z axis (the third column of
+R_H) and ``c = 1/lambda_a^2 - 1/lambda^2``. Derived from ``dH/dtheta_i = xi_i^ H``;
 the tests check it against float64 finite differences and autograd.
 
 Quaternions are ``(x, y, z, w)`` throughout (pybullet's order).
@@ -30,8 +38,10 @@ import torch
 
 from clfnet.kinematics import NUM_JOINTS, as_tensor, joint_poses, tcp_from_joint_poses
 
-#: Length (m) in whose units the translation error is measured (SPEC §3).
+#: Length (m) in whose units the translation error across the tool axis is measured (SPEC §3).
 DEFAULT_POSITION_SCALE = 0.25
+#: Length (m) in whose units the translation error along the tool's approach axis is measured.
+DEFAULT_APPROACH_SCALE = 0.5
 #: A cube has four grasp frames, one per 90 degree turn about its vertical axis.
 GRASPS_PER_CUBE = 4
 
@@ -53,10 +63,17 @@ class ClfResult(NamedTuple):
     margin: torch.Tensor
 
 
-def _check_scale(position_scale: float) -> float:
-    if not (isinstance(position_scale, int | float) and math.isfinite(position_scale) and position_scale > 0):
-        raise ValueError(f"position_scale must be a positive length in metres, got {position_scale!r}")
-    return float(position_scale)
+def _check_scales(position_scale: float, approach_scale: float) -> tuple[float, float]:
+    for name, value in (("position_scale", position_scale), ("approach_scale", approach_scale)):
+        if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
+            raise ValueError(f"{name} must be a positive length in metres, got {value!r}")
+    return float(position_scale), float(approach_scale)
+
+
+def _position_values(d: torch.Tensor, axis: torch.Tensor, scales: tuple[float, float]) -> torch.Tensor:
+    """``|d|^2 / lambda^2 + c (axis . d)^2`` for world offsets ``d`` and tool z axes ``axis`` (..., 3)."""
+    lam, lam_a = scales
+    return (d**2).sum(-1) / lam**2 + (1 / lam_a**2 - 1 / lam**2) * ((axis * d).sum(-1) ** 2)
 
 
 def _frames(grasp_frames, like: torch.Tensor, trailing=(4, 4)) -> torch.Tensor:
@@ -66,7 +83,7 @@ def _frames(grasp_frames, like: torch.Tensor, trailing=(4, 4)) -> torch.Tensor:
     return G
 
 
-def _frame_values(H: torch.Tensor, G: torch.Tensor, scale: float) -> torch.Tensor:
+def _frame_values(H: torch.Tensor, G: torch.Tensor, scales: tuple[float, float]) -> torch.Tensor:
     """``V`` of every frame in ``G (..., m, 4, 4)`` for tool frames ``H (..., 4, 4)``: ``(..., m)``.
 
     Both must be rigid transforms (orthonormal rotations), as FK and :func:`grasp_frames` give.
@@ -74,17 +91,17 @@ def _frame_values(H: torch.Tensor, G: torch.Tensor, scale: float) -> torch.Tenso
     R_H, t_H = H[..., None, :3, :3], H[..., None, :3, 3]
     R_G, g = G[..., :3, :3], G[..., :3, 3]
     # For rotations, ||R_H^T R_G - I||^2 = 6 - 2 tr(R_H^T R_G), and the trace is the
-    # elementwise sum of R_H * R_G: no 3 x 3 products needed. ||R_H^T (g - t_H)|| = ||g - t_H||.
+    # elementwise sum of R_H * R_G: no 3 x 3 products needed. p = R_H^T (g - t_H), so
+    # ||p|| = ||g - t_H|| and p_z = (tool z axis) . (g - t_H).
     rot = 6 - 2 * (R_H * R_G).sum((-1, -2))
-    pos = ((g - t_H) ** 2).sum(-1)
-    return rot + pos / scale**2
+    return rot + _position_values(g - t_H, R_H[..., :, 2], scales)
 
 
 def _vee(S: torch.Tensor) -> torch.Tensor:
     return torch.stack([S[..., 2, 1], S[..., 0, 2], S[..., 1, 0]], dim=-1)
 
 
-def _frame_gradient(poses: torch.Tensor, H: torch.Tensor, G: torch.Tensor, base, scale: float):
+def _frame_gradient(poses: torch.Tensor, H: torch.Tensor, G: torch.Tensor, base, scales: tuple[float, float]):
     """Exact ``dV/dtheta (..., 6)`` of one grasp frame ``G (..., 4, 4)`` per sample."""
     if base is None:
         base0 = torch.eye(4, dtype=poses.dtype, device=poses.device).expand(*poses.shape[:-3], 4, 4)
@@ -97,9 +114,13 @@ def _frame_gradient(poses: torch.Tensor, H: torch.Tensor, G: torch.Tensor, base,
     M = (R_G[..., :, None, :] * R_H[..., None, :, :]).sum(-1)  # R_G R_H^T, elementwise
     a_world = _vee(M - M.transpose(-1, -2))  # (..., 3)
     tool_velocity = torch.linalg.cross(z, t_H[..., None, :] - o)  # (..., 6, 3)
+    lam, lam_a = scales
+    d, axis = (g - t_H)[..., None, :], R_H[..., None, :, 2]
     rot = (z * a_world[..., None, :]).sum(-1)
-    pos = (tool_velocity * (g - t_H)[..., None, :]).sum(-1)
-    return -2 * (rot + pos / scale**2)
+    pos = (tool_velocity * d).sum(-1)
+    along = (axis * d).sum(-1)  # p_z; it changes as the point moves and as the axis turns
+    d_along = (axis * tool_velocity).sum(-1) - (torch.linalg.cross(z, axis.expand_as(z)) * d).sum(-1)
+    return -2 * (rot + pos / lam**2 + (1 / lam_a**2 - 1 / lam**2) * along * d_along)
 
 
 def _present_mask(present, shape, device) -> torch.Tensor | None:
@@ -144,17 +165,24 @@ def _prepare(theta, base):
     return poses, tcp_from_joint_poses(poses), base_t
 
 
-def clf(theta, grasp_frames, present=None, base=None, position_scale=DEFAULT_POSITION_SCALE) -> ClfResult:
+def clf(
+    theta,
+    grasp_frames,
+    present=None,
+    base=None,
+    position_scale=DEFAULT_POSITION_SCALE,
+    approach_scale=DEFAULT_APPROACH_SCALE,
+) -> ClfResult:
     """Compound cLf over ``n`` target frames.
 
     theta: ``(..., 6)`` rad. grasp_frames: ``(..., n, 4, 4)`` world poses (leading shape broadcasts
     with theta's). present: optional bool ``(..., n)``; absent targets are ignored (V_j = +inf).
     """
-    scale = _check_scale(position_scale)
+    scales = _check_scales(position_scale, approach_scale)
     poses, H, base_t = _prepare(theta, base)
     G = _frames(grasp_frames, H)
-    V_j, V, target, margin = _compound(_frame_values(H, G, scale), present)
-    dV = _frame_gradient(poses, H, _gather_frame(G, target), base_t, scale)
+    V_j, V, target, margin = _compound(_frame_values(H, G, scales), present)
+    dV = _frame_gradient(poses, H, _gather_frame(G, target), base_t, scales)
     return ClfResult(V, dV, V_j, target, margin)
 
 
@@ -205,7 +233,7 @@ def grasp_frames(cube_poses) -> torch.Tensor:
     return _grasp_frame(poses[..., None, :], k)
 
 
-def _cube_grasp_values(H: torch.Tensor, cubes: torch.Tensor, scale: float):
+def _cube_grasp_values(H: torch.Tensor, cubes: torch.Tensor, scales: tuple[float, float]):
     """Per cube, the smallest V over its four grasp frames and which frame gives it.
 
     With ``Q = R_cube^T R_H`` the grasp frame ``R_cube Rz(k pi/2) Rx(pi)`` has
@@ -223,30 +251,37 @@ def _cube_grasp_values(H: torch.Tensor, cubes: torch.Tensor, scale: float):
     # k = 0, 1, 2, 3 give u, w, -u, -w.
     best = torch.stack([u, w, -u, -w], -1).max(-1)
     rot = 6 - 2 * (best.values - q(2, 2))
-    pos = ((cubes[..., :3] - H[..., None, :3, 3]) ** 2).sum(-1)
-    return rot + pos / scale**2, best.indices
+    pos = _position_values(cubes[..., :3] - H[..., None, :3, 3], h[..., :, 2], scales)
+    return rot + pos, best.indices
 
 
-def cube_clf(theta, cube_poses, present=None, base=None, position_scale=DEFAULT_POSITION_SCALE) -> ClfResult:
+def cube_clf(
+    theta,
+    cube_poses,
+    present=None,
+    base=None,
+    position_scale=DEFAULT_POSITION_SCALE,
+    approach_scale=DEFAULT_APPROACH_SCALE,
+) -> ClfResult:
     """Compound cLf with one entry per cube; each cube's V_j is the smallest over its 4 grasp frames.
 
     theta: ``(..., 6)`` rad. cube_poses: ``(..., n, 7)`` position (m) + quaternion xyzw, world frame.
     present: optional bool ``(..., n)``. This is what the dataset labels and the oracle use.
     Equal to :func:`clf` over :func:`grasp_frames` with each cube's four frames min-reduced.
     """
-    scale = _check_scale(position_scale)
+    scales = _check_scales(position_scale, approach_scale)
     poses, H, base_t = _prepare(theta, base)
     cubes = as_tensor(cube_poses, "cube_poses", (7,)).to(H)
     if cubes.ndim == 1 or cubes.shape[-2] == 0:
         raise ValueError(
             f"cube_poses has an empty target set (shape {tuple(cubes.shape)}): give at least one"
         )
-    V_cube, frame = _cube_grasp_values(H, cubes, scale)
+    V_cube, frame = _cube_grasp_values(H, cubes, scales)
     V_j, V, target, margin = _compound(V_cube, present)
     cube = torch.gather(cubes.expand(*V_j.shape, 7), -2, target[..., None, None].expand(*target.shape, 1, 7))
     k = torch.gather(frame.expand(V_j.shape), -1, target[..., None])[..., 0]
     G = _grasp_frame(cube[..., 0, :], k)
-    dV = _frame_gradient(poses, H, G, base_t, scale)
+    dV = _frame_gradient(poses, H, G, base_t, scales)
     return ClfResult(V, dV, V_j, target, margin)
 
 

@@ -33,7 +33,7 @@ def above_cube(height=0.15, tilt=0.2, yaw_offset=0.4):
 def test_oracle_reaches_grasps_and_v_falls_at_every_step():
     config = EpisodeConfig()
     with Scene(DATASET.sim) as scene:
-        r = run_episode(scene, above_cube(), OracleController(), config, 0.25, DATASET.sampling.half_opening)
+        r = run_episode(scene, above_cube(), OracleController(), config, DATASET)
     assert r.outcome == "reached" and r.reached_cube == 0
     assert r.position_error <= config.reach_position and r.angle_error_deg <= config.reach_angle_deg
     assert r.time_to_reach < 3.0
@@ -47,7 +47,7 @@ def test_without_a_grasp_the_cube_stays_and_a_timeout_is_recorded():
     config = EpisodeConfig(time_limit=0.2)
     scenario = above_cube(height=0.3)
     with Scene(DATASET.sim) as scene:
-        r = run_episode(scene, scenario, OracleController(), config, 0.25, DATASET.sampling.half_opening)
+        r = run_episode(scene, scenario, OracleController(), config, DATASET)
         cube_after = scene.cube_poses()[0]
     assert r.outcome == "timeout" and not r.reached and not r.grasped and r.lift is None
     assert r.steps == 6
@@ -63,7 +63,7 @@ def test_failures_are_recorded_by_kind():
     outcomes = []
     for scenario in (into_table, knocked):
         with Scene(DATASET.sim) as scene:
-            r = run_episode(scene, scenario, OracleController(), config, 0.25, DATASET.sampling.half_opening)
+            r = run_episode(scene, scenario, OracleController(), config, DATASET)
         outcomes.append((r.outcome, r.steps, r.reached))
     assert outcomes == [("collision:table", 0, False), ("cube_knocked", 0, False)]
 
@@ -159,6 +159,19 @@ def test_learned_controller_runs_end_to_end(tiny_checkpoint, tiny_config, tmp_pa
     assert summary["step_ms"]["render"] > 0 and summary["step_ms"]["inference"] > 0
     row = json.loads((tmp_path / "episodes.jsonl").read_text().splitlines()[1])
     assert len(row["V_pred"]) == row["steps"] and all(math.isfinite(v) for v in row["V_pred"])
+
+
+def test_a_checkpoint_from_before_the_approach_scale_is_evaluated_on_its_isotropic_cLf(
+    tiny_checkpoint, tmp_path
+):
+    import torch
+
+    ckpt = torch.load(tiny_checkpoint.last_checkpoint, map_location="cpu", weights_only=False)
+    del ckpt["hyper_parameters"]["dataset"]["approach_scale"]
+    old = tmp_path / "old.ckpt"
+    torch.save(ckpt, old)
+    dataset = LearnedController.load(old).dataset
+    assert dataset.approach_scale == dataset.position_scale != DatasetConfig(samples=1).approach_scale
 
 
 def run_cli(*args, cwd=None):

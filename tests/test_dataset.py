@@ -55,7 +55,10 @@ def test_store_follows_the_schema(tiny_store, tiny_config):
 def test_labels_recomputed_from_joints_and_cubes_match(tiny_store, tiny_config):
     data = store_arrays(tiny_store)
     res = cube_clf(
-        torch.from_numpy(data["joints"]), torch.from_numpy(data["cubes"]), torch.from_numpy(data["present"])
+        torch.from_numpy(data["joints"]),
+        torch.from_numpy(data["cubes"]),
+        torch.from_numpy(data["present"]),
+        **tiny_config.clf_scales,
     )
     np.testing.assert_allclose(data["clf"], res.V.numpy(), rtol=1e-12)
     np.testing.assert_allclose(data["clf_grad"], res.dV.numpy(), rtol=1e-10, atol=1e-12)

@@ -30,12 +30,13 @@ def test_value_matches_frobenius_formula(gen):
     G = L.grasp_frames(random_cubes(gen, 8, n=2)).flatten(-4, -3)
     X = torch.linalg.inv(K.tcp_pose(theta))[:, None] @ G
     W = torch.ones(4, 4, dtype=F64)
-    W[:3, 3] = 1 / 0.3**2  # translation measured in units of position_scale
+    W[:2, 3] = 1 / 0.3**2  # translation across the tool axis in units of position_scale
+    W[2, 3] = 1 / 0.7**2  # and along it (X is in the tool frame) in units of approach_scale
     expected = (W * (X - torch.eye(4, dtype=F64)) ** 2).sum((-1, -2))
-    res = L.clf(theta, G, position_scale=0.3)
+    res = L.clf(theta, G, position_scale=0.3, approach_scale=0.7)
     assert torch.allclose(res.V_j, expected, atol=1e-10)
     literal = ((X - torch.eye(4, dtype=F64)) ** 2).sum((-1, -2))  # the thesis's formula
-    assert torch.allclose(L.clf(theta, G, position_scale=1.0).V_j, literal, atol=1e-10)
+    assert torch.allclose(L.clf(theta, G, position_scale=1.0, approach_scale=1.0).V_j, literal, atol=1e-10)
 
 
 def test_cube_at_the_tool_has_zero_value_for_every_yaw():
@@ -180,6 +181,10 @@ def test_velocity_command_scaling_and_clipping():
             "does not match",
         ),
         (lambda: L.cube_clf(torch.zeros(6), torch.zeros(1, 7) + 1, position_scale=0.0), "position_scale"),
+        (
+            lambda: L.cube_clf(torch.zeros(6), torch.zeros(1, 7) + 1, approach_scale=math.inf),
+            "approach_scale",
+        ),
         (lambda: L.velocity_command(torch.tensor(math.nan), torch.zeros(6)), "not NaN"),
     ],
 )

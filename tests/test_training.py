@@ -263,22 +263,24 @@ def test_resume_refuses_a_checkpoint_of_another_mode(tiny_store, tmp_path, monke
 
 def test_exact_labels_pay_the_siamese_term_that_info_reports(tiny_store):
     from clfnet.data.inspect import exact_siamese_term, summary
+    from clfnet.data.store import config_of
     from clfnet.lyapunov import cube_clf
 
     group = zarr.open_group(tiny_store, mode="r")
     joints, cubes, present = group["joints"][:], group["cubes"][:], group["present"][:]
-    reported = exact_siamese_term(joints, cubes, present, 0.05, 0.25)
+    scales = config_of(group).clf_scales
+    reported = exact_siamese_term(joints, cubes, present, 0.05, **scales)
     # The same number from the training loss, fed the exact V at theta and at theta + dtheta e_i.
     theta = torch.from_numpy(joints)
     args = (torch.from_numpy(cubes), torch.from_numpy(present))
     out = torch.zeros(len(theta), 7, 7, dtype=torch.float64)
-    exact = cube_clf(theta, *args)
+    exact = cube_clf(theta, *args, **scales)
     out[:, 0, 0], out[:, 0, 1:] = exact.V, exact.dV
     for i in range(6):
-        out[:, i + 1, 0] = cube_clf(theta + 0.05 * torch.eye(6, dtype=theta.dtype)[i], *args).V
+        out[:, i + 1, 0] = cube_clf(theta + 0.05 * torch.eye(6, dtype=theta.dtype)[i], *args, **scales).V
     terms = clf_loss(out, exact.V, exact.dV, alpha=1, beta=6, gamma=0.5, dtheta=0.05)
     np.testing.assert_allclose(terms["l_c"].numpy(), reported, rtol=1e-10)
     assert (terms["l_d"] == 0).all() and (reported > 0).all()
-    smaller = exact_siamese_term(joints, cubes, present, 0.005, 0.25)
+    smaller = exact_siamese_term(joints, cubes, present, 0.005, **scales)
     assert np.median(smaller) < np.median(reported) / 10  # a truncation error, shrinking with dtheta
     assert "exact l_c" in summary(tiny_store)

@@ -16,18 +16,20 @@ import torch
 from clfnet.control.episode import Observation
 from clfnet.data.augment import AugmentConfig, prepare_images
 from clfnet.data.config import DatasetConfig
-from clfnet.lyapunov import DEFAULT_POSITION_SCALE, cube_clf
+from clfnet.lyapunov import DEFAULT_APPROACH_SCALE, DEFAULT_POSITION_SCALE, cube_clf
 
 
 class OracleController:
     name = "oracle"
     views: tuple[str, ...] = ()
 
-    def __init__(self, position_scale: float = DEFAULT_POSITION_SCALE):
-        self.position_scale = position_scale
+    def __init__(
+        self, position_scale: float = DEFAULT_POSITION_SCALE, approach_scale: float = DEFAULT_APPROACH_SCALE
+    ):
+        self.clf_scales = {"position_scale": position_scale, "approach_scale": approach_scale}
 
     def __call__(self, obs: Observation) -> tuple[float, np.ndarray]:
-        r = cube_clf(obs.theta, obs.cubes, obs.present, position_scale=self.position_scale)
+        r = cube_clf(obs.theta, obs.cubes, obs.present, **self.clf_scales)
         return float(r.V), r.dV.numpy()
 
 
@@ -54,6 +56,8 @@ class LearnedController:
         checkpoint = Path(checkpoint)
         module = load_module(checkpoint, mode)
         dataset = module.hparams.get("dataset")
+        if dataset and "approach_scale" not in dataset:  # trained before it existed: isotropic labels
+            dataset = {**dataset, "approach_scale": dataset["position_scale"]}
         self = cls(module, DatasetConfig.from_dict(dataset) if dataset else None, device, checkpoint)
         state = checkpoint.parent / "run.json"
         if state.is_file():

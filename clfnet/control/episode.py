@@ -215,23 +215,26 @@ def run_episode(
     scenario: Scenario,
     controller: Controller,
     config: EpisodeConfig,
-    position_scale: float,
-    half_opening: float,
+    dataset: DatasetConfig,
     record: bool = False,
 ) -> EpisodeResult:
-    """Run one episode from ``scenario``; ``record`` keeps the left image of every step."""
+    """Run one episode from ``scenario``; ``dataset`` gives the cLf's scales and the gripper opening.
+
+    ``record`` keeps the left image of every step.
+    """
+    half_opening = dataset.sampling.half_opening
     scene.set_cubes(scenario.cubes, scenario.present)
     scene.set_joints(scenario.start, half_opening)
     scene.drive_fingers(half_opening, config.grip_force)
     present = scenario.present
-    start = cube_clf(scenario.start, scenario.cubes, present, position_scale=position_scale)
+    start = cube_clf(scenario.start, scenario.cubes, present, **dataset.clf_scales)
     timing = {"render": 0.0, "inference": 0.0, "physics": 0.0}
     V_true, V_pred, frames = [], [], []
     steps = int(round(config.time_limit / config.control_period))
     outcome, reached_at, reached_cube = "timeout", None, None
     for step in range(steps + 1):
         theta, cubes = scene.joint_angles(), scene.cube_poses()
-        V_true.append(float(cube_clf(theta, cubes, present, position_scale=position_scale).V))
+        V_true.append(float(cube_clf(theta, cubes, present, **dataset.clf_scales).V))
         position, angle = grasp_errors(scene.tcp_pose(), cubes, present)
         close = (position <= config.reach_position) & (angle <= config.reach_angle_deg)
         if close.any():

@@ -195,10 +195,7 @@ def evaluate(
         for index in range(len(rows), episodes):
             with Scene(dataset.sim) as scene:
                 scenario = draw_scenario(seed, index, scenes, scene, dataset, config)
-                result = run_episode(
-                    scene, scenario, controller, config, dataset.position_scale,
-                    dataset.sampling.half_opening, record=index < record,
-                )  # fmt: skip
+                result = run_episode(scene, scenario, controller, config, dataset, record=index < record)
             if result.frames:
                 _gif(out / f"episode_{index:03d}.gif", result, config.control_period)
             row = result.summary()

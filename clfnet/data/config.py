@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from clfnet.kinematics import UR5_HOME
-from clfnet.lyapunov import DEFAULT_POSITION_SCALE
+from clfnet.lyapunov import DEFAULT_APPROACH_SCALE, DEFAULT_POSITION_SCALE
 from clfnet.sim.scene import CameraConfig, RenderConfig, SceneConfig, SimConfig
 
 
@@ -59,6 +59,7 @@ class DatasetConfig:
     sim: SimConfig = field(default_factory=SimConfig)
     sampling: SamplingConfig = field(default_factory=SamplingConfig)
     position_scale: float = DEFAULT_POSITION_SCALE  # lambda of SPEC §3, in metres
+    approach_scale: float = DEFAULT_APPROACH_SCALE  # lambda_a: along the tool axis (clfnet.lyapunov)
     dtheta: float = 0.05  # step of the stored Siamese descriptors (rad)
     block_size: int = 0  # samples per shard and per unit of work; 0 picks one from the resolution
 
@@ -69,10 +70,15 @@ class DatasetConfig:
             raise ValueError(f"seed must be a non-negative integer, got {self.seed!r}")
         if self.block_size < 0:
             raise ValueError("block_size must be >= 0 (0 = automatic)")
-        if not self.position_scale > 0 or not self.dtheta > 0:
-            raise ValueError("position_scale and dtheta must be positive")
+        if not (self.position_scale > 0 and self.approach_scale > 0 and self.dtheta > 0):
+            raise ValueError("position_scale, approach_scale and dtheta must be positive")
         self.sim.check()
         self.sampling.check()
+
+    @property
+    def clf_scales(self) -> dict[str, float]:
+        """The keyword arguments of :func:`clfnet.lyapunov.cube_clf` that shape this dataset's V."""
+        return {"position_scale": self.position_scale, "approach_scale": self.approach_scale}
 
     @property
     def blocks(self) -> int:

@@ -85,7 +85,7 @@ def labels(
 ) -> dict[str, np.ndarray]:
     """Exact labels (SPEC §3) for a block of samples, batched, float64."""
     joints, cubes, present = torch.from_numpy(joints), torch.from_numpy(cubes), torch.from_numpy(present)
-    res = cube_clf(joints, cubes, present, position_scale=config.position_scale)
+    res = cube_clf(joints, cubes, present, **config.clf_scales)
     return {
         "clf": res.V.numpy(),
         "clf_grad": res.dV.numpy(),

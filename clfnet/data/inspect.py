@@ -18,24 +18,22 @@ def _quantiles(x: np.ndarray, qs=(0, 5, 50, 95, 100)) -> str:
     return " ".join(f"p{q}={v:.3g}" for q, v in zip(qs, np.percentile(x, qs), strict=True))
 
 
-def exact_siamese_term(joints, cubes, present, dtheta: float, position_scale: float) -> np.ndarray:
+def exact_siamese_term(joints, cubes, present, dtheta: float, **clf_scales) -> np.ndarray:
     """Per sample, the Siamese loss term l_c that the exact labels themselves would pay:
     ``mean_i (dV_i - (V(theta + dtheta e_i) - V(theta)) / dtheta)^2`` (SPEC §7 with V-hat = V).
 
     Non-zero from the curvature of V, and large where a perturbation crosses the min's ridge.
+    ``clf_scales``: the dataset's :attr:`DatasetConfig.clf_scales`.
     """
     import torch
 
     from clfnet.lyapunov import cube_clf
 
     theta, cubes, present = (torch.from_numpy(np.asarray(a)) for a in (joints, cubes, present))
-    base = cube_clf(theta, cubes, present, position_scale=position_scale)
+    base = cube_clf(theta, cubes, present, **clf_scales)
     steps = torch.eye(6, dtype=theta.dtype) * dtheta
     fd = torch.stack(
-        [
-            (cube_clf(theta + steps[i], cubes, present, position_scale=position_scale).V - base.V) / dtheta
-            for i in range(6)
-        ],
+        [(cube_clf(theta + steps[i], cubes, present, **clf_scales).V - base.V) / dtheta for i in range(6)],
         -1,
     )
     return ((base.dV - fd) ** 2).mean(-1).numpy()
@@ -82,7 +80,7 @@ def summary(path: str | os.PathLike) -> str:
     lines.append(f"visibility    present cubes: {_quantiles(seen)}; fully hidden {np.mean(seen == 0):.3f}")
     target_vis = vis[np.arange(len(idx)), target].min(1)
     lines.append(f"target seen   min over cameras: {_quantiles(target_vis)}")
-    l_c = exact_siamese_term(read("joints"), read("cubes"), present, config.dtheta, config.position_scale)
+    l_c = exact_siamese_term(read("joints"), read("cubes"), present, config.dtheta, **config.clf_scales)
     lines.append(
         f"exact l_c     Siamese term of the exact labels at dtheta {config.dtheta}: mean {l_c.mean():.3g}, "
         f"{_quantiles(l_c, (50, 95, 100))}"

@@ -23,7 +23,7 @@ import clfnet
 from clfnet.data.config import DatasetConfig
 from clfnet.sim.scene import camera_poses
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: labels with the approach-axis scale (config.approach_scale)
 FORMAT_NAME = "clfnet-stereo-clf"
 
 
@@ -45,7 +45,7 @@ class Field:
         return tuple(dims[d] if d in dims else int(d) for d in self.shape.split()) if self.shape else ()
 
 
-#: The dataset schema (version 1). Infinity appears only where stated; NaN never.
+#: The dataset schema (version 2). Infinity appears only where stated; NaN never.
 SCHEMA: dict[str, Field] = {
     "left": Field("uint8", "H W 3", "left camera image, RGB", "", "left camera"),
     "right": Field("uint8", "H W 3", "right camera image, RGB, same instant", "", "right camera"),

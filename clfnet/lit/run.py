@@ -336,7 +336,7 @@ def fit(config: TrainConfig, extra_callbacks: list | None = None) -> FitResult:
             {
                 "dataset.path": str(Path(config.data.path).resolve()),
                 **{f"dataset.{k}": v for k, v in datamodule.fingerprint.items()},
-                "dataset.position_scale": datamodule.dataset_config.position_scale,
+                **{f"dataset.{k}": v for k, v in datamodule.dataset_config.clf_scales.items()},
                 "dataset.train_samples": len(datamodule.train_indices),
                 "dataset.val_samples": len(datamodule.val_indices),
                 "backbone_init": module.model.init_used,
