@@ -96,4 +96,4 @@ demo: $(STAMP)
 	$(PY) -m clfnet show runs/demo/data.zarr --index 0 --out runs/demo/sample0.png
 	$(PY) -m clfnet fit --config configs/demo.yaml --set trainer.progress_bar=false
 	$(PY) -m clfnet evaluate --controller oracle --controller learned --checkpoint latest --episodes 5 \
-		--set time_limit=5 --out runs/demo/evaluate
+		--out runs/demo/evaluate
