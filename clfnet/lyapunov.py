@@ -63,17 +63,18 @@ class ClfResult(NamedTuple):
     margin: torch.Tensor
 
 
-def _check_scales(position_scale: float, approach_scale: float) -> tuple[float, float]:
+def _position_weights(position_scale: float, approach_scale: float) -> tuple[float, float]:
+    """``(1 / lambda^2, c = 1 / lambda_a^2 - 1 / lambda^2)``, after checking both lengths."""
     for name, value in (("position_scale", position_scale), ("approach_scale", approach_scale)):
         if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
             raise ValueError(f"{name} must be a positive length in metres, got {value!r}")
-    return float(position_scale), float(approach_scale)
+    return 1 / position_scale**2, 1 / approach_scale**2 - 1 / position_scale**2
 
 
-def _position_values(d: torch.Tensor, axis: torch.Tensor, scales: tuple[float, float]) -> torch.Tensor:
+def _position_values(d: torch.Tensor, axis: torch.Tensor, weights: tuple[float, float]) -> torch.Tensor:
     """``|d|^2 / lambda^2 + c (axis . d)^2`` for world offsets ``d`` and tool z axes ``axis`` (..., 3)."""
-    lam, lam_a = scales
-    return (d**2).sum(-1) / lam**2 + (1 / lam_a**2 - 1 / lam**2) * ((axis * d).sum(-1) ** 2)
+    w, c = weights
+    return w * (d**2).sum(-1) + c * ((axis * d).sum(-1) ** 2)
 
 
 def _frames(grasp_frames, like: torch.Tensor, trailing=(4, 4)) -> torch.Tensor:
@@ -83,7 +84,7 @@ def _frames(grasp_frames, like: torch.Tensor, trailing=(4, 4)) -> torch.Tensor:
     return G
 
 
-def _frame_values(H: torch.Tensor, G: torch.Tensor, scales: tuple[float, float]) -> torch.Tensor:
+def _frame_values(H: torch.Tensor, G: torch.Tensor, weights: tuple[float, float]) -> torch.Tensor:
     """``V`` of every frame in ``G (..., m, 4, 4)`` for tool frames ``H (..., 4, 4)``: ``(..., m)``.
 
     Both must be rigid transforms (orthonormal rotations), as FK and :func:`grasp_frames` give.
@@ -94,14 +95,16 @@ def _frame_values(H: torch.Tensor, G: torch.Tensor, scales: tuple[float, float])
     # elementwise sum of R_H * R_G: no 3 x 3 products needed. p = R_H^T (g - t_H), so
     # ||p|| = ||g - t_H|| and p_z = (tool z axis) . (g - t_H).
     rot = 6 - 2 * (R_H * R_G).sum((-1, -2))
-    return rot + _position_values(g - t_H, R_H[..., :, 2], scales)
+    return rot + _position_values(g - t_H, R_H[..., :, 2], weights)
 
 
 def _vee(S: torch.Tensor) -> torch.Tensor:
     return torch.stack([S[..., 2, 1], S[..., 0, 2], S[..., 1, 0]], dim=-1)
 
 
-def _frame_gradient(poses: torch.Tensor, H: torch.Tensor, G: torch.Tensor, base, scales: tuple[float, float]):
+def _frame_gradient(
+    poses: torch.Tensor, H: torch.Tensor, G: torch.Tensor, base, weights: tuple[float, float]
+):
     """Exact ``dV/dtheta (..., 6)`` of one grasp frame ``G (..., 4, 4)`` per sample."""
     if base is None:
         base0 = torch.eye(4, dtype=poses.dtype, device=poses.device).expand(*poses.shape[:-3], 4, 4)
@@ -114,13 +117,13 @@ def _frame_gradient(poses: torch.Tensor, H: torch.Tensor, G: torch.Tensor, base,
     M = (R_G[..., :, None, :] * R_H[..., None, :, :]).sum(-1)  # R_G R_H^T, elementwise
     a_world = _vee(M - M.transpose(-1, -2))  # (..., 3)
     tool_velocity = torch.linalg.cross(z, t_H[..., None, :] - o)  # (..., 6, 3)
-    lam, lam_a = scales
+    w, c = weights
     d, axis = (g - t_H)[..., None, :], R_H[..., None, :, 2]
     rot = (z * a_world[..., None, :]).sum(-1)
     pos = (tool_velocity * d).sum(-1)
     along = (axis * d).sum(-1)  # p_z; it changes as the point moves and as the axis turns
     d_along = (axis * tool_velocity).sum(-1) - (torch.linalg.cross(z, axis.expand_as(z)) * d).sum(-1)
-    return -2 * (rot + pos / lam**2 + (1 / lam_a**2 - 1 / lam**2) * along * d_along)
+    return -2 * (rot + w * pos + c * along * d_along)
 
 
 def _present_mask(present, shape, device) -> torch.Tensor | None:
@@ -178,11 +181,11 @@ def clf(
     theta: ``(..., 6)`` rad. grasp_frames: ``(..., n, 4, 4)`` world poses (leading shape broadcasts
     with theta's). present: optional bool ``(..., n)``; absent targets are ignored (V_j = +inf).
     """
-    scales = _check_scales(position_scale, approach_scale)
+    weights = _position_weights(position_scale, approach_scale)
     poses, H, base_t = _prepare(theta, base)
     G = _frames(grasp_frames, H)
-    V_j, V, target, margin = _compound(_frame_values(H, G, scales), present)
-    dV = _frame_gradient(poses, H, _gather_frame(G, target), base_t, scales)
+    V_j, V, target, margin = _compound(_frame_values(H, G, weights), present)
+    dV = _frame_gradient(poses, H, _gather_frame(G, target), base_t, weights)
     return ClfResult(V, dV, V_j, target, margin)
 
 
@@ -233,7 +236,7 @@ def grasp_frames(cube_poses) -> torch.Tensor:
     return _grasp_frame(poses[..., None, :], k)
 
 
-def _cube_grasp_values(H: torch.Tensor, cubes: torch.Tensor, scales: tuple[float, float]):
+def _cube_grasp_values(H: torch.Tensor, cubes: torch.Tensor, weights: tuple[float, float]):
     """Per cube, the smallest V over its four grasp frames and which frame gives it.
 
     With ``Q = R_cube^T R_H`` the grasp frame ``R_cube Rz(k pi/2) Rx(pi)`` has
@@ -251,7 +254,7 @@ def _cube_grasp_values(H: torch.Tensor, cubes: torch.Tensor, scales: tuple[float
     # k = 0, 1, 2, 3 give u, w, -u, -w.
     best = torch.stack([u, w, -u, -w], -1).max(-1)
     rot = 6 - 2 * (best.values - q(2, 2))
-    pos = _position_values(cubes[..., :3] - H[..., None, :3, 3], h[..., :, 2], scales)
+    pos = _position_values(cubes[..., :3] - H[..., None, :3, 3], h[..., :, 2], weights)
     return rot + pos, best.indices
 
 
@@ -269,19 +272,19 @@ def cube_clf(
     present: optional bool ``(..., n)``. This is what the dataset labels and the oracle use.
     Equal to :func:`clf` over :func:`grasp_frames` with each cube's four frames min-reduced.
     """
-    scales = _check_scales(position_scale, approach_scale)
+    weights = _position_weights(position_scale, approach_scale)
     poses, H, base_t = _prepare(theta, base)
     cubes = as_tensor(cube_poses, "cube_poses", (7,)).to(H)
     if cubes.ndim == 1 or cubes.shape[-2] == 0:
         raise ValueError(
             f"cube_poses has an empty target set (shape {tuple(cubes.shape)}): give at least one"
         )
-    V_cube, frame = _cube_grasp_values(H, cubes, scales)
+    V_cube, frame = _cube_grasp_values(H, cubes, weights)
     V_j, V, target, margin = _compound(V_cube, present)
     cube = torch.gather(cubes.expand(*V_j.shape, 7), -2, target[..., None, None].expand(*target.shape, 1, 7))
     k = torch.gather(frame.expand(V_j.shape), -1, target[..., None])[..., 0]
     G = _grasp_frame(cube[..., 0, :], k)
-    dV = _frame_gradient(poses, H, G, base_t, scales)
+    dV = _frame_gradient(poses, H, G, base_t, weights)
     return ClfResult(V, dV, V_j, target, margin)
 
 
