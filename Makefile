@@ -4,7 +4,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: setup test lint demo data data-cpu train train-cpu evaluate overfit ui bench-labels bench-data bench-train bench-control sweep sweep-ui compare
+.PHONY: setup test lint demo data data-cpu train train-cpu evaluate overfit ui bench-labels bench-data bench-train bench-control sweep sweep-ui compare learn-cpu
 
 # The default dataset: the thesis's size (140,000 training + 10,000 validation samples).
 SAMPLES ?= 150000
@@ -61,6 +61,20 @@ train-cpu: $(STAMP)
 EPISODES ?= 100
 evaluate: $(STAMP)
 	$(PY) -m clfnet evaluate --controller oracle --controller learned --checkpoint latest --episodes $(EPISODES)
+
+# The learned controller on this CPU (issue 11): 10,000 samples, the grasp head, the thesis head with
+# images and with the true cube poses, then 100 held-out episodes of each beside the oracle.
+# Every step resumes when rerun. Figures in the README.
+LEARN_EPISODES ?= 100
+learn-cpu: $(STAMP)
+	mkdir -p data
+	$(PY) -m clfnet generate --out data/learn.zarr --samples 10000 --seed 0 --width 160 --height 120 --workers $(WORKERS) --quiet
+	$(PY) -m clfnet fit --config configs/learn-grasp.yaml --set trainer.progress_bar=false
+	$(PY) -m clfnet fit --config configs/learn-thesis.yaml --set trainer.progress_bar=false
+	$(PY) -m clfnet fit --config configs/learn-thesis-state.yaml --set trainer.progress_bar=false
+	$(PY) -m clfnet evaluate --controller oracle --controller learned --episodes $(LEARN_EPISODES) --record 3 \
+		--checkpoint configs/learn-grasp.yaml --checkpoint configs/learn-thesis.yaml \
+		--checkpoint configs/learn-thesis-state.yaml --out runs/learn-cpu/evaluate
 
 # Sanity check: on 256 samples without augmentation the training loss must fall 100-fold.
 overfit: $(STAMP)

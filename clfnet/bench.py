@@ -122,7 +122,7 @@ def bench_train(steps: int, batch: int, out_dir: str | None) -> None:
         def forward(self, images, descriptors):
             outs = []
             for r in range(descriptors.shape[1]):
-                feats = self.image_features(images)
+                feats = self.features(images)
                 outs.append(self.head(torch.cat([feats, descriptors[:, r]], -1)))
             return torch.stack(outs, 1)
 

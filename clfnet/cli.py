@@ -162,7 +162,13 @@ EVALUATE_ROWS = (
     ("final angle error, median (deg)", "final_angle_error_median_deg", "{:.1f}"),
     ("reached the smallest-V cube", "reached_smallest_V_cube", "{:.1%}"),
     ("steps where the true V fell", "V_decrease_fraction", "{:.2%}"),
-    ("failures", "failures", "{}"),
+    ("how the reach phase ended", "stops", "{}"),
+    ("grasps attempted", "grasp_attempts", "{}"),
+    ("shadow: cos(predicted dV, true dV), mean", "shadow_cosine_mean", "{:.3f}"),
+    ("shadow: steps the prediction descends", "shadow_descent_fraction", "{:.1%}"),
+    ("shadow: target cube error, median (m)", "shadow_target_error_median_m", "{:.3f}"),
+    ("shadow: target cube error, median (deg)", "shadow_target_error_median_deg", "{:.1f}"),
+    ("shadow: final target cube error, median (m)", "shadow_final_target_error_median_m", "{:.3f}"),
     (
         "render / inference / physics (ms/step)",
         "step_ms",
@@ -182,10 +188,29 @@ def evaluate_table(summaries: list[dict]) -> str:
     return "\n".join("  ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)) for r in rows)
 
 
+def resolve_checkpoint(spec: str) -> str:
+    """A checkpoint path, ``latest``, or a training config file (the last checkpoint of its run)."""
+    from pathlib import Path
+
+    if spec == "latest":
+        return latest_checkpoint()
+    if spec.endswith((".yaml", ".yml")):
+        from clfnet.lit.run import load_config, run_checkpoint_dir
+
+        config = load_config(spec)
+        last = run_checkpoint_dir(config) / "last.ckpt"
+        if not last.is_file():
+            raise ValueError(
+                f"the run of {spec} has no checkpoint yet ({last}): train it first (clfnet fit --config {spec})"
+            )
+        return str(last)
+    return str(Path(spec))
+
+
 def cmd_evaluate(args) -> int:
     from pathlib import Path
 
-    from clfnet.control.controllers import LearnedController, OracleController
+    from clfnet.control.controllers import LearnedController, OracleController, TeacherForced
     from clfnet.control.episode import EpisodeConfig
     from clfnet.control.evaluate import evaluate, log_to_mlflow
     from clfnet.data.config import DatasetConfig, build
@@ -195,36 +220,45 @@ def cmd_evaluate(args) -> int:
     names = args.controller or ["oracle"]
     if args.episodes < 1:
         raise ValueError(f"--episodes must be at least 1, got {args.episodes}")
-    learned = None
-    if "learned" in names:
+    learned = []
+    if "learned" in names or "teacher" in names:
         if not args.checkpoint:
-            raise ValueError("--controller learned needs --checkpoint PATH (or 'latest')")
-        path = latest_checkpoint() if args.checkpoint == "latest" else args.checkpoint
-        learned = LearnedController.load(path, device=args.device, mode=args.mode)
+            raise ValueError(
+                "--controller learned/teacher needs --checkpoint PATH (or 'latest', or a training config)"
+            )
+        learned = [LearnedController.load(resolve_checkpoint(c), device=args.device, mode=args.mode)
+                   for c in args.checkpoint]  # fmt: skip
+    scenes = {repr((c.dataset.sim, c.dataset.sampling, c.dataset.clf_scales)) for c in learned if c.dataset}
+    if len(scenes) > 1 and not args.dataset:
+        raise ValueError(
+            "the checkpoints were trained in different scenes: evaluate them apart, or give --dataset"
+        )
     if args.dataset:
         dataset = config_of(open_store(args.dataset))
-    elif learned is not None and learned.dataset is not None:
-        dataset = learned.dataset  # the cameras and the gripper opening the network was trained with
+    elif learned and learned[0].dataset is not None:
+        dataset = learned[0].dataset  # the cameras and the gripper opening the network was trained with
     else:
         dataset = DatasetConfig(samples=1)
     episode = build(EpisodeConfig, parse_overrides(args.set), where="episode")
     root = Path(args.out or f"runs/evaluate/{args.scenes}-seed{args.seed}")
     uri = None if args.no_mlflow else resolve_tracking_uri(args.tracking_uri)
     summaries = []
+    oracle = OracleController(**dataset.clf_scales)
+    controllers = []
     for name in names:
-        controller = learned if name == "learned" else OracleController(**dataset.clf_scales)
-        tag = (
-            controller.name
-            if name == "oracle"
-            else f"{controller.name}-{Path(learned.checkpoint).parent.name}"
-        )
+        if name == "oracle":
+            controllers.append((oracle, oracle.name))
+        for model in learned if name != "oracle" else ():
+            controller = model if name == "learned" else TeacherForced(model, oracle)
+            controllers.append((controller, f"{controller.name}-{Path(model.checkpoint).parent.name}"))
+    for controller, tag in controllers:
         out = root / f"{tag}-scene{dataset.fingerprint()[:8]}-n{args.episodes}"  # one folder per setting
         summary = evaluate(
             controller, dataset, args.episodes, args.seed, args.scenes, out, episode,
             record=args.record, progress=not args.quiet,
         )  # fmt: skip
         if uri is not None:
-            training = learned.training_run_id if name == "learned" else None
+            training = getattr(controller, "training_run_id", None)
             summary["mlflow_run_id"] = log_to_mlflow(summary, out, uri, training)
         print(
             f"{controller.name}: {out}/summary.json"
@@ -332,9 +366,12 @@ def build_parser() -> argparse.ArgumentParser:
         f.set_defaults(func=func)
 
     v = sub.add_parser("evaluate", help="closed-loop reaching and grasping episodes in pybullet")
-    v.add_argument("--controller", action="append", choices=("oracle", "learned"),
-                   help="repeat to compare several on the same scenes (default oracle)")  # fmt: skip
-    v.add_argument("--checkpoint", help="a training checkpoint, or 'latest' (under runs/checkpoints)")
+    v.add_argument("--controller", action="append", choices=("oracle", "learned", "teacher"),
+                   help="repeat to compare several on the same scenes (default oracle); teacher: the "
+                        "oracle drives and the checkpoint only predicts (shadow diagnostics)")  # fmt: skip
+    v.add_argument("--checkpoint", action="append",
+                   help="a training checkpoint, 'latest' (under runs/checkpoints), or a training config "
+                        "(its run's last checkpoint); repeat to evaluate several")  # fmt: skip
     v.add_argument("--mode", choices=("stereo", "mono"), help="refuse a checkpoint of the other mode")
     v.add_argument("--episodes", type=int, default=200)
     v.add_argument("--seed", type=int, default=0)
@@ -364,8 +401,12 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a sweep-file key")
     w.set_defaults(func=cmd_sweep)
 
-    c = sub.add_parser("compare", help="train and evaluate stereo and mono on the same data and seeds")
-    c.add_argument("--config", required=True, help="training config (its data.mode is set to each variant)")
+    c = sub.add_parser(
+        "compare", help="train and evaluate stereo and mono, per head, on the same data and seeds"
+    )
+    c.add_argument("--config", required=True, action="append",
+                   help="training config of one head (its data.mode is set to each mode); repeat for "
+                        "several heads, on the same data")  # fmt: skip
     c.add_argument("--seeds", type=int, default=2)
     c.add_argument("--episodes", type=int, default=20, help="held-out closed-loop episodes per model")
     c.add_argument("--out", default="runs/compare", help="report folder")

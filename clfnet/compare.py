@@ -1,7 +1,8 @@
-"""Stereo versus monocular (``clfnet compare``, ``make compare``): the thesis's open question.
+"""Stereo versus monocular, for each head (``clfnet compare``, ``make compare``).
 
-Both variants train on the same data with the same config, budget and seeds (only
-``data.mode`` differs), are measured on the same validation split (unweighted metrics) and in the
+Each ``--config`` is one head's recipe (its ``model.head``: the thesis's or the grasp head);
+every recipe trains in both modes on the same data with the same budget and seeds (only
+``data.mode`` differs), is measured on the same validation split (unweighted metrics) and in the
 same held-out closed-loop scenes, and the results go to a Markdown report and to an MLflow parent
 run whose children are the training runs: mean +- std over seeds, training time, inference rate.
 """
@@ -17,11 +18,12 @@ import numpy as np
 from clfnet.data.config import merge
 
 VAL_METRICS = ("val/mse_V", "val/mse_dV", "val/cosine", "val/descent_fraction")
-LOOP_METRICS = ("reach_rate", "grasp_rate", "V_decrease_fraction")
+LOOP_METRICS = ("reach_rate", "grasp_rate", "V_decrease_fraction", "shadow_cosine_mean",
+                "shadow_target_error_median_m")  # fmt: skip
 MODES = ("stereo", "mono")
 
 
-def compare(config_path: str, seeds: int, episodes: int, overrides: dict, episode_overrides: dict,
+def compare(config_paths: list[str], seeds: int, episodes: int, overrides: dict, episode_overrides: dict,
             out_dir: str | Path, tracking_uri: str | None = None) -> dict:  # fmt: skip
     import mlflow
 
@@ -34,7 +36,10 @@ def compare(config_path: str, seeds: int, episodes: int, overrides: dict, episod
     if seeds < 1 or episodes < 1:
         raise ValueError("--seeds and --episodes must be at least 1")
     episode = build(EpisodeConfig, episode_overrides, where="episode")
-    base = load_config(config_path, overrides)  # a bad config fails before anything runs
+    bases = [load_config(path, overrides) for path in config_paths]  # a bad config fails before anything runs
+    if len({str(Path(b.data.path).resolve()) for b in bases}) > 1:
+        raise ValueError("the --config files train on different data.path: compare variants on the same data")
+    base = bases[0]
     uri = resolve_tracking_uri(tracking_uri or base.run.tracking_uri, base.run.root)
     check_tracking(uri)
     client = mlflow.MlflowClient(uri)
@@ -42,29 +47,32 @@ def compare(config_path: str, seeds: int, episodes: int, overrides: dict, episod
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     rows = []
-    for mode in MODES:
-        for seed in range(seeds):
-            cfg = load_config(
-                config_path,
-                merge(overrides, {"data": {"mode": mode}, "trainer": {"seed": seed, "progress_bar": False},
-                                  "run": {"experiment": experiment, "tracking_uri": uri}}),
-            )  # fmt: skip
-            start = time.perf_counter()
-            result = fit(cfg)
-            seconds = time.perf_counter() - start
-            run = client.get_run(result.run_id)
-            row = {"mode": mode, "seed": seed, "run_id": result.run_id, "train_s": seconds,
-                   **{k: run.data.metrics.get(k) for k in VAL_METRICS}}  # fmt: skip
-            controller = LearnedController.load(result.best_checkpoint or result.last_checkpoint)
-            summary = evaluate(
-                controller, controller.dataset, episodes, 0, "heldout", out / f"{mode}-seed{seed}", episode,
-                record=1, progress=False,
-            )  # fmt: skip
-            row.update({k: summary[k] for k in LOOP_METRICS})
-            row["inference_hz"] = 1000 / summary["step_ms"]["inference"]
-            row["loop_hz"] = summary["control_rate_hz"]
-            rows.append(row)
-    return write_report(rows, out, client, experiment, config_path, episodes, uri)
+    for config_path, head_config in zip(config_paths, bases, strict=True):
+        head = head_config.model.head
+        for mode in MODES:
+            for seed in range(seeds):
+                cfg = load_config(
+                    config_path,
+                    merge(overrides, {"data": {"mode": mode}, "trainer": {"seed": seed, "progress_bar": False},
+                                      "run": {"experiment": experiment, "tracking_uri": uri}}),
+                )  # fmt: skip
+                start = time.perf_counter()
+                result = fit(cfg)
+                seconds = time.perf_counter() - start
+                run = client.get_run(result.run_id)
+                row = {"variant": f"{head}-{mode}", "head": head, "mode": mode, "seed": seed,
+                       "run_id": result.run_id, "train_s": seconds,
+                       **{k: run.data.metrics.get(k) for k in VAL_METRICS}}  # fmt: skip
+                controller = LearnedController.load(result.best_checkpoint or result.last_checkpoint)
+                summary = evaluate(
+                    controller, controller.dataset, episodes, 0, "heldout", out / f"{head}-{mode}-seed{seed}",
+                    episode, record=1, progress=False,
+                )  # fmt: skip
+                row.update({k: summary.get(k) for k in LOOP_METRICS})
+                row["inference_hz"] = 1000 / summary["step_ms"]["inference"]
+                row["loop_hz"] = summary["control_rate_hz"]
+                rows.append(row)
+    return write_report(rows, out, client, experiment, config_paths, episodes, uri)
 
 
 def _mean_std(values) -> str:
@@ -74,37 +82,39 @@ def _mean_std(values) -> str:
     return f"{v.mean():.4g} ± {v.std(ddof=1):.2g}" if len(v) > 1 else f"{v[0]:.4g}"
 
 
-def write_report(rows, out: Path, client, experiment: str, config_path: str, episodes: int, uri: str) -> dict:
+def write_report(rows, out: Path, client, experiment: str, config_paths, episodes: int, uri: str) -> dict:
     from mlflow.entities import Metric
 
     columns = [*VAL_METRICS, *LOOP_METRICS, "train_s", "inference_hz", "loop_hz"]
-    seeds = len(rows) // len(MODES)
+    variants = list(dict.fromkeys(r["variant"] for r in rows))
+    seeds = len({r["seed"] for r in rows})
+    configs = ", ".join(f"`{p}`" for p in config_paths)
     lines = [
-        f"# Stereo versus monocular: `{config_path}`, {seeds} seed(s), {episodes} held-out episodes each",
+        f"# Stereo versus monocular per head: {configs}, {seeds} seed(s), {episodes} held-out episodes each",
         "",
-        "| metric | " + " | ".join(MODES) + " |",
-        "|---|" + "---|" * len(MODES),
+        "| metric | " + " | ".join(variants) + " |",
+        "|---|" + "---|" * len(variants),
     ]
     for col in columns:
-        cells = [_mean_std(r[col] for r in rows if r["mode"] == m) for m in MODES]
+        cells = [_mean_std(r[col] for r in rows if r["variant"] == v) for v in variants]
         lines.append(f"| {col} | " + " | ".join(cells) + " |")
     lines += ["", "Mean ± standard deviation over seeds; the runs:", ""]
-    lines += [f"- {r['mode']} seed {r['seed']}: MLflow run {r['run_id']}" for r in rows]
+    lines += [f"- {r['variant']} seed {r['seed']}: MLflow run {r['run_id']}" for r in rows]
     report = "\n".join(lines) + "\n"
     (out / "report.md").write_text(report)
     (out / "rows.json").write_text(json.dumps(rows, indent=2))
     experiment_id = client.get_experiment_by_name(experiment).experiment_id
-    parent = client.create_run(experiment_id, tags={"mlflow.runName": "compare-stereo-mono"})
+    parent = client.create_run(experiment_id, tags={"mlflow.runName": "compare-" + "-".join(variants)})
     pid = parent.info.run_id
     now = int(time.time() * 1000)
     metrics = []
-    for m in MODES:
+    for v in variants:
         for col in columns:
-            v = [r[col] for r in rows if r["mode"] == m and r[col] is not None]
-            if v:
-                metrics.append(Metric(f"{m}/{col.replace('/', '_')}", float(np.mean(v)), now, 0))
+            values = [r[col] for r in rows if r["variant"] == v and r[col] is not None]
+            if values:
+                metrics.append(Metric(f"{v}/{col.replace('/', '_')}", float(np.mean(values)), now, 0))
     client.log_batch(pid, metrics=metrics)
-    client.log_param(pid, "config", config_path)
+    client.log_param(pid, "configs", ",".join(config_paths))
     client.log_param(pid, "episodes", episodes)
     for r in rows:
         client.set_tag(r["run_id"], "mlflow.parentRunId", pid)

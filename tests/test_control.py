@@ -42,14 +42,15 @@ def test_oracle_reaches_grasps_and_v_falls_at_every_step():
     assert r.grasped and r.lift >= config.lift_success
 
 
-def test_without_a_grasp_the_cube_stays_and_a_timeout_is_recorded():
-    # Too little time to reach: a time-out, no grasp, the cube where it was.
+def test_a_timeout_far_above_the_cube_grasps_air_and_the_cube_stays():
+    # Too little time to reach: a time-out; the grasp is still attempted, closes 0.3 m above the cube.
     config = EpisodeConfig(time_limit=0.2)
     scenario = above_cube(height=0.3)
     with Scene(DATASET.sim) as scene:
         r = run_episode(scene, scenario, OracleController(), config, DATASET)
         cube_after = scene.cube_poses()[0]
-    assert r.outcome == "timeout" and not r.reached and not r.grasped and r.lift is None
+    assert r.outcome == "timeout" and not r.reached and r.grasp_attempted
+    assert not r.grasped and r.lift == 0.0
     assert r.steps == 6
     np.testing.assert_allclose(cube_after[:3], scenario.cubes[0, :3], atol=1e-3)
 
@@ -155,7 +156,7 @@ def test_learned_controller_runs_end_to_end(tiny_checkpoint, tiny_config, tmp_pa
     summary = evaluate(
         controller, controller.dataset, 1, 0, "heldout", tmp_path, config, record=1, progress=False
     )
-    assert summary["controller"] == "learned-stereo" and summary["control_steps"] > 0
+    assert summary["controller"] == "learned-thesis-stereo" and summary["control_steps"] > 0
     assert summary["step_ms"]["render"] > 0 and summary["step_ms"]["inference"] > 0
     row = json.loads((tmp_path / "episodes.jsonl").read_text().splitlines()[1])
     assert len(row["V_pred"]) == row["steps"] and all(math.isfinite(v) for v in row["V_pred"])

@@ -139,11 +139,15 @@ def test_bad_sweep_files_fail_clearly(tmp_path, tiny_store):
         assert result.returncode == 2 and message in result.stderr, (extra, result.stderr)
 
 
-def test_compare_trains_and_evaluates_both_variants(tiny_store, tmp_path):
+def test_compare_trains_and_evaluates_both_modes_of_both_heads(tiny_store, tmp_path):
     base = write_sweep(tmp_path, tiny_store).parent / "base.yaml"
+    grasp = tmp_path / "grasp.yaml"
+    grasp.write_text(yaml.safe_dump({**yaml.safe_load(base.read_text()),
+                                     "model": {"init": "none", "head": "grasp", "pool": "spatial_softmax"}}))  # fmt: skip
     out = tmp_path / "compare"
     result = subprocess.run(
-        [sys.executable, "-m", "clfnet", "compare", "--config", str(base), "--seeds", "1", "--episodes", "1",
+        [sys.executable, "-m", "clfnet", "compare", "--config", str(base), "--config", str(grasp),
+         "--seeds", "1", "--episodes", "1",
          "--set", "trainer.max_epochs=1", "--set", f"run.root={tmp_path / 'runs'}",
          "--episode-set", "time_limit=0.2", "--out", str(out)],
         capture_output=True, text=True, timeout=600,
@@ -153,9 +157,12 @@ def test_compare_trains_and_evaluates_both_variants(tiny_store, tmp_path):
     for row in ("| val/mse_dV |", "| reach_rate |", "| train_s |", "| inference_hz |"):
         assert row in report
     rows = __import__("json").loads((out / "rows.json").read_text())
-    assert [(r["mode"], r["seed"]) for r in rows] == [("stereo", 0), ("mono", 0)]
+    variants = ["thesis-stereo", "thesis-mono", "grasp-stereo", "grasp-mono"]
+    assert [r["variant"] for r in rows] == variants
+    assert f"| metric | {' | '.join(variants)} |" in report
     assert all(r["val/mse_dV"] is not None and r["inference_hz"] > 0 for r in rows)
     client = MlflowClient(f"sqlite:///{tmp_path}/runs/mlflow.db")
     parent = client.get_run(rows[0]["run_id"]).data.tags["mlflow.parentRunId"]
-    assert client.get_run(rows[1]["run_id"]).data.tags["mlflow.parentRunId"] == parent
-    assert "stereo/val_mse_dV" in client.get_run(parent).data.metrics
+    assert all(client.get_run(r["run_id"]).data.tags["mlflow.parentRunId"] == parent for r in rows)
+    assert rows[2]["shadow_target_error_median_m"] is not None  # the grasp head's shadow diagnostics
+    assert "thesis-stereo/val_mse_dV" in client.get_run(parent).data.metrics

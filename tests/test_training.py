@@ -50,7 +50,7 @@ def test_backbone_runs_once_per_image_and_shapes(mode, views, width):
     model = ClfRegressor(mode, init="none")
     assert model.head[0].in_features == width and model.head[-1].out_features == 7
     calls = []
-    model.backbone.register_forward_hook(lambda m, inp, out: calls.append(inp[0].shape[0]))
+    model.encoder.backbone.register_forward_hook(lambda m, inp, out: calls.append(inp[0].shape[0]))
     images = torch.randn(3, views, 3, 64, 64)
     out = model(images, torch.randn(3, 7, 72))
     assert out.shape == (3, 7, 7)
@@ -64,7 +64,7 @@ def test_image_features_are_shared_by_the_seven_rows():
     images, rows = torch.randn(2, 2, 3, 64, 64), torch.randn(2, 7, 72)
     out = model(images, rows)
     with torch.no_grad():
-        feats = model.image_features(images)
+        feats = model.features(images)
         for r in range(7):
             expected = model.head(torch.cat([feats, rows[:, r]], -1))
             torch.testing.assert_close(out[:, r], expected)

@@ -1,8 +1,12 @@
 """Controllers for closed-loop episodes: each returns V and dV/dtheta for an observation.
 
 ``OracleController`` differentiates the true cLf of the true state (``clfnet.lyapunov``): the
-upper bound. ``LearnedController`` runs a trained checkpoint on the rendered images and the
-joint angles, exactly as in validation (deterministic pad-and-resize, then the network).
+upper bound. ``LearnedController`` runs a trained checkpoint (either head, either pooling, images
+or the true state) on the rendered images and the joint angles, exactly as in validation
+(deterministic pad-and-resize, then the network); the grasp head's min runs over the cubes it
+predicts present. ``TeacherForced`` lets the oracle drive while the learned model only predicts:
+its shadow diagnostics are the model's accuracy on the oracle's own trajectories, which tells
+on-distribution error apart from the drift that compounds when the model drives.
 """
 
 from __future__ import annotations
@@ -13,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from clfnet.control.episode import Observation
+from clfnet.control.episode import Observation, Prediction
 from clfnet.data.augment import AugmentConfig, prepare_images
 from clfnet.data.config import DatasetConfig
 from clfnet.lyapunov import DEFAULT_APPROACH_SCALE, DEFAULT_POSITION_SCALE, cube_clf
@@ -22,6 +26,7 @@ from clfnet.lyapunov import DEFAULT_APPROACH_SCALE, DEFAULT_POSITION_SCALE, cube
 class OracleController:
     name = "oracle"
     views: tuple[str, ...] = ()
+    prediction = None
 
     def __init__(
         self, position_scale: float = DEFAULT_POSITION_SCALE, approach_scale: float = DEFAULT_APPROACH_SCALE
@@ -41,12 +46,19 @@ class LearnedController:
         self.module = module.eval().to(self.device)
         hp = module.hparams
         self.mode = hp["mode"]
-        self.name = f"learned-{self.mode}"
+        self.head, self.pool = hp.get("head", "thesis"), hp.get("pool", "avg")
+        self.perception = hp.get("perception", "images")
+        self.name = f"learned-{self.head}-{self.mode}" + (
+            "-true_state" if self.perception == "true_state" else ""
+        )
         self.views = ("left", "right") if self.mode == "stereo" else ("left",)
+        if self.perception == "true_state":
+            self.views = ()
         self.augment = AugmentConfig(size=int(hp.get("image_size", 224)))
         self.dataset = dataset
         self.checkpoint = checkpoint
         self.training_run_id = None
+        self.prediction: Prediction | None = None
 
     @classmethod
     def load(cls, checkpoint: str | Path, device: str = "cpu", mode: str | None = None) -> LearnedController:
@@ -66,8 +78,40 @@ class LearnedController:
 
     @torch.inference_mode()
     def __call__(self, obs: Observation) -> tuple[float, np.ndarray]:
-        images = np.stack([obs.images[v] for v in self.views])[None]  # (1, views, H, W, 3)
-        x = prepare_images(torch.from_numpy(images).to(self.device), self.augment, train=False)
+        x, cubes, present = None, None, None
+        if self.views:
+            images = np.stack([obs.images[v] for v in self.views])[None]  # (1, views, H, W, 3)
+            x = prepare_images(torch.from_numpy(images).to(self.device), self.augment, train=False)
+        else:  # true-state perception: the ablation reads the simulator's cube poses
+            cubes = torch.from_numpy(np.asarray(obs.cubes, dtype=np.float64))[None].to(self.device)
+            present = torch.from_numpy(np.asarray(obs.present, dtype=bool))[None].to(self.device)
         joints = torch.from_numpy(np.asarray(obs.theta, dtype=np.float64))[None].to(self.device)
-        out = self.module(x, joints)[0, 0].double().cpu()
-        return float(out[0]), out[1:].numpy()
+        out, pred = self.module(x, joints, cubes, present)
+        out = out[0, 0].double().cpu()
+        V, dV = float(out[0]), out[1:].numpy()
+        self.prediction = Prediction(V, dV)
+        if pred is not None:
+            from clfnet.models.grasp import predicted_present
+
+            self.prediction.cubes = self.module.model.cube_poses(pred)[0].cpu().numpy()
+            self.prediction.present = predicted_present(pred.logit)[0].cpu().numpy()
+        return V, dV
+
+
+class TeacherForced:
+    """The oracle drives; ``learned`` predicts at every step (``prediction``) and is not followed."""
+
+    def __init__(self, learned: LearnedController, oracle: OracleController):
+        self.learned, self.oracle = learned, oracle
+        self.name = f"teacher-{learned.name}"
+        self.views = learned.views
+        self.checkpoint = learned.checkpoint
+        self.training_run_id = learned.training_run_id
+
+    @property
+    def prediction(self) -> Prediction | None:
+        return self.learned.prediction
+
+    def __call__(self, obs: Observation) -> tuple[float, np.ndarray]:
+        self.learned(obs)
+        return self.oracle(obs)

@@ -11,8 +11,19 @@ An episode (SPEC §4):
    ``reach_angle_deg`` of a grasp frame of a present cube, and fails on a time-out, a collision
    of the robot with the table (or the floor, the wall, the pedestal, itself), a joint limit, or
    a cube knocked over.
-3. Grasp, after a reach: the fingers close, the arm lifts the tool ``lift_height`` m; the grasp
-   succeeds when the cube rose with the gripper by at least ``lift_success`` m.
+   The reach phase also ends when the servo has *converged* (real-robot practice, Zhuang 2019,
+   LyRN: close the gripper when the servo settles, not when a 2 cm / 10 degree test passes):
+   the commanded joint speed below ``converge_speed`` or the controller's V below
+   ``converge_V`` for ``converge_dwell`` s.
+3. Grasp, unless the reach phase failed (a collision, a joint limit, a knocked cube): after a
+   reach, a convergence or a time-out, the fingers close on the nearest present cube and the
+   arm lifts the tool ``lift_height`` m; the grasp succeeds when that cube rose with the
+   gripper by at least ``lift_success`` m. Reach (strict) and grasp (lifted) are reported apart.
+
+Shadow diagnostics: a controller that carries a learned model's ``prediction`` (``V``, ``dV``
+and, for the grasp head, the predicted cubes) is compared at every step with the true state the
+simulator knows: the cosine of predicted and true dV, whether following it makes the true V
+fall (descent), and the error of the predicted target cube (m, degrees modulo 90).
 
 Scenes come in two kinds: ``train`` uses the cube layout of dataset sample ``index`` of a
 dataset with this seed (layouts the network saw), ``heldout`` layouts from a random stream no
@@ -63,6 +74,13 @@ class EpisodeConfig:
     start_elbow: tuple[float, float] = (0.5, 2.6)  # rad: bent up, as at home (pi/2), not straight
     start_border: float = 0.05  # the tool point lies this fraction of the image away from its border
     start_attempts: int = 200
+    # Convergence: the largest commanded joint speed below converge_speed (rad/s), or the
+    # controller's V below converge_V (5e-4: 5.6 mm across the tool axis, or 1.3 degrees), held
+    # converge_dwell s; converge_dwell <= 0 turns the stop off. The oracle passes the reach test
+    # at V of about 2e-3 and 0.035 rad/s (tests/test_control.py), so it still stops by reaching.
+    converge_speed: float = 0.01
+    converge_V: float = 5e-4
+    converge_dwell: float = 0.3
 
     def check(self) -> None:
         if not (self.control_period > 0 and self.physics_substeps >= 1 and self.time_limit > 0):
@@ -71,6 +89,8 @@ class EpisodeConfig:
             raise ValueError("reach thresholds and max_speed must be positive")
         if not 0 < self.lift_success <= self.lift_height:
             raise ValueError("lift_success must be positive and at most lift_height")
+        if not (self.converge_speed >= 0 and self.converge_V >= 0):
+            raise ValueError("converge_speed and converge_V must be >= 0")
         lo, hi = self.start_height
         if not 0 < lo <= hi:
             raise ValueError(f"start_height {self.start_height} must be a positive range")
@@ -98,20 +118,35 @@ class Observation:
     present: np.ndarray
 
 
+@dataclass
+class Prediction:
+    """What a learned model predicted at one step: V, dV (6,) and, for the grasp head, the cube
+    poses ``(3, 7)`` and presence ``(3,)`` it predicted. Read by the shadow diagnostics."""
+
+    V: float
+    dV: np.ndarray
+    cubes: np.ndarray | None = None
+    present: np.ndarray | None = None
+
+
 class Controller(Protocol):
     name: str
     views: tuple[str, ...]  # cameras rendered for it every step; () renders nothing
+    prediction: Prediction | None  # a learned model's prediction at the last call; None for the oracle
 
     def __call__(self, obs: Observation) -> tuple[float, np.ndarray]:
-        """V and dV/dtheta (6,) at the observed state."""
+        """V and dV/dtheta (6,) at the observed state: what the arm follows."""
 
 
 @dataclass
 class EpisodeResult:
     index: int
-    outcome: str  # "reached" or the failure: "timeout", "collision:<what>", "joint_limit", "cube_knocked"
+    # How the reach phase ended: "reached", "converged", "timeout", or a failure:
+    # "collision:<what>", "joint_limit", "cube_knocked" (no grasp is attempted after a failure).
+    outcome: str
     reached: bool
     grasped: bool
+    grasp_attempted: bool
     time_to_reach: float | None  # s simulated
     position_error: float  # m, at the end of the reach phase, to the nearest present cube's grasp frame
     angle_error_deg: float
@@ -123,11 +158,53 @@ class EpisodeResult:
     V: list[float] = field(default_factory=list)  # true V at every control step
     V_pred: list[float] = field(default_factory=list)  # the controller's V
     timing: dict[str, float] = field(default_factory=dict)  # s in total: render, inference, physics
+    # Shadow diagnostics of a learned model, per control step (empty for the oracle):
+    shadow_cosine: list[float] = field(default_factory=list)  # cos(predicted dV, true dV)
+    shadow_descent: list[bool] = field(default_factory=list)  # true dV . predicted dV > 0
+    shadow_target_error_m: list[float] = field(default_factory=list)  # predicted target cube's position
+    shadow_target_error_deg: list[float] = field(default_factory=list)  # ... and yaw (mod 90) error
+    # When recorded: per step theta, the true cubes, the predicted dV and cubes (to recompute the above).
+    states: list[dict] = field(default_factory=list)
     frames: list[np.ndarray] = field(default_factory=list)  # left images, when recorded
 
     def summary(self) -> dict:
         """Everything but the frames, JSON-ready."""
         return {f.name: getattr(self, f.name) for f in fields(self) if f.name != "frames"}
+
+
+FAILED = ("collision", "joint_limit", "cube_knocked")
+
+
+def failed(outcome: str) -> bool:
+    """Whether a reach phase that ended so is a failure (no grasp follows)."""
+    return outcome.split(":")[0] in FAILED
+
+
+def _yaw_mod90_deg(a: np.ndarray, b: np.ndarray) -> float:
+    """|yaw difference| (deg) of two cube orientations (xyzw) modulo 90 degrees."""
+    from clfnet.models.grasp import yaw_of
+
+    d = 4 * float(yaw_of(torch.as_tensor(a)) - yaw_of(torch.as_tensor(b)))
+    return math.degrees(abs(math.atan2(math.sin(d), math.cos(d)))) / 4
+
+
+def shadow_metrics(theta, cubes, present, prediction: Prediction, scales: dict) -> dict:
+    """The shadow diagnostics of one step from the true state and a learned model's prediction."""
+    true = cube_clf(theta, cubes, present, **scales)
+    dV, dV_hat = true.dV.numpy(), np.asarray(prediction.dV, dtype=float)
+    norm = np.linalg.norm(dV) * np.linalg.norm(dV_hat)
+    out = {
+        "cosine": float(dV @ dV_hat / norm) if norm > 0 else 0.0,
+        "descent": bool(dV @ dV_hat > 0),
+    }
+    if prediction.cubes is not None:
+        target = int(cube_clf(theta, prediction.cubes, prediction.present, **scales).target)
+        if present[target]:
+            out["target_error_m"] = float(np.linalg.norm(prediction.cubes[target, :3] - cubes[target, :3]))
+            out["target_error_deg"] = _yaw_mod90_deg(prediction.cubes[target, 3:], cubes[target, 3:])
+        else:  # it heads for a cube that is not there
+            out["target_error_m"], out["target_error_deg"] = math.inf, math.inf
+    return out
 
 
 def draw_scenario(
@@ -230,7 +307,11 @@ def run_episode(
     start = cube_clf(scenario.start, scenario.cubes, present, **dataset.clf_scales)
     timing = {"render": 0.0, "inference": 0.0, "physics": 0.0}
     V_true, V_pred, frames = [], [], []
+    shadow: dict[str, list] = {"cosine": [], "descent": [], "target_error_m": [], "target_error_deg": []}
+    states: list[dict] = []
     steps = int(round(config.time_limit / config.control_period))
+    dwell = int(round(config.converge_dwell / config.control_period)) if config.converge_dwell > 0 else 0
+    settled = 0  # consecutive steps below the convergence thresholds
     outcome, reached_at, reached_cube = "timeout", None, None
     for step in range(steps + 1):
         theta, cubes = scene.joint_angles(), scene.cube_poses()
@@ -244,6 +325,9 @@ def run_episode(
         if failure is not None or step == steps:
             outcome = failure or "timeout"
             break
+        if dwell and settled >= dwell:
+            outcome = "converged"
+            break
         t0 = time.perf_counter()
         images = {name: scene.render(name)[0] for name in controller.views}
         t1 = time.perf_counter()
@@ -253,6 +337,18 @@ def run_episode(
             frames.append(images["left"] if "left" in images else scene.render("left")[0])
         V_pred.append(float(V))
         velocity = velocity_command(torch.tensor(max(float(V), 0.0)), torch.as_tensor(dV), config.max_speed)
+        settled = (
+            settled + 1 if (velocity.abs().max() < config.converge_speed or V < config.converge_V) else 0
+        )
+        prediction = getattr(controller, "prediction", None)
+        if prediction is not None:
+            for key, value in shadow_metrics(theta, cubes, present, prediction, dataset.clf_scales).items():
+                shadow[key].append(value)
+            if record:
+                states.append({"theta": theta.tolist(), "cubes": cubes.tolist(),
+                               "dV_pred": np.asarray(prediction.dV).tolist(),
+                               "cubes_pred": None if prediction.cubes is None else prediction.cubes.tolist(),
+                               "present_pred": None if prediction.present is None else prediction.present.tolist()})  # fmt: skip
         scene.drive_arm(velocity.numpy())
         scene.step(config.physics_substeps)
         timing["render"] += t1 - t0
@@ -269,6 +365,7 @@ def run_episode(
         outcome=outcome,
         reached=outcome == "reached",
         grasped=False,
+        grasp_attempted=not failed(outcome),
         time_to_reach=None if reached_at is None else reached_at * config.control_period,
         position_error=float(position[nearest]),
         angle_error_deg=float(angle[nearest]),
@@ -280,9 +377,14 @@ def run_episode(
         V=V_true,
         V_pred=V_pred,
         timing=timing,
+        shadow_cosine=shadow["cosine"],
+        shadow_descent=shadow["descent"],
+        shadow_target_error_m=shadow["target_error_m"],
+        shadow_target_error_deg=shadow["target_error_deg"],
+        states=states,
         frames=frames,
     )
-    if result.reached:
+    if result.grasp_attempted:
         result.lift = grasp_and_lift(scene, nearest, config, record, frames)
         result.grasped = result.lift >= config.lift_success
     return result

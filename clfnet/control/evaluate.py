@@ -43,10 +43,10 @@ def summarise(rows: list[dict], config: EpisodeConfig) -> dict:
     grasped = sum(r["grasped"] for r in rows)
     steps = sum(r["steps"] for r in rows)
     timing = {k: sum(r["timing"][k] for r in rows) for k in ("render", "inference", "physics")}
-    failures: dict[str, int] = {}
+    stops: dict[str, int] = {}
     for r in rows:
-        if not r["reached"]:
-            failures[r["outcome"]] = failures.get(r["outcome"], 0) + 1
+        stops[r["outcome"]] = stops.get(r["outcome"], 0) + 1
+    failures = {k: v for k, v in stops.items() if k not in ("reached", "converged")}
     per_step_ms = {k: 1000 * v / max(steps, 1) for k, v in timing.items()}
     loop_s = sum(timing.values()) / max(steps, 1)
     return {
@@ -68,6 +68,9 @@ def summarise(rows: list[dict], config: EpisodeConfig) -> dict:
             else None
         ),
         "failures": failures,
+        "stops": stops,
+        "grasp_attempts": sum(r.get("grasp_attempted", r["reached"]) for r in rows),
+        **_shadow_summary(rows),
         "control_steps": steps,
         "V_decrease_fraction": sum(r["decreasing_steps"] for r in rows) / max(steps, 1),
         "V_decrease_fraction_reached": (
@@ -83,6 +86,29 @@ def summarise(rows: list[dict], config: EpisodeConfig) -> dict:
             else None
         ),
     }
+
+
+def _shadow_summary(rows: list[dict]) -> dict:
+    """Means over every control step of every episode of the learned model's shadow metrics."""
+    cosine = [c for r in rows for c in r.get("shadow_cosine", [])]
+    if not cosine:
+        return {}
+    descent = [d for r in rows for d in r["shadow_descent"]]
+    out = {"shadow_cosine_mean": float(np.mean(cosine)), "shadow_descent_fraction": float(np.mean(descent))}
+    error_m = np.array([e for r in rows for e in r["shadow_target_error_m"]], dtype=float)
+    if len(error_m):
+        error_deg = np.array([e for r in rows for e in r["shadow_target_error_deg"]], dtype=float)
+        real = np.isfinite(error_m)
+        out["shadow_phantom_target_fraction"] = float(1 - real.mean())  # heading for an absent cube
+        if real.any():
+            out["shadow_target_error_median_m"] = float(np.median(error_m[real]))
+            out["shadow_target_error_p90_m"] = float(np.percentile(error_m[real], 90))
+            out["shadow_target_error_median_deg"] = float(np.median(error_deg[real]))
+        final = [r["shadow_target_error_m"][-1] for r in rows if r["shadow_target_error_m"]]
+        final = np.array(final, dtype=float)
+        if np.isfinite(final).any():
+            out["shadow_final_target_error_median_m"] = float(np.median(final[np.isfinite(final)]))
+    return out
 
 
 def _gif(path: Path, result: EpisodeResult, period: float) -> None:
@@ -108,7 +134,7 @@ def _gif(path: Path, result: EpisodeResult, period: float) -> None:
         draw.line([(w + x, y) for x, y in zip(xs, ys, strict=True)], fill="steelblue", width=2)
         j = min(k, len(V) - 1)
         draw.ellipse([w + xs[j] - 3, ys[j] - 3, w + xs[j] + 3, ys[j] + 3], fill="red")
-        phase = "reach" if k < len(V) - 1 else ("grasp" if result.reached else result.outcome)
+        phase = "reach" if k < len(V) - 1 else ("grasp" if result.grasp_attempted else result.outcome)
         draw.text(
             (w + pad + 4, 2), f"t={min(k, len(V) - 1) * period:.2f}s V={V[j]:.3f} {phase}", fill="black"
         )
@@ -123,14 +149,14 @@ def _plot_V(path: Path, rows: list[dict], period: float, title: str) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(7, 4))
-    colours = {"reached": "tab:green", "timeout": "tab:orange"}
+    colours = {"reached": "tab:green", "converged": "tab:blue", "timeout": "tab:orange"}
     for r in rows:
         t = np.arange(len(r["V"])) * period
         ax.plot(t, np.maximum(r["V"], 1e-5), lw=0.8, alpha=0.6, color=colours.get(r["outcome"], "tab:red"))
     ax.set_yscale("log")
     ax.set_xlabel("time (s, simulated)")
     ax.set_ylabel("true V")
-    ax.set_title(f"{title}: green reached, orange timed out, red failed")
+    ax.set_title(f"{title}: green reached, blue converged, orange timed out, red failed", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -56,10 +56,14 @@ class ClfDataset(Dataset):
     def __getitem__(self, i: int) -> dict:
         images = self._open()
         index = int(self.indices[i])
-        item = {"index": index, "images": torch.from_numpy(np.stack([images[v][index] for v in self.views]))}
+        if self.views:
+            pixels = torch.from_numpy(np.stack([images[v][index] for v in self.views]))
+        else:  # true-state perception: no image is read
+            pixels = torch.zeros(0, dtype=torch.uint8)
+        item = {"index": index, "images": pixels}
         for key, values in self._labels.items():
             item[key] = torch.as_tensor(np.asarray(values[index]))
-        for key in ("V", "dV", "margin", "cubes"):  # labels in float32; joints stay float64 for exact FK
+        for key in ("V", "dV", "margin"):  # labels in float32; joints and cube poses stay float64 (exact FK)
             item[key] = item[key].float()
         return item
 
@@ -71,6 +75,7 @@ class DataConfig:
     val_fraction: float = 1 / 15  # the thesis: 10,000 of 150,000
     limit_train: int | None = None  # use only the first N training samples (overfit runs)
     mode: str = "stereo"
+    perception: str = "images"  # images | true_state (the cube poses instead; no image is read)
     batch_size: int = 64
     num_workers: int = 2
     augment: bool = True
@@ -95,6 +100,8 @@ class ClfDataModule(pl.LightningDataModule):
             raise ValueError(f"val_fraction must be in [0, 1), got {config.val_fraction}")
         self.config = config
         self.views = ("left", "right") if config.mode == "stereo" else ("left",)
+        if config.perception == "true_state":
+            self.views = ()
         group = store_mod.open_store(config.path)  # checks schema now, in the main process
         self.dataset_config = store_mod.config_of(group)
         self.fingerprint = store_mod.fingerprint(group)
@@ -139,6 +146,8 @@ class ClfDataModule(pl.LightningDataModule):
         )
 
     def on_after_batch_transfer(self, batch, dataloader_idx):
+        if not self.views:
+            return batch
         train = self.trainer is not None and self.trainer.training and self.config.augment
         batch["images"] = prepare_images(batch["images"], self.config.augment_config, train=train)
         return batch

@@ -1,4 +1,8 @@
-"""The Lightning module: the compound loss around a ``ClfRegressor``, and per-sample validation.
+"""The Lightning module: the compound loss around a network, and per-sample validation.
+
+``head="thesis"`` trains the thesis's ``ClfRegressor`` (SPEC §6-§7); ``head="grasp"`` trains
+``GraspRegressor``, whose V and dV are the exact cLf of its predicted cube poses, with the same
+loss on V and dV plus ``pose_weight`` times the direct pose term (``clfnet.models.grasp``).
 
 Every epoch logs, for train and val: ``loss`` (L), ``l_d``, ``l_d_V``, ``l_d_grad``, ``l_c`` and
 the unweighted ``mse_V``, ``mse_dV``, ``cosine`` and ``descent_fraction``. Every validation
@@ -17,9 +21,14 @@ import lightning.pytorch as pl
 import numpy as np
 import torch
 
-from clfnet.kinematics import siamese_descriptors, tcp_pose
+from clfnet.kinematics import joint_descriptor, siamese_descriptors, tcp_pose
 from clfnet.lit.loss import clf_loss
+from clfnet.models.grasp import GraspGeometry, GraspRegressor, pose_loss, siamese_clf
 from clfnet.models.regressor import ClfRegressor
+
+HEADS = ("thesis", "grasp")
+#: The grasp head's extra metrics, per epoch and per validation sample.
+POSE_METRICS = ("pose", "position_error_m", "yaw_error_deg", "presence_accuracy")
 
 EPOCH_METRICS = ("loss", "l_d", "l_d_V", "l_d_grad", "l_c", "mse_V", "mse_dV", "cosine", "descent")
 PER_SAMPLE = (
@@ -59,27 +68,68 @@ class ClfLitModule(pl.LightningModule):
         channels_last: bool = True,
         image_size: int = 224,
         dataset: dict | None = None,
+        head: str = "thesis",
+        pool: str = "avg",
+        perception: str = "images",
+        pose_weight: float = 0.0,
     ):
         """``image_size`` (the network's input side) and ``dataset`` (the training dataset's config,
         cameras and position scale included) are stored so that a checkpoint can be deployed in
-        the scene it was trained for (``clfnet.control``)."""
+        the scene it was trained for (``clfnet.control``); so are ``head``, ``pool`` and
+        ``perception``, so that it is rebuilt as it was trained."""
         super().__init__()
+        if head not in HEADS:
+            raise ValueError(f"model.head must be one of {', '.join(HEADS)}, got {head!r}")
+        if not (isinstance(pose_weight, int | float) and pose_weight >= 0):
+            raise ValueError(f"loss.pose_weight must be >= 0, got {pose_weight!r}")
         self.save_hyperparameters()
-        self.model = ClfRegressor(mode, init, weights_path, channels_last)
+        from clfnet.data.config import DatasetConfig
+
+        scene = DatasetConfig.from_dict(dataset) if dataset else DatasetConfig(samples=1)
+        self.clf_scales = scene.clf_scales
+        if head == "thesis":
+            self.model = ClfRegressor(mode, init, weights_path, channels_last, pool, perception)
+        else:
+            self.geometry = GraspGeometry.from_scene(scene.sim.scene)
+            self.model = GraspRegressor(
+                mode, init, weights_path, channels_last, pool, perception, self.geometry
+            )
         self._val_rows: list[dict] = []
+        self.metric_names = EPOCH_METRICS + (POSE_METRICS if head == "grasp" else ())
 
     # --- forward and loss -----------------------------------------------------------------
-    def forward(self, images: torch.Tensor, joints: torch.Tensor) -> torch.Tensor:
-        """images ``(B, V, 3, H, W)``, joints ``(B, 6)`` rad -> outputs ``(B, 7, 7)``."""
-        rows = siamese_descriptors(joints.double(), self.hparams.dtheta).to(images.dtype)
-        return self.model(images, rows)
+    def forward(self, images, joints: torch.Tensor, cubes=None, present=None, mask=None):
+        """Outputs ``(B, 7, 7)`` (V-hat and dV-hat at the 7 Siamese rows) and, for the grasp head,
+        its :class:`~clfnet.models.grasp.GraspPrediction` (else None).
+
+        images ``(B, V, 3, H, W)`` (unused with true-state perception); joints ``(B, 6)`` rad;
+        cubes ``(B, 3, 7)`` and present ``(B, 3)``: the true state, read only by true-state
+        perception. mask ``(B, 3)``: the cubes the grasp head's min runs over (training: the
+        true ones); None takes its predicted presence.
+        """
+        if self.hparams.head == "thesis":
+            rows = siamese_descriptors(joints.double(), self.hparams.dtheta).float()
+            return self.model(images, rows, cubes, present), None
+        from clfnet.models.grasp import predicted_present
+
+        pred = self.model(images, joint_descriptor(joints.double()).float(), cubes, present)
+        if mask is None:
+            mask = predicted_present(pred.logit)
+        out = siamese_clf(joints, self.model.cube_poses(pred), mask, self.hparams.dtheta, **self.clf_scales)
+        return out, pred
 
     def _terms(self, batch) -> dict:
-        out = self(batch["images"], batch["joints"])
+        grasp = self.hparams.head == "grasp"
+        out, pred = self(batch["images"], batch["joints"], batch["cubes"], batch["present"],
+                         mask=batch["present"] if grasp else None)  # fmt: skip
         h = self.hparams
         terms = clf_loss(
             out.float(), batch["V"], batch["dV"], alpha=h.alpha, beta=h.beta, gamma=h.gamma, dtheta=h.dtheta
         )
+        if grasp:
+            pose = pose_loss(pred, batch["cubes"], batch["present"], self.geometry)
+            terms.update(pose)
+            terms["loss"] = terms["loss"] + h.pose_weight * pose["pose"]
         if not torch.isfinite(terms["loss"]).all():
             bad = batch["index"][~torch.isfinite(terms["loss"])].tolist()
             raise NonFiniteLoss(
@@ -89,7 +139,8 @@ class ClfLitModule(pl.LightningModule):
 
     def _log_epoch(self, stage: str, terms: dict, batch_size: int) -> None:
         metrics = {
-            f"{stage}/{'descent_fraction' if k == 'descent' else k}": terms[k].mean() for k in EPOCH_METRICS
+            f"{stage}/{'descent_fraction' if k == 'descent' else k}": terms[k].mean()
+            for k in self.metric_names
         }
         self.log_dict(metrics, on_step=False, on_epoch=True, batch_size=batch_size, sync_dist=True)
 
@@ -101,7 +152,9 @@ class ClfLitModule(pl.LightningModule):
     def validation_step(self, batch, batch_idx):
         terms = self._terms(batch)
         self._log_epoch("val", terms, len(batch["V"]))
-        row = {k: terms[k].detach() for k in PER_SAMPLE}
+        row = {
+            k: terms[k].detach() for k in PER_SAMPLE + (POSE_METRICS if self.hparams.head == "grasp" else ())
+        }
         row["index"] = batch["index"]
         row["V_true"], row["target"], row["margin"] = batch["V"], batch["target"].long(), batch["margin"]
         row["visibility"] = batch["visibility"].flatten(1)  # (B, 3 cubes x 2 cameras)

@@ -28,6 +28,8 @@ DEFAULT_ROOT = "runs"
 
 @dataclass
 class ModelConfig:
+    head: str = "thesis"  # thesis (SPEC §6's FC head, the reproduction) | grasp (cube poses -> exact cLf)
+    pool: str = "avg"  # avg (the thesis's) | spatial_softmax (keypoints, for locating small cubes)
     init: str = "auto"  # imagenet | none | auto
     weights_path: str | None = None
 
@@ -38,6 +40,7 @@ class LossConfig:
     beta: float = 6.0
     gamma: float = 0.5
     dtheta: float = 0.05
+    pose_weight: float = 0.0  # grasp head: weight of the direct pose term (position, yaw, presence)
 
 
 @dataclass
@@ -96,13 +99,23 @@ class TrainConfig:
         d["run"] = {
             k: v for k, v in d["run"].items() if k in ("experiment",)
         }  # where it goes is not what it is
+        del d["trainer"]["progress_bar"]  # nor how it is shown
         return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()
 
     def run_name(self, dataset_hash: str = "") -> str:
-        """``run.name``, else ``<mode>-<hash of this config and of the dataset's config>``: a run
+        """``run.name``, else ``<head>-<mode>-<hash of this config and of the dataset's config>``: a run
         resumes only with the same config on the same data (a regenerated dataset starts anew)."""
         digest = hashlib.sha256((self.fingerprint() + dataset_hash).encode()).hexdigest()
-        return self.run.name or f"{self.data.mode}-{digest[:10]}"
+        return self.run.name or f"{self.model.head}-{self.data.mode}-{digest[:10]}"
+
+
+def run_checkpoint_dir(config: TrainConfig, dataset_hash: str | None = None) -> Path:
+    """Where the run of ``config`` keeps its checkpoints: ``<root>/checkpoints/<run name>``."""
+    if dataset_hash is None:
+        from clfnet.data import store
+
+        dataset_hash = store.fingerprint(store.open_store(config.data.path))["config_hash"]
+    return Path(config.run.root) / "checkpoints" / config.run_name(dataset_hash)
 
 
 def load_config(path: str | os.PathLike | None = None, overrides: dict | None = None) -> TrainConfig:
@@ -215,6 +228,16 @@ def checkpoint_hparams(ckpt: dict, path, mode: str | None = None) -> dict:
     hparams = ckpt.get("hyper_parameters")
     if not isinstance(hparams, dict) or "mode" not in hparams:
         raise ValueError(f"{path} has no clfnet hyperparameters: not a ClfLitModule checkpoint")
+    from clfnet.lit.module import HEADS
+    from clfnet.models.encoder import PERCEPTIONS, POOLS
+
+    for key, known, default in (("head", HEADS, "thesis"), ("pool", POOLS, "avg"),
+                                ("perception", PERCEPTIONS, "images")):  # fmt: skip
+        if hparams.get(key, default) not in known:
+            raise ValueError(
+                f"{path} is a checkpoint of {key} {hparams[key]!r}, which this clfnet does not know "
+                f"({', '.join(known)}): evaluate it with the clfnet version that trained it"
+            )
     if mode is not None and hparams["mode"] != mode:
         raise ValueError(f"{path} is a {hparams['mode']} checkpoint; a {mode} model was asked for")
     return hparams
@@ -227,7 +250,16 @@ def load_module(path: str | os.PathLike, mode: str | None = None):
     ckpt = read_checkpoint(path)
     hparams = checkpoint_hparams(ckpt, path, mode)
     module = ClfLitModule(**{**hparams, "init": "none", "weights_path": None})
-    module.load_state_dict(ckpt["state_dict"])
+    # Checkpoints from before the pooling option kept the backbone and its norm on the model itself.
+    renamed = {
+        "model.backbone.": "model.encoder.backbone.",
+        "model.feature_norm.": "model.encoder.feature_norm.",
+    }
+    state = {}
+    for key, value in ckpt["state_dict"].items():
+        old = next((o for o in renamed if key.startswith(o)), None)
+        state[renamed[old] + key[len(old) :] if old else key] = value
+    module.load_state_dict(state)
     return module
 
 
@@ -273,7 +305,7 @@ def fit(config: TrainConfig, extra_callbacks: list | None = None) -> FitResult:
 
     datamodule = ClfDataModule(config.data)  # checks the dataset before anything is logged
     run_name = config.run_name(datamodule.fingerprint["config_hash"])
-    run_dir = Path(config.run.root) / "checkpoints" / run_name
+    run_dir = run_checkpoint_dir(config, datamodule.fingerprint["config_hash"])
     state_file = run_dir / "run.json"
     last = run_dir / "last.ckpt"
     resume = config.run.resume and last.is_file()
@@ -285,6 +317,9 @@ def fit(config: TrainConfig, extra_callbacks: list | None = None) -> FitResult:
     pl.seed_everything(config.trainer.seed, workers=True, verbose=False)
     module = ClfLitModule(
         mode=config.data.mode,
+        head=config.model.head,
+        pool=config.model.pool,
+        perception=config.data.perception,
         init=config.model.init,
         weights_path=config.model.weights_path,
         **dataclasses.asdict(config.loss),

@@ -1,0 +1,217 @@
+"""clfnet's own head (SPEC §6, ``head: grasp``): predict where the cubes are, let the exact cLf do the rest.
+
+The thesis's head has to learn forward kinematics, a relative pose and a minimum from raw
+numbers, and does not learn them precisely enough to servo even from the true cube poses
+(issue 11). This head predicts, for each of the three cubes (their colours are distinct, so
+output slot j is always cube j), from the same features and the 72-number joint descriptor:
+
+- a presence logit;
+- its position on the table: x, y in units of the workspace's half extent about its centre.
+  The cubes rest upright, so z is the scene's prior ``table_top_z + cube_size / 2``, not predicted;
+- its yaw as ``(cos 4 psi, sin 4 psi)``: a cube and its four grasp frames look the same every
+  90 degrees, so the yaw is only defined modulo 90 degrees and this code is continuous there.
+
+V-hat and dV-hat are then :func:`clfnet.lyapunov.cube_clf` of the predicted poses at the measured
+joint angles, in float64, differentiable, for every Siamese row: exact by construction, so the
+Siamese term l_c only pays the curvature of V (as the exact labels do).
+
+Presence enters the min in two ways. In training the *true* mask is used (the labels are the
+min over the present cubes; a predicted mask would make the loss jump when a logit crosses 0,
+and the presence logit is trained by the pose term's BCE instead). In the loop the *predicted*
+mask is used (logit > 0); if no logit is positive, the most likely cube is the target.
+
+``perception="true_state"``: the head sees the true poses (``encoder.state_features``) and its
+output is their encoding plus a learned residual whose last layer starts at zero, so before
+any training it is the oracle exactly: a test of the machinery (pose decoding, yaw code, z
+prior, presence, the batched cLf).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+import torch.nn as nn
+
+from clfnet.kinematics import DESCRIPTOR_SIZE
+from clfnet.lyapunov import DEFAULT_APPROACH_SCALE, DEFAULT_POSITION_SCALE, cube_clf
+from clfnet.models.encoder import STATE_FEATURES, VIEWS, ImageEncoder, state_features
+from clfnet.models.regressor import check_perception
+
+NUM_CUBES = 3
+OUTPUTS_PER_CUBE = 5  # presence logit, x, y, cos 4 psi, sin 4 psi
+HIDDEN = (512, 512)
+#: The presence logit the true-state encoding gives a present (+) or absent (-) cube.
+STATE_LOGIT = 10.0
+#: Length (m) in whose units the pose term measures position errors: the cube's edge.
+POSE_POSITION_UNIT = 0.05
+
+
+class GraspGeometry(NamedTuple):
+    """What the head takes from the scene config: where the workspace is, how high cubes rest."""
+
+    centre_x: float
+    centre_y: float
+    half_x: float
+    half_y: float
+    cube_z: float  # z of a resting cube's centroid: table_top_z + cube_size / 2
+
+    @classmethod
+    def from_scene(cls, scene) -> GraspGeometry:
+        (x0, x1), (y0, y1) = scene.workspace_x, scene.workspace_y
+        return cls((x0 + x1) / 2, (y0 + y1) / 2, (x1 - x0) / 2, (y1 - y0) / 2,
+                   scene.table_top_z + scene.cube_size / 2)  # fmt: skip
+
+
+class GraspPrediction(NamedTuple):
+    """Raw head outputs: ``logit (B, 3)``, ``xy (B, 3, 2)`` normalised, ``yaw_code (B, 3, 2)``."""
+
+    logit: torch.Tensor
+    xy: torch.Tensor
+    yaw_code: torch.Tensor
+
+
+def yaw_of(quaternions: torch.Tensor) -> torch.Tensor:
+    """Yaw (rad) of cube orientations ``(..., 4)`` xyzw: the angle of the cube's x axis about world z."""
+    x, y, z, w = quaternions.unbind(-1)
+    r00, r10 = 1 - 2 * (y * y + z * z), 2 * (x * y + z * w)
+    return torch.atan2(r10, r00)
+
+
+def yaw_code(yaw: torch.Tensor) -> torch.Tensor:
+    """``(cos 4 psi, sin 4 psi)``: the same for yaws 90 degrees apart. ``(...)`` -> ``(..., 2)``."""
+    return torch.stack([torch.cos(4 * yaw), torch.sin(4 * yaw)], -1)
+
+
+def yaw_from_code(code: torch.Tensor) -> torch.Tensor:
+    """The yaw in (-45, 45] degrees with this code (any length; ``(..., 2)`` -> ``(...)``)."""
+    return torch.atan2(code[..., 1], code[..., 0]) / 4
+
+
+class GraspRegressor(nn.Module):
+    """images ``(B, V, 3, H, W)`` + descriptor ``(B, 72)`` -> :class:`GraspPrediction`."""
+
+    def __init__(self, mode: str = "stereo", init: str = "auto", weights_path: str | None = None,
+                 channels_last: bool = False, pool: str = "avg", perception: str = "images",
+                 geometry: GraspGeometry | None = None):  # fmt: skip
+        super().__init__()
+        check_perception(mode, perception)
+        if geometry is None:
+            from clfnet.sim.scene import SceneConfig
+
+            geometry = GraspGeometry.from_scene(SceneConfig())
+        self.mode, self.views, self.perception, self.geometry = mode, VIEWS[mode], perception, geometry
+        self.encoder = None
+        self.init_used = "none (true state)"
+        if perception == "images":
+            self.encoder = ImageEncoder(self.views, pool, init, weights_path, channels_last)
+            self.init_used = self.encoder.init_used
+            width = self.views * self.encoder.features_per_view + DESCRIPTOR_SIZE
+        else:
+            width = STATE_FEATURES + DESCRIPTOR_SIZE
+        self.head = nn.Sequential(
+            nn.Linear(width, HIDDEN[0]),
+            nn.ReLU(),
+            nn.Linear(HIDDEN[0], HIDDEN[1]),
+            nn.ReLU(),
+            nn.Linear(HIDDEN[1], NUM_CUBES * OUTPUTS_PER_CUBE),
+        )
+        if perception == "true_state":  # the residual starts at zero: the oracle before training
+            nn.init.zeros_(self.head[-1].weight)
+            nn.init.zeros_(self.head[-1].bias)
+
+    def encode(self, cubes: torch.Tensor, present: torch.Tensor) -> torch.Tensor:
+        """The output ``(B, 15)`` that decodes to the poses ``cubes (B, 3, 7)`` and the mask ``present``."""
+        g = self.geometry
+        x = (cubes[..., 0] - g.centre_x) / g.half_x
+        y = (cubes[..., 1] - g.centre_y) / g.half_y
+        logit = torch.where(present, STATE_LOGIT, -STATE_LOGIT).to(cubes.dtype)
+        code = yaw_code(yaw_of(cubes[..., 3:]))
+        out = torch.cat([logit[..., None], x[..., None], y[..., None], code], -1)
+        absent = torch.tensor([-STATE_LOGIT, 0.0, 0.0, 1.0, 0.0], dtype=out.dtype, device=out.device)
+        return torch.where(present[..., None], out, absent).flatten(1)
+
+    def forward(self, images, descriptor: torch.Tensor, cubes=None, present=None) -> GraspPrediction:
+        if self.perception == "true_state":
+            if cubes is None or present is None:
+                raise ValueError("a true_state model needs the cube poses and presence")
+            feats = state_features(cubes, present)
+        else:
+            feats = self.encoder(images)
+        out = self.head(torch.cat([feats, descriptor.to(feats.dtype)], -1))
+        if self.perception == "true_state":  # in float64, so that untrained it is the oracle to 1e-12
+            out = out.double() + self.encode(cubes.double(), present)
+        out = out.reshape(-1, NUM_CUBES, OUTPUTS_PER_CUBE)
+        return GraspPrediction(out[..., 0], out[..., 1:3], out[..., 3:5])
+
+    def cube_poses(self, pred: GraspPrediction) -> torch.Tensor:
+        """Predicted cube poses ``(B, 3, 7)`` float64, world frame, upright at the table prior."""
+        g = self.geometry
+        xy = pred.xy.double()
+        x = g.centre_x + g.half_x * xy[..., 0]
+        y = g.centre_y + g.half_y * xy[..., 1]
+        half_yaw = yaw_from_code(pred.yaw_code.double()) / 2
+        zero = torch.zeros_like(x)
+        return torch.stack([x, y, zero + g.cube_z, zero, zero, torch.sin(half_yaw), torch.cos(half_yaw)], -1)
+
+
+def predicted_present(logit: torch.Tensor) -> torch.Tensor:
+    """The loop's mask ``(B, 3)``: logit > 0, or the most likely cube where none is."""
+    mask = logit > 0
+    best = torch.nn.functional.one_hot(logit.argmax(-1), logit.shape[-1]).bool()
+    return torch.where(mask.any(-1, keepdim=True), mask, best)
+
+
+def siamese_clf(joints: torch.Tensor, cubes: torch.Tensor, present: torch.Tensor, dtheta: float,
+                position_scale: float = DEFAULT_POSITION_SCALE,
+                approach_scale: float = DEFAULT_APPROACH_SCALE) -> torch.Tensor:  # fmt: skip
+    """The exact cLf of predicted cubes at the 7 Siamese rows: ``(B, 7, 7)`` as the thesis head's output.
+
+    joints ``(B, 6)`` rad, cubes ``(B, 3, 7)``, present ``(B, 3)`` bool. Row 0 at theta, row i at
+    ``theta + dtheta e_i``; column 0 is V, columns 1..6 dV/dtheta. Float64, outside autocast.
+    """
+    device_type = joints.device.type
+    with torch.autocast(device_type, enabled=False):
+        theta = joints.double()[:, None, :] + dtheta * torch.cat(
+            [torch.zeros(1, 6, dtype=torch.float64, device=joints.device),
+             torch.eye(6, dtype=torch.float64, device=joints.device)]
+        )  # fmt: skip
+        r = cube_clf(theta, cubes.double()[:, None], present[:, None],
+                     position_scale=position_scale, approach_scale=approach_scale)  # fmt: skip
+        return torch.cat([r.V[..., None], r.dV], -1)
+
+
+def pose_loss(pred: GraspPrediction, cubes: torch.Tensor, present: torch.Tensor, geometry: GraspGeometry):
+    """Per-sample direct pose term ``(B,)`` and its parts, against the store's ``cubes`` and ``present``.
+
+    position: mean over present cubes of ``|xy error|^2`` in units of POSE_POSITION_UNIT (m);
+    yaw: mean over present cubes of the squared error of the yaw code; presence: mean BCE over
+    the three cubes. Also the per-sample metrics ``position_error_m`` (mean over present cubes)
+    and ``yaw_error_deg`` (modulo 90 degrees).
+    """
+    g = geometry
+    xy_true = torch.stack(
+        [(cubes[..., 0] - g.centre_x) / g.half_x, (cubes[..., 1] - g.centre_y) / g.half_y], -1
+    )
+    scale = torch.tensor([g.half_x, g.half_y], device=cubes.device, dtype=torch.float32)
+    error_m = ((pred.xy.float() - xy_true.float()) * scale).norm(dim=-1)  # (B, 3)
+    yaw_true = yaw_of(cubes[..., 3:]).float()
+    code_true = yaw_code(yaw_true)
+    weight = present.float()
+    count = weight.sum(-1).clamp(min=1)
+    position = ((error_m / POSE_POSITION_UNIT) ** 2 * weight).sum(-1) / count
+    yaw = (((pred.yaw_code.float() - code_true) ** 2).sum(-1) * weight).sum(-1) / count
+    presence = nn.functional.binary_cross_entropy_with_logits(
+        pred.logit.float(), weight, reduction="none"
+    ).mean(-1)
+    dyaw = (yaw_from_code(pred.yaw_code.float()) - yaw_true) * 4  # in the code's angle: 4 psi
+    yaw_error = torch.rad2deg(torch.atan2(torch.sin(dyaw), torch.cos(dyaw)).abs() / 4)
+    return {
+        "pose": position + yaw + presence,
+        "pose_position": position,
+        "pose_yaw": yaw,
+        "pose_presence": presence,
+        "position_error_m": (error_m * weight).sum(-1) / count,
+        "yaw_error_deg": (yaw_error * weight).sum(-1) / count,
+        "presence_accuracy": ((pred.logit > 0) == present).float().mean(-1),
+    }

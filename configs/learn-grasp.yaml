@@ -1,0 +1,20 @@
+# `make learn-cpu`, the grasp-target head (SPEC §6, issue 11): stereo, spatial-softmax keypoints,
+# on data/learn.zarr (10,000 samples at 160x120), 128x128 network input, on this 2-core CPU.
+# Geometric augmentation is off: a +-3 degree turn of the image moves a cube 1-2 px (1-2 cm on the
+# table) while its position label stays, and this head's labels are positions. Photometric stays.
+data:
+  path: data/learn.zarr
+  mode: stereo
+  val_fraction: 0.05
+  batch_size: 32
+  num_workers: 2
+  augment: true
+  augment_config: {size: 128, rotation_deg: 0.0, scale: [1.0, 1.0]}
+model: {head: grasp, pool: spatial_softmax, init: auto}
+loss: {pose_weight: 1.0}
+optim: {lr: 1.0e-3, plateau_patience: 1}
+trainer:
+  max_epochs: 6
+  accelerator: cpu
+run:
+  experiment: clfnet-learn

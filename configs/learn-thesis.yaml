@@ -1,0 +1,17 @@
+# `make learn-cpu`, the thesis's head (SPEC §6, the reproduction): stereo ResNet18, global average
+# pooling, FC 2048-1024-7, the thesis's augmentation, on data/learn.zarr at 112x112 input.
+# Its budget is a third of the grasp head's: it is evaluated, not tuned, here.
+data:
+  path: data/learn.zarr
+  mode: stereo
+  val_fraction: 0.05
+  batch_size: 32
+  num_workers: 2
+  augment: true
+  augment_config: {size: 112}
+model: {head: thesis, pool: avg, init: auto}
+trainer:
+  max_epochs: 3
+  accelerator: cpu
+run:
+  experiment: clfnet-learn

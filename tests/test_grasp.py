@@ -1,0 +1,249 @@
+"""The grasp-target head (issue 11): exact cLf of predicted cubes, yaw code, keypoints, the loop."""
+
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+import yaml
+from conftest import random_cubes, store_arrays, tiny_train_config
+from test_control import DATASET, above_cube
+
+from clfnet.control.controllers import LearnedController, OracleController, TeacherForced
+from clfnet.control.episode import EpisodeConfig, run_episode
+from clfnet.lit.loss import clf_loss
+from clfnet.lit.module import ClfLitModule
+from clfnet.lyapunov import cube_clf
+from clfnet.models.encoder import SpatialSoftmax
+from clfnet.models.grasp import GraspRegressor, siamese_clf, yaw_code, yaw_from_code, yaw_of
+from clfnet.sim.scene import Scene
+
+
+def test_true_state_grasp_head_is_the_oracle_on_the_dataset(tiny_store):
+    a = store_arrays(tiny_store)
+    joints, cubes, present = (torch.from_numpy(a[k]) for k in ("joints", "cubes", "present"))
+    module = ClfLitModule(mode="stereo", head="grasp", perception="true_state", init="none")
+    for mask in (present, None):  # the true mask (training) and the predicted one (the loop)
+        out, pred = module(None, joints, cubes, present, mask=mask)
+        exact = cube_clf(joints, cubes, present, **module.clf_scales)
+        torch.testing.assert_close(out[:, 0, 0], exact.V, atol=1e-6, rtol=0)
+        torch.testing.assert_close(out[:, 0, 1:], exact.dV, atol=1e-6, rtol=0)
+    # The stored labels too (float32), and the Siamese rows are the exact cLf at theta + dtheta e_i.
+    np.testing.assert_allclose(out[:, 0, 0].detach().numpy(), a["clf"], atol=1e-5, rtol=1e-5)
+    np.testing.assert_allclose(out[:, 0, 1:].detach().numpy(), a["clf_grad"], atol=1e-4, rtol=1e-5)
+    shifted = cube_clf(
+        joints + 0.05 * torch.eye(6, dtype=torch.float64)[2], cubes, present, **module.clf_scales
+    )
+    torch.testing.assert_close(out[:, 3, 0], shifted.V, atol=1e-6, rtol=0)
+
+
+def test_gradients_flow_from_V_and_dV_to_the_predicted_poses(gen):
+    model = GraspRegressor("stereo", init="none", pool="spatial_softmax")
+    images = torch.randn(3, 2, 3, 64, 64, generator=gen)
+    pred = model(images, torch.randn(3, 72, generator=gen))
+    pred.xy.retain_grad()
+    pred.yaw_code.retain_grad()
+    joints = torch.tensor([0.0, -1.2, 1.5, -1.9, -1.57, 0.0], dtype=torch.float64).repeat(3, 1)
+    present = torch.tensor([[True, False, True]] * 3)
+    out = siamese_clf(joints, model.cube_poses(pred), present, 0.05)
+    cubes = random_cubes(gen, 3)
+    exact = cube_clf(joints, cubes, present)
+    terms = clf_loss(out.float(), exact.V.float(), exact.dV.float(), alpha=1, beta=6, gamma=0.5, dtheta=0.05)
+    terms["loss"].mean().backward()
+    target = cube_clf(joints, model.cube_poses(pred).detach(), present).target  # the cube the min chose
+    rows = torch.arange(3)
+    assert (pred.xy.grad[rows, target].abs().sum(-1) > 0).all()
+    assert (pred.yaw_code.grad[rows, target].abs().sum(-1) > 0).all()
+    assert (pred.xy.grad[:, 1] == 0).all()  # an absent cube is not in the min
+    assert model.encoder.backbone.conv1.weight.grad.abs().sum() > 0  # back into the images' encoder
+
+
+def test_the_yaw_code_is_invariant_to_quarter_turns(gen):
+    yaw = (torch.rand(100, generator=gen, dtype=torch.float64) * 2 - 1) * math.pi
+    for k in (1, 2, -1):
+        torch.testing.assert_close(yaw_code(yaw + k * math.pi / 2), yaw_code(yaw))
+    back = yaw_from_code(yaw_code(yaw))
+    assert (back.abs() <= math.pi / 4 + 1e-12).all()
+    d = (back - yaw) / (math.pi / 2)
+    torch.testing.assert_close(d, d.round())  # the same yaw modulo 90 degrees
+    # So the decoded pose has the same cLf as the true one: the four grasp frames coincide.
+    cubes = random_cubes(gen, 50)
+    cubes[..., 2] = -0.075
+    model = GraspRegressor("stereo", perception="true_state")
+    present = torch.ones(50, 3, dtype=torch.bool)
+    decoded = model.cube_poses(model(None, torch.zeros(50, 72), cubes, present))
+    torch.testing.assert_close(yaw_code(yaw_of(decoded[..., 3:])), yaw_code(yaw_of(cubes[..., 3:])))
+    theta = torch.tensor([0.3, -1.0, 1.4, -2.0, -1.5, 0.4], dtype=torch.float64)
+    torch.testing.assert_close(cube_clf(theta, decoded, present).V, cube_clf(theta, cubes, present).V)
+
+
+def test_spatial_softmax_keypoints_follow_a_shifted_blob():
+    pool = SpatialSoftmax(1, keypoints=1)
+    with torch.no_grad():
+        pool.scores.weight.fill_(1.0)
+        pool.scores.bias.zero_()
+    h, w = 16, 24
+    ys, xs = torch.meshgrid(torch.arange(h), torch.arange(w), indexing="ij")
+
+    def blob(cx, cy):  # a score peak one cell wide (a cube at stride 8): Gaussian attention
+        return (-((xs - cx) ** 2 + (ys - cy) ** 2) / 2.0).float()[None, None]
+
+    with torch.no_grad():
+        x0, y0, _ = pool(blob(8.0, 6.0))[0]
+        x1, y1, _ = pool(blob(8.4, 6.0))[0]  # 0.4 of a cell to the right
+        x2, y2, _ = pool(blob(8.0, 9.0))[0]
+    assert float(x1 - x0) == pytest.approx(0.4 * 2 / w, rel=1e-3) and float(y1 - y0) == pytest.approx(
+        0, abs=1e-5
+    )
+    assert float(y2 - y0) == pytest.approx(3 * 2 / h, rel=1e-3) and float(x2 - x0) == pytest.approx(
+        0, abs=1e-5
+    )
+    assert float(x0) == pytest.approx((8.5) * 2 / w - 1, abs=1e-3)  # pixel centres, not corners
+
+
+def true_state_controller():
+    module = ClfLitModule(mode="stereo", head="grasp", perception="true_state", init="none",
+                          dataset=DATASET.to_dict())  # fmt: skip
+    return LearnedController(module, DATASET)
+
+
+def test_true_state_grasp_head_servos_like_the_oracle():
+    config = EpisodeConfig()
+    results = []
+    for controller in (OracleController(), true_state_controller()):
+        with Scene(DATASET.sim) as scene:
+            results.append(run_episode(scene, above_cube(), controller, config, DATASET))
+    oracle, learned = results
+    assert learned.outcome == oracle.outcome == "reached" and learned.grasped and oracle.grasped
+    # A resting cube sits a few 1e-5 m off the table prior the head uses for z: a step at most apart.
+    assert abs(learned.steps - oracle.steps) <= 1
+    n = min(learned.steps, oracle.steps)
+    np.testing.assert_allclose(learned.V[:n], oracle.V[:n], atol=1e-3)
+    assert min(learned.shadow_cosine) > 0.999 and all(learned.shadow_descent)
+    assert max(learned.shadow_target_error_m) < 1e-3
+
+
+class OffsetOracle(OracleController):
+    """Follows the exact cLf of the cubes displaced by ``offset`` (m): it settles beside the cube."""
+
+    def __init__(self, offset):
+        super().__init__()
+        self.offset = np.asarray(offset)
+
+    def __call__(self, obs):
+        cubes = obs.cubes.copy()
+        cubes[:, :3] += self.offset
+        return super().__call__(type(obs)(obs.theta, obs.images, cubes, obs.present))
+
+
+def test_convergence_ends_the_episode_and_the_grasp_is_attempted():
+    config = EpisodeConfig()
+    with Scene(DATASET.sim) as scene:
+        r = run_episode(scene, above_cube(), OffsetOracle([0.0, 0.03, 0.0]), config, DATASET)
+    assert r.outcome == "converged" and not r.reached and r.grasp_attempted
+    assert r.steps < config.time_limit / config.control_period
+    assert 0.025 < r.position_error < 0.035  # it settled 3 cm beside the cube
+    assert r.V_pred[-1] < config.converge_V
+    with Scene(DATASET.sim) as scene:  # with the stop off, the same episode runs to the time limit
+        r = run_episode(scene, above_cube(), OffsetOracle([0.0, 0.03, 0.0]),
+                        EpisodeConfig(converge_dwell=0, time_limit=3), DATASET)  # fmt: skip
+    assert r.outcome == "timeout" and r.grasp_attempted
+
+
+def test_shadow_metrics_equal_the_values_recomputed_from_the_logged_states(tiny_store, tmp_path):
+    from clfnet.lit.run import fit, load_config
+
+    cfg = tiny_train_config(tiny_store, tmp_path, trainer={"max_epochs": 1, "limit_train_batches": 1},
+                            model={"init": "none", "head": "grasp", "pool": "spatial_softmax"},
+                            loss={"pose_weight": 1.0})  # fmt: skip
+    result = fit(load_config(overrides=cfg))
+    learned = LearnedController.load(result.last_checkpoint)
+    assert learned.name == "learned-grasp-stereo" and learned.views == ("left", "right")
+    with Scene(learned.dataset.sim) as scene:
+        r = run_episode(
+            scene, above_cube(), learned, EpisodeConfig(time_limit=0.3), learned.dataset, record=True
+        )
+    assert len(r.states) == len(r.shadow_cosine) == len(r.V_pred) > 0
+    for k, state in enumerate(r.states):
+        theta, cubes = np.array(state["theta"]), np.array(state["cubes"])
+        present = above_cube().present
+        true = cube_clf(theta, cubes, present, **learned.dataset.clf_scales).dV.numpy()
+        pred = np.array(state["dV_pred"])
+        cos = true @ pred / np.linalg.norm(true) / np.linalg.norm(pred)
+        assert r.shadow_cosine[k] == pytest.approx(cos, abs=1e-9)
+        assert r.shadow_descent[k] == (true @ pred > 0)
+        cubes_pred = np.array(state["cubes_pred"])
+        target = int(
+            cube_clf(theta, cubes_pred, np.array(state["present_pred"]), **learned.dataset.clf_scales).target
+        )
+        expected = np.linalg.norm(cubes_pred[target, :3] - cubes[target, :3]) if present[target] else math.inf
+        assert r.shadow_target_error_m[k] == pytest.approx(expected, abs=1e-9)
+    # Teacher-forced: the oracle's trajectory exactly, the model's predictions alongside.
+    with Scene(learned.dataset.sim) as scene:
+        oracle = run_episode(
+            scene, above_cube(), OracleController(), EpisodeConfig(time_limit=0.3), learned.dataset
+        )
+    with Scene(learned.dataset.sim) as scene:
+        teacher = run_episode(scene, above_cube(), TeacherForced(learned, OracleController()),
+                              EpisodeConfig(time_limit=0.3), learned.dataset)  # fmt: skip
+    assert teacher.V == oracle.V and len(teacher.shadow_cosine) == teacher.steps
+    assert oracle.shadow_cosine == []
+
+
+def run(*args, cwd=None):
+    return subprocess.run([sys.executable, "-m", "clfnet", *args], capture_output=True, text=True,
+                          timeout=300, cwd=cwd)  # fmt: skip
+
+
+def one_error_line(result):
+    lines = result.stderr.strip().splitlines()
+    return result.returncode == 2 and len(lines) >= 1 and "Traceback" not in result.stderr and lines[-1]
+
+
+@pytest.mark.parametrize(
+    "section,override,message",
+    [
+        ("model", {"head": "lstm"}, "model.head must be one of thesis, grasp"),
+        ("model", {"pool": "max"}, "model.pool must be one of avg, spatial_softmax"),
+        ("data", {"perception": "depth"}, "data.perception must be one of images, true_state"),
+        ("loss", {"pose_weight": -1.0}, "loss.pose_weight must be >= 0"),
+    ],
+)
+def test_bad_head_pool_perception_and_pose_weight_fail_clearly(
+    tiny_store, tmp_path, section, override, message
+):
+    cfg = tiny_train_config(tiny_store, tmp_path / "runs")
+    cfg[section] = {**cfg.get(section, {}), **override}
+    (tmp_path / "c.yaml").write_text(yaml.safe_dump(cfg))
+    result = run("fit", "--config", str(tmp_path / "c.yaml"))
+    assert one_error_line(result) and message in result.stderr, result.stderr
+    assert not (tmp_path / "runs").exists()  # nothing written
+
+
+def test_true_state_needs_the_cube_poses(tiny_store, tmp_path):
+    import shutil
+
+    store = tmp_path / "no-cubes.zarr"
+    shutil.copytree(tiny_store, store)
+    shutil.rmtree(store / "cubes")
+    cfg = tiny_train_config(store, tmp_path / "runs", data={"perception": "true_state"})
+    (tmp_path / "c.yaml").write_text(yaml.safe_dump(cfg))
+    result = run("fit", "--config", str(tmp_path / "c.yaml"))
+    assert one_error_line(result) and "lacks the array(s) cubes" in result.stderr, result.stderr
+    assert not (tmp_path / "runs").exists()
+
+
+def test_a_checkpoint_of_an_unknown_head_or_pool_is_refused(tiny_store, tmp_path):
+    from clfnet.lit.run import fit, load_config
+
+    cfg = tiny_train_config(tiny_store, tmp_path, trainer={"max_epochs": 1, "limit_train_batches": 1})
+    ckpt = torch.load(fit(load_config(overrides=cfg)).last_checkpoint, map_location="cpu", weights_only=False)
+    for key, value in (("head", "transformer"), ("pool", "attention")):
+        bad = {**ckpt, "hyper_parameters": {**ckpt["hyper_parameters"], key: value}}
+        torch.save(bad, tmp_path / f"{key}.ckpt")
+        result = run("evaluate", "--controller", "learned", "--checkpoint", str(tmp_path / f"{key}.ckpt"),
+                     "--no-mlflow", "--out", str(tmp_path / "out"))  # fmt: skip
+        assert one_error_line(result) and f"checkpoint of {key} '{value}'" in result.stderr, result.stderr
+    assert not (tmp_path / "out").exists()
