@@ -201,10 +201,12 @@ def bench_train(steps: int, batch: int, out_dir: str | None) -> None:
 
 
 def bench_control(episodes: int, seconds: float, out_dir: str | None) -> None:
-    """Closed-loop rate of the learned stereo and mono controllers at batch 1, split by stage.
+    """Closed-loop rate of the learned controllers at batch 1, split by stage: both heads, both
+    poolings, stereo and mono, and the grasp head's cost relative to the thesis head's.
 
     Random-initialised networks at the default 224x224 input and the default 320x240 cameras:
-    the rate does not depend on the weights.
+    the rate does not depend on the weights (the convergence stop is off, so every episode runs
+    its full length).
     """
     import shutil
     import tempfile
@@ -220,23 +222,35 @@ def bench_control(episodes: int, seconds: float, out_dir: str | None) -> None:
     cam = dataset.sim.camera
     print(f"control: {episodes} episodes x {seconds} s simulated, cameras {cam.width}x{cam.height} "
           f"({dataset.sim.render.renderer} renderer), network input 224x224, {torch.get_num_threads()} threads")  # fmt: skip
-    print("| controller | device | render ms | inference ms | physics ms | loop Hz | render + inference Hz |")
-    print("|---|---|---|---|---|---|---|")
+    print(
+        "| head | pool | mode | device | render ms | inference ms | physics ms | loop Hz | render + inference Hz |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|")
     root = tempfile.mkdtemp(prefix="clfnet-bench-", dir=out_dir)
+    inference: dict[tuple, float] = {}
     try:
-        for mode in ("stereo", "mono"):
-            module = ClfLitModule(mode=mode, init="none", image_size=224)
-            for device in devices:
-                controller = LearnedController(module, dataset, device)
-                s = evaluate(
-                    controller, dataset, episodes, 0, "heldout", f"{root}/{mode}-{device}",
-                    EpisodeConfig(time_limit=seconds), record=0, progress=False,
-                )  # fmt: skip
-                ms = s["step_ms"]
-                print(f"| {mode} | {device} | {ms['render']:.1f} | {ms['inference']:.1f} | {ms['physics']:.1f} | "
-                      f"{s['control_rate_hz']:.1f} | {s['control_rate_without_physics_hz']:.1f} |")  # fmt: skip
+        for pool in ("avg", "spatial_softmax"):
+            for mode in ("stereo", "mono"):
+                for head in ("thesis", "grasp"):
+                    module = ClfLitModule(mode=mode, head=head, pool=pool, init="none", image_size=224,
+                                          dataset=dataset.to_dict())  # fmt: skip
+                    for device in devices:
+                        controller = LearnedController(module, dataset, device)
+                        s = evaluate(
+                            controller, dataset, episodes, 0, "heldout", f"{root}/{head}-{pool}-{mode}-{device}",
+                            EpisodeConfig(time_limit=seconds, converge_dwell=0), record=0, progress=False,
+                        )  # fmt: skip
+                        ms = s["step_ms"]
+                        inference[head, pool, mode, device] = ms["inference"]
+                        print(f"| {head} | {pool} | {mode} | {device} | {ms['render']:.1f} | {ms['inference']:.1f} | "
+                              f"{ms['physics']:.1f} | {s['control_rate_hz']:.1f} | "
+                              f"{s['control_rate_without_physics_hz']:.1f} |")  # fmt: skip
     finally:
         shutil.rmtree(root, ignore_errors=True)
+    print("grasp head inference / thesis head inference (goal: at most 1.10):")
+    for (head, pool, mode, device), ms in inference.items():
+        if head == "grasp":
+            print(f"  {pool} {mode} {device}: {ms / inference['thesis', pool, mode, device]:.2f}")
 
 
 def main(argv=None) -> None:

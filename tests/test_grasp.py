@@ -17,7 +17,7 @@ from clfnet.lit.loss import clf_loss
 from clfnet.lit.module import ClfLitModule
 from clfnet.lyapunov import cube_clf
 from clfnet.models.encoder import SpatialSoftmax
-from clfnet.models.grasp import GraspRegressor, siamese_clf, yaw_code, yaw_from_code, yaw_of
+from clfnet.models.grasp import GraspGeometry, GraspRegressor, siamese_clf, yaw_code, yaw_from_code, yaw_of
 from clfnet.sim.scene import Scene
 
 
@@ -247,3 +247,35 @@ def test_a_checkpoint_of_an_unknown_head_or_pool_is_refused(tiny_store, tmp_path
                      "--no-mlflow", "--out", str(tmp_path / "out"))  # fmt: skip
         assert one_error_line(result) and f"checkpoint of {key} '{value}'" in result.stderr, result.stderr
     assert not (tmp_path / "out").exists()
+
+
+def test_keypoint_rays_land_on_the_cube_they_see(gen):
+    """A cube centroid projected into each camera and mapped to the network input's [-1, 1]
+    comes back, through the ray decoder, at its own x, y on the table."""
+    from clfnet.data.augment import pad_rows
+    from clfnet.sim.scene import CameraConfig, SimConfig, camera_poses
+
+    sim = SimConfig(camera=CameraConfig(width=160, height=120))
+    model = GraspRegressor(
+        "stereo", pool="spatial_softmax", init="none", geometry=GraspGeometry.from_sim(sim)
+    )
+    g = model.geometry
+    cubes = random_cubes(gen, 5)[..., :3].numpy()
+    cubes[..., 2] = g.cube_z
+    poses, K = camera_poses(sim.scene, sim.camera), sim.camera.intrinsics()
+    pad = pad_rows(120)
+    keypoints = []
+    for view in ("left", "right"):
+        T = poses[view]
+        local = (cubes - T[:3, 3]) @ T[:3, :3]
+        uv = (local @ K.T)[..., :2] / local[..., 2:]
+        keypoints.append(
+            np.stack([uv[..., 0] / 160 * 2 - 1, (uv[..., 1] + pad) / (120 + 2 * pad) * 2 - 1], -1)
+        )
+    points = model.table_points(torch.from_numpy(np.stack(keypoints, 1)))  # (5, 2 views, 3 cubes, 2)
+    points = 3.0 * torch.atanh(points / 3.0)  # undo the soft limit (RAY_BOX)
+    x = g.centre_x + g.half_x * points[..., 0]
+    y = g.centre_y + g.half_y * points[..., 1]
+    for view in range(2):
+        np.testing.assert_allclose(x[:, view].numpy(), cubes[..., 0], atol=1e-8)
+        np.testing.assert_allclose(y[:, view].numpy(), cubes[..., 1], atol=1e-8)

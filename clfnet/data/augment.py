@@ -45,13 +45,18 @@ def _draw(shape, low, high, generator, device):
     return torch.rand(shape, generator=generator, device=device) * (high - low) + low
 
 
+def pad_rows(height: int) -> int:
+    """Rows padded at the top and at the bottom of an image ``height`` rows high (the thesis's 20 of 768)."""
+    return round(THESIS_PAD_ROWS * height / THESIS_HEIGHT)
+
+
 def geometry(images: torch.Tensor, size: int, angle: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
     """Pad, rotate/scale about the centre and resize ``(N, 3, H, W)`` to ``(N, 3, size, size)``.
 
     ``angle`` (rad) and ``scale`` are ``(N,)``. One ``affine_grid`` + ``grid_sample``.
     """
     n, _, h, w = images.shape
-    pad = round(THESIS_PAD_ROWS * h / THESIS_HEIGHT)
+    pad = pad_rows(h)
     # Normalised output coordinates span the padded frame: y reaches (h + 2 pad) / h of the image.
     stretch = (h + 2 * pad) / h
     cos, sin = torch.cos(angle) / scale, torch.sin(angle) / scale

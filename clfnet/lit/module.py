@@ -90,7 +90,7 @@ class ClfLitModule(pl.LightningModule):
         if head == "thesis":
             self.model = ClfRegressor(mode, init, weights_path, channels_last, pool, perception)
         else:
-            self.geometry = GraspGeometry.from_scene(scene.sim.scene)
+            self.geometry = GraspGeometry.from_sim(scene.sim)
             self.model = GraspRegressor(
                 mode, init, weights_path, channels_last, pool, perception, self.geometry
             )

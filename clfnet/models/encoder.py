@@ -4,11 +4,11 @@
 numbers per view, layer-normalised. ``pool="spatial_softmax"`` locates things instead of
 describing them: K learned keypoints, each the softmax-weighted mean image position of one
 score map (Levine et al. 2016; robomimic's ResNet18 + SpatialSoftmax encoder). A cube is
-4-8 pixels wide in a 160x120 image, so the score maps are made at stride 8, from ``layer2``
-with ``layer3`` upsampled onto it (a one-level feature pyramid); ``layer4`` (a 4x4 map at
-128 px) is not used. Per keypoint the encoder returns its expected ``(x, y)`` in [-1, 1] of
-the network input and its peak score (how sure it is that the thing it tracks is in view),
-so 3 K numbers per view.
+4-8 pixels wide in a 160x120 image and one image row is about 2 cm of table depth, so the
+score maps are made at stride 4, from ``layer1`` with ``layer2`` and ``layer3`` upsampled onto
+it (a small feature pyramid); ``layer4`` (a 4x4 map at 128 px) is not used. Per keypoint the
+encoder returns its expected ``(x, y)`` in [-1, 1] of the network input and its peak score
+(how sure it is that the thing it tracks is in view), so 3 K numbers per view.
 """
 
 from __future__ import annotations
@@ -107,6 +107,7 @@ class ImageEncoder(nn.Module):
             self.features_per_view = AVG_FEATURES
         else:
             self.backbone.layer4 = nn.Identity()  # stride 32 is too coarse to locate a cube
+            self.lateral1 = nn.Conv2d(64, 64, 1)
             self.lateral2 = nn.Conv2d(128, 64, 1)
             self.lateral3 = nn.Conv2d(256, 64, 1)
             self.keypoints = SpatialSoftmax(64)
@@ -115,6 +116,11 @@ class ImageEncoder(nn.Module):
             self.to(memory_format=torch.channels_last)
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
+        return self.features_and_map(images)[0]
+
+    def features_and_map(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """The features ``(B, V * features_per_view)`` and, for spatial softmax, the stride-4 feature
+        map the keypoints come from, ``(B * V, 64, h, w)`` (None for avg)."""
         b, v = images.shape[:2]
         if v != self.views:
             raise ValueError(f"this encoder takes {self.views} view(s) per sample, got {v}")
@@ -122,12 +128,25 @@ class ImageEncoder(nn.Module):
         if self.channels_last:
             x = x.contiguous(memory_format=torch.channels_last)
         if self.pool == "avg":
-            return self.feature_norm(self.backbone(x)).reshape(b, v * AVG_FEATURES)
+            return self.feature_norm(self.backbone(x)).reshape(b, v * AVG_FEATURES), None
         net = self.backbone
-        c2 = net.layer2(net.layer1(net.maxpool(net.relu(net.bn1(net.conv1(x))))))
+        c1 = net.layer1(net.maxpool(net.relu(net.bn1(net.conv1(x)))))
+        c2 = net.layer2(c1)
         c3 = net.layer3(c2)
-        fused = self.lateral2(c2) + F.interpolate(self.lateral3(c3), size=c2.shape[-2:], mode="nearest")
-        return self.keypoints(F.relu(fused)).reshape(b, v * self.features_per_view)
+        size = c1.shape[-2:]
+        fused = (
+            self.lateral1(c1)
+            + F.interpolate(self.lateral2(c2), size=size, mode="bilinear", align_corners=False)
+            + F.interpolate(self.lateral3(c3), size=size, mode="bilinear", align_corners=False)
+        )
+        fused = F.relu(fused)
+        return self.keypoints(fused).reshape(b, v * self.features_per_view), fused
+
+    def keypoints_of(self, features: torch.Tensor, count: int) -> torch.Tensor:
+        """The first ``count`` keypoints' ``(x, y)`` per view from :meth:`forward`'s output: ``(B, V, count, 2)``."""
+        k = KEYPOINTS
+        per_view = features.reshape(features.shape[0], self.views, 3, k)
+        return per_view[:, :, :2, :count].transpose(-1, -2)
 
 
 #: What the heads see of the scene: the rendered views, or (the ablation) the true cube poses.

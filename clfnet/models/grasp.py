@@ -15,6 +15,18 @@ V-hat and dV-hat are then :func:`clfnet.lyapunov.cube_clf` of the predicted pose
 joint angles, in float64, differentiable, for every Siamese row: exact by construction, so the
 Siamese term l_c only pays the curvature of V (as the exact labels do).
 
+Where the cubes are, with ``pool="spatial_softmax"``: keypoints 0, 1, 2 of every view are the
+red, green and blue cube's image positions, and each is cast as a ray from its camera (the
+scene config's poses and intrinsics, a stated prior like the table height) onto the plane of
+resting cube centroids; the views' points are averaged and the MLP adds a correction. The
+network then only has to find each cube in the image; the geometry is exact. One image row is
+about 2 cm of table depth at 160x120, so this matters: an MLP would have to learn the camera.
+With ``pool="avg"`` there are no keypoints and the MLP predicts the position itself.
+A cube's yaw and presence are local questions (which way do its faces turn, is it there at
+all), so with keypoints the head also looks *at* each cube: the stride-4 feature map is sampled
+at the cube's keypoint in every view (a glimpse, as ROI pooling), and a small MLP shared by
+the three cubes turns the glimpses into corrections of the yaw code and the presence logit.
+
 Presence enters the min in two ways. In training the *true* mask is used (the labels are the
 min over the present cubes; a predicted mask would make the loss jump when a logit crosses 0,
 and the presence logit is trained by the pose term's BCE instead). In the loop the *predicted*
@@ -32,6 +44,7 @@ from typing import NamedTuple
 
 import torch
 import torch.nn as nn
+import torch.nn.functional as F
 
 from clfnet.kinematics import DESCRIPTOR_SIZE
 from clfnet.lyapunov import DEFAULT_APPROACH_SCALE, DEFAULT_POSITION_SCALE, cube_clf
@@ -43,24 +56,53 @@ OUTPUTS_PER_CUBE = 5  # presence logit, x, y, cos 4 psi, sin 4 psi
 HIDDEN = (512, 512)
 #: The presence logit the true-state encoding gives a present (+) or absent (-) cube.
 STATE_LOGIT = 10.0
+GLIMPSE_CHANNELS = 64  # of the encoder's stride-4 feature map
+GLIMPSE_HIDDEN = 128
 #: Length (m) in whose units the pose term measures position errors: the cube's edge.
 POSE_POSITION_UNIT = 0.05
 
 
+#: The most a keypoint's ray may rise (its z direction component): rays above the horizon are
+#: cut off there, so that a stray keypoint gives a far point, not an infinite one.
+MIN_RAY_DESCENT = 0.05
+#: Ray points are softly limited (tanh, so a far keypoint still learns where to go) to this many
+#: workspace half-extents around the workspace centre.
+RAY_BOX = 3.0
+
+
 class GraspGeometry(NamedTuple):
-    """What the head takes from the scene config: where the workspace is, how high cubes rest."""
+    """What the head takes from the scene config: where the workspace is, how high cubes rest,
+    and where the cameras are (world-from-camera rotations and centres, the pinhole inverse)."""
 
     centre_x: float
     centre_y: float
     half_x: float
     half_y: float
     cube_z: float  # z of a resting cube's centroid: table_top_z + cube_size / 2
+    camera_rotations: tuple = ()  # per view (left, right): 3 x 3, row-major
+    camera_centres: tuple = ()  # per view: (x, y, z)
+    intrinsics_inverse: tuple = ()  # 3 x 3, row-major; pixels with the origin at the top-left corner
+    image_size: tuple = ()  # stored (width, height) in pixels
+    pad_rows: int = 0  # rows the input pipeline pads at the top and the bottom (clfnet.data.augment)
 
     @classmethod
-    def from_scene(cls, scene) -> GraspGeometry:
+    def from_sim(cls, sim) -> GraspGeometry:
+        import numpy as np
+
+        from clfnet.data.augment import pad_rows
+        from clfnet.sim.scene import camera_poses
+
+        scene, camera = sim.scene, sim.camera
         (x0, x1), (y0, y1) = scene.workspace_x, scene.workspace_y
-        return cls((x0 + x1) / 2, (y0 + y1) / 2, (x1 - x0) / 2, (y1 - y0) / 2,
-                   scene.table_top_z + scene.cube_size / 2)  # fmt: skip
+        poses = camera_poses(scene, camera)
+        views = ("left", "right")
+        return cls(
+            (x0 + x1) / 2, (y0 + y1) / 2, (x1 - x0) / 2, (y1 - y0) / 2, scene.table_top_z + scene.cube_size / 2,
+            tuple(tuple(poses[v][:3, :3].ravel().tolist()) for v in views),
+            tuple(tuple(poses[v][:3, 3].tolist()) for v in views),
+            tuple(np.linalg.inv(camera.intrinsics()).ravel().tolist()),
+            (camera.width, camera.height), pad_rows(camera.height),
+        )  # fmt: skip
 
 
 class GraspPrediction(NamedTuple):
@@ -97,9 +139,9 @@ class GraspRegressor(nn.Module):
         super().__init__()
         check_perception(mode, perception)
         if geometry is None:
-            from clfnet.sim.scene import SceneConfig
+            from clfnet.sim.scene import SimConfig
 
-            geometry = GraspGeometry.from_scene(SceneConfig())
+            geometry = GraspGeometry.from_sim(SimConfig())
         self.mode, self.views, self.perception, self.geometry = mode, VIEWS[mode], perception, geometry
         self.encoder = None
         self.init_used = "none (true state)"
@@ -119,6 +161,44 @@ class GraspRegressor(nn.Module):
         if perception == "true_state":  # the residual starts at zero: the oracle before training
             nn.init.zeros_(self.head[-1].weight)
             nn.init.zeros_(self.head[-1].bias)
+        self.rays = perception == "images" and pool == "spatial_softmax"
+        if self.rays:
+            # Per cube: its glimpse in every view and which cube it is -> presence and yaw code.
+            self.glimpse = nn.Sequential(
+                nn.Linear(self.views * GLIMPSE_CHANNELS + NUM_CUBES, GLIMPSE_HIDDEN),
+                nn.ReLU(),
+                nn.Linear(GLIMPSE_HIDDEN, GLIMPSE_HIDDEN),
+                nn.ReLU(),
+                nn.Linear(GLIMPSE_HIDDEN, 3),
+            )
+            g = geometry
+            f64 = torch.float64  # exact camera geometry, kept out of any autocast or precision change
+            rotations = torch.tensor(g.camera_rotations[: self.views], dtype=f64).reshape(-1, 3, 3)
+            self.register_buffer("camera_rotations", rotations)
+            self.register_buffer("camera_centres", torch.tensor(g.camera_centres[: self.views], dtype=f64))
+            self.register_buffer(
+                "intrinsics_inverse", torch.tensor(g.intrinsics_inverse, dtype=f64).reshape(3, 3)
+            )
+            with torch.no_grad():  # the MLP's position outputs start as a zero correction of the rays
+                rows = self.head[-1].weight.view(NUM_CUBES, OUTPUTS_PER_CUBE, -1)
+                rows[:, 1:3].zero_()
+                self.head[-1].bias.view(NUM_CUBES, OUTPUTS_PER_CUBE)[:, 1:3].zero_()
+
+    def table_points(self, keypoints: torch.Tensor) -> torch.Tensor:
+        """Keypoints ``(B, V, n, 2)`` in [-1, 1] of the network input -> where their camera rays
+        meet the plane of resting cube centroids: world ``(B, V, n, 2)`` x, y in normalised workspace units."""
+        g = self.geometry
+        width, height = g.image_size
+        u = (keypoints[..., 0].double() + 1) / 2 * width
+        v = (keypoints[..., 1].double() + 1) / 2 * (height + 2 * g.pad_rows) - g.pad_rows
+        pixel = torch.stack([u, v, torch.ones_like(u)], -1)
+        R, c = self.camera_rotations, self.camera_centres
+        direction = torch.einsum("vij,jk,bvnk->bvni", R, self.intrinsics_inverse, pixel)
+        descent = direction[..., 2].clamp(max=-MIN_RAY_DESCENT)
+        t = (g.cube_z - c[None, :, None, 2]) / descent
+        x = (c[None, :, None, 0] + t * direction[..., 0] - g.centre_x) / g.half_x
+        y = (c[None, :, None, 1] + t * direction[..., 1] - g.centre_y) / g.half_y
+        return RAY_BOX * torch.tanh(torch.stack([x, y], -1) / RAY_BOX)
 
     def encode(self, cubes: torch.Tensor, present: torch.Tensor) -> torch.Tensor:
         """The output ``(B, 15)`` that decodes to the poses ``cubes (B, 3, 7)`` and the mask ``present``."""
@@ -135,14 +215,31 @@ class GraspRegressor(nn.Module):
         if self.perception == "true_state":
             if cubes is None or present is None:
                 raise ValueError("a true_state model needs the cube poses and presence")
-            feats = state_features(cubes, present)
+            feats, fmap = state_features(cubes, present), None
         else:
-            feats = self.encoder(images)
+            feats, fmap = self.encoder.features_and_map(images)
         out = self.head(torch.cat([feats, descriptor.to(feats.dtype)], -1))
         if self.perception == "true_state":  # in float64, so that untrained it is the oracle to 1e-12
             out = out.double() + self.encode(cubes.double(), present)
         out = out.reshape(-1, NUM_CUBES, OUTPUTS_PER_CUBE)
-        return GraspPrediction(out[..., 0], out[..., 1:3], out[..., 3:5])
+        logit, xy, code = out[..., 0], out[..., 1:3], out[..., 3:5]
+        if self.rays:  # the views' ray points, averaged, plus the MLP's correction
+            keypoints = self.encoder.keypoints_of(feats, NUM_CUBES)  # (B, V, 3, 2)
+            xy = xy + self.table_points(keypoints).mean(1).to(xy.dtype)
+            local = self.glimpse(self.glimpses(fmap, keypoints))  # (B, 3, 3)
+            logit, code = logit + local[..., 0], code + local[..., 1:]
+        return GraspPrediction(logit, xy, code)
+
+    def glimpses(self, fmap: torch.Tensor, keypoints: torch.Tensor) -> torch.Tensor:
+        """The feature map ``(B V, C, h, w)`` sampled at each cube's keypoint in each view, with the
+        cube's one-hot identity: ``(B, 3, V C + 3)``."""
+        b, v, n, _ = keypoints.shape
+        grid = keypoints.reshape(b * v, 1, n, 2).to(fmap.dtype)
+        # Keypoints use pixel centres in [-1, 1], the convention of align_corners=False.
+        sampled = F.grid_sample(fmap, grid, mode="bilinear", align_corners=False)  # (B V, C, 1, n)
+        sampled = sampled[:, :, 0].reshape(b, v, -1, n).permute(0, 3, 1, 2).flatten(2)  # (B, n, V C)
+        identity = torch.eye(n, dtype=sampled.dtype, device=sampled.device).expand(b, n, n)
+        return torch.cat([sampled, identity], -1)
 
     def cube_poses(self, pred: GraspPrediction) -> torch.Tensor:
         """Predicted cube poses ``(B, 3, 7)`` float64, world frame, upright at the table prior."""
