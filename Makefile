@@ -68,7 +68,7 @@ evaluate: $(STAMP)
 LEARN_EPISODES ?= 100
 learn-cpu: $(STAMP)
 	mkdir -p data
-	$(PY) -m clfnet generate --out data/learn.zarr --samples 10000 --seed 0 --width 160 --height 120 --workers $(WORKERS) --quiet
+	$(PY) -m clfnet generate --out data/learn.zarr --samples 10000 --seed 0 --width 256 --height 192 --workers $(WORKERS) --quiet
 	$(PY) -m clfnet fit --config configs/learn-grasp.yaml --set trainer.progress_bar=false
 	$(PY) -m clfnet fit --config configs/learn-thesis.yaml --set trainer.progress_bar=false
 	$(PY) -m clfnet fit --config configs/learn-thesis-state.yaml --set trainer.progress_bar=false

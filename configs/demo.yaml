@@ -1,4 +1,5 @@
-# `make demo`: a few CPU epochs on the small demo dataset (runs/demo/data.zarr, 160x120).
+# `make demo`: a few CPU epochs of the grasp-target head on the small demo dataset
+# (runs/demo/data.zarr, 160x120); `make learn-cpu` is the run that servos.
 data:
   path: runs/demo/data.zarr
   mode: stereo
@@ -6,8 +7,9 @@ data:
   batch_size: 16
   num_workers: 2
   augment: true
-  augment_config: {size: 64}
-model: {init: auto}
+  augment_config: {size: 96, rotation_deg: 0.0, scale: [1.0, 1.0]}
+model: {head: grasp, pool: spatial_softmax, init: auto}
+loss: {pose_weight: 1.0}
 trainer:
   max_epochs: 3
   accelerator: cpu

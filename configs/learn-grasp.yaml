@@ -1,5 +1,7 @@
 # `make learn-cpu`, the grasp-target head (SPEC §6, issue 11): stereo, spatial-softmax keypoints,
-# on data/learn.zarr (10,000 samples at 160x120), 128x128 network input, on this 2-core CPU.
+# on data/learn.zarr (10,000 samples at 256x192), on this 2-core CPU. The input is 256x256; the
+# ResNet sees it at 128x128 and the cube glimpses (yaw, presence) are cut from the 256 input,
+# where a cube is about 8 pixels wide (4 at 128: its yaw was not learned, 22 degrees mean error).
 # Geometric augmentation is off: a +-3 degree turn of the image moves a cube 1-2 px (1-2 cm on the
 # table) while its position label stays, and this head's labels are positions. Photometric stays.
 data:
@@ -9,8 +11,8 @@ data:
   batch_size: 32
   num_workers: 2
   augment: true
-  augment_config: {size: 128, rotation_deg: 0.0, scale: [1.0, 1.0]}
-model: {head: grasp, pool: spatial_softmax, init: auto}
+  augment_config: {size: 256, rotation_deg: 0.0, scale: [1.0, 1.0]}
+model: {head: grasp, pool: spatial_softmax, trunk_size: 128, init: auto}
 loss: {pose_weight: 1.0}
 optim: {lr: 1.0e-3, plateau_patience: 1}
 trainer:

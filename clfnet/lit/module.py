@@ -72,6 +72,7 @@ class ClfLitModule(pl.LightningModule):
         pool: str = "avg",
         perception: str = "images",
         pose_weight: float = 0.0,
+        trunk_size: int | None = None,
     ):
         """``image_size`` (the network's input side) and ``dataset`` (the training dataset's config,
         cameras and position scale included) are stored so that a checkpoint can be deployed in
@@ -88,11 +89,13 @@ class ClfLitModule(pl.LightningModule):
         scene = DatasetConfig.from_dict(dataset) if dataset else DatasetConfig(samples=1)
         self.clf_scales = scene.clf_scales
         if head == "thesis":
+            if trunk_size is not None:
+                raise ValueError("model.trunk_size is for the grasp head's glimpses; the thesis head has none")
             self.model = ClfRegressor(mode, init, weights_path, channels_last, pool, perception)
         else:
             self.geometry = GraspGeometry.from_sim(scene.sim)
             self.model = GraspRegressor(
-                mode, init, weights_path, channels_last, pool, perception, self.geometry
+                mode, init, weights_path, channels_last, pool, perception, self.geometry, trunk_size
             )
         self._val_rows: list[dict] = []
         self.metric_names = EPOCH_METRICS + (POSE_METRICS if head == "grasp" else ())

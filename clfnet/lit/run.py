@@ -30,6 +30,7 @@ DEFAULT_ROOT = "runs"
 class ModelConfig:
     head: str = "thesis"  # thesis (SPEC §6's FC head, the reproduction) | grasp (cube poses -> exact cLf)
     pool: str = "avg"  # avg (the thesis's) | spatial_softmax (keypoints, for locating small cubes)
+    trunk_size: int | None = None  # grasp head: the ResNet sees the input downsampled to this side
     init: str = "auto"  # imagenet | none | auto
     weights_path: str | None = None
 
@@ -319,6 +320,7 @@ def fit(config: TrainConfig, extra_callbacks: list | None = None) -> FitResult:
         mode=config.data.mode,
         head=config.model.head,
         pool=config.model.pool,
+        trunk_size=config.model.trunk_size,
         perception=config.data.perception,
         init=config.model.init,
         weights_path=config.model.weights_path,

@@ -95,8 +95,11 @@ class ImageEncoder(nn.Module):
     """
 
     def __init__(self, views: int, pool: str = "avg", init: str = "auto", weights_path: str | None = None,
-                 channels_last: bool = False):  # fmt: skip
+                 channels_last: bool = False, trunk_size: int | None = None):  # fmt: skip
+        """``trunk_size``: the side the ResNet sees; larger inputs are downsampled to it first
+        (the full-size input stays for whoever crops from it: the grasp head's glimpses)."""
         super().__init__()
+        self.trunk_size = trunk_size
         if pool not in POOLS:
             raise ValueError(f"model.pool must be one of {', '.join(POOLS)}, got {pool!r}")
         self.views, self.pool = views, pool
@@ -116,19 +119,17 @@ class ImageEncoder(nn.Module):
             self.to(memory_format=torch.channels_last)
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
-        return self.features_and_map(images)[0]
-
-    def features_and_map(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """The features ``(B, V * features_per_view)`` and, for spatial softmax, the stride-4 feature
-        map the keypoints come from, ``(B * V, 64, h, w)`` (None for avg)."""
         b, v = images.shape[:2]
         if v != self.views:
             raise ValueError(f"this encoder takes {self.views} view(s) per sample, got {v}")
         x = images.flatten(0, 1)
+        if self.trunk_size is not None and x.shape[-1] != self.trunk_size:
+            x = F.interpolate(x, size=(self.trunk_size, self.trunk_size), mode="bilinear", antialias=True,
+                              align_corners=False)  # fmt: skip
         if self.channels_last:
             x = x.contiguous(memory_format=torch.channels_last)
         if self.pool == "avg":
-            return self.feature_norm(self.backbone(x)).reshape(b, v * AVG_FEATURES), None
+            return self.feature_norm(self.backbone(x)).reshape(b, v * AVG_FEATURES)
         net = self.backbone
         c1 = net.layer1(net.maxpool(net.relu(net.bn1(net.conv1(x)))))
         c2 = net.layer2(c1)
@@ -139,8 +140,7 @@ class ImageEncoder(nn.Module):
             + F.interpolate(self.lateral2(c2), size=size, mode="bilinear", align_corners=False)
             + F.interpolate(self.lateral3(c3), size=size, mode="bilinear", align_corners=False)
         )
-        fused = F.relu(fused)
-        return self.keypoints(fused).reshape(b, v * self.features_per_view), fused
+        return self.keypoints(F.relu(fused)).reshape(b, v * self.features_per_view)
 
     def keypoints_of(self, features: torch.Tensor, count: int) -> torch.Tensor:
         """The first ``count`` keypoints' ``(x, y)`` per view from :meth:`forward`'s output: ``(B, V, count, 2)``."""

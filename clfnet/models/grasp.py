@@ -23,9 +23,11 @@ network then only has to find each cube in the image; the geometry is exact. One
 about 2 cm of table depth at 160x120, so this matters: an MLP would have to learn the camera.
 With ``pool="avg"`` there are no keypoints and the MLP predicts the position itself.
 A cube's yaw and presence are local questions (which way do its faces turn, is it there at
-all), so with keypoints the head also looks *at* each cube: the stride-4 feature map is sampled
-at the cube's keypoint in every view (a glimpse, as ROI pooling), and a small MLP shared by
-the three cubes turns the glimpses into corrections of the yaw code and the presence logit.
+all), and a cube is only 4-8 pixels wide, so with keypoints the head also looks *at* each
+cube: a ``GLIMPSE_PIXELS``-wide patch of the full-size input around the cube's keypoint in
+every view (the ResNet itself may see a downsampled copy, ``trunk_size``) goes through a small
+CNN shared by the cubes and the views, and an MLP turns the patches' features into corrections
+of the yaw code and the presence logit.
 
 Presence enters the min in two ways. In training the *true* mask is used (the labels are the
 min over the present cubes; a predicted mask would make the loss jump when a logit crosses 0,
@@ -56,7 +58,8 @@ OUTPUTS_PER_CUBE = 5  # presence logit, x, y, cos 4 psi, sin 4 psi
 HIDDEN = (512, 512)
 #: The presence logit the true-state encoding gives a present (+) or absent (-) cube.
 STATE_LOGIT = 10.0
-GLIMPSE_CHANNELS = 64  # of the encoder's stride-4 feature map
+GLIMPSE_PIXELS = 24  # side of the patch cut around each cube's keypoint, in input pixels
+GLIMPSE_CHANNELS = 64
 GLIMPSE_HIDDEN = 128
 #: Length (m) in whose units the pose term measures position errors: the cube's edge.
 POSE_POSITION_UNIT = 0.05
@@ -135,7 +138,7 @@ class GraspRegressor(nn.Module):
 
     def __init__(self, mode: str = "stereo", init: str = "auto", weights_path: str | None = None,
                  channels_last: bool = False, pool: str = "avg", perception: str = "images",
-                 geometry: GraspGeometry | None = None):  # fmt: skip
+                 geometry: GraspGeometry | None = None, trunk_size: int | None = None):  # fmt: skip
         super().__init__()
         check_perception(mode, perception)
         if geometry is None:
@@ -146,7 +149,7 @@ class GraspRegressor(nn.Module):
         self.encoder = None
         self.init_used = "none (true state)"
         if perception == "images":
-            self.encoder = ImageEncoder(self.views, pool, init, weights_path, channels_last)
+            self.encoder = ImageEncoder(self.views, pool, init, weights_path, channels_last, trunk_size)
             self.init_used = self.encoder.init_used
             width = self.views * self.encoder.features_per_view + DESCRIPTOR_SIZE
         else:
@@ -163,7 +166,20 @@ class GraspRegressor(nn.Module):
             nn.init.zeros_(self.head[-1].bias)
         self.rays = perception == "images" and pool == "spatial_softmax"
         if self.rays:
-            # Per cube: its glimpse in every view and which cube it is -> presence and yaw code.
+            # Per cube: its patch in every view and which cube it is -> presence and yaw code.
+            self.patch_net = nn.Sequential(
+                nn.Conv2d(3, 32, 3, padding=1),
+                nn.BatchNorm2d(32),
+                nn.ReLU(),
+                nn.Conv2d(32, 64, 3, stride=2, padding=1),
+                nn.BatchNorm2d(64),
+                nn.ReLU(),
+                nn.Conv2d(64, GLIMPSE_CHANNELS, 3, stride=2, padding=1),
+                nn.BatchNorm2d(GLIMPSE_CHANNELS),
+                nn.ReLU(),
+                nn.AdaptiveAvgPool2d(1),
+                nn.Flatten(),
+            )
             self.glimpse = nn.Sequential(
                 nn.Linear(self.views * GLIMPSE_CHANNELS + NUM_CUBES, GLIMPSE_HIDDEN),
                 nn.ReLU(),
@@ -215,9 +231,9 @@ class GraspRegressor(nn.Module):
         if self.perception == "true_state":
             if cubes is None or present is None:
                 raise ValueError("a true_state model needs the cube poses and presence")
-            feats, fmap = state_features(cubes, present), None
+            feats = state_features(cubes, present)
         else:
-            feats, fmap = self.encoder.features_and_map(images)
+            feats = self.encoder(images)
         out = self.head(torch.cat([feats, descriptor.to(feats.dtype)], -1))
         if self.perception == "true_state":  # in float64, so that untrained it is the oracle to 1e-12
             out = out.double() + self.encode(cubes.double(), present)
@@ -226,20 +242,30 @@ class GraspRegressor(nn.Module):
         if self.rays:  # the views' ray points, averaged, plus the MLP's correction
             keypoints = self.encoder.keypoints_of(feats, NUM_CUBES)  # (B, V, 3, 2)
             xy = xy + self.table_points(keypoints).mean(1).to(xy.dtype)
-            local = self.glimpse(self.glimpses(fmap, keypoints))  # (B, 3, 3)
+            local = self.glimpse(self.glimpses(images, keypoints))  # (B, 3, 3)
             logit, code = logit + local[..., 0], code + local[..., 1:]
         return GraspPrediction(logit, xy, code)
 
-    def glimpses(self, fmap: torch.Tensor, keypoints: torch.Tensor) -> torch.Tensor:
-        """The feature map ``(B V, C, h, w)`` sampled at each cube's keypoint in each view, with the
-        cube's one-hot identity: ``(B, 3, V C + 3)``."""
+    def glimpses(self, images: torch.Tensor, keypoints: torch.Tensor) -> torch.Tensor:
+        """Per cube, the features of its patch in each view and its one-hot identity: ``(B, 3, V C + 3)``.
+
+        images ``(B, V, 3, S, S)`` (the full-size input), keypoints ``(B, V, 3, 2)`` in [-1, 1].
+        """
         b, v, n, _ = keypoints.shape
-        grid = keypoints.reshape(b * v, 1, n, 2).to(fmap.dtype)
-        # Keypoints use pixel centres in [-1, 1], the convention of align_corners=False.
-        sampled = F.grid_sample(fmap, grid, mode="bilinear", align_corners=False)  # (B V, C, 1, n)
-        sampled = sampled[:, :, 0].reshape(b, v, -1, n).permute(0, 3, 1, 2).flatten(2)  # (B, n, V C)
-        identity = torch.eye(n, dtype=sampled.dtype, device=sampled.device).expand(b, n, n)
-        return torch.cat([sampled, identity], -1)
+        size = images.shape[-1]
+        step = torch.arange(GLIMPSE_PIXELS, device=images.device, dtype=images.dtype)
+        offsets = (step - (GLIMPSE_PIXELS - 1) / 2) * (2 / size)  # pixel spacing in [-1, 1] units
+        grid_y, grid_x = torch.meshgrid(offsets, offsets, indexing="ij")
+        centres = keypoints.reshape(b * v, n, 1, 1, 2).to(images.dtype)
+        grid = centres + torch.stack([grid_x, grid_y], -1)  # (B V, n, P, P, 2)
+        grid = grid.reshape(b * v, n * GLIMPSE_PIXELS, GLIMPSE_PIXELS, 2)
+        patches = F.grid_sample(images.flatten(0, 1), grid, mode="bilinear", padding_mode="zeros",
+                                align_corners=False)  # (B V, 3, n P, P)  # fmt: skip
+        patches = patches.reshape(b * v, 3, n, GLIMPSE_PIXELS, GLIMPSE_PIXELS).transpose(1, 2)
+        feats = self.patch_net(patches.flatten(0, 1))  # (B V n, C)
+        feats = feats.reshape(b, v, n, -1).permute(0, 2, 1, 3).flatten(2)  # (B, n, V C)
+        identity = torch.eye(n, dtype=feats.dtype, device=feats.device).expand(b, n, n)
+        return torch.cat([feats, identity], -1)
 
     def cube_poses(self, pred: GraspPrediction) -> torch.Tensor:
         """Predicted cube poses ``(B, 3, 7)`` float64, world frame, upright at the table prior."""
