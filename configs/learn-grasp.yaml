@@ -16,7 +16,7 @@ model: {head: grasp, pool: spatial_softmax, trunk_size: 128, init: auto}
 loss: {pose_weight: 1.0}
 optim: {lr: 1.0e-3, plateau_patience: 1}
 trainer:
-  max_epochs: 6
+  max_epochs: 3
   accelerator: cpu
 run:
   experiment: clfnet-learn

@@ -1,6 +1,6 @@
 # `make learn-cpu`, the thesis's head (SPEC §6, the reproduction): stereo ResNet18, global average
 # pooling, FC 2048-1024-7, the thesis's augmentation, on data/learn.zarr at 112x112 input.
-# Its budget is a third of the grasp head's: it is evaluated, not tuned, here.
+# Two epochs: it is evaluated, not tuned, here (the CPU budget goes to the grasp head).
 data:
   path: data/learn.zarr
   mode: stereo
@@ -11,7 +11,7 @@ data:
   augment_config: {size: 112}
 model: {head: thesis, pool: avg, init: auto}
 trainer:
-  max_epochs: 3
+  max_epochs: 2
   accelerator: cpu
 run:
   experiment: clfnet-learn
