@@ -164,5 +164,5 @@ def test_compare_trains_and_evaluates_both_modes_of_both_heads(tiny_store, tmp_p
     client = MlflowClient(f"sqlite:///{tmp_path}/runs/mlflow.db")
     parent = client.get_run(rows[0]["run_id"]).data.tags["mlflow.parentRunId"]
     assert all(client.get_run(r["run_id"]).data.tags["mlflow.parentRunId"] == parent for r in rows)
-    assert rows[2]["shadow_target_error_median_m"] is not None  # the grasp head's shadow diagnostics
+    assert all(r["shadow_cosine_mean"] is not None for r in rows)  # the learned models' shadow diagnostics
     assert "thesis-stereo/val_mse_dV" in client.get_run(parent).data.metrics

@@ -90,7 +90,9 @@ class ClfLitModule(pl.LightningModule):
         self.clf_scales = scene.clf_scales
         if head == "thesis":
             if trunk_size is not None:
-                raise ValueError("model.trunk_size is for the grasp head's glimpses; the thesis head has none")
+                raise ValueError(
+                    "model.trunk_size is for the grasp head's glimpses; the thesis head has none"
+                )
             self.model = ClfRegressor(mode, init, weights_path, channels_last, pool, perception)
         else:
             self.geometry = GraspGeometry.from_sim(scene.sim)
