@@ -88,10 +88,11 @@ SWEEP_WORKERS ?= 1
 sweep: $(STAMP)
 	$(PY) -m clfnet sweep --config sweeps/default.yaml --workers $(SWEEP_WORKERS)
 
-# Stereo versus mono on data/cpu.zarr: same data, config, budget and seeds; closed-loop episodes each.
+# Stereo versus mono for both heads on data/learn.zarr (make learn-cpu): same data, budget and seeds.
 SEEDS ?= 2
 compare: $(STAMP)
-	$(PY) -m clfnet compare --config configs/cpu-stereo.yaml --seeds $(SEEDS) --episodes 20
+	$(PY) -m clfnet compare --config configs/learn-thesis.yaml --config configs/learn-grasp.yaml \
+		--seeds $(SEEDS) --episodes 20
 
 # optuna-dashboard over the default journal storage, on this machine only.
 sweep-ui: $(STAMP)
