@@ -44,7 +44,7 @@ import torch
 from clfnet.data.config import DatasetConfig
 from clfnet.data.sampling import draw_cubes, euler_to_matrix, nearest_ik, sample_rng
 from clfnet.kinematics import UR5_HOME
-from clfnet.lyapunov import cube_clf, grasp_frames, velocity_command
+from clfnet.lyapunov import ClfResult, cube_clf, grasp_frames, velocity_command
 from clfnet.sim.scene import Scene
 
 SCENE_KINDS = ("train", "heldout")
@@ -180,17 +180,11 @@ def failed(outcome: str) -> bool:
     return outcome.split(":")[0] in FAILED
 
 
-def _yaw_mod90_deg(a: np.ndarray, b: np.ndarray) -> float:
-    """|yaw difference| (deg) of two cube orientations (xyzw) modulo 90 degrees."""
-    from clfnet.models.grasp import yaw_of
+def shadow_metrics(theta, true: ClfResult, prediction: Prediction, cubes, present, scales: dict) -> dict:
+    """The shadow diagnostics of one step: the true cLf ``true`` at ``theta`` against a learned
+    model's prediction (and, for the grasp head, its cubes against the true ``cubes``)."""
+    from clfnet.models.grasp import yaw_error_deg, yaw_of
 
-    d = 4 * float(yaw_of(torch.as_tensor(a)) - yaw_of(torch.as_tensor(b)))
-    return math.degrees(abs(math.atan2(math.sin(d), math.cos(d)))) / 4
-
-
-def shadow_metrics(theta, cubes, present, prediction: Prediction, scales: dict) -> dict:
-    """The shadow diagnostics of one step from the true state and a learned model's prediction."""
-    true = cube_clf(theta, cubes, present, **scales)
     dV, dV_hat = true.dV.numpy(), np.asarray(prediction.dV, dtype=float)
     norm = np.linalg.norm(dV) * np.linalg.norm(dV_hat)
     out = {
@@ -201,7 +195,8 @@ def shadow_metrics(theta, cubes, present, prediction: Prediction, scales: dict) 
         target = int(cube_clf(theta, prediction.cubes, prediction.present, **scales).target)
         if present[target]:
             out["target_error_m"] = float(np.linalg.norm(prediction.cubes[target, :3] - cubes[target, :3]))
-            out["target_error_deg"] = _yaw_mod90_deg(prediction.cubes[target, 3:], cubes[target, 3:])
+            yaws = yaw_of(torch.as_tensor(np.stack([prediction.cubes[target, 3:], cubes[target, 3:]])))
+            out["target_error_deg"] = float(yaw_error_deg(yaws[0], yaws[1]))
         else:  # it heads for a cube that is not there
             out["target_error_m"], out["target_error_deg"] = math.inf, math.inf
     return out
@@ -315,7 +310,8 @@ def run_episode(
     outcome, reached_at, reached_cube = "timeout", None, None
     for step in range(steps + 1):
         theta, cubes = scene.joint_angles(), scene.cube_poses()
-        V_true.append(float(cube_clf(theta, cubes, present, **dataset.clf_scales).V))
+        true = cube_clf(theta, cubes, present, **dataset.clf_scales)
+        V_true.append(float(true.V))
         position, angle = grasp_errors(scene.tcp_pose(), cubes, present)
         close = (position <= config.reach_position) & (angle <= config.reach_angle_deg)
         if close.any():
@@ -342,7 +338,9 @@ def run_episode(
         )
         prediction = getattr(controller, "prediction", None)
         if prediction is not None:
-            for key, value in shadow_metrics(theta, cubes, present, prediction, dataset.clf_scales).items():
+            for key, value in shadow_metrics(
+                theta, true, prediction, cubes, present, dataset.clf_scales
+            ).items():
                 shadow[key].append(value)
             if record:
                 states.append({"theta": theta.tolist(), "cubes": cubes.tolist(),

@@ -48,10 +48,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from clfnet.kinematics import DESCRIPTOR_SIZE
 from clfnet.lyapunov import DEFAULT_APPROACH_SCALE, DEFAULT_POSITION_SCALE, cube_clf
-from clfnet.models.encoder import STATE_FEATURES, VIEWS, ImageEncoder, state_features
-from clfnet.models.regressor import check_perception
+from clfnet.models.regressor import Perceiving
 
 NUM_CUBES = 3
 OUTPUTS_PER_CUBE = 5  # presence logit, x, y, cos 4 psi, sin 4 psi
@@ -133,27 +131,25 @@ def yaw_from_code(code: torch.Tensor) -> torch.Tensor:
     return torch.atan2(code[..., 1], code[..., 0]) / 4
 
 
-class GraspRegressor(nn.Module):
+def yaw_error_deg(yaw: torch.Tensor, other: torch.Tensor) -> torch.Tensor:
+    """|yaw - other| in degrees modulo 90 (a cube's symmetry), in [0, 45]; both in rad."""
+    d = 4 * (yaw - other)  # in the code's angle, where the symmetry is a full turn
+    return torch.rad2deg(torch.atan2(torch.sin(d), torch.cos(d)).abs() / 4)
+
+
+class GraspRegressor(Perceiving):
     """images ``(B, V, 3, H, W)`` + descriptor ``(B, 72)`` -> :class:`GraspPrediction`."""
 
     def __init__(self, mode: str = "stereo", init: str = "auto", weights_path: str | None = None,
                  channels_last: bool = False, pool: str = "avg", perception: str = "images",
                  geometry: GraspGeometry | None = None, trunk_size: int | None = None):  # fmt: skip
         super().__init__()
-        check_perception(mode, perception)
+        width = self._perceive(mode, perception, pool, init, weights_path, channels_last, trunk_size)
         if geometry is None:
             from clfnet.sim.scene import SimConfig
 
             geometry = GraspGeometry.from_sim(SimConfig())
-        self.mode, self.views, self.perception, self.geometry = mode, VIEWS[mode], perception, geometry
-        self.encoder = None
-        self.init_used = "none (true state)"
-        if perception == "images":
-            self.encoder = ImageEncoder(self.views, pool, init, weights_path, channels_last, trunk_size)
-            self.init_used = self.encoder.init_used
-            width = self.views * self.encoder.features_per_view + DESCRIPTOR_SIZE
-        else:
-            width = STATE_FEATURES + DESCRIPTOR_SIZE
+        self.geometry = geometry
         self.head = nn.Sequential(
             nn.Linear(width, HIDDEN[0]),
             nn.ReLU(),
@@ -228,12 +224,7 @@ class GraspRegressor(nn.Module):
         return torch.where(present[..., None], out, absent).flatten(1)
 
     def forward(self, images, descriptor: torch.Tensor, cubes=None, present=None) -> GraspPrediction:
-        if self.perception == "true_state":
-            if cubes is None or present is None:
-                raise ValueError("a true_state model needs the cube poses and presence")
-            feats = state_features(cubes, present)
-        else:
-            feats = self.encoder(images)
+        feats = self.features(images, cubes, present)
         out = self.head(torch.cat([feats, descriptor.to(feats.dtype)], -1))
         if self.perception == "true_state":  # in float64, so that untrained it is the oracle to 1e-12
             out = out.double() + self.encode(cubes.double(), present)
@@ -327,8 +318,7 @@ def pose_loss(pred: GraspPrediction, cubes: torch.Tensor, present: torch.Tensor,
     presence = nn.functional.binary_cross_entropy_with_logits(
         pred.logit.float(), weight, reduction="none"
     ).mean(-1)
-    dyaw = (yaw_from_code(pred.yaw_code.float()) - yaw_true) * 4  # in the code's angle: 4 psi
-    yaw_error = torch.rad2deg(torch.atan2(torch.sin(dyaw), torch.cos(dyaw)).abs() / 4)
+    yaw_error = yaw_error_deg(yaw_from_code(pred.yaw_code.float()), yaw_true)
     return {
         "pose": position + yaw + presence,
         "pose_position": position,

@@ -31,32 +31,21 @@ def check_perception(mode: str, perception: str) -> None:
         raise ValueError(f"data.perception must be one of {', '.join(PERCEPTIONS)}, got {perception!r}")
 
 
-class ClfRegressor(nn.Module):
-    """images ``(B, V, 3, H, W)`` + descriptors ``(B, R, 72)`` -> outputs ``(B, R, 7)``.
+class Perceiving(nn.Module):
+    """What both heads share: the scene's features from the images (``encoder``) or, for
+    ``perception="true_state"``, from the true cube poses. ``feature_width`` counts the
+    descriptor that joins them."""
 
-    With ``perception="true_state"`` pass ``cubes (B, 3, 7)`` and ``present (B, 3)``; images are ignored.
-    """
-
-    def __init__(self, mode: str = "stereo", init: str = "auto", weights_path: str | None = None,
-                 channels_last: bool = False, pool: str = "avg", perception: str = "images"):  # fmt: skip
-        super().__init__()
+    def _perceive(self, mode, perception, pool, init, weights_path, channels_last, trunk_size=None) -> int:
         check_perception(mode, perception)
         self.mode, self.views, self.perception = mode, VIEWS[mode], perception
         self.encoder = None
         self.init_used = "none (true state)"
-        if perception == "images":
-            self.encoder = ImageEncoder(self.views, pool, init, weights_path, channels_last)
-            self.init_used = self.encoder.init_used
-            width = self.views * self.encoder.features_per_view + DESCRIPTOR_SIZE
-        else:
-            width = STATE_FEATURES + DESCRIPTOR_SIZE
-        self.head = nn.Sequential(
-            nn.Linear(width, HEAD[0]),
-            nn.ReLU(),
-            nn.Linear(HEAD[0], HEAD[1]),
-            nn.ReLU(),
-            nn.Linear(HEAD[1], OUTPUTS),
-        )
+        if perception == "true_state":
+            return STATE_FEATURES + DESCRIPTOR_SIZE
+        self.encoder = ImageEncoder(self.views, pool, init, weights_path, channels_last, trunk_size)
+        self.init_used = self.encoder.init_used
+        return self.views * self.encoder.features_per_view + DESCRIPTOR_SIZE
 
     def features(self, images, cubes=None, present=None) -> torch.Tensor:
         """``(B, F)``: the image features, or the true state."""
@@ -65,6 +54,25 @@ class ClfRegressor(nn.Module):
                 raise ValueError("a true_state model needs the cube poses and presence")
             return state_features(cubes, present)
         return self.encoder(images)
+
+
+class ClfRegressor(Perceiving):
+    """images ``(B, V, 3, H, W)`` + descriptors ``(B, R, 72)`` -> outputs ``(B, R, 7)``.
+
+    With ``perception="true_state"`` pass ``cubes (B, 3, 7)`` and ``present (B, 3)``; images are ignored.
+    """
+
+    def __init__(self, mode: str = "stereo", init: str = "auto", weights_path: str | None = None,
+                 channels_last: bool = False, pool: str = "avg", perception: str = "images"):  # fmt: skip
+        super().__init__()
+        width = self._perceive(mode, perception, pool, init, weights_path, channels_last)
+        self.head = nn.Sequential(
+            nn.Linear(width, HEAD[0]),
+            nn.ReLU(),
+            nn.Linear(HEAD[0], HEAD[1]),
+            nn.ReLU(),
+            nn.Linear(HEAD[1], OUTPUTS),
+        )
 
     def forward(self, images, descriptors: torch.Tensor, cubes=None, present=None) -> torch.Tensor:
         feats = self.features(images, cubes, present)
