@@ -279,3 +279,44 @@ def test_keypoint_rays_land_on_the_cube_they_see(gen):
     for view in range(2):
         np.testing.assert_allclose(x[:, view].numpy(), cubes[..., 0], atol=1e-8)
         np.testing.assert_allclose(y[:, view].numpy(), cubes[..., 1], atol=1e-8)
+    # and image_points is the projection itself (what the training glimpses are cut around)
+    np.testing.assert_allclose(
+        model.image_points(torch.from_numpy(cubes)).numpy(), np.stack(keypoints, 1), atol=1e-9
+    )
+
+
+def test_glimpses_are_cut_at_the_true_cubes_in_training_and_train_the_yaw_only(gen):
+    """In training a present cube's glimpses sit at its true image position (jittered by about a
+    pixel); an absent cube's, and every glimpse in evaluation, at the keypoints. The yaw term's
+    gradient reaches the glimpse networks and neither the keypoints nor the MLP."""
+    from clfnet.models.grasp import GLIMPSE_JITTER_PIXELS, pose_loss
+
+    model = GraspRegressor("stereo", init="none", pool="spatial_softmax")
+    seen = []
+    glimpses = model.glimpses
+    model.glimpses = lambda images, centres: seen.append(centres) or glimpses(images, centres)
+    images = torch.randn(4, 2, 3, 64, 64, generator=gen)
+    cubes, present = random_cubes(gen, 4), torch.tensor([[True, False, True]] * 4)
+    pred = model.train()(images, torch.randn(4, 72, generator=gen), cubes, present)
+    keypoints = model.encoder.keypoints_of(model.features(images), 3)
+    pixel = 64 / 2  # input pixels per unit of [-1, 1]
+    error = (seen[0] - model.image_points(cubes[..., :3]).float()).abs() * pixel
+    assert error[:, :, [0, 2]].max() < 6 * GLIMPSE_JITTER_PIXELS and error[:, :, [0, 2]].max() > 0
+    torch.testing.assert_close(seen[0][:, :, 1], keypoints[:, :, 1])
+    model.eval()(images, torch.randn(4, 72, generator=gen), cubes, present)
+    torch.testing.assert_close(seen[1], model.encoder.keypoints_of(model.features(images), 3))
+
+    model.train().zero_grad()
+    pose_loss(pred, cubes, present, model.geometry)["pose_yaw"].mean().backward()
+    assert model.patch_net[0].weight.grad.abs().sum() > 0
+    assert model.encoder.keypoints.scores.weight.grad is None
+    assert model.head[-1].weight.grad is None
+
+
+def test_a_grasp_head_with_no_pose_term_is_refused(tiny_store, tmp_path):
+    cfg = tiny_train_config(tiny_store, tmp_path / "runs", model={"init": "none", "head": "grasp",
+                            "pool": "spatial_softmax"}, loss={"pose_weight": 0.0})  # fmt: skip
+    (tmp_path / "c.yaml").write_text(yaml.safe_dump(cfg))
+    result = run("fit", "--config", str(tmp_path / "c.yaml"))
+    assert one_error_line(result) and "leaves the grasp head's yaw untrained" in result.stderr, result.stderr
+    assert not (tmp_path / "runs").exists()

@@ -3,6 +3,9 @@
 ``head="thesis"`` trains the thesis's ``ClfRegressor`` (SPEC §6-§7); ``head="grasp"`` trains
 ``GraspRegressor``, whose V and dV are the exact cLf of its predicted cube poses, with the same
 loss on V and dV plus ``pose_weight`` times the direct pose term (``clfnet.models.grasp``).
+The V and dV loss reaches the predicted positions but, unless ``yaw_clf_gradient``, not the yaw:
+through a min over four grasp frames and the angle of an unnormalised code its gradient there
+was 30-50x the pose term's and left the yaw at chance (issue 11); the pose term trains the yaw.
 
 Every epoch logs, for train and val: ``loss`` (L), ``l_d``, ``l_d_V``, ``l_d_grad``, ``l_c`` and
 the unweighted ``mse_V``, ``mse_dV``, ``cosine`` and ``descent_fraction``. Every validation
@@ -71,8 +74,9 @@ class ClfLitModule(pl.LightningModule):
         head: str = "thesis",
         pool: str = "avg",
         perception: str = "images",
-        pose_weight: float = 0.0,
+        pose_weight: float = 1.0,
         trunk_size: int | None = None,
+        yaw_clf_gradient: bool = False,
     ):
         """``image_size`` (the network's input side) and ``dataset`` (the training dataset's config,
         cameras and position scale included) are stored so that a checkpoint can be deployed in
@@ -83,6 +87,10 @@ class ClfLitModule(pl.LightningModule):
             raise ValueError(f"model.head must be one of {', '.join(HEADS)}, got {head!r}")
         if not (isinstance(pose_weight, int | float) and pose_weight >= 0):
             raise ValueError(f"loss.pose_weight must be >= 0, got {pose_weight!r}")
+        if head == "grasp" and perception == "images" and pose_weight == 0 and not yaw_clf_gradient:
+            raise ValueError(
+                "loss.pose_weight 0 leaves the grasp head's yaw untrained (loss.yaw_clf_gradient is off)"
+            )
         self.save_hyperparameters()
         from clfnet.data.config import DatasetConfig
 
@@ -120,7 +128,8 @@ class ClfLitModule(pl.LightningModule):
         pred = self.model(images, joint_descriptor(joints.double()).float(), cubes, present)
         if mask is None:
             mask = predicted_present(pred.logit)
-        out = siamese_clf(joints, self.model.cube_poses(pred), mask, self.hparams.dtheta, **self.clf_scales)
+        poses = self.model.cube_poses(pred, yaw_gradient=self.hparams.yaw_clf_gradient)
+        out = siamese_clf(joints, poses, mask, self.hparams.dtheta, **self.clf_scales)
         return out, pred
 
     def _terms(self, batch) -> dict:

@@ -26,8 +26,8 @@ A cube's yaw and presence are local questions (which way do its faces turn, is i
 all), and a cube is only 4-8 pixels wide, so with keypoints the head also looks *at* each
 cube: a ``GLIMPSE_PIXELS``-wide patch of the full-size input around the cube's keypoint in
 every view (the ResNet itself may see a downsampled copy, ``trunk_size``) goes through a small
-CNN shared by the cubes and the views, and an MLP turns the patches' features into corrections
-of the yaw code and the presence logit.
+CNN shared by the cubes and the views, and an MLP turns the patches' features into the yaw code
+and a correction of the presence logit.
 
 Presence enters the min in two ways. In training the *true* mask is used (the labels are the
 min over the present cubes; a predicted mask would make the loss jump when a logit crosses 0,
@@ -59,6 +59,10 @@ STATE_LOGIT = 10.0
 GLIMPSE_PIXELS = 24  # side of the patch cut around each cube's keypoint, in input pixels
 GLIMPSE_CHANNELS = 64
 GLIMPSE_HIDDEN = 128
+#: In training, a present cube's glimpses are cut around its true image position plus this much
+#: Gaussian jitter (input pixels, per axis: about the keypoints' median error, 1.6 px at 256 x 256);
+#: see GraspRegressor.forward.
+GLIMPSE_JITTER_PIXELS = 1.5
 #: Length (m) in whose units the pose term measures position errors: the cube's edge.
 POSE_POSITION_UNIT = 0.05
 
@@ -107,11 +111,14 @@ class GraspGeometry(NamedTuple):
 
 
 class GraspPrediction(NamedTuple):
-    """Raw head outputs: ``logit (B, 3)``, ``xy (B, 3, 2)`` normalised, ``yaw_code (B, 3, 2)``."""
+    """Raw head outputs: ``logit (B, 3)``, ``xy (B, 3, 2)`` normalised, ``yaw_code (B, 3, 2)``;
+    with keypoints also ``rays (B, V, 3, 2)``: each view's ray point alone, before the views are
+    averaged and corrected (normalised like ``xy``)."""
 
     logit: torch.Tensor
     xy: torch.Tensor
     yaw_code: torch.Tensor
+    rays: torch.Tensor | None = None
 
 
 def yaw_of(quaternions: torch.Tensor) -> torch.Tensor:
@@ -188,9 +195,9 @@ class GraspRegressor(Perceiving):
             rotations = torch.tensor(g.camera_rotations[: self.views], dtype=f64).reshape(-1, 3, 3)
             self.register_buffer("camera_rotations", rotations)
             self.register_buffer("camera_centres", torch.tensor(g.camera_centres[: self.views], dtype=f64))
-            self.register_buffer(
-                "intrinsics_inverse", torch.tensor(g.intrinsics_inverse, dtype=f64).reshape(3, 3)
-            )
+            inverse = torch.tensor(g.intrinsics_inverse, dtype=f64).reshape(3, 3)
+            self.register_buffer("intrinsics_inverse", inverse)
+            self.register_buffer("intrinsics", torch.linalg.inv(inverse), persistent=False)  # derived
             with torch.no_grad():  # the MLP's position outputs start as a zero correction of the rays
                 rows = self.head[-1].weight.view(NUM_CUBES, OUTPUTS_PER_CUBE, -1)
                 rows[:, 1:3].zero_()
@@ -212,6 +219,24 @@ class GraspRegressor(Perceiving):
         y = (c[None, :, None, 1] + t * direction[..., 1] - g.centre_y) / g.half_y
         return RAY_BOX * torch.tanh(torch.stack([x, y], -1) / RAY_BOX)
 
+    def image_points(self, points: torch.Tensor) -> torch.Tensor:
+        """World points ``(B, n, 3)`` -> where each camera sees them: ``(B, V, n, 2)`` in the
+        network input's [-1, 1] (the inverse of :meth:`table_points`'s pixel mapping), clamped
+        to the image. Points behind a camera are not handled: use it for points on the table."""
+        g = self.geometry
+        width, height = g.image_size
+        local = torch.einsum(
+            "bvnj,vji->bvni",
+            points.double()[:, None] - self.camera_centres[None, :, None],
+            self.camera_rotations,
+        )
+        uvw = local @ self.intrinsics.T
+        u, v = uvw[..., 0] / uvw[..., 2], uvw[..., 1] / uvw[..., 2]
+        normalised = torch.stack(
+            [u / width * 2 - 1, (v + g.pad_rows) / (height + 2 * g.pad_rows) * 2 - 1], -1
+        )
+        return normalised.clamp(-1, 1)
+
     def encode(self, cubes: torch.Tensor, present: torch.Tensor) -> torch.Tensor:
         """The output ``(B, 15)`` that decodes to the poses ``cubes (B, 3, 7)`` and the mask ``present``."""
         g = self.geometry
@@ -230,12 +255,26 @@ class GraspRegressor(Perceiving):
             out = out.double() + self.encode(cubes.double(), present)
         out = out.reshape(-1, NUM_CUBES, OUTPUTS_PER_CUBE)
         logit, xy, code = out[..., 0], out[..., 1:3], out[..., 3:5]
-        if self.rays:  # the views' ray points, averaged, plus the MLP's correction
-            keypoints = self.encoder.keypoints_of(feats, NUM_CUBES)  # (B, V, 3, 2)
-            xy = xy + self.table_points(keypoints).mean(1).to(xy.dtype)
-            local = self.glimpse(self.glimpses(images, keypoints))  # (B, 3, 3)
-            logit, code = logit + local[..., 0], code + local[..., 1:]
-        return GraspPrediction(logit, xy, code)
+        if not self.rays:
+            return GraspPrediction(logit, xy, code)
+        keypoints = self.encoder.keypoints_of(feats, NUM_CUBES)  # (B, V, 3, 2)
+        rays = self.table_points(keypoints)
+        xy = xy + rays.mean(1).to(xy.dtype)  # the views' ray points, averaged, plus the MLP's correction
+        # The glimpses look where the keypoints are but do not move them (the ray term places them),
+        # and the yaw is theirs alone: the MLP's own yaw output, driven by features that change
+        # from sample to sample, was noise the glimpses had to cancel, and the yaw was not learned.
+        centres = keypoints.detach()
+        if self.training and cubes is not None:
+            # Teacher forcing: a present cube's glimpses are cut around its true image position,
+            # jittered by about the keypoints' error, so the yaw learns from the first step instead
+            # of waiting for the keypoints to settle (in the loop, and in validation, the keypoints
+            # are used). An absent cube's glimpse stays at its keypoint, as in the loop, so that
+            # presence cannot be read off the glimpse's position.
+            true = self.image_points(cubes[..., :3]).to(centres.dtype)
+            jitter = torch.randn_like(true) * (2 * GLIMPSE_JITTER_PIXELS / images.shape[-1])
+            centres = torch.where(present[:, None, :, None], true + jitter, centres)
+        local = self.glimpse(self.glimpses(images, centres))  # (B, 3, 3)
+        return GraspPrediction(logit + local[..., 0], xy, local[..., 1:], rays)
 
     def glimpses(self, images: torch.Tensor, keypoints: torch.Tensor) -> torch.Tensor:
         """Per cube, the features of its patch in each view and its one-hot identity: ``(B, 3, V C + 3)``.
@@ -258,13 +297,15 @@ class GraspRegressor(Perceiving):
         identity = torch.eye(n, dtype=feats.dtype, device=feats.device).expand(b, n, n)
         return torch.cat([feats, identity], -1)
 
-    def cube_poses(self, pred: GraspPrediction) -> torch.Tensor:
-        """Predicted cube poses ``(B, 3, 7)`` float64, world frame, upright at the table prior."""
+    def cube_poses(self, pred: GraspPrediction, yaw_gradient: bool = True) -> torch.Tensor:
+        """Predicted cube poses ``(B, 3, 7)`` float64, world frame, upright at the table prior.
+        ``yaw_gradient=False``: no gradient flows back from the poses into the yaw code."""
         g = self.geometry
         xy = pred.xy.double()
         x = g.centre_x + g.half_x * xy[..., 0]
         y = g.centre_y + g.half_y * xy[..., 1]
-        half_yaw = yaw_from_code(pred.yaw_code.double()) / 2
+        code = pred.yaw_code if yaw_gradient else pred.yaw_code.detach()
+        half_yaw = yaw_from_code(code.double()) / 2
         zero = torch.zeros_like(x)
         return torch.stack([x, y, zero + g.cube_z, zero, zero, torch.sin(half_yaw), torch.cos(half_yaw)], -1)
 
@@ -299,6 +340,9 @@ def pose_loss(pred: GraspPrediction, cubes: torch.Tensor, present: torch.Tensor,
     """Per-sample direct pose term ``(B,)`` and its parts, against the store's ``cubes`` and ``present``.
 
     position: mean over present cubes of ``|xy error|^2`` in units of POSE_POSITION_UNIT (m);
+    rays (with keypoints): the same for every view's ray point alone, averaged over the views, so
+    that each keypoint sits on its cube's centre and the glimpse around it is centred (left to
+    the MLP's correction, the red and green keypoints sat 5 px off and the yaw was not learned);
     yaw: mean over present cubes of the squared error of the yaw code; presence: mean BCE over
     the three cubes. Also the per-sample metrics ``position_error_m`` (mean over present cubes)
     and ``yaw_error_deg`` (modulo 90 degrees).
@@ -314,14 +358,19 @@ def pose_loss(pred: GraspPrediction, cubes: torch.Tensor, present: torch.Tensor,
     weight = present.float()
     count = weight.sum(-1).clamp(min=1)
     position = ((error_m / POSE_POSITION_UNIT) ** 2 * weight).sum(-1) / count
+    rays = torch.zeros_like(position)
+    if pred.rays is not None:
+        ray_error_m = ((pred.rays.float() - xy_true[:, None].float()) * scale).norm(dim=-1)  # (B, V, 3)
+        rays = ((ray_error_m / POSE_POSITION_UNIT) ** 2 * weight[:, None]).sum(-1).mean(-1) / count
     yaw = (((pred.yaw_code.float() - code_true) ** 2).sum(-1) * weight).sum(-1) / count
     presence = nn.functional.binary_cross_entropy_with_logits(
         pred.logit.float(), weight, reduction="none"
     ).mean(-1)
     yaw_error = yaw_error_deg(yaw_from_code(pred.yaw_code.float()), yaw_true)
     return {
-        "pose": position + yaw + presence,
+        "pose": position + rays + yaw + presence,
         "pose_position": position,
+        "pose_rays": rays,
         "pose_yaw": yaw,
         "pose_presence": presence,
         "position_error_m": (error_m * weight).sum(-1) / count,
