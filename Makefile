@@ -103,12 +103,17 @@ ui: $(STAMP)
 	$(VENV)/bin/mlflow ui --backend-store-uri sqlite:///$(CURDIR)/runs/mlflow.db --host 127.0.0.1 --port 5000
 
 # The main job on an embedded default: a small dataset, its summary, a few CPU epochs of training,
-# then the oracle and the model just trained in a few closed-loop episodes. Starts afresh in runs/demo.
+# then the oracle and the model just trained in a few closed-loop episodes. Starts afresh every
+# time, and everything it writes (data, checkpoints, MLflow store, evaluation) is under $(DEMO).
+DEMO          ?= runs/demo
+DEMO_SAMPLES  ?= 256
+DEMO_EPISODES ?= 5
 demo: $(STAMP)
-	rm -rf runs/demo && mkdir -p runs/demo
-	$(PY) -m clfnet generate --out runs/demo/data.zarr --samples 256 --seed 0 --width 160 --height 120 --workers $(WORKERS)
-	$(PY) -m clfnet info runs/demo/data.zarr
-	$(PY) -m clfnet show runs/demo/data.zarr --index 0 --out runs/demo/sample0.png
-	$(PY) -m clfnet fit --config configs/demo.yaml --set trainer.progress_bar=false
-	$(PY) -m clfnet evaluate --controller oracle --controller learned --checkpoint latest --episodes 5 \
-		--out runs/demo/evaluate
+	rm -rf $(DEMO) && mkdir -p $(DEMO)
+	$(PY) -m clfnet generate --out $(DEMO)/data.zarr --samples $(DEMO_SAMPLES) --seed 0 --width 160 --height 120 --workers $(WORKERS)
+	$(PY) -m clfnet info $(DEMO)/data.zarr
+	$(PY) -m clfnet show $(DEMO)/data.zarr --index 0 --out $(DEMO)/sample0.png
+	$(PY) -m clfnet fit --config configs/demo.yaml --set data.path=$(DEMO)/data.zarr --set run.root=$(DEMO) \
+		--set trainer.progress_bar=false
+	$(PY) -m clfnet evaluate --controller oracle --controller learned --checkpoint $$(ls $(DEMO)/checkpoints/*/last.ckpt) \
+		--episodes $(DEMO_EPISODES) --out $(DEMO)/evaluate --tracking-uri sqlite:///$(abspath $(DEMO))/mlflow.db

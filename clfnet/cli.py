@@ -97,7 +97,10 @@ def parse_overrides(items: list[str] | None) -> dict:
 def _train_config(args):
     from clfnet.lit.run import load_config
 
-    return load_config(args.config, parse_overrides(args.set))
+    config = load_config(args.config, parse_overrides(args.set))
+    if getattr(args, "fresh", False):
+        config.run.fresh = True
+    return config
 
 
 def cmd_fit(args) -> int:
@@ -106,6 +109,11 @@ def cmd_fit(args) -> int:
     result = fit(_train_config(args))
     if result.global_rank != 0:
         return 0
+    if result.already_finished:
+        figures = ", ".join(f"{k} {v:.4g}" for k, v in sorted(result.metrics.items()) if k.startswith("val/"))
+        print(f"run {result.run_name} has finished ({result.epochs} epochs): nothing to train; "
+              f"--fresh starts a new run beside it")  # fmt: skip
+        print(f"final validation: {figures or 'none logged'}")
     print(f"run {result.run_name}: MLflow run id {result.run_id}")
     print(f"checkpoints: best {result.best_checkpoint}, last {result.last_checkpoint}")
     print(f"tracking: {result.tracking_uri}  (open it with `make ui`: http://127.0.0.1:5000)")
@@ -118,6 +126,7 @@ def cmd_overfit(args) -> int:
     config = _train_config(args)
     if config.overfit is None:
         config.overfit = OverfitConfig()
+    config.run.fresh = True  # a check: every invocation trains from scratch and passes on its own figures
     result = fit(config)
     if result.global_rank != 0:
         return 0
@@ -355,14 +364,22 @@ def build_parser() -> argparse.ArgumentParser:
     e.set_defaults(func=cmd_export)
 
     for name, func, text in (
-        ("fit", cmd_fit, "train a cLf regressor (resumes the same run when rerun)"),
-        ("overfit", cmd_overfit, "sanity run: the training loss on a small set must fall 100-fold"),
+        ("fit", cmd_fit, "train a cLf regressor (rerun: resumes an interrupted run, reports a finished one)"),
+        (
+            "overfit",
+            cmd_overfit,
+            "sanity run, a new one each time: the training loss on a small set must fall 100-fold",
+        ),
     ):
         f = sub.add_parser(name, help=text)
         f.add_argument("--config", help="YAML with data/model/loss/optim/trainer/run sections")
         f.add_argument(
             "--set", action="append", metavar="KEY=VALUE", help="override a config key (repeatable)"
         )
+        if name == "fit":
+            f.add_argument("--fresh", action="store_true",
+                           help="a new run (MLflow run and checkpoint folder) even if this config's exists "
+                                "(run.fresh); the earlier ones are kept")  # fmt: skip
         f.set_defaults(func=func)
 
     v = sub.add_parser("evaluate", help="closed-loop reaching and grasping episodes in pybullet")

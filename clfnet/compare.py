@@ -57,9 +57,11 @@ def compare(config_paths: list[str], seeds: int, episodes: int, overrides: dict,
                                       "run": {"experiment": experiment, "tracking_uri": uri}}),
                 )  # fmt: skip
                 start = time.perf_counter()
-                result = fit(cfg)
-                seconds = time.perf_counter() - start
+                result = fit(cfg)  # a rerun: the finished runs are reported, not retrained
                 run = client.get_run(result.run_id)
+                seconds = time.perf_counter() - start
+                if result.already_finished:  # what training took when it ran
+                    seconds = (run.info.end_time - run.info.start_time) / 1000
                 row = {"variant": f"{head}-{mode}", "head": head, "mode": mode, "seed": seed,
                        "run_id": result.run_id, "train_s": seconds,
                        **{k: run.data.metrics.get(k) for k in VAL_METRICS}}  # fmt: skip

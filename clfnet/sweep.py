@@ -196,7 +196,7 @@ def trial_config(config: SweepConfig, params: dict, number: int, run_id: str, ur
             "run": {
                 "name": f"{config.study}-trial{number:04d}",
                 "experiment": config.study,
-                "resume": False,
+                "fresh": True,
                 "run_id": run_id,
                 "tracking_uri": uri,
                 "root": config.root,

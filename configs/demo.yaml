@@ -15,3 +15,4 @@ trainer:
   accelerator: cpu
 run:
   experiment: clfnet-demo
+  root: runs/demo  # checkpoints and the MLflow store beside the demo's data

@@ -145,13 +145,11 @@ def test_compare_trains_and_evaluates_both_modes_of_both_heads(tiny_store, tmp_p
     grasp.write_text(yaml.safe_dump({**yaml.safe_load(base.read_text()),
                                      "model": {"init": "none", "head": "grasp", "pool": "spatial_softmax"}}))  # fmt: skip
     out = tmp_path / "compare"
-    result = subprocess.run(
-        [sys.executable, "-m", "clfnet", "compare", "--config", str(base), "--config", str(grasp),
-         "--seeds", "1", "--episodes", "1",
-         "--set", "trainer.max_epochs=1", "--set", f"run.root={tmp_path / 'runs'}",
-         "--episode-set", "time_limit=0.2", "--out", str(out)],
-        capture_output=True, text=True, timeout=600,
-    )  # fmt: skip
+    command = [sys.executable, "-m", "clfnet", "compare", "--config", str(base), "--config", str(grasp),
+               "--seeds", "1", "--episodes", "1",
+               "--set", "trainer.max_epochs=1", "--set", f"run.root={tmp_path / 'runs'}",
+               "--episode-set", "time_limit=0.2", "--out", str(out)]  # fmt: skip
+    result = subprocess.run(command, capture_output=True, text=True, timeout=600)
     assert result.returncode == 0, result.stderr
     report = (out / "report.md").read_text()
     for row in ("| val/mse_dV |", "| reach_rate |", "| train_s |", "| inference_hz |"):
@@ -166,3 +164,10 @@ def test_compare_trains_and_evaluates_both_modes_of_both_heads(tiny_store, tmp_p
     assert all(client.get_run(r["run_id"]).data.tags["mlflow.parentRunId"] == parent for r in rows)
     assert all(r["shadow_cosine_mean"] is not None for r in rows)  # the learned models' shadow diagnostics
     assert "thesis-stereo/val_mse_dV" in client.get_run(parent).data.metrics
+    # The same command again reports the finished training runs instead of retraining them.
+    again = subprocess.run(command, capture_output=True, text=True, timeout=600)
+    assert again.returncode == 0, again.stderr
+    rerun = __import__("json").loads((out / "rows.json").read_text())
+    assert [r["run_id"] for r in rerun] == [r["run_id"] for r in rows]
+    assert all(len(client.get_metric_history(r["run_id"], "val/mse_dV")) == 1 for r in rows)
+    assert [r["reach_rate"] for r in rerun] == [r["reach_rate"] for r in rows]

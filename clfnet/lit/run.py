@@ -2,13 +2,21 @@
 
 ``fit(config)`` validates everything first (dataset, tracking server, checkpoint), so a bad
 input fails before anything is written to the tracking store. A run's name is derived from its
-config unless given, so running the same command again resumes the same run from its
-``last.ckpt`` and logs into the same MLflow run.
+config unless given, and what running the same command again does depends on how the run ended:
+
+- interrupted (Ctrl-C, a crash, a killed job): it resumes from its ``last.ckpt``, written at the
+  end of every epoch, and logs into the same MLflow run;
+- finished: nothing is trained; :class:`FitResult` (``already_finished``) reports the run, its
+  final metrics and checkpoints. A config that asks for more epochs than it ran continues it;
+- ``run.fresh`` (``clfnet fit --fresh``): a new MLflow run in a new checkpoint folder
+  (``<name>-r2``, ``-r3``, ...); the earlier runs are left as they are. A rerun then concerns the
+  newest folder.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import glob
 import hashlib
 import json
 import os
@@ -41,7 +49,8 @@ class LossConfig:
     beta: float = 6.0
     gamma: float = 0.5
     dtheta: float = 0.05
-    pose_weight: float = 0.0  # grasp head: weight of the direct pose term (position, yaw, presence)
+    pose_weight: float = 1.0  # grasp head: weight of the direct pose term (position, rays, yaw, presence)
+    yaw_clf_gradient: bool = False  # grasp head: let the V/dV loss's gradient reach the yaw code too
 
 
 @dataclass
@@ -73,7 +82,7 @@ class RunConfig:
     root: str = DEFAULT_ROOT  # checkpoints and (for the embedded store) the MLflow database and artifacts
     tracking_uri: str | None = None  # default: $MLFLOW_TRACKING_URI, else sqlite:///<root>/mlflow.db
     top_k: int = 20  # worst validation samples recorded per epoch
-    resume: bool = True
+    fresh: bool = False  # a new run (MLflow run and checkpoint folder) even if this config's exists
     run_id: str | None = None  # log into this existing MLflow run (a sweep's child run)
 
 
@@ -110,13 +119,39 @@ class TrainConfig:
         return self.run.name or f"{self.model.head}-{self.data.mode}-{digest[:10]}"
 
 
-def run_checkpoint_dir(config: TrainConfig, dataset_hash: str | None = None) -> Path:
-    """Where the run of ``config`` keeps its checkpoints: ``<root>/checkpoints/<run name>``."""
+def base_run_dir(config: TrainConfig, dataset_hash: str | None = None) -> Path:
+    """``<root>/checkpoints/<run name>``: the checkpoint folder of the first run of ``config``."""
     if dataset_hash is None:
         from clfnet.data import store
 
         dataset_hash = store.fingerprint(store.open_store(config.data.path))["config_hash"]
     return Path(config.run.root) / "checkpoints" / config.run_name(dataset_hash)
+
+
+def run_checkpoint_dirs(base: Path) -> list[Path]:
+    """The checkpoint folders that exist of the runs whose first is ``base``, oldest first:
+    ``base``, then ``<base>-r2``, ``-r3``, ... (the fresh runs)."""
+    numbered = {}
+    for path in base.parent.glob(glob.escape(base.name) + "-r*"):
+        number = path.name[len(base.name) + 2 :]
+        if number.isdigit() and path.is_dir():
+            numbered[int(number)] = path
+    return ([base] if base.is_dir() else []) + [numbered[n] for n in sorted(numbered)]
+
+
+def run_checkpoint_dir(config: TrainConfig, dataset_hash: str | None = None) -> Path:
+    """Where the newest run of ``config`` keeps its checkpoints (where its first would, if none)."""
+    base = base_run_dir(config, dataset_hash)
+    dirs = run_checkpoint_dirs(base)
+    return dirs[-1] if dirs else base
+
+
+def _next_run_dir(dirs: list[Path], base: Path) -> Path:
+    """The folder of a fresh run after ``dirs`` (those of the same config, oldest first)."""
+    if not dirs:
+        return base
+    number = 1 if dirs[-1] == base else int(dirs[-1].name.rsplit("-r", 1)[1])
+    return base.parent / f"{base.name}-r{number + 1}"
 
 
 def load_config(path: str | os.PathLike | None = None, overrides: dict | None = None) -> TrainConfig:
@@ -295,26 +330,66 @@ class FitResult:
     global_rank: int = 0  # under DDP every process returns; only rank 0 reports
     curve: list[float] | None = None  # overfit runs: the epoch training losses
     metrics: dict[str, float] = field(default_factory=dict)  # the last epoch's logged metrics
+    already_finished: bool = False  # the run had finished before this call, which trained nothing
+    epochs: int = 0  # epochs the run has trained
+
+
+def _finished_result(run_dir: Path, state: dict) -> FitResult:
+    """The report of a run that finished before: from its ``run.json``."""
+    done = state["finished"]
+    last = run_dir / "last.ckpt"
+    return FitResult(
+        state["mlflow_run_id"],
+        run_dir.name,
+        run_dir,
+        done.get("best_checkpoint"),
+        str(last) if last.is_file() else None,
+        state["tracking_uri"],
+        metrics=done["metrics"],
+        already_finished=True,
+        epochs=done["epochs"],
+    )
+
+
+def _checkpoint_callbacks(run_dir: Path, overfit: bool) -> list:
+    """``last.ckpt`` at the end of every epoch (what an interrupted run resumes from) and, unless
+    overfitting (no validation), ``best-epoch=NNN.ckpt`` by ``val/mse_dV``. Two callbacks: one
+    with a monitor and ``save_last`` writes ``last.ckpt`` only in the epochs that improve."""
+    from lightning.pytorch.callbacks import ModelCheckpoint
+
+    last = ModelCheckpoint(dirpath=run_dir, filename="last", save_top_k=1, enable_version_counter=False)
+    if overfit:
+        return [last]
+    best = ModelCheckpoint(dirpath=run_dir, filename="best-{epoch:03d}", monitor="val/mse_dV", mode="min")
+    return [best, last]
 
 
 def fit(config: TrainConfig, extra_callbacks: list | None = None) -> FitResult:
-    """Train (or resume) the run of ``config``; ``extra_callbacks`` join Lightning's."""
-    from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint
+    """Train, resume or report the run of ``config`` (see the module's docstring);
+    ``extra_callbacks`` join Lightning's."""
+    from lightning.pytorch.callbacks import LearningRateMonitor
+    from lightning.pytorch.trainer.states import TrainerStatus
     from lightning.pytorch.utilities import rank_zero_only
 
     from clfnet.lit.module import ClfLitModule
 
     datamodule = ClfDataModule(config.data)  # checks the dataset before anything is logged
-    run_name = config.run_name(datamodule.fingerprint["config_hash"])
-    run_dir = run_checkpoint_dir(config, datamodule.fingerprint["config_hash"])
+    base = base_run_dir(config, datamodule.fingerprint["config_hash"])
+    dirs = run_checkpoint_dirs(base)
+    run_dir = dirs[-1] if dirs else base
+    if config.run.fresh and dirs:
+        run_dir = _next_run_dir(dirs, base)
+    run_name = run_dir.name
     state_file = run_dir / "run.json"
+    state = json.loads(state_file.read_text()) if state_file.is_file() else {}
     last = run_dir / "last.ckpt"
-    resume = config.run.resume and last.is_file()
-    run_id = config.run.run_id
+    resume = last.is_file()
     if resume:
         checkpoint_hparams(read_checkpoint(last), last, mode=config.data.mode)  # another mode: refused now
-        if state_file.is_file():
-            run_id = json.loads(state_file.read_text())["mlflow_run_id"]
+    finished = state.get("finished")
+    if finished and config.trainer.max_epochs <= finished["max_epochs"]:
+        return _finished_result(run_dir, state)
+    run_id = state.get("mlflow_run_id", config.run.run_id) if resume else config.run.run_id
     pl.seed_everything(config.trainer.seed, workers=True, verbose=False)
     module = ClfLitModule(
         mode=config.data.mode,
@@ -337,11 +412,7 @@ def fit(config: TrainConfig, extra_callbacks: list | None = None) -> FitResult:
     gpu = torch.cuda.is_available() and config.trainer.accelerator in ("auto", "gpu", "cuda")
     precision = config.trainer.precision or ("bf16-mixed" if gpu else "32-true")
     callbacks = [
-        ModelCheckpoint(
-            dirpath=run_dir, filename="best-{epoch:03d}", monitor="val/mse_dV", mode="min", save_last=True
-        )
-        if not config.overfit
-        else ModelCheckpoint(dirpath=run_dir, save_last=True, save_top_k=0),
+        *_checkpoint_callbacks(run_dir, bool(config.overfit)),
         LearningRateMonitor(logging_interval="epoch"),
     ]
     callbacks.extend(extra_callbacks or [])
@@ -396,7 +467,7 @@ def fit(config: TrainConfig, extra_callbacks: list | None = None) -> FitResult:
         if trainer.is_global_zero:
             logger.experiment.set_terminated(logger.run_id, status="FAILED")
         raise
-    best = callbacks[0].best_model_path or None
+    best = None if config.overfit else (callbacks[0].best_model_path or None)
     result = FitResult(
         logger.run_id,
         run_name,
@@ -405,8 +476,15 @@ def fit(config: TrainConfig, extra_callbacks: list | None = None) -> FitResult:
         str(last) if last.is_file() else None,
         uri,
         rank_zero_only.rank,  # this process's global rank (set by Lightning's launcher)
+        epochs=trainer.current_epoch,
     )
     result.metrics = {k: float(v) for k, v in trainer.callback_metrics.items() if v.numel() == 1}
+    if trainer.is_global_zero and trainer.state.status == TrainerStatus.FINISHED:
+        finished = {"epochs": result.epochs, "max_epochs": config.trainer.max_epochs,
+                    "metrics": result.metrics, "best_checkpoint": best}  # fmt: skip
+        state_file.write_text(
+            json.dumps({"mlflow_run_id": logger.run_id, "tracking_uri": uri, "finished": finished})
+        )
     if overfit is not None:
         result.curve = overfit.curve
         if trainer.is_global_zero and not overfit.passed:

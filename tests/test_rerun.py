@@ -1,0 +1,141 @@
+"""Running a command again (issue 16), through the CLI in real processes: an interrupted fit
+resumes, a finished one is reported and not retrained, ``--fresh`` starts a new run beside it,
+``clfnet overfit`` trains anew every time, and ``make demo`` retrains every time."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+from conftest import tiny_train_config
+
+from clfnet.lit.run import load_config, run_checkpoint_dir
+
+pytestmark = pytest.mark.slow
+REPO = Path(__file__).resolve().parents[1]
+
+
+def clfnet(*args, timeout=300, **kw):
+    env = {**os.environ, "MLFLOW_TRACKING_URI": ""}
+    return subprocess.run([sys.executable, "-m", "clfnet", *args], capture_output=True, text=True,
+                          timeout=timeout, env=env, **kw)  # fmt: skip
+
+
+def write_config(cfg, path):
+    path.write_text(yaml.safe_dump(cfg))
+    return str(path)
+
+
+def val_history(root, run_id):
+    from mlflow.tracking import MlflowClient
+
+    return MlflowClient(f"sqlite:///{root}/mlflow.db").get_metric_history(run_id, "val/mse_dV")
+
+
+def test_a_finished_fit_is_reported_and_fresh_starts_a_new_run_beside_it(tiny_store, tmp_path):
+    root = tmp_path / "runs"
+    config = write_config(
+        tiny_train_config(tiny_store, root, trainer={"max_epochs": 2}), tmp_path / "fit.yaml"
+    )
+    first = clfnet("fit", "--config", config)
+    assert first.returncode == 0, first.stderr[-2000:]
+    run_dir = run_checkpoint_dir(load_config(config))
+    state = json.loads((run_dir / "run.json").read_text())
+    assert state["finished"]["epochs"] == 2 and "val/mse_dV" in state["finished"]["metrics"]
+    last_bytes = (run_dir / "last.ckpt").read_bytes()
+
+    again = clfnet("fit", "--config", config)
+    assert again.returncode == 0, again.stderr[-2000:]
+    assert f"run {run_dir.name} has finished (2 epochs): nothing to train" in again.stdout
+    assert "final validation: " in again.stdout and "val/mse_dV" in again.stdout
+    assert state["mlflow_run_id"] in again.stdout
+    assert len(val_history(root, state["mlflow_run_id"])) == 2  # no new epoch was logged
+    assert (run_dir / "last.ckpt").read_bytes() == last_bytes
+
+    fresh = clfnet("fit", "--config", config, "--fresh")
+    assert fresh.returncode == 0, fresh.stderr[-2000:]
+    new_dir = run_dir.parent / f"{run_dir.name}-r2"
+    new_state = json.loads((new_dir / "run.json").read_text())
+    assert new_state["mlflow_run_id"] != state["mlflow_run_id"]
+    assert len(val_history(root, new_state["mlflow_run_id"])) == 2
+    assert (run_dir / "last.ckpt").read_bytes() == last_bytes  # the finished run is untouched
+    assert json.loads((run_dir / "run.json").read_text()) == state
+    assert run_checkpoint_dir(load_config(config)) == new_dir  # a rerun now concerns the newest
+
+
+def test_an_interrupted_fit_resumes_where_it_stopped(tiny_store, tmp_path):
+    root = tmp_path / "runs"
+    epochs = 40
+    config = write_config(
+        tiny_train_config(tiny_store, root, trainer={"max_epochs": epochs}), tmp_path / "fit.yaml"
+    )
+    run_dir = run_checkpoint_dir(load_config(config))
+    env = {**os.environ, "MLFLOW_TRACKING_URI": ""}
+    proc = subprocess.Popen([sys.executable, "-m", "clfnet", "fit", "--config", config], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
+    deadline = time.time() + 240
+    while not (run_dir / "last.ckpt").is_file() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.05)
+    time.sleep(1.0)  # a few epochs in
+    proc.send_signal(signal.SIGINT)
+    _, stderr = proc.communicate(timeout=120)
+    assert proc.returncode != 0, "the run finished before the interrupt: make it longer"
+    state = json.loads((run_dir / "run.json").read_text())
+    assert "finished" not in state
+    done = len(val_history(root, state["mlflow_run_id"]))
+    assert 1 <= done < epochs, stderr[-2000:]
+
+    resumed = clfnet("fit", "--config", config)
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    state = json.loads((run_dir / "run.json").read_text())
+    assert state["finished"]["epochs"] == epochs
+    history = val_history(root, state["mlflow_run_id"])  # the same MLflow run, no epoch twice
+    assert sorted(m.step for m in history) == sorted({m.step for m in history})
+    assert len(history) in (epochs, epochs + 1)  # + 1: stopped between validation and its checkpoint
+    assert "has finished" not in resumed.stdout
+
+
+def test_overfit_trains_anew_every_time(tiny_store, tmp_path):
+    root = tmp_path / "runs"
+    cfg = tiny_train_config(tiny_store, root, trainer={"max_epochs": 30}, data={"augment": False},
+                            optim={"lr": 1e-3}, overfit={"factor": 3.0})  # fmt: skip
+    config = write_config(cfg, tmp_path / "overfit.yaml")
+    runs = []
+    for _ in range(2):
+        result = clfnet("overfit", "--config", config)
+        assert result.returncode == 0, result.stderr[-2000:]
+        assert "-fold; run id " in result.stdout
+        runs.append(result.stdout.rsplit("run id ", 1)[1].split()[0])
+    assert runs[0] != runs[1]
+    folders = sorted(p.name for p in (root / "checkpoints").iterdir())
+    assert len(folders) == 2 and folders[1] == f"{folders[0]}-r2"
+
+
+def test_make_demo_trains_every_time(tmp_path):
+    demo = tmp_path / "demo"
+    make = [
+        "make",
+        "-C",
+        str(REPO),
+        "demo",
+        f"DEMO={demo}",
+        "DEMO_SAMPLES=16",
+        "DEMO_EPISODES=1",
+        "WORKERS=2",
+    ]
+    runs = []
+    for _ in range(2):
+        result = subprocess.run(make, capture_output=True, text=True, timeout=600,
+                                env={**os.environ, "MLFLOW_TRACKING_URI": ""})  # fmt: skip
+        assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-2000:]
+        assert "has finished" not in result.stdout
+        (state,) = (demo / "checkpoints").glob("*/run.json")
+        runs.append(json.loads(state.read_text()))
+        assert runs[-1]["finished"]["epochs"] == 3
+        assert (demo / "mlflow.db").is_file() and (demo / "evaluate").is_dir()
+    assert runs[0]["mlflow_run_id"] != runs[1]["mlflow_run_id"]
