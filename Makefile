@@ -64,7 +64,7 @@ evaluate: $(STAMP)
 
 # The learned controller on this CPU (issue 11): 10,000 samples, the grasp head, the thesis head with
 # images and with the true cube poses, then 100 held-out episodes of each beside the oracle.
-# Every step resumes when rerun. Figures in the README.
+# Rerun: an interrupted step resumes, a finished one is reported. Figures in the README.
 LEARN_EPISODES ?= 100
 learn-cpu: $(STAMP)
 	mkdir -p data

@@ -106,7 +106,17 @@ def _train_config(args):
 def cmd_fit(args) -> int:
     from clfnet.lit.run import fit
 
-    result = fit(_train_config(args))
+    try:
+        result = fit(_train_config(args))
+    except KeyboardInterrupt:  # Lightning turns Ctrl-C into SystemExit(1) after a clean shutdown
+        result = None
+    except SystemExit as stop:
+        if stop.code not in (1, None):
+            raise
+        result = None
+    if result is None:
+        print("interrupted: run the same command to resume from the last finished epoch", file=sys.stderr)
+        return 130
     if result.global_rank != 0:
         return 0
     if result.already_finished:
@@ -148,8 +158,8 @@ def cmd_overfit(args) -> int:
 
 
 def latest_checkpoint(root: str = "runs") -> str:
-    """``last.ckpt`` of the training run started last under ``<root>/checkpoints`` (every start,
-    a resume of a finished run included, rewrites the run's ``run.json``)."""
+    """``last.ckpt`` of the training run that started, resumed or finished last under
+    ``<root>/checkpoints`` (each of those rewrites the run's ``run.json``)."""
     from pathlib import Path
 
     runs = sorted(Path(root, "checkpoints").glob("*/run.json"), key=lambda p: p.stat().st_mtime)

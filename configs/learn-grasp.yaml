@@ -1,7 +1,7 @@
 # `make learn-cpu`, the grasp-target head (SPEC §6, issue 11): stereo, spatial-softmax keypoints,
 # on data/learn.zarr (10,000 samples at 256x192), on this 2-core CPU. The input is 256x256; the
 # ResNet sees it at 128x128 and the cube glimpses (yaw, presence) are cut from the 256 input,
-# where a cube is about 8 pixels wide (4 at 128: its yaw was not learned, 22 degrees mean error).
+# where a cube is about 8 pixels wide (4 at 128).
 # Geometric augmentation is off: a +-3 degree turn of the image moves a cube 1-2 px (1-2 cm on the
 # table) while its position label stays, and this head's labels are positions. Photometric stays.
 data:

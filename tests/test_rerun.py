@@ -84,9 +84,13 @@ def test_an_interrupted_fit_resumes_where_it_stopped(tiny_store, tmp_path):
     time.sleep(1.0)  # a few epochs in
     proc.send_signal(signal.SIGINT)
     _, stderr = proc.communicate(timeout=120)
-    assert proc.returncode != 0, "the run finished before the interrupt: make it longer"
+    assert proc.returncode == 130, f"the run finished before the interrupt: make it longer\n{stderr[-2000:]}"
+    assert "interrupted: run the same command to resume" in stderr
     state = json.loads((run_dir / "run.json").read_text())
     assert "finished" not in state
+    from mlflow.tracking import MlflowClient
+
+    assert MlflowClient(f"sqlite:///{root}/mlflow.db").get_run(state["mlflow_run_id"]).info.status == "KILLED"
     done = len(val_history(root, state["mlflow_run_id"]))
     assert 1 <= done < epochs, stderr[-2000:]
 
@@ -98,6 +102,9 @@ def test_an_interrupted_fit_resumes_where_it_stopped(tiny_store, tmp_path):
     assert sorted(m.step for m in history) == sorted({m.step for m in history})
     assert len(history) in (epochs, epochs + 1)  # + 1: stopped between validation and its checkpoint
     assert "has finished" not in resumed.stdout
+    assert (
+        MlflowClient(f"sqlite:///{root}/mlflow.db").get_run(state["mlflow_run_id"]).info.status == "FINISHED"
+    )
 
 
 def test_overfit_trains_anew_every_time(tiny_store, tmp_path):

@@ -192,6 +192,13 @@ def test_ddp_two_processes_log_each_validation_sample_once(tiny_store, tmp_path)
     assert client.get_run(run_id).data.params["world_size"] == "2"
     table = per_sample_table(client, run_id, 0)
     assert sorted(table["index"]) == list(range(7, 12))  # 5 samples over 2 ranks: one was repeated
+    # A fresh run under DDP: both ranks write the one new folder that rank 0 chose.
+    fresh = subprocess.run([sys.executable, "-m", "clfnet", "fit", "--config", str(path), "--fresh"],
+                           capture_output=True, text=True, timeout=600, env=env)  # fmt: skip
+    assert fresh.returncode == 0, fresh.stderr[-3000:]
+    first, second = sorted((tmp_path / "checkpoints").iterdir())  # and no third
+    assert second.name == f"{first.name}-r2" and (second / "last.ckpt").is_file()
+    assert "finished" in json.loads((second / "run.json").read_text())
 
 
 def run_fit(cfg, tmp_path, env=None, timeout=120):

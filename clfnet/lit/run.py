@@ -146,6 +146,11 @@ def run_checkpoint_dir(config: TrainConfig, dataset_hash: str | None = None) -> 
     return dirs[-1] if dirs else base
 
 
+#: The run folder rank 0 chose, for the DDP processes Lightning starts by rerunning the command
+#: (by then rank 0 has made a fresh run's folder, and they would choose the next one).
+RUN_DIR_ENV = "CLFNET_RUN_DIR"
+
+
 def _next_run_dir(dirs: list[Path], base: Path) -> Path:
     """The folder of a fresh run after ``dirs`` (those of the same config, oldest first)."""
     if not dirs:
@@ -379,6 +384,9 @@ def fit(config: TrainConfig, extra_callbacks: list | None = None) -> FitResult:
     run_dir = dirs[-1] if dirs else base
     if config.run.fresh and dirs:
         run_dir = _next_run_dir(dirs, base)
+    if int(os.environ.get("LOCAL_RANK", "0")) > 0 and RUN_DIR_ENV in os.environ:
+        run_dir = Path(os.environ[RUN_DIR_ENV])  # a DDP process Lightning started: its rank 0's choice
+    os.environ[RUN_DIR_ENV] = str(run_dir)  # inherited by the processes trainer.fit starts
     run_name = run_dir.name
     state_file = run_dir / "run.json"
     state = json.loads(state_file.read_text()) if state_file.is_file() else {}
@@ -463,9 +471,10 @@ def fit(config: TrainConfig, extra_callbacks: list | None = None) -> FitResult:
         logger.experiment.set_tag(logger.run_id, "checkpoint_dir", str(run_dir.resolve()))
     try:
         trainer.fit(module, datamodule=datamodule, ckpt_path=str(last) if resume else None)
-    except BaseException:
-        if trainer.is_global_zero:
-            logger.experiment.set_terminated(logger.run_id, status="FAILED")
+    except BaseException as err:
+        if trainer.is_global_zero:  # Lightning turns Ctrl-C into SystemExit(1) after a clean shutdown
+            killed = isinstance(err, KeyboardInterrupt | SystemExit)
+            logger.experiment.set_terminated(logger.run_id, status="KILLED" if killed else "FAILED")
         raise
     best = None if config.overfit else (callbacks[0].best_model_path or None)
     result = FitResult(
