@@ -126,6 +126,24 @@ def test_summary_resume_and_mlflow_run(tmp_path):
     assert {"summary.json", "episodes.jsonl", "V_t.png", "episode_000.gif"} <= names
 
 
+def test_the_summary_counts_grasps_after_every_kind_of_stop():
+    from clfnet.control.evaluate import summarise
+
+    def row(outcome, grasped):
+        reached = outcome == "reached"
+        return {"reached": reached, "grasped": grasped, "outcome": outcome, "steps": 10, "decreasing_steps": 9,
+                "timing": {"render": 0.1, "inference": 0.1, "physics": 0.1}, "time_to_reach": 1.0 if reached else None,
+                "position_error": 0.01, "angle_error_deg": 1.0, "reached_cube": 0, "smallest_V_cube": 0,
+                "grasp_attempted": True}  # fmt: skip
+
+    rows = [row("reached", True), row("reached", False), row("converged", True), row("timeout", True)]
+    summary = summarise(rows, EpisodeConfig())
+    assert summary["grasp_rate"] == 0.75 and summary["reach_rate"] == 0.5
+    assert summary["grasp_given_reach"] == 0.5  # of the reached episodes; not grasps / reaches (1.5)
+    assert summary["stops"] == {"reached": 2, "converged": 1, "timeout": 1}
+    assert summary["failures"] == {"timeout": 1}
+
+
 def test_wilson_interval():
     lo, hi = wilson(5, 10)
     assert lo == pytest.approx(0.2366, abs=1e-4) and hi == pytest.approx(0.7634, abs=1e-4)

@@ -55,7 +55,8 @@ def summarise(rows: list[dict], config: EpisodeConfig) -> dict:
         "reach_ci95": wilson(len(reached), n),
         "grasp_rate": grasped / n if n else math.nan,
         "grasp_ci95": wilson(grasped, n),
-        "grasp_given_reach": grasped / len(reached) if reached else math.nan,
+        # of the reached episodes, the fraction grasped (a grasp also follows a convergence or a time-out)
+        "grasp_given_reach": sum(r["grasped"] for r in reached) / len(reached) if reached else math.nan,
         "time_to_reach_median_s": float(np.median([r["time_to_reach"] for r in reached]))
         if reached
         else None,
