@@ -108,13 +108,9 @@ def cmd_fit(args) -> int:
 
     try:
         result = fit(_train_config(args))
-    except KeyboardInterrupt:  # Lightning turns Ctrl-C into SystemExit(1) after a clean shutdown
-        result = None
-    except SystemExit as stop:
-        if stop.code not in (1, None):
+    except (KeyboardInterrupt, SystemExit) as stop:  # Lightning ends a Ctrl-C'd fit with SystemExit(1)
+        if isinstance(stop, SystemExit) and stop.code not in (1, None):
             raise
-        result = None
-    if result is None:
         print("interrupted: run the same command to resume from the last finished epoch", file=sys.stderr)
         return 130
     if result.global_rank != 0:
