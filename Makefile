@@ -4,7 +4,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: setup test lint demo data data-cpu train train-cpu evaluate overfit ui bench-labels bench-data bench-train bench-control sweep sweep-ui compare learn-cpu
+.PHONY: setup test lint demo data data-cpu data-learn train train-cpu evaluate overfit ui bench-labels bench-data bench-train bench-control sweep sweep-ui compare learn-cpu
 
 # The default dataset: the thesis's size (140,000 training + 10,000 validation samples).
 SAMPLES ?= 150000
@@ -44,18 +44,24 @@ data: $(STAMP)
 	mkdir -p $(dir $(DATA))
 	$(PY) -m clfnet generate --out $(DATA) --samples $(SAMPLES) --seed 0 --workers $(WORKERS)
 
-# A CPU-sized dataset for configs/cpu-*.yaml.
+# A CPU-sized dataset for configs/cpu.yaml and the sweep (a finished one is left as it is).
 data-cpu: $(STAMP)
 	mkdir -p data
 	$(PY) -m clfnet generate --out data/cpu.zarr --samples 2000 --seed 0 --width 160 --height 120 --workers $(WORKERS)
 
-# Train the default stereo config on the default dataset (rerun to resume).
-train: $(STAMP)
-	$(PY) -m clfnet fit --config configs/stereo.yaml
+# The dataset of make learn-cpu and make compare: 10,000 samples at 256x192 (about 6 min on 2 cores).
+data-learn: $(STAMP)
+	mkdir -p data
+	$(PY) -m clfnet generate --out data/learn.zarr --samples 10000 --seed 0 --width 256 --height 192 --workers $(WORKERS) --quiet
 
-# The CPU-sized stereo run on data/cpu.zarr (make data-cpu), 10 epochs.
+# Train configs/default.yaml on the default dataset (rerun to resume); MODE=mono for one camera.
+MODE ?= stereo
+train: $(STAMP)
+	$(PY) -m clfnet fit --config configs/default.yaml --set data.mode=$(MODE)
+
+# The CPU-sized run of configs/cpu.yaml on data/cpu.zarr (make data-cpu), 10 epochs; MODE=mono for one camera.
 train-cpu: $(STAMP)
-	$(PY) -m clfnet fit --config configs/cpu-stereo.yaml
+	$(PY) -m clfnet fit --config configs/cpu.yaml --set data.mode=$(MODE)
 
 # The last trained checkpoint and the oracle, on the same held-out scenes, side by side.
 EPISODES ?= 100
@@ -66,9 +72,7 @@ evaluate: $(STAMP)
 # images and with the true cube poses, then 100 held-out episodes of each beside the oracle.
 # Rerun: an interrupted step resumes, a finished one is reported. Figures in the README.
 LEARN_EPISODES ?= 100
-learn-cpu: $(STAMP)
-	mkdir -p data
-	$(PY) -m clfnet generate --out data/learn.zarr --samples 10000 --seed 0 --width 256 --height 192 --workers $(WORKERS) --quiet
+learn-cpu: data-learn
 	$(PY) -m clfnet fit --config configs/learn-grasp.yaml --set trainer.progress_bar=false
 	$(PY) -m clfnet fit --config configs/learn-thesis.yaml --set trainer.progress_bar=false
 	$(PY) -m clfnet fit --config configs/learn-thesis-state.yaml --set trainer.progress_bar=false
@@ -80,17 +84,18 @@ learn-cpu: $(STAMP)
 overfit: $(STAMP)
 	mkdir -p data
 	$(PY) -m clfnet generate --out data/overfit.zarr --samples 256 --seed 0 --width 80 --height 60 --workers $(WORKERS)
-	$(PY) -m clfnet overfit --config configs/overfit-stereo.yaml
-	$(PY) -m clfnet overfit --config configs/overfit-mono.yaml
+	$(PY) -m clfnet overfit --config configs/overfit.yaml --set data.mode=stereo
+	$(PY) -m clfnet overfit --config configs/overfit.yaml --set data.mode=mono
 
-# Optuna search (sweeps/default.yaml) on data/cpu.zarr; rerun to resume. SWEEP_WORKERS processes share the journal.
+# Optuna search (sweeps/default.yaml) on data/cpu.zarr, made first if missing; rerun to resume.
+# SWEEP_WORKERS processes share the journal.
 SWEEP_WORKERS ?= 1
-sweep: $(STAMP)
+sweep: data-cpu
 	$(PY) -m clfnet sweep --config sweeps/default.yaml --workers $(SWEEP_WORKERS)
 
-# Stereo versus mono for both heads on data/learn.zarr (make learn-cpu): same data, budget and seeds.
+# Stereo versus mono for both heads on data/learn.zarr (made first if missing): same data, budget, seeds.
 SEEDS ?= 2
-compare: $(STAMP)
+compare: data-learn
 	$(PY) -m clfnet compare --config configs/learn-thesis.yaml --config configs/learn-grasp.yaml \
 		--seeds $(SEEDS) --episodes 20
 

@@ -164,8 +164,11 @@ def bench_train(steps: int, batch: int, out_dir: str | None) -> None:
     print("| model | training samples/s | batch-1 inference ms |")
     print("|---|---|---|")
     rates = {}
-    for name, cls, mode in (("stereo", ClfRegressor, "stereo"), ("mono", ClfRegressor, "mono"),
-                            ("stereo, naive 7-pass Siamese", NaiveSiamese, "stereo")):  # fmt: skip
+    for name, cls, mode in (
+        ("stereo", ClfRegressor, "stereo"),
+        ("mono", ClfRegressor, "mono"),
+        ("stereo, naive 7-pass Siamese", NaiveSiamese, "stereo"),
+    ):
         model = cls(mode, init="none", channels_last=True)
         views = 2 if mode == "stereo" else 1
         rates[name] = train_rate(model, views)
@@ -220,8 +223,10 @@ def bench_control(episodes: int, seconds: float, out_dir: str | None) -> None:
     dataset = DatasetConfig(samples=1)
     devices = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
     cam = dataset.sim.camera
-    print(f"control: {episodes} episodes x {seconds} s simulated, cameras {cam.width}x{cam.height} "
-          f"({dataset.sim.render.renderer} renderer), network input 224x224, {torch.get_num_threads()} threads")  # fmt: skip
+    print(
+        f"control: {episodes} episodes x {seconds} s simulated, cameras {cam.width}x{cam.height} "
+        f"({dataset.sim.render.renderer} renderer), network input 224x224, {torch.get_num_threads()} threads"
+    )
     print(
         "| head | pool | mode | device | render ms | inference ms | physics ms | loop Hz | render + inference Hz |"
     )
@@ -232,19 +237,32 @@ def bench_control(episodes: int, seconds: float, out_dir: str | None) -> None:
         for pool in ("avg", "spatial_softmax"):
             for mode in ("stereo", "mono"):
                 for head in ("thesis", "grasp"):
-                    module = ClfLitModule(mode=mode, head=head, pool=pool, init="none", image_size=224,
-                                          dataset=dataset.to_dict())  # fmt: skip
+                    module = ClfLitModule(
+                        mode=mode,
+                        head=head,
+                        pool=pool,
+                        init="none",
+                        image_size=224,
+                        dataset=dataset.to_dict(),
+                    )
                     for device in devices:
                         controller = LearnedController(module, dataset, device)
                         s = evaluate(
-                            controller, dataset, episodes, 0, "heldout", f"{root}/{head}-{pool}-{mode}-{device}",
-                            EpisodeConfig(time_limit=seconds, converge_dwell=0), record=0, progress=False,
-                        )  # fmt: skip
+                            controller,
+                            dataset,
+                            episodes=episodes,
+                            out_dir=f"{root}/{head}-{pool}-{mode}-{device}",
+                            config=EpisodeConfig(time_limit=seconds, converge_dwell=0),
+                            record=0,
+                            progress=False,
+                        )
                         ms = s["step_ms"]
                         inference[head, pool, mode, device] = ms["inference"]
-                        print(f"| {head} | {pool} | {mode} | {device} | {ms['render']:.1f} | {ms['inference']:.1f} | "
-                              f"{ms['physics']:.1f} | {s['control_rate_hz']:.1f} | "
-                              f"{s['control_rate_without_physics_hz']:.1f} |")  # fmt: skip
+                        print(
+                            f"| {head} | {pool} | {mode} | {device} | {ms['render']:.1f} | {ms['inference']:.1f} | "
+                            f"{ms['physics']:.1f} | {s['control_rate_hz']:.1f} | "
+                            f"{s['control_rate_without_physics_hz']:.1f} |"
+                        )
     finally:
         shutil.rmtree(root, ignore_errors=True)
     print("grasp head inference / thesis head inference (goal: at most 1.10):")

@@ -3,11 +3,15 @@
 from __future__ import annotations
 
 import argparse
+import logging
 import sys
+import warnings
+
+from clfnet.config import load_yaml, merge, parse_overrides
 
 
 def dataset_config(args) -> object:
-    from clfnet.data.config import DatasetConfig, load_yaml, merge
+    from clfnet.data.config import DatasetConfig
 
     data = load_yaml(args.config) if args.config else {}
     override: dict = {}
@@ -47,14 +51,14 @@ def cmd_generate(args) -> int:
 
 
 def cmd_info(args) -> int:
-    from clfnet.data.inspect import summary
+    from clfnet.data.summary import summary
 
     print(summary(args.path))
     return 0
 
 
 def cmd_show(args) -> int:
-    from clfnet.data.inspect import show
+    from clfnet.data.summary import show
 
     show(args.path, args.index, args.out)
     print(f"wrote {args.out}")
@@ -62,7 +66,7 @@ def cmd_show(args) -> int:
 
 
 def cmd_export(args) -> int:
-    from clfnet.data.inspect import export_hdf5
+    from clfnet.data.hdf5 import export_hdf5
 
     export_hdf5(args.path, args.out)
     print(f"wrote {args.out}")
@@ -70,28 +74,11 @@ def cmd_export(args) -> int:
 
 
 def cmd_import(args) -> int:
-    from clfnet.data.inspect import import_hdf5
+    from clfnet.data.hdf5 import import_hdf5
 
     import_hdf5(args.source, args.out)
     print(f"wrote {args.out}")
     return 0
-
-
-def parse_overrides(items: list[str] | None) -> dict:
-    """``["trainer.max_epochs=3", "data.path=x.zarr"]`` -> nested dict (values parsed as YAML)."""
-    import yaml
-
-    out: dict = {}
-    for item in items or []:
-        key, sep, value = item.partition("=")
-        if not sep or not key:
-            raise ValueError(f"--set takes key=value (for example trainer.max_epochs=3), got {item!r}")
-        node = out
-        *parents, leaf = key.split(".")
-        for part in parents:
-            node = node.setdefault(part, {})
-        node[leaf] = yaml.safe_load(value)
-    return out
 
 
 def _train_config(args):
@@ -117,8 +104,10 @@ def cmd_fit(args) -> int:
         return 0
     if result.already_finished:
         figures = ", ".join(f"{k} {v:.4g}" for k, v in sorted(result.metrics.items()) if k.startswith("val/"))
-        print(f"run {result.run_name} has finished ({result.epochs} epochs): nothing to train; "
-              f"--fresh starts a new run beside it")  # fmt: skip
+        print(
+            f"run {result.run_name} has finished ({result.epochs} epochs): nothing to train; "
+            f"--fresh starts a new run beside it"
+        )
         print(f"final validation: {figures or 'none logged'}")
     print(f"run {result.run_name}: MLflow run id {result.run_id}")
     print(f"checkpoints: best {result.best_checkpoint}, last {result.last_checkpoint}")
@@ -153,84 +142,17 @@ def cmd_overfit(args) -> int:
     return 0
 
 
-def latest_checkpoint(root: str = "runs") -> str:
-    """``last.ckpt`` of the training run that started, resumed or finished last under
-    ``<root>/checkpoints`` (each of those rewrites the run's ``run.json``)."""
-    from pathlib import Path
-
-    runs = sorted(Path(root, "checkpoints").glob("*/run.json"), key=lambda p: p.stat().st_mtime)
-    found = [p.parent / "last.ckpt" for p in runs if (p.parent / "last.ckpt").is_file()]
-    if not found:
-        raise ValueError(f"no checkpoint under {root}/checkpoints: train one first (make train-cpu)")
-    return str(found[-1])
-
-
-#: Rows of the side-by-side table of ``clfnet evaluate``: (label, summary key, format).
-EVALUATE_ROWS = (
-    ("episodes", "episodes", "{}"),
-    ("reach", "reach_rate", "{:.1%}"),
-    ("reach 95% CI", "reach_ci95", "{0[0]:.1%}-{0[1]:.1%}"),
-    ("grasp", "grasp_rate", "{:.1%}"),
-    ("grasp 95% CI", "grasp_ci95", "{0[0]:.1%}-{0[1]:.1%}"),
-    ("time to reach, median (s)", "time_to_reach_median_s", "{:.2f}"),
-    ("final position error, median (m)", "final_position_error_median_m", "{:.3f}"),
-    ("final angle error, median (deg)", "final_angle_error_median_deg", "{:.1f}"),
-    ("reached the smallest-V cube", "reached_smallest_V_cube", "{:.1%}"),
-    ("steps where the true V fell", "V_decrease_fraction", "{:.2%}"),
-    ("how the reach phase ended", "stops", "{}"),
-    ("grasps attempted", "grasp_attempts", "{}"),
-    ("shadow: cos(predicted dV, true dV), mean", "shadow_cosine_mean", "{:.3f}"),
-    ("shadow: steps the prediction descends", "shadow_descent_fraction", "{:.1%}"),
-    ("shadow: target cube error, median (m)", "shadow_target_error_median_m", "{:.3f}"),
-    ("shadow: target cube error, median (deg)", "shadow_target_error_median_deg", "{:.1f}"),
-    ("shadow: final target cube error, median (m)", "shadow_final_target_error_median_m", "{:.3f}"),
-    (
-        "render / inference / physics (ms/step)",
-        "step_ms",
-        "{0[render]:.1f} / {0[inference]:.1f} / {0[physics]:.1f}",
-    ),
-    ("control rate without physics (Hz)", "control_rate_without_physics_hz", "{:.0f}"),
-)
-
-
-def evaluate_table(summaries: list[dict]) -> str:
-    def cell(fmt, value):
-        return "-" if value is None else fmt.format(value)
-
-    rows = [["", *[s["controller"] for s in summaries]]]
-    rows += [[label, *[cell(fmt, s.get(key)) for s in summaries]] for label, key, fmt in EVALUATE_ROWS]
-    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
-    return "\n".join("  ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)) for r in rows)
-
-
-def resolve_checkpoint(spec: str) -> str:
-    """A checkpoint path, ``latest``, or a training config file (the last checkpoint of its run)."""
-    from pathlib import Path
-
-    if spec == "latest":
-        return latest_checkpoint()
-    if spec.endswith((".yaml", ".yml")):
-        from clfnet.lit.run import load_config, run_checkpoint_dir
-
-        config = load_config(spec)
-        last = run_checkpoint_dir(config) / "last.ckpt"
-        if not last.is_file():
-            raise ValueError(
-                f"the run of {spec} has no checkpoint yet ({last}): train it first (clfnet fit --config {spec})"
-            )
-        return str(last)
-    return str(Path(spec))
-
-
 def cmd_evaluate(args) -> int:
     from pathlib import Path
 
+    from clfnet.config import build
     from clfnet.control.controllers import LearnedController, OracleController, TeacherForced
     from clfnet.control.episode import EpisodeConfig
-    from clfnet.control.evaluate import evaluate, log_to_mlflow
-    from clfnet.data.config import DatasetConfig, build
+    from clfnet.control.evaluate import evaluate, evaluate_table, log_to_mlflow
+    from clfnet.data.config import DatasetConfig
     from clfnet.data.store import config_of, open_store
-    from clfnet.lit.run import resolve_tracking_uri
+    from clfnet.lit.checkpoints import resolve_checkpoint
+    from clfnet.tracking import resolve_tracking_uri
 
     names = args.controller or ["oracle"]
     if args.episodes < 1:
@@ -241,8 +163,10 @@ def cmd_evaluate(args) -> int:
             raise ValueError(
                 "--controller learned/teacher needs --checkpoint PATH (or 'latest', or a training config)"
             )
-        learned = [LearnedController.load(resolve_checkpoint(c), device=args.device, mode=args.mode)
-                   for c in args.checkpoint]  # fmt: skip
+        learned = [
+            LearnedController.load(resolve_checkpoint(c), device=args.device, mode=args.mode)
+            for c in args.checkpoint
+        ]
     scenes = {repr((c.dataset.sim, c.dataset.sampling, c.dataset.clf_scales)) for c in learned if c.dataset}
     if len(scenes) > 1 and not args.dataset:
         raise ValueError(
@@ -269,9 +193,16 @@ def cmd_evaluate(args) -> int:
     for controller, tag in controllers:
         out = root / f"{tag}-scene{dataset.fingerprint()[:8]}-n{args.episodes}"  # one folder per setting
         summary = evaluate(
-            controller, dataset, args.episodes, args.seed, args.scenes, out, episode,
-            record=args.record, progress=not args.quiet,
-        )  # fmt: skip
+            controller,
+            dataset,
+            episodes=args.episodes,
+            out_dir=out,
+            seed=args.seed,
+            scenes=args.scenes,
+            config=episode,
+            record=args.record,
+            progress=not args.quiet,
+        )
         if uri is not None:
             training = getattr(controller, "training_run_id", None)
             summary["mlflow_run_id"] = log_to_mlflow(summary, out, uri, training)
@@ -297,8 +228,10 @@ def cmd_sweep(args) -> int:
     if "best_value" not in summary:
         print("no trial completed: see the failed trials' runs in MLflow", file=sys.stderr)
         return 1
-    print(f"best {summary['objective']} = {summary['best_value']:.4g} (trial {summary['best_trial']}, "
-          f"MLflow run {summary['best_mlflow_run_id']})")  # fmt: skip
+    print(
+        f"best {summary['objective']} = {summary['best_value']:.4g} (trial {summary['best_trial']}, "
+        f"MLflow run {summary['best_mlflow_run_id']})"
+    )
     print(f"best params: {summary['best_params']}")
     for name, value in summary["importance"].items():
         print(f"  importance {name}: {value:.3f}")
@@ -309,8 +242,8 @@ def cmd_sweep(args) -> int:
 
 
 def cmd_inspect(args) -> int:
-    from clfnet.lit.report import inspect_run
-    from clfnet.lit.run import resolve_tracking_uri
+    from clfnet.report import inspect_run
+    from clfnet.tracking import resolve_tracking_uri
 
     out = args.out or f"runs/reports/{args.run_id}.html"
     path = inspect_run(
@@ -327,9 +260,14 @@ def cmd_compare(args) -> int:
     from clfnet.compare import compare
 
     result = compare(
-        args.config, args.seeds, args.episodes, parse_overrides(args.set), parse_overrides(args.episode_set),
-        args.out, args.tracking_uri,
-    )  # fmt: skip
+        args.config,
+        args.seeds,
+        args.episodes,
+        parse_overrides(args.set),
+        parse_overrides(args.episode_set),
+        args.out,
+        args.tracking_uri,
+    )
     print(result["report"])
     print(f"wrote {result['path']}; MLflow parent run {result['mlflow_parent_run_id']}")
     return 0
@@ -383,18 +321,28 @@ def build_parser() -> argparse.ArgumentParser:
             "--set", action="append", metavar="KEY=VALUE", help="override a config key (repeatable)"
         )
         if name == "fit":
-            f.add_argument("--fresh", action="store_true",
-                           help="a new run (MLflow run and checkpoint folder) even if this config's exists "
-                                "(run.fresh); the earlier ones are kept")  # fmt: skip
+            f.add_argument(
+                "--fresh",
+                action="store_true",
+                help="a new run (MLflow run and checkpoint folder) even if this config's exists "
+                "(run.fresh); the earlier ones are kept",
+            )
         f.set_defaults(func=func)
 
     v = sub.add_parser("evaluate", help="closed-loop reaching and grasping episodes in pybullet")
-    v.add_argument("--controller", action="append", choices=("oracle", "learned", "teacher"),
-                   help="repeat to compare several on the same scenes (default oracle); teacher: the "
-                        "oracle drives and the checkpoint only predicts (shadow diagnostics)")  # fmt: skip
-    v.add_argument("--checkpoint", action="append",
-                   help="a training checkpoint, 'latest' (under runs/checkpoints), or a training config "
-                        "(its run's last checkpoint); repeat to evaluate several")  # fmt: skip
+    v.add_argument(
+        "--controller",
+        action="append",
+        choices=("oracle", "learned", "teacher"),
+        help="repeat to compare several on the same scenes (default oracle); teacher: the "
+        "oracle drives and the checkpoint only predicts (shadow diagnostics)",
+    )
+    v.add_argument(
+        "--checkpoint",
+        action="append",
+        help="a training checkpoint, 'latest' (under runs/checkpoints), or a training config "
+        "(its run's last checkpoint); repeat to evaluate several",
+    )
     v.add_argument("--mode", choices=("stereo", "mono"), help="refuse a checkpoint of the other mode")
     v.add_argument("--episodes", type=int, default=200)
     v.add_argument("--seed", type=int, default=0)
@@ -408,8 +356,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     v.add_argument("--no-mlflow", action="store_true", help="write the files only")
     v.add_argument("--quiet", action="store_true", help="no progress bar")
-    v.add_argument("--set", action="append", metavar="KEY=VALUE",
-                   help="episode setting, for example time_limit=5 (repeatable)")  # fmt: skip
+    v.add_argument(
+        "--set",
+        action="append",
+        metavar="KEY=VALUE",
+        help="episode setting, for example time_limit=5 (repeatable)",
+    )
     v.set_defaults(func=cmd_evaluate)
 
     w = sub.add_parser("sweep", help="Optuna search over loss weights, dtheta and learning rate")
@@ -427,9 +379,13 @@ def build_parser() -> argparse.ArgumentParser:
     c = sub.add_parser(
         "compare", help="train and evaluate stereo and mono, per head, on the same data and seeds"
     )
-    c.add_argument("--config", required=True, action="append",
-                   help="training config of one head (its data.mode is set to each mode); repeat for "
-                        "several heads, on the same data")  # fmt: skip
+    c.add_argument(
+        "--config",
+        required=True,
+        action="append",
+        help="training config of one head (its data.mode is set to each mode); repeat for "
+        "several heads, on the same data",
+    )
     c.add_argument("--seeds", type=int, default=2)
     c.add_argument("--episodes", type=int, default=20, help="held-out closed-loop episodes per model")
     c.add_argument("--out", default="runs/compare", help="report folder")
@@ -457,8 +413,20 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def quiet_libraries() -> None:
+    """Keep the terminal to clfnet's progress and results: Lightning's notices (the devices it
+    found, its litlogger tip, why it stopped), MLflow's database set-up, and two warnings that say
+    nothing about the run (a run folder holds ``run.json`` before its first checkpoint; Lightning's
+    own use of a torch API that torch deprecated)."""
+    logging.getLogger("lightning.pytorch.utilities.rank_zero").setLevel(logging.WARNING)
+    logging.getLogger("mlflow.store.db.utils").setLevel(logging.WARNING)
+    warnings.filterwarnings("ignore", message=r"Checkpoint directory .* exists and is not empty")
+    warnings.filterwarnings("ignore", message=r".*isinstance\(treespec, LeafSpec\)` is deprecated")
+
+
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    quiet_libraries()
     try:
         return args.func(args)
     except (ValueError, RuntimeError, FileNotFoundError) as err:

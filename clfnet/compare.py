@@ -15,23 +15,33 @@ from pathlib import Path
 
 import numpy as np
 
-from clfnet.data.config import merge
+from clfnet.config import build, merge
+from clfnet.tracking import PARENT_TAG, Tracking, resolve_tracking_uri
 
 VAL_METRICS = ("val/mse_V", "val/mse_dV", "val/cosine", "val/descent_fraction")
-LOOP_METRICS = ("reach_rate", "grasp_rate", "V_decrease_fraction", "shadow_cosine_mean",
-                "shadow_target_error_median_m")  # fmt: skip
+LOOP_METRICS = (
+    "reach_rate",
+    "grasp_rate",
+    "V_decrease_fraction",
+    "shadow_cosine_mean",
+    "shadow_target_error_median_m",
+)
 MODES = ("stereo", "mono")
 
 
-def compare(config_paths: list[str], seeds: int, episodes: int, overrides: dict, episode_overrides: dict,
-            out_dir: str | Path, tracking_uri: str | None = None) -> dict:  # fmt: skip
-    import mlflow
-
+def compare(
+    config_paths: list[str],
+    seeds: int,
+    episodes: int,
+    overrides: dict,
+    episode_overrides: dict,
+    out_dir: str | Path,
+    tracking_uri: str | None = None,
+) -> dict:
     from clfnet.control.controllers import LearnedController
     from clfnet.control.episode import EpisodeConfig
     from clfnet.control.evaluate import evaluate
-    from clfnet.data.config import build
-    from clfnet.lit.run import check_tracking, fit, load_config, resolve_tracking_uri
+    from clfnet.lit.run import fit, load_config
 
     if seeds < 1 or episodes < 1:
         raise ValueError("--seeds and --episodes must be at least 1")
@@ -40,9 +50,8 @@ def compare(config_paths: list[str], seeds: int, episodes: int, overrides: dict,
     if len({str(Path(b.data.path).resolve()) for b in bases}) > 1:
         raise ValueError("the --config files train on different data.path: compare variants on the same data")
     base = bases[0]
-    uri = resolve_tracking_uri(tracking_uri or base.run.tracking_uri, base.run.root)
-    check_tracking(uri)
-    client = mlflow.MlflowClient(uri)
+    tracking = Tracking(resolve_tracking_uri(tracking_uri or base.run.tracking_uri, base.run.root))
+    uri = tracking.uri
     experiment = f"{base.run.experiment}-compare"
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -53,28 +62,45 @@ def compare(config_paths: list[str], seeds: int, episodes: int, overrides: dict,
             for seed in range(seeds):
                 cfg = load_config(
                     config_path,
-                    merge(overrides, {"data": {"mode": mode}, "trainer": {"seed": seed, "progress_bar": False},
-                                      "run": {"experiment": experiment, "tracking_uri": uri}}),
-                )  # fmt: skip
+                    merge(
+                        overrides,
+                        {
+                            "data": {"mode": mode},
+                            "trainer": {"seed": seed, "progress_bar": False},
+                            "run": {"experiment": experiment, "tracking_uri": uri},
+                        },
+                    ),
+                )
                 start = time.perf_counter()
                 result = fit(cfg)  # a rerun: the finished runs are reported, not retrained
-                run = client.get_run(result.run_id)
+                run = tracking.client.get_run(result.run_id)
                 seconds = time.perf_counter() - start
                 if result.already_finished:  # what training took when it ran
                     seconds = (run.info.end_time - run.info.start_time) / 1000
-                row = {"variant": f"{head}-{mode}", "head": head, "mode": mode, "seed": seed,
-                       "run_id": result.run_id, "train_s": seconds,
-                       **{k: run.data.metrics.get(k) for k in VAL_METRICS}}  # fmt: skip
+                row = {
+                    "variant": f"{head}-{mode}",
+                    "head": head,
+                    "mode": mode,
+                    "seed": seed,
+                    "run_id": result.run_id,
+                    "train_s": seconds,
+                    **{k: run.data.metrics.get(k) for k in VAL_METRICS},
+                }
                 controller = LearnedController.load(result.best_checkpoint or result.last_checkpoint)
                 summary = evaluate(
-                    controller, controller.dataset, episodes, 0, "heldout", out / f"{head}-{mode}-seed{seed}",
-                    episode, record=1, progress=False,
-                )  # fmt: skip
+                    controller,
+                    controller.dataset,
+                    episodes=episodes,
+                    out_dir=out / f"{head}-{mode}-seed{seed}",
+                    config=episode,
+                    record=1,
+                    progress=False,
+                )
                 row.update({k: summary.get(k) for k in LOOP_METRICS})
                 row["inference_hz"] = 1000 / summary["step_ms"]["inference"]
                 row["loop_hz"] = summary["control_rate_hz"]
                 rows.append(row)
-    return write_report(rows, out, client, experiment, config_paths, episodes, uri)
+    return write_report(rows, out, tracking, experiment, config_paths, episodes)
 
 
 def _mean_std(values) -> str:
@@ -84,9 +110,7 @@ def _mean_std(values) -> str:
     return f"{v.mean():.4g} ± {v.std(ddof=1):.2g}" if len(v) > 1 else f"{v[0]:.4g}"
 
 
-def write_report(rows, out: Path, client, experiment: str, config_paths, episodes: int, uri: str) -> dict:
-    from mlflow.entities import Metric
-
+def write_report(rows, out: Path, tracking: Tracking, experiment: str, config_paths, episodes: int) -> dict:
     columns = [*VAL_METRICS, *LOOP_METRICS, "train_s", "inference_hz", "loop_hz"]
     variants = list(dict.fromkeys(r["variant"] for r in rows))
     seeds = len({r["seed"] for r in rows})
@@ -105,21 +129,15 @@ def write_report(rows, out: Path, client, experiment: str, config_paths, episode
     report = "\n".join(lines) + "\n"
     (out / "report.md").write_text(report)
     (out / "rows.json").write_text(json.dumps(rows, indent=2))
-    experiment_id = client.get_experiment_by_name(experiment).experiment_id
-    parent = client.create_run(experiment_id, tags={"mlflow.runName": "compare-" + "-".join(variants)})
-    pid = parent.info.run_id
-    now = int(time.time() * 1000)
-    metrics = []
+    metrics = {}
     for v in variants:
         for col in columns:
             values = [r[col] for r in rows if r["variant"] == v and r[col] is not None]
             if values:
-                metrics.append(Metric(f"{v}/{col.replace('/', '_')}", float(np.mean(values)), now, 0))
-    client.log_batch(pid, metrics=metrics)
-    client.log_param(pid, "configs", ",".join(config_paths))
-    client.log_param(pid, "episodes", episodes)
-    for r in rows:
-        client.set_tag(r["run_id"], "mlflow.parentRunId", pid)
-    client.log_artifacts(pid, str(out))
-    client.set_terminated(pid)
+                metrics[f"{v}/{col.replace('/', '_')}"] = float(np.mean(values))
+    with tracking.run(experiment, "compare-" + "-".join(variants)) as pid:
+        tracking.log(pid, metrics=metrics, params={"configs": ",".join(config_paths), "episodes": episodes})
+        for r in rows:
+            tracking.client.set_tag(r["run_id"], PARENT_TAG, pid)
+        tracking.client.log_artifacts(pid, str(out))
     return {"report": report, "rows": rows, "mlflow_parent_run_id": pid, "path": str(out / "report.md")}

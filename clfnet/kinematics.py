@@ -1,4 +1,6 @@
-"""UR5 forward kinematics (SPEC §2): standard DH, batched torch, any device, differentiable.
+"""UR5 kinematics (SPEC §2) and the rotations every layer shares: standard DH, batched torch, any
+device, differentiable; the inverse kinematics branch nearest a reference; Euler angles and
+quaternions to matrices.
 
 Conventions
 -----------
@@ -13,6 +15,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 
 # Official UR5 DH parameters: d_i, a_i (metres) and alpha_i (rad), i = 1..6.
@@ -190,3 +193,52 @@ def inverse_kinematics(tool_pose, tol: float = 1e-6) -> tuple[torch.Tensor, torc
     nonsingular = (s_beta.abs() > 1e-6)[..., None].expand(shape).flatten(-3)
     valid = (err < tol) & nonsingular
     return theta, valid
+
+
+def nearest_ik(H: np.ndarray, reference) -> list[np.ndarray | None]:
+    """For tool poses ``H (k, 4, 4)``, the IK solution nearest (wrapped joint distance) to
+    ``reference`` for each, or None where the pose is out of reach."""
+    theta, valid = inverse_kinematics(torch.from_numpy(H))
+    ref = torch.tensor(reference, dtype=theta.dtype)
+    diff = torch.remainder(theta - ref + math.pi, 2 * math.pi) - math.pi
+    best = diff.norm(dim=-1).masked_fill(~valid, math.inf).argmin(-1)
+    nearest = (ref + diff[torch.arange(len(H)), best]).numpy()  # the representative nearest the reference
+    reachable = valid.any(-1).tolist()
+    return [nearest[i] if reachable[i] else None for i in range(len(H))]
+
+
+# --- rotations ---------------------------------------------------------------------------------
+def euler_to_matrix(roll: float, pitch: float, yaw: float) -> np.ndarray:
+    """``Rz(yaw) Ry(pitch) Rx(roll)`` (pybullet's Euler convention)."""
+    cr, sr, cp, sp, cy, sy = (
+        math.cos(roll),
+        math.sin(roll),
+        math.cos(pitch),
+        math.sin(pitch),
+        math.cos(yaw),
+        math.sin(yaw),
+    )
+    return np.array(
+        [
+            [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+            [-sp, cp * sr, cp * cr],
+        ]
+    )
+
+
+def quaternion_to_matrix(q) -> torch.Tensor:
+    """Rotation matrices ``(..., 3, 3)`` from unit quaternions ``(..., 4)`` in ``(x, y, z, w)`` order."""
+    q = as_tensor(q, "quaternion", (4,))
+    norm = torch.linalg.vector_norm(q, dim=-1, keepdim=True)
+    if (norm < 1e-8).any():
+        raise ValueError("quaternion of zero length: give unit quaternions (x, y, z, w)")
+    x, y, z, w = (q / norm).unbind(-1)
+    return torch.stack(
+        [
+            torch.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
+            torch.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
+            torch.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
+        ],
+        -2,
+    )

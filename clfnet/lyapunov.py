@@ -36,7 +36,7 @@ from typing import NamedTuple
 
 import torch
 
-from clfnet.kinematics import NUM_JOINTS, as_tensor, joint_poses, tcp_from_joint_poses
+from clfnet.kinematics import NUM_JOINTS, as_tensor, joint_poses, quaternion_to_matrix, tcp_from_joint_poses
 
 #: Length (m) in whose units the translation error across the tool axis is measured (SPEC §3).
 DEFAULT_POSITION_SCALE = 0.25
@@ -187,23 +187,6 @@ def clf(
     V_j, V, target, margin = _compound(_frame_values(H, G, weights), present)
     dV = _frame_gradient(poses, H, _gather_frame(G, target), base_t, weights)
     return ClfResult(V, dV, V_j, target, margin)
-
-
-def quaternion_to_matrix(q) -> torch.Tensor:
-    """Rotation matrices ``(..., 3, 3)`` from unit quaternions ``(..., 4)`` in ``(x, y, z, w)`` order."""
-    q = as_tensor(q, "quaternion", (4,))
-    norm = torch.linalg.vector_norm(q, dim=-1, keepdim=True)
-    if (norm < 1e-8).any():
-        raise ValueError("quaternion of zero length: give unit quaternions (x, y, z, w)")
-    x, y, z, w = (q / norm).unbind(-1)
-    return torch.stack(
-        [
-            torch.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
-            torch.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
-            torch.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
-        ],
-        -2,
-    )
 
 
 def _grasp_frame(cube_poses: torch.Tensor, k: torch.Tensor) -> torch.Tensor:

@@ -27,11 +27,17 @@ import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from clfnet.data.config import build, load_yaml, merge
+from clfnet.config import build, load_yaml, merge, parse_overrides, relative_to_cwd
+from clfnet.tracking import Tracking, resolve_tracking_uri
 
 #: Objectives and the direction that is better.
-OBJECTIVES = {"val/mse_dV": "minimize", "val/mse_V": "minimize", "val/cosine": "maximize",
-              "val/descent_fraction": "maximize", "closed_loop_reach": "maximize"}  # fmt: skip
+OBJECTIVES = {
+    "val/mse_dV": "minimize",
+    "val/mse_V": "minimize",
+    "val/cosine": "maximize",
+    "val/descent_fraction": "maximize",
+    "closed_loop_reach": "maximize",
+}
 RETRY_KEY = "retry_of"
 
 
@@ -45,7 +51,7 @@ class Param:
 @dataclass(frozen=True)
 class SweepConfig:
     study: str = "clfnet-default"
-    base_config: str = "configs/cpu-stereo.yaml"  # the training config each trial starts from
+    base_config: str = "configs/cpu.yaml"  # the training config each trial starts from
     objective: str = "val/mse_dV"
     trials: int = 20
     max_epochs: int = 5  # the per-trial budget ...
@@ -89,7 +95,7 @@ def load_sweep(path: str | os.PathLike, overrides: dict | None = None) -> SweepC
     space = data.pop("space", {}) or {}
     if not isinstance(space, dict):
         raise ValueError(f"{path}: space must map config keys to {{low, high, log}}")
-    config = build(SweepConfig, data, where=str(path))
+    config = build(SweepConfig, data)
     config = dataclasses.replace(
         config, space={k: build(Param, v, where=f"space.{k}") for k, v in space.items()}
     )
@@ -155,38 +161,30 @@ def fail_dead_trials(study, storage) -> list[int]:
 
 
 # --- tracking ------------------------------------------------------------------------------------
-def _client(uri: str):
-    from mlflow import MlflowClient
-
-    return MlflowClient(uri)
-
-
-def parent_run(study, config: SweepConfig, uri: str) -> str:
+def parent_run(study, config: SweepConfig, tracking: Tracking) -> str:
     """The study's MLflow parent run: made once, found again through a study user attribute."""
-    from clfnet.lit.run import experiment_id
-
     run_id = study.user_attrs.get("mlflow_parent_run_id")
     if run_id:
         return run_id
-    client = _client(uri)
-    run = client.create_run(
-        experiment_id(client, config.study, uri),
-        tags={"mlflow.runName": f"sweep-{config.study}", "optuna.study": config.study},
-    )
-    from mlflow.entities import Param as MlflowParam
-
-    flat = {"objective": config.objective, "direction": config.direction, "trials": config.trials,
-            "max_epochs": config.max_epochs, "limit_train": config.limit_train, "sampler": config.sampler,
-            "pruner": config.pruner, "base_config": config.base_config,
-            **{f"space.{k}": f"{p.low}..{p.high}{' log' if p.log else ''}" for k, p in config.space.items()}}  # fmt: skip
-    client.log_batch(run.info.run_id, params=[MlflowParam(k, str(v)) for k, v in flat.items()])
-    study.set_user_attr("mlflow_parent_run_id", run.info.run_id)
-    return run.info.run_id
+    run_id = tracking.start(config.study, f"sweep-{config.study}", tags={"optuna.study": config.study})
+    params = {
+        "objective": config.objective,
+        "direction": config.direction,
+        "trials": config.trials,
+        "max_epochs": config.max_epochs,
+        "limit_train": config.limit_train,
+        "sampler": config.sampler,
+        "pruner": config.pruner,
+        "base_config": config.base_config,
+        **{f"space.{k}": f"{p.low}..{p.high}{' log' if p.log else ''}" for k, p in config.space.items()},
+    }
+    tracking.log(run_id, params=params)
+    study.set_user_attr("mlflow_parent_run_id", run_id)
+    return run_id
 
 
 # --- the objective -------------------------------------------------------------------------------
 def trial_config(config: SweepConfig, params: dict, number: int, run_id: str, uri: str):
-    from clfnet.cli import parse_overrides
     from clfnet.lit.run import load_config
 
     overrides = merge(
@@ -215,33 +213,25 @@ def closed_loop_reach(checkpoint: str, episodes: int, out_dir: Path) -> float:
 
     controller = LearnedController.load(checkpoint)
     summary = evaluate(
-        controller, controller.dataset, episodes, 0, "heldout", out_dir, record=0, progress=False
+        controller, controller.dataset, episodes=episodes, out_dir=out_dir, record=0, progress=False
     )
     return summary["reach_rate"]
 
 
-def objective(trial, config: SweepConfig, uri: str, parent: str) -> float:
+def objective(trial, config: SweepConfig, tracking: Tracking, parent: str) -> float:
+    import optuna
     from optuna_integration import PyTorchLightningPruningCallback
 
-    from clfnet.lit.run import experiment_id, fit
+    from clfnet.lit.run import fit
 
     params = {k: trial.suggest_float(k, p.low, p.high, log=p.log) for k, p in config.space.items()}
-    client = _client(uri)
-    run = client.create_run(
-        experiment_id(client, config.study, uri),
-        tags={
-            "mlflow.parentRunId": parent,
-            "mlflow.runName": f"trial-{trial.number:04d}",
-            "optuna.study": config.study,
-            "optuna.trial": str(trial.number),
-        },
-    )
-    run_id = run.info.run_id
+    tags = {"optuna.study": config.study, "optuna.trial": str(trial.number)}
+    run_id = tracking.start(config.study, f"trial-{trial.number:04d}", parent=parent, tags=tags)
     trial.set_user_attr("mlflow_run_id", run_id)
     trial.set_user_attr("worker", _worker_id())
     state, value = "FAIL", None
     try:
-        train = trial_config(config, params, trial.number, run_id, uri)
+        train = trial_config(config, params, trial.number, run_id, tracking.uri)
         # The pruner compares per-epoch values in the study's direction: only a val/ objective has them.
         prunable = config.pruner != "none" and config.objective.startswith("val/")
         pruning = [PyTorchLightningPruningCallback(trial, monitor=config.objective)] if prunable else []
@@ -257,15 +247,12 @@ def objective(trial, config: SweepConfig, uri: str, parent: str) -> float:
         state = "COMPLETE"
         return value
     except BaseException as err:
-        import optuna
-
         state = "PRUNED" if isinstance(err, optuna.TrialPruned) else "FAIL"
         raise
     finally:
-        client.set_tag(run_id, "optuna.state", state)
-        if value is not None and math.isfinite(value):
-            client.log_metric(run_id, "objective", value)
-        client.set_terminated(run_id, {"COMPLETE": "FINISHED", "PRUNED": "KILLED"}.get(state, "FAILED"))
+        tracking.client.set_tag(run_id, "optuna.state", state)
+        tracking.log(run_id, metrics={"objective": value})
+        tracking.end(run_id, {"COMPLETE": "FINISHED", "PRUNED": "KILLED"}.get(state, "FAILED"))
 
 
 def make_study(config: SweepConfig, storage, study_name: str):
@@ -315,34 +302,38 @@ def run_worker(config: SweepConfig, storage_url: str, study_name: str, uri: str,
     storage = open_storage(storage_url)
     study = make_study(config, storage, study_name)
     fail_dead_trials(study, storage)
-    parent = parent_run(study, config, uri)
+    tracking = Tracking(uri)
+    parent = parent_run(study, config, tracking)
     if _counted(study) >= config.trials:
         return
     states = (TrialState.COMPLETE, TrialState.PRUNED, TrialState.FAIL, TrialState.RUNNING)
     study.optimize(
-        lambda trial: objective(trial, config, uri, parent),
+        lambda trial: objective(trial, config, tracking, parent),
         callbacks=[MaxTrialsCallback(config.trials, states=states)],
         catch=(Exception,),
         gc_after_trial=True,
     )
 
 
-def sweep(config: SweepConfig, workers: int = 1, storage: str | None = None, study_name: str | None = None,
-          tracking_uri: str | None = None) -> dict:  # fmt: skip
+def sweep(
+    config: SweepConfig,
+    workers: int = 1,
+    storage: str | None = None,
+    study_name: str | None = None,
+    tracking_uri: str | None = None,
+) -> dict:
     """Run (or resume) the study with ``workers`` local processes; returns its summary."""
-    from clfnet.lit.run import check_tracking, resolve_tracking_uri
-
     if workers < 1:
         raise ValueError(f"workers must be at least 1, got {workers}")
     if not Path(config.base_config).is_file():
-        raise ValueError(f"the sweep's base_config {config.base_config} does not exist")
-    uri = resolve_tracking_uri(tracking_uri, config.root)
-    check_tracking(uri)
+        raise ValueError(f"the sweep's base_config does not exist: {relative_to_cwd(config.base_config)}")
+    tracking = Tracking(resolve_tracking_uri(tracking_uri, config.root))
+    uri = tracking.uri
     storage_url = storage or default_storage(config)
     name = study_name or config.study
     config = dataclasses.replace(config, study=name)
     # The study and its parent run are made here once, before the workers race for them.
-    parent_run(make_study(config, open_storage(storage_url), name), config, uri)
+    parent_run(make_study(config, open_storage(storage_url), name), config, tracking)
     if workers == 1:
         run_worker(config, storage_url, name, uri)
     else:
@@ -377,8 +368,13 @@ def report(config: SweepConfig, storage_url: str, name: str, uri: str) -> dict:
     trials = study.get_trials(deepcopy=False)
     counts = {s.name: sum(t.state == s for t in trials) for s in TrialState}
     complete = [t for t in trials if t.state == TrialState.COMPLETE]
-    summary = {"study": name, "storage": storage_url, "objective": config.objective,
-               "direction": config.direction, "trials": counts}  # fmt: skip
+    summary = {
+        "study": name,
+        "storage": storage_url,
+        "objective": config.objective,
+        "direction": config.direction,
+        "trials": counts,
+    }
     if complete:
         summary["best_value"] = study.best_value
         summary["best_params"] = study.best_params
@@ -391,7 +387,7 @@ def report(config: SweepConfig, storage_url: str, name: str, uri: str) -> dict:
         except (RuntimeError, ValueError) as err:  # too few distinct values
             summary["importance_error"] = str(err)
     summary["importance"] = importance
-    client = _client(uri)
+    tracking = Tracking(uri)
     parent = study.user_attrs.get("mlflow_parent_run_id")
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp)
@@ -407,10 +403,9 @@ def report(config: SweepConfig, storage_url: str, name: str, uri: str) -> dict:
             ax.figure.savefig(out / "history.png", dpi=110)
             plt.close(ax.figure)
         if parent:
-            client.log_artifacts(parent, str(out))
-            if complete:
-                client.log_metric(parent, "best_value", study.best_value)
-            for state, n in counts.items():
-                client.log_metric(parent, f"trials_{state.lower()}", n)
+            tracking.client.log_artifacts(parent, str(out))
+            metrics = {f"trials_{state.lower()}": n for state, n in counts.items()}
+            metrics["best_value"] = study.best_value if complete else None
+            tracking.log(parent, metrics=metrics)
     summary["mlflow_parent_run_id"] = parent
     return summary

@@ -40,8 +40,13 @@ def main() -> None:
     g = zarr.open_group(args.store, mode="r")
     n = args.samples
     dataset = DatasetConfig.from_dict(g.attrs["config"])
-    model = GraspRegressor("stereo", init="none", pool="spatial_softmax", trunk_size=args.size // 2,
-                           geometry=GraspGeometry.from_sim(dataset.sim))  # fmt: skip
+    model = GraspRegressor(
+        "stereo",
+        init="none",
+        pool="spatial_softmax",
+        trunk_size=args.size // 2,
+        geometry=GraspGeometry.from_sim(dataset.sim),
+    )
     cubes = torch.from_numpy(g["cubes"][:n])
     present = torch.from_numpy(g["present"][:n])
     images = torch.from_numpy(np.stack([g["left"][:n], g["right"][:n]], 1))
@@ -50,7 +55,7 @@ def main() -> None:
     augment = AugmentConfig(size=args.size, rotation_deg=0.0, scale=(1.0, 1.0))
     centres_val = true[:VALIDATION]
     if args.checkpoint:
-        from clfnet.lit.run import load_module
+        from clfnet.lit.checkpoints import load_module
 
         trained = load_module(args.checkpoint).eval().model
         with torch.no_grad():
@@ -79,8 +84,11 @@ def main() -> None:
             x = prepare_images(images[:VALIDATION], augment, train=False)
             code = model.glimpse(model.glimpses(x, centres_val))[..., 1:]
             error = yaw_error_deg(yaw_from_code(code), yaw_of(cubes[:VALIDATION, :, 3:]).float())
-        print(f"epoch {epoch}: validation yaw error {error[present[:VALIDATION]].mean():.1f} deg "
-              f"({time.time() - start:.0f} s)", flush=True)  # fmt: skip
+        print(
+            f"epoch {epoch}: validation yaw error {error[present[:VALIDATION]].mean():.1f} deg "
+            f"({time.time() - start:.0f} s)",
+            flush=True,
+        )
 
 
 if __name__ == "__main__":

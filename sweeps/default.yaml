@@ -1,7 +1,7 @@
 # `make sweep`: the loss weights, dtheta and the learning rate, log-uniform around SPEC's defaults
 # (alpha 1, beta 6, gamma 0.5, dtheta 0.05, lr 5e-4), on the CPU-sized data (`make data-cpu`).
 study: clfnet-default
-base_config: configs/cpu-stereo.yaml
+base_config: configs/cpu.yaml
 objective: val/mse_dV   # val/mse_dV | val/mse_V | val/cosine | val/descent_fraction | closed_loop_reach
 trials: 20
 max_epochs: 3           # per-trial budget

@@ -11,8 +11,7 @@ from clfnet.control.controllers import LearnedController, OracleController
 from clfnet.control.episode import EpisodeConfig, Scenario, draw_scenario, run_episode
 from clfnet.control.evaluate import evaluate, log_to_mlflow, wilson
 from clfnet.data.config import DatasetConfig
-from clfnet.data.sampling import euler_to_matrix, nearest_ik
-from clfnet.kinematics import UR5_HOME
+from clfnet.kinematics import UR5_HOME, euler_to_matrix, nearest_ik
 from clfnet.sim.scene import PARKED_POSE, CameraConfig, Scene, SceneConfig, SimConfig
 
 DATASET = DatasetConfig(samples=1, sim=SimConfig(camera=CameraConfig(width=64, height=48)))
@@ -71,11 +70,18 @@ def test_failures_are_recorded_by_kind():
 
 def test_same_seed_same_scenes_and_same_oracle_result(tmp_path):
     config = EpisodeConfig(time_limit=1.5)
-    a = evaluate(
-        OracleController(), DATASET, 3, 7, "heldout", tmp_path / "a", config, record=0, progress=False
-    )
-    b = evaluate(
-        OracleController(), DATASET, 3, 7, "heldout", tmp_path / "b", config, record=0, progress=False
+    a, b = (
+        evaluate(
+            OracleController(),
+            DATASET,
+            episodes=3,
+            out_dir=tmp_path / d,
+            seed=7,
+            config=config,
+            record=0,
+            progress=False,
+        )
+        for d in ("a", "b")
     )
     rows = [(tmp_path / d / "episodes.jsonl").read_text().splitlines()[1:] for d in ("a", "b")]
     strip = [[{k: v for k, v in json.loads(x).items() if k != "timing"} for x in r] for r in rows]
@@ -103,9 +109,13 @@ def test_train_scenes_use_the_dataset_layouts(tiny_store, tiny_config):
 def test_summary_resume_and_mlflow_run(tmp_path):
     config = EpisodeConfig(time_limit=1.0)
     out = tmp_path / "eval"
-    evaluate(OracleController(), DATASET, 1, 3, "heldout", out, config, record=1, progress=False)
+    evaluate(
+        OracleController(), DATASET, episodes=1, out_dir=out, seed=3, config=config, record=1, progress=False
+    )
     first = (out / "episodes.jsonl").read_text().splitlines()
-    summary = evaluate(OracleController(), DATASET, 2, 3, "heldout", out, config, record=0, progress=False)
+    summary = evaluate(
+        OracleController(), DATASET, episodes=2, out_dir=out, seed=3, config=config, record=0, progress=False
+    )
     lines = (out / "episodes.jsonl").read_text().splitlines()
     assert lines[:2] == first and len(lines) == 3  # the first episode was kept, one was added
     assert summary["episodes"] == 2 and (out / "V_t.png").is_file() and (out / "episode_000.gif").is_file()
@@ -113,7 +123,7 @@ def test_summary_resume_and_mlflow_run(tmp_path):
     assert summary["reach_rate"] == sum(r["reached"] for r in rows) / 2
     assert summary["control_steps"] == sum(r["steps"] for r in rows)
     with pytest.raises(ValueError, match="other settings"):
-        evaluate(OracleController(), DATASET, 2, 4, "heldout", out, config, progress=False)
+        evaluate(OracleController(), DATASET, episodes=2, out_dir=out, seed=4, config=config, progress=False)
     uri = f"sqlite:///{tmp_path}/mlflow.db"
     run_id = log_to_mlflow(summary, out, uri, training_run_id="abc123")
     import mlflow
@@ -131,10 +141,20 @@ def test_the_summary_counts_grasps_after_every_kind_of_stop():
 
     def row(outcome, grasped):
         reached = outcome == "reached"
-        return {"reached": reached, "grasped": grasped, "outcome": outcome, "steps": 10, "decreasing_steps": 9,
-                "timing": {"render": 0.1, "inference": 0.1, "physics": 0.1}, "time_to_reach": 1.0 if reached else None,
-                "position_error": 0.01, "angle_error_deg": 1.0, "reached_cube": 0, "smallest_V_cube": 0,
-                "grasp_attempted": True}  # fmt: skip
+        return {
+            "reached": reached,
+            "grasped": grasped,
+            "outcome": outcome,
+            "steps": 10,
+            "decreasing_steps": 9,
+            "timing": {"render": 0.1, "inference": 0.1, "physics": 0.1},
+            "time_to_reach": 1.0 if reached else None,
+            "position_error": 0.01,
+            "angle_error_deg": 1.0,
+            "reached_cube": 0,
+            "smallest_V_cube": 0,
+            "grasp_attempted": True,
+        }
 
     rows = [row("reached", True), row("reached", False), row("converged", True), row("timeout", True)]
     summary = summarise(rows, EpisodeConfig())
@@ -172,7 +192,7 @@ def test_learned_controller_runs_end_to_end(tiny_checkpoint, tiny_config, tmp_pa
     assert controller.training_run_id == tiny_checkpoint.run_id
     config = EpisodeConfig(time_limit=0.3)
     summary = evaluate(
-        controller, controller.dataset, 1, 0, "heldout", tmp_path, config, record=1, progress=False
+        controller, controller.dataset, episodes=1, out_dir=tmp_path, config=config, progress=False
     )
     assert summary["controller"] == "learned-thesis-stereo" and summary["control_steps"] > 0
     assert summary["step_ms"]["render"] > 0 and summary["step_ms"]["inference"] > 0
@@ -205,13 +225,15 @@ def run_cli(*args, cwd=None):
 
 def test_bad_evaluation_inputs_fail_clearly(tiny_checkpoint, tmp_path):
     cases = [
-        (["--controller", "learned", "--checkpoint", tiny_checkpoint.last_checkpoint, "--mode", "mono"],
-         "stereo checkpoint; a mono model"),
+        (
+            ["--controller", "learned", "--checkpoint", tiny_checkpoint.last_checkpoint, "--mode", "mono"],
+            "stereo checkpoint; a mono model",
+        ),
         (["--controller", "learned", "--checkpoint", str(tmp_path / "missing.ckpt")], "no checkpoint at"),
         (["--controller", "learned"], "needs --checkpoint"),
         (["--episodes", "0"], "at least 1"),
         (["--set", "time_limt=3"], "unknown key"),
-    ]  # fmt: skip
+    ]
     junk = tmp_path / "junk.ckpt"
     junk.write_bytes(b"not a checkpoint")
     cases.append((["--controller", "learned", "--checkpoint", str(junk)], "not a readable clfnet checkpoint"))
@@ -229,5 +251,5 @@ def test_cubes_that_cannot_be_placed_fail_before_anything_is_written(tmp_path):
     )
     cramped = DatasetConfig.from_dict({**cramped.to_dict(), "sampling": {"p_present": 1.0}})
     with pytest.raises(ValueError, match="cannot place 3 cubes"):
-        evaluate(OracleController(), cramped, 2, 0, "heldout", tmp_path / "out", progress=False)
+        evaluate(OracleController(), cramped, episodes=2, out_dir=tmp_path / "out", progress=False)
     assert not (tmp_path / "out").exists()

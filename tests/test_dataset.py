@@ -13,8 +13,9 @@ from conftest import store_arrays
 
 from clfnet.data import store as store_mod
 from clfnet.data.generate import generate
-from clfnet.data.inspect import export_hdf5, import_hdf5, show, summary
+from clfnet.data.hdf5 import export_hdf5, import_hdf5
 from clfnet.data.sampling import draw_sample
+from clfnet.data.summary import show, summary
 from clfnet.kinematics import siamese_descriptors
 from clfnet.lyapunov import cube_clf
 from clfnet.sim.scene import Scene
@@ -117,9 +118,23 @@ def run_cli(*args, **kw):
 def generate_command(path, tiny_config, *extra):
     cam = tiny_config.sim.camera
     return [
-        sys.executable, "-m", "clfnet", "generate", "--out", str(path), "--samples", str(tiny_config.samples),
-        "--seed", str(tiny_config.seed), "--width", str(cam.width), "--height", str(cam.height), "--quiet", *extra,
-    ]  # fmt: skip
+        sys.executable,
+        "-m",
+        "clfnet",
+        "generate",
+        "--out",
+        str(path),
+        "--samples",
+        str(tiny_config.samples),
+        "--seed",
+        str(tiny_config.seed),
+        "--width",
+        str(cam.width),
+        "--height",
+        str(cam.height),
+        "--quiet",
+        *extra,
+    ]
 
 
 @pytest.mark.slow

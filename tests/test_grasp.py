@@ -104,8 +104,9 @@ def test_spatial_softmax_keypoints_follow_a_shifted_blob():
 
 
 def true_state_controller():
-    module = ClfLitModule(mode="stereo", head="grasp", perception="true_state", init="none",
-                          dataset=DATASET.to_dict())  # fmt: skip
+    module = ClfLitModule(
+        mode="stereo", head="grasp", perception="true_state", init="none", dataset=DATASET.to_dict()
+    )
     return LearnedController(module, DATASET)
 
 
@@ -147,17 +148,26 @@ def test_convergence_ends_the_episode_and_the_grasp_is_attempted():
     assert 0.025 < r.position_error < 0.035  # it settled 3 cm beside the cube
     assert r.V_pred[-1] < config.converge_V
     with Scene(DATASET.sim) as scene:  # with the stop off, the same episode runs to the time limit
-        r = run_episode(scene, above_cube(), OffsetOracle([0.0, 0.03, 0.0]),
-                        EpisodeConfig(converge_dwell=0, time_limit=3), DATASET)  # fmt: skip
+        r = run_episode(
+            scene,
+            above_cube(),
+            OffsetOracle([0.0, 0.03, 0.0]),
+            EpisodeConfig(converge_dwell=0, time_limit=3),
+            DATASET,
+        )
     assert r.outcome == "timeout" and r.grasp_attempted
 
 
 def test_shadow_metrics_equal_the_values_recomputed_from_the_logged_states(tiny_store, tmp_path):
     from clfnet.lit.run import fit, load_config
 
-    cfg = tiny_train_config(tiny_store, tmp_path, trainer={"max_epochs": 1, "limit_train_batches": 1},
-                            model={"init": "none", "head": "grasp", "pool": "spatial_softmax"},
-                            loss={"pose_weight": 1.0})  # fmt: skip
+    cfg = tiny_train_config(
+        tiny_store,
+        tmp_path,
+        trainer={"max_epochs": 1, "limit_train_batches": 1},
+        model={"init": "none", "head": "grasp", "pool": "spatial_softmax"},
+        loss={"pose_weight": 1.0},
+    )
     result = fit(load_config(overrides=cfg))
     learned = LearnedController.load(result.last_checkpoint)
     assert learned.name == "learned-grasp-stereo" and learned.views == ("left", "right")
@@ -186,15 +196,21 @@ def test_shadow_metrics_equal_the_values_recomputed_from_the_logged_states(tiny_
             scene, above_cube(), OracleController(), EpisodeConfig(time_limit=0.3), learned.dataset
         )
     with Scene(learned.dataset.sim) as scene:
-        teacher = run_episode(scene, above_cube(), TeacherForced(learned, OracleController()),
-                              EpisodeConfig(time_limit=0.3), learned.dataset)  # fmt: skip
+        teacher = run_episode(
+            scene,
+            above_cube(),
+            TeacherForced(learned, OracleController()),
+            EpisodeConfig(time_limit=0.3),
+            learned.dataset,
+        )
     assert teacher.V == oracle.V and len(teacher.shadow_cosine) == teacher.steps
     assert oracle.shadow_cosine == []
 
 
 def run(*args, cwd=None):
-    return subprocess.run([sys.executable, "-m", "clfnet", *args], capture_output=True, text=True,
-                          timeout=300, cwd=cwd)  # fmt: skip
+    return subprocess.run(
+        [sys.executable, "-m", "clfnet", *args], capture_output=True, text=True, timeout=300, cwd=cwd
+    )
 
 
 def one_error_line(result):
@@ -243,8 +259,16 @@ def test_a_checkpoint_of_an_unknown_head_or_pool_is_refused(tiny_store, tmp_path
     for key, value in (("head", "transformer"), ("pool", "attention")):
         bad = {**ckpt, "hyper_parameters": {**ckpt["hyper_parameters"], key: value}}
         torch.save(bad, tmp_path / f"{key}.ckpt")
-        result = run("evaluate", "--controller", "learned", "--checkpoint", str(tmp_path / f"{key}.ckpt"),
-                     "--no-mlflow", "--out", str(tmp_path / "out"))  # fmt: skip
+        result = run(
+            "evaluate",
+            "--controller",
+            "learned",
+            "--checkpoint",
+            str(tmp_path / f"{key}.ckpt"),
+            "--no-mlflow",
+            "--out",
+            str(tmp_path / "out"),
+        )
         assert one_error_line(result) and f"checkpoint of {key} '{value}'" in result.stderr, result.stderr
     assert not (tmp_path / "out").exists()
 
@@ -314,8 +338,12 @@ def test_glimpses_are_cut_at_the_true_cubes_in_training_and_train_the_yaw_only(g
 
 
 def test_a_grasp_head_with_no_pose_term_is_refused(tiny_store, tmp_path):
-    cfg = tiny_train_config(tiny_store, tmp_path / "runs", model={"init": "none", "head": "grasp",
-                            "pool": "spatial_softmax"}, loss={"pose_weight": 0.0})  # fmt: skip
+    cfg = tiny_train_config(
+        tiny_store,
+        tmp_path / "runs",
+        model={"init": "none", "head": "grasp", "pool": "spatial_softmax"},
+        loss={"pose_weight": 0.0},
+    )
     (tmp_path / "c.yaml").write_text(yaml.safe_dump(cfg))
     result = run("fit", "--config", str(tmp_path / "c.yaml"))
     assert one_error_line(result) and "leaves the grasp head's yaw untrained" in result.stderr, result.stderr

@@ -11,7 +11,7 @@ import pandas as pd
 import pytest
 from conftest import tiny_train_config
 
-from clfnet.lit.report import correlations, inspect_run, persistent_outliers
+from clfnet.report import correlations, inspect_run, persistent_outliers
 
 NOTEBOOK = Path(__file__).parent.parent / "notebooks" / "inspect_per_sample_losses.ipynb"
 
@@ -23,12 +23,26 @@ def synthetic_tables(epochs=4, n=30):
         loss = rng.uniform(0, 1, n)
         loss[7] = 10 + e  # sample 7 is the worst every epoch
         loss[11] = 5 if e % 2 else 0.1  # sample 11 every other epoch
-        frames.append(pd.DataFrame({
-            "epoch": e, "index": np.arange(n), "loss": loss, "l_d_V": loss / 2, "l_d_grad": loss / 3,
-            "l_c": loss / 4, "V_true": 1 + loss, "V_pred": loss, "grad_error": loss, "cosine": 0.5,
-            "margin": np.where(np.arange(n) % 3 == 0, np.inf, 1 / (1 + loss)), "target_visibility": 1.0,
-            "distance": loss / 10, "target": 0,
-        }))  # fmt: skip
+        frames.append(
+            pd.DataFrame(
+                {
+                    "epoch": e,
+                    "index": np.arange(n),
+                    "loss": loss,
+                    "l_d_V": loss / 2,
+                    "l_d_grad": loss / 3,
+                    "l_c": loss / 4,
+                    "V_true": 1 + loss,
+                    "V_pred": loss,
+                    "grad_error": loss,
+                    "cosine": 0.5,
+                    "margin": np.where(np.arange(n) % 3 == 0, np.inf, 1 / (1 + loss)),
+                    "target_visibility": 1.0,
+                    "distance": loss / 10,
+                    "target": 0,
+                }
+            )
+        )
     return pd.concat(frames, ignore_index=True)
 
 
@@ -70,8 +84,10 @@ def test_inspect_writes_the_report_and_logs_it_to_the_run(tiny_run, tmp_path):
     assert names == ["report/per_sample_report.html"]
     result = subprocess.run(
         [sys.executable, "-m", "clfnet", "inspect", "0123456789abcdef", "--tracking-uri", uri, "--no-log"],
-        capture_output=True, text=True, timeout=60,
-    )  # fmt: skip
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert result.returncode == 2 and "no run 0123456789abcdef" in result.stderr
 
 
@@ -107,16 +123,28 @@ CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 def test_the_report_renders_in_headless_chromium(tiny_run, tmp_path):
     run_id, uri, _ = tiny_run
     out = inspect_run(run_id, uri, tmp_path / "report.html", k=2, log=False)
-    flags = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-             "--disable-background-networking", "--disable-component-update", "--disable-sync",
-             f"--user-data-dir={tmp_path / 'profile'}", "--virtual-time-budget=10000"]  # fmt: skip
+    flags = [
+        "--headless",
+        "--no-sandbox",
+        "--disable-gpu",
+        "--disable-quic",
+        "--no-first-run",
+        "--disable-background-networking",
+        "--disable-component-update",
+        "--disable-sync",
+        f"--user-data-dir={tmp_path / 'profile'}",
+        "--virtual-time-budget=10000",
+    ]
     dom = subprocess.run(
         [CHROMIUM, *flags, "--dump-dom", out.resolve().as_uri()], capture_output=True, text=True, timeout=120
     ).stdout
     assert 'data-images-rendered="3"' in dom  # the three figures decoded as images
     shot = tmp_path / "shot.png"
-    subprocess.run([CHROMIUM, *flags, f"--screenshot={shot}", "--window-size=1200,900", out.resolve().as_uri()],
-                   capture_output=True, timeout=120)  # fmt: skip
+    subprocess.run(
+        [CHROMIUM, *flags, f"--screenshot={shot}", "--window-size=1200,900", out.resolve().as_uri()],
+        capture_output=True,
+        timeout=120,
+    )
     from PIL import Image
 
     pixels = np.asarray(Image.open(shot).convert("L"))

@@ -14,7 +14,8 @@ import pytest
 import yaml
 from conftest import tiny_train_config
 
-from clfnet.lit.run import load_config, run_checkpoint_dir
+from clfnet.lit.checkpoints import run_checkpoint_dir
+from clfnet.lit.run import load_config
 
 pytestmark = pytest.mark.slow
 REPO = Path(__file__).resolve().parents[1]
@@ -22,8 +23,14 @@ REPO = Path(__file__).resolve().parents[1]
 
 def clfnet(*args, timeout=300, **kw):
     env = {**os.environ, "MLFLOW_TRACKING_URI": ""}
-    return subprocess.run([sys.executable, "-m", "clfnet", *args], capture_output=True, text=True,
-                          timeout=timeout, env=env, **kw)  # fmt: skip
+    return subprocess.run(
+        [sys.executable, "-m", "clfnet", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=env,
+        **kw,
+    )
 
 
 def write_config(cfg, path):
@@ -76,8 +83,13 @@ def test_an_interrupted_fit_resumes_where_it_stopped(tiny_store, tmp_path):
     )
     run_dir = run_checkpoint_dir(load_config(config))
     env = {**os.environ, "MLFLOW_TRACKING_URI": ""}
-    proc = subprocess.Popen([sys.executable, "-m", "clfnet", "fit", "--config", config], env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "clfnet", "fit", "--config", config],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     deadline = time.time() + 240
     while not (run_dir / "last.ckpt").is_file() and proc.poll() is None and time.time() < deadline:
         time.sleep(0.05)
@@ -109,8 +121,14 @@ def test_an_interrupted_fit_resumes_where_it_stopped(tiny_store, tmp_path):
 
 def test_overfit_trains_anew_every_time(tiny_store, tmp_path):
     root = tmp_path / "runs"
-    cfg = tiny_train_config(tiny_store, root, trainer={"max_epochs": 30}, data={"augment": False},
-                            optim={"lr": 1e-3}, overfit={"factor": 3.0})  # fmt: skip
+    cfg = tiny_train_config(
+        tiny_store,
+        root,
+        trainer={"max_epochs": 30},
+        data={"augment": False},
+        optim={"lr": 1e-3},
+        overfit={"factor": 3.0},
+    )
     config = write_config(cfg, tmp_path / "overfit.yaml")
     runs = []
     for _ in range(2):
@@ -137,8 +155,9 @@ def test_make_demo_trains_every_time(tmp_path):
     ]
     runs = []
     for _ in range(2):
-        result = subprocess.run(make, capture_output=True, text=True, timeout=600,
-                                env={**os.environ, "MLFLOW_TRACKING_URI": ""})  # fmt: skip
+        result = subprocess.run(
+            make, capture_output=True, text=True, timeout=600, env={**os.environ, "MLFLOW_TRACKING_URI": ""}
+        )
         assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-2000:]
         assert "has finished" not in result.stdout
         (state,) = (demo / "checkpoints").glob("*/run.json")

@@ -89,9 +89,11 @@ def test_pruned_and_failing_trials_do_not_stop_the_study(tiny_store, tmp_path):
         tmp_path, tiny_store, name="nan.yaml", study="nan", space={"optim.lr": {"low": 1e8, "high": 1e9}}
     )
     result = subprocess.run(
-        [sys.executable, "-m", "clfnet", "sweep", "--config", str(path)], capture_output=True, text=True,
+        [sys.executable, "-m", "clfnet", "sweep", "--config", str(path)],
+        capture_output=True,
+        text=True,
         timeout=300,
-    )  # fmt: skip
+    )
     assert result.returncode == 1 and "no trial completed" in result.stderr
     failed = study_of(tmp_path, "nan").trials
     assert [t.state for t in failed] == [TrialState.FAIL] * 3
@@ -133,22 +135,48 @@ def test_bad_sweep_files_fail_clearly(tmp_path, tiny_store):
     for extra, message in cases:
         path = write_sweep(tmp_path, tiny_store, name="bad.yaml", **extra)
         result = subprocess.run(
-            [sys.executable, "-m", "clfnet", "sweep", "--config", str(path)], capture_output=True, text=True,
+            [sys.executable, "-m", "clfnet", "sweep", "--config", str(path)],
+            capture_output=True,
+            text=True,
             timeout=120,
-        )  # fmt: skip
+        )
         assert result.returncode == 2 and message in result.stderr, (extra, result.stderr)
 
 
 def test_compare_trains_and_evaluates_both_modes_of_both_heads(tiny_store, tmp_path):
     base = write_sweep(tmp_path, tiny_store).parent / "base.yaml"
     grasp = tmp_path / "grasp.yaml"
-    grasp.write_text(yaml.safe_dump({**yaml.safe_load(base.read_text()),
-                                     "model": {"init": "none", "head": "grasp", "pool": "spatial_softmax"}}))  # fmt: skip
+    grasp.write_text(
+        yaml.safe_dump(
+            {
+                **yaml.safe_load(base.read_text()),
+                "model": {"init": "none", "head": "grasp", "pool": "spatial_softmax"},
+            }
+        )
+    )
     out = tmp_path / "compare"
-    command = [sys.executable, "-m", "clfnet", "compare", "--config", str(base), "--config", str(grasp),
-               "--seeds", "1", "--episodes", "1",
-               "--set", "trainer.max_epochs=1", "--set", f"run.root={tmp_path / 'runs'}",
-               "--episode-set", "time_limit=0.2", "--out", str(out)]  # fmt: skip
+    command = [
+        sys.executable,
+        "-m",
+        "clfnet",
+        "compare",
+        "--config",
+        str(base),
+        "--config",
+        str(grasp),
+        "--seeds",
+        "1",
+        "--episodes",
+        "1",
+        "--set",
+        "trainer.max_epochs=1",
+        "--set",
+        f"run.root={tmp_path / 'runs'}",
+        "--episode-set",
+        "time_limit=0.2",
+        "--out",
+        str(out),
+    ]
     result = subprocess.run(command, capture_output=True, text=True, timeout=600)
     assert result.returncode == 0, result.stderr
     report = (out / "report.md").read_text()

@@ -14,8 +14,9 @@ from conftest import tiny_train_config
 
 from clfnet.data.augment import AugmentConfig, prepare_images
 from clfnet.data.datamodule import ClfDataModule, DataConfig
+from clfnet.lit.checkpoints import load_module
 from clfnet.lit.loss import clf_loss
-from clfnet.lit.run import fit, load_config, load_module
+from clfnet.lit.run import fit, load_config
 from clfnet.models.regressor import ClfRegressor
 
 
@@ -78,8 +79,12 @@ def test_augmentation_is_batched_and_shared_by_the_stereo_pair():
     shared = prepare_images(pair, cfg, train=True, generator=torch.Generator().manual_seed(1))
     assert shared.shape == (4, 2, 3, 32, 32)
     torch.testing.assert_close(shared[:, 0], shared[:, 1])  # one draw per pair
-    indep = prepare_images(pair, AugmentConfig(size=32, share_geometry=False, share_photometric=False), True,
-                           torch.Generator().manual_seed(1))  # fmt: skip
+    indep = prepare_images(
+        pair,
+        AugmentConfig(size=32, share_geometry=False, share_photometric=False),
+        True,
+        torch.Generator().manual_seed(1),
+    )
     assert not torch.allclose(indep[:, 0], indep[:, 1])
     assert not torch.allclose(shared[0, 0], shared[1, 0])  # each sample draws its own parameters
     val1, val2 = prepare_images(pair, cfg, train=False), prepare_images(pair, cfg, train=False)
@@ -137,8 +142,20 @@ def test_fit_tracks_metrics_params_per_sample_tables_and_resumes(tiny_store, tmp
     first = fit(cfg)
     client = mlflow_client(tmp_path)
     run = client.get_run(first.run_id)
-    for key in ("train/loss", "train/l_c", "val/loss", "val/l_d", "val/l_d_V", "val/l_d_grad", "val/mse_V",
-                "val/mse_dV", "val/cosine", "val/descent_fraction", "val/loss_p95", "val/loss_max"):  # fmt: skip
+    for key in (
+        "train/loss",
+        "train/l_c",
+        "val/loss",
+        "val/l_d",
+        "val/l_d_V",
+        "val/l_d_grad",
+        "val/mse_V",
+        "val/mse_dV",
+        "val/cosine",
+        "val/descent_fraction",
+        "val/loss_p95",
+        "val/loss_max",
+    ):
         assert key in run.data.metrics, key
     params = run.data.params
     assert params["dataset.config_hash"] == zarr.open_group(tiny_store, mode="r").attrs["config_hash"]
@@ -147,8 +164,20 @@ def test_fit_tracks_metrics_params_per_sample_tables_and_resumes(tiny_store, tmp
     assert len(params["git_commit"]) >= 7
     table = per_sample_table(client, first.run_id, 0)
     assert sorted(table["index"]) == list(range(7, 12))
-    for col in ("loss", "l_d", "l_c", "V_true", "V_pred", "grad_error", "cosine", "target", "margin",
-                "vis_red_left", "target_visibility", "distance"):  # fmt: skip
+    for col in (
+        "loss",
+        "l_d",
+        "l_c",
+        "V_true",
+        "V_pred",
+        "grad_error",
+        "cosine",
+        "target",
+        "margin",
+        "vis_red_left",
+        "target_visibility",
+        "distance",
+    ):
         assert col in table, col
     group = zarr.open_group(tiny_store, mode="r")
     np.testing.assert_allclose(table.sort_values("index")["V_true"], group["clf"][7:12], rtol=1e-6)
@@ -184,8 +213,13 @@ def test_ddp_two_processes_log_each_validation_sample_once(tiny_store, tmp_path)
     path = tmp_path / "ddp.yaml"
     path.write_text(yaml.safe_dump(cfg))
     env = {**os.environ, "MLFLOW_TRACKING_URI": ""}
-    result = subprocess.run([sys.executable, "-m", "clfnet", "fit", "--config", str(path)], capture_output=True,
-                            text=True, timeout=600, env=env)  # fmt: skip
+    result = subprocess.run(
+        [sys.executable, "-m", "clfnet", "fit", "--config", str(path)],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env=env,
+    )
     assert result.returncode == 0, result.stderr[-3000:]
     run_id = next(line.split()[-1] for line in result.stdout.splitlines() if "MLflow run id" in line)
     client = mlflow_client(tmp_path)
@@ -193,8 +227,13 @@ def test_ddp_two_processes_log_each_validation_sample_once(tiny_store, tmp_path)
     table = per_sample_table(client, run_id, 0)
     assert sorted(table["index"]) == list(range(7, 12))  # 5 samples over 2 ranks: one was repeated
     # A fresh run under DDP: both ranks write the one new folder that rank 0 chose.
-    fresh = subprocess.run([sys.executable, "-m", "clfnet", "fit", "--config", str(path), "--fresh"],
-                           capture_output=True, text=True, timeout=600, env=env)  # fmt: skip
+    fresh = subprocess.run(
+        [sys.executable, "-m", "clfnet", "fit", "--config", str(path), "--fresh"],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env=env,
+    )
     assert fresh.returncode == 0, fresh.stderr[-3000:]
     first, second = sorted((tmp_path / "checkpoints").iterdir())  # and no third
     assert second.name == f"{first.name}-r2" and (second / "last.ckpt").is_file()
@@ -208,8 +247,13 @@ def run_fit(cfg, tmp_path, env=None, timeout=120):
     path.write_text(yaml.safe_dump(cfg))
     env = {**os.environ, **(env or {})}
     start = time.time()
-    result = subprocess.run([sys.executable, "-m", "clfnet", "fit", "--config", str(path)], capture_output=True,
-                            text=True, timeout=timeout, env=env)  # fmt: skip
+    result = subprocess.run(
+        [sys.executable, "-m", "clfnet", "fit", "--config", str(path)],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=env,
+    )
     return result, time.time() - start
 
 
@@ -269,8 +313,8 @@ def test_resume_refuses_a_checkpoint_of_another_mode(tiny_store, tmp_path, monke
 
 
 def test_exact_labels_pay_the_siamese_term_that_info_reports(tiny_store):
-    from clfnet.data.inspect import exact_siamese_term, summary
     from clfnet.data.store import config_of
+    from clfnet.data.summary import exact_siamese_term, summary
     from clfnet.lyapunov import cube_clf
 
     group = zarr.open_group(tiny_store, mode="r")

@@ -11,7 +11,6 @@ on-distribution error apart from the drift that compounds when the model drives.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -63,7 +62,7 @@ class LearnedController:
     @classmethod
     def load(cls, checkpoint: str | Path, device: str = "cpu", mode: str | None = None) -> LearnedController:
         """From a checkpoint; ``mode`` (if given) must match the checkpoint's."""
-        from clfnet.lit.run import load_module
+        from clfnet.lit.checkpoints import load_module, training_run_id
 
         checkpoint = Path(checkpoint)
         module = load_module(checkpoint, mode)
@@ -71,9 +70,7 @@ class LearnedController:
         if dataset and "approach_scale" not in dataset:  # trained before it existed: isotropic labels
             dataset = {**dataset, "approach_scale": dataset["position_scale"]}
         self = cls(module, DatasetConfig.from_dict(dataset) if dataset else None, device, checkpoint)
-        state = checkpoint.parent / "run.json"
-        if state.is_file():
-            self.training_run_id = json.loads(state.read_text()).get("mlflow_run_id")
+        self.training_run_id = training_run_id(checkpoint)
         return self
 
     @torch.inference_mode()

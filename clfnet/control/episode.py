@@ -42,8 +42,8 @@ import numpy as np
 import torch
 
 from clfnet.data.config import DatasetConfig
-from clfnet.data.sampling import draw_cubes, euler_to_matrix, nearest_ik, sample_rng
-from clfnet.kinematics import UR5_HOME
+from clfnet.data.sampling import draw_cubes, sample_rng
+from clfnet.kinematics import UR5_HOME, euler_to_matrix, nearest_ik
 from clfnet.lyapunov import ClfResult, cube_clf, grasp_frames, velocity_command
 from clfnet.sim.scene import Scene
 
@@ -343,10 +343,15 @@ def run_episode(
             ).items():
                 shadow[key].append(value)
             if record:
-                states.append({"theta": theta.tolist(), "cubes": cubes.tolist(),
-                               "dV_pred": np.asarray(prediction.dV).tolist(),
-                               "cubes_pred": None if prediction.cubes is None else prediction.cubes.tolist(),
-                               "present_pred": None if prediction.present is None else prediction.present.tolist()})  # fmt: skip
+                states.append(
+                    {
+                        "theta": theta.tolist(),
+                        "cubes": cubes.tolist(),
+                        "dV_pred": np.asarray(prediction.dV).tolist(),
+                        "cubes_pred": None if prediction.cubes is None else prediction.cubes.tolist(),
+                        "present_pred": None if prediction.present is None else prediction.present.tolist(),
+                    }
+                )
         scene.drive_arm(velocity.numpy())
         scene.step(config.physics_substeps)
         timing["render"] += t1 - t0

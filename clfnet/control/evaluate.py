@@ -15,7 +15,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import time
 from pathlib import Path
 
 import numpy as np
@@ -112,6 +111,44 @@ def _shadow_summary(rows: list[dict]) -> dict:
     return out
 
 
+#: Rows of the side-by-side table of ``clfnet evaluate``: (label, summary key, format).
+EVALUATE_ROWS = (
+    ("episodes", "episodes", "{}"),
+    ("reach", "reach_rate", "{:.1%}"),
+    ("reach 95% CI", "reach_ci95", "{0[0]:.1%}-{0[1]:.1%}"),
+    ("grasp", "grasp_rate", "{:.1%}"),
+    ("grasp 95% CI", "grasp_ci95", "{0[0]:.1%}-{0[1]:.1%}"),
+    ("time to reach, median (s)", "time_to_reach_median_s", "{:.2f}"),
+    ("final position error, median (m)", "final_position_error_median_m", "{:.3f}"),
+    ("final angle error, median (deg)", "final_angle_error_median_deg", "{:.1f}"),
+    ("reached the smallest-V cube", "reached_smallest_V_cube", "{:.1%}"),
+    ("steps where the true V fell", "V_decrease_fraction", "{:.2%}"),
+    ("how the reach phase ended", "stops", "{}"),
+    ("grasps attempted", "grasp_attempts", "{}"),
+    ("shadow: cos(predicted dV, true dV), mean", "shadow_cosine_mean", "{:.3f}"),
+    ("shadow: steps the prediction descends", "shadow_descent_fraction", "{:.1%}"),
+    ("shadow: target cube error, median (m)", "shadow_target_error_median_m", "{:.3f}"),
+    ("shadow: target cube error, median (deg)", "shadow_target_error_median_deg", "{:.1f}"),
+    ("shadow: final target cube error, median (m)", "shadow_final_target_error_median_m", "{:.3f}"),
+    (
+        "render / inference / physics (ms/step)",
+        "step_ms",
+        "{0[render]:.1f} / {0[inference]:.1f} / {0[physics]:.1f}",
+    ),
+    ("control rate without physics (Hz)", "control_rate_without_physics_hz", "{:.0f}"),
+)
+
+
+def evaluate_table(summaries: list[dict]) -> str:
+    def cell(fmt, value):
+        return "-" if value is None else fmt.format(value)
+
+    rows = [["", *[s["controller"] for s in summaries]]]
+    rows += [[label, *[cell(fmt, s.get(key)) for s in summaries]] for label, key, fmt in EVALUATE_ROWS]
+    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    return "\n".join("  ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)) for r in rows)
+
+
 def _gif(path: Path, result: EpisodeResult, period: float) -> None:
     """The left camera with V(t) drawn beside it, one frame per control step (then the grasp)."""
     from PIL import Image, ImageDraw
@@ -183,15 +220,18 @@ def _read_done(path: Path, header: dict) -> list[dict]:
 def evaluate(
     controller,
     dataset: DatasetConfig,
+    *,
     episodes: int,
-    seed: int,
-    scenes: str,
     out_dir: str | Path,
+    seed: int = 0,
+    scenes: str = "heldout",
     config: EpisodeConfig | None = None,
     record: int = 3,
     progress: bool = True,
 ) -> dict:
-    """Run ``episodes`` episodes; returns the summary (also written to ``out_dir/summary.json``)."""
+    """Run ``episodes`` episodes of ``controller`` in the scenes of ``dataset`` (``scenes``: the
+    ``heldout`` or the ``train`` layouts of ``seed``); the first ``record`` are recorded as GIFs.
+    Returns the summary (also written to ``out_dir/summary.json``)."""
     config = config or EpisodeConfig()
     config.check()
     if not isinstance(episodes, int) or episodes < 1:
@@ -216,8 +256,13 @@ def evaluate(
         log.write_text(json.dumps(header) + "\n")
     from tqdm import tqdm
 
-    bar = tqdm(total=episodes, initial=min(len(rows), episodes), desc=f"evaluate {controller.name}",
-               unit="episode", disable=not progress)  # fmt: skip
+    bar = tqdm(
+        total=episodes,
+        initial=min(len(rows), episodes),
+        desc=f"evaluate {controller.name}",
+        unit="episode",
+        disable=not progress,
+    )
     with log.open("a") as f:
         for index in range(len(rows), episodes):
             with Scene(dataset.sim) as scene:
@@ -241,36 +286,22 @@ def evaluate(
 
 def log_to_mlflow(summary: dict, out_dir: str | Path, uri: str, training_run_id: str | None) -> str:
     """One MLflow run for one evaluation, tagged with (and so linked to) the training run."""
-    import mlflow
+    from clfnet.tracking import Tracking, flatten
 
-    from clfnet.lit.run import check_tracking, experiment_id, flatten
-
-    check_tracking(uri)
-    client = mlflow.MlflowClient(uri)
-    tags = {"mlflow.runName": f"evaluate-{summary['controller']}-{summary['scenes']}"}
-    if training_run_id:
-        tags["clfnet.training_run_id"] = training_run_id
-    run = client.create_run(experiment_id(client, "clfnet-evaluate", uri), tags=tags)
-    params = {k: v for k, v in flatten(summary).items() if isinstance(v, str) or k.startswith("episode.")}
+    tracking = Tracking(uri)
+    tags = {"clfnet.training_run_id": training_run_id} if training_run_id else {}
+    flat = flatten(summary)
+    params = {k: v for k, v in flat.items() if isinstance(v, str) or k.startswith("episode.")}
     params.update(episodes=summary["episodes"], seed=summary["seed"])
     metrics = {
-        k: float(v)
-        for k, v in flatten(summary).items()
-        if isinstance(v, int | float)
-        and not isinstance(v, bool)
-        and k not in params
-        and not k.startswith("episode.")
+        k: v
+        for k, v in flat.items()
+        if isinstance(v, int | float) and not isinstance(v, bool) and k not in params
     }
-    metrics.update({"reach_ci95_low": summary["reach_ci95"][0], "reach_ci95_high": summary["reach_ci95"][1]})
-    metrics.update({"grasp_ci95_low": summary["grasp_ci95"][0], "grasp_ci95_high": summary["grasp_ci95"][1]})
-    now = int(time.time() * 1000)
-    from mlflow.entities import Metric, Param
-
-    client.log_batch(
-        run.info.run_id,
-        metrics=[Metric(k, v, now, 0) for k, v in metrics.items() if v is not None and math.isfinite(v)],
-        params=[Param(k, str(v)) for k, v in params.items()],
-    )
-    client.log_artifacts(run.info.run_id, str(out_dir))
-    client.set_terminated(run.info.run_id)
-    return run.info.run_id
+    for rate in ("reach", "grasp"):
+        metrics[f"{rate}_ci95_low"], metrics[f"{rate}_ci95_high"] = summary[f"{rate}_ci95"]
+    name = f"evaluate-{summary['controller']}-{summary['scenes']}"
+    with tracking.run("clfnet-evaluate", name, tags=tags) as run_id:
+        tracking.log(run_id, metrics=metrics, params=params)
+        tracking.client.log_artifacts(run_id, str(out_dir))
+    return run_id

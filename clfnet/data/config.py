@@ -10,11 +10,9 @@ import dataclasses
 import hashlib
 import json
 import math
-import os
-import typing
 from dataclasses import dataclass, field
-from pathlib import Path
 
+from clfnet.config import build
 from clfnet.kinematics import UR5_HOME
 from clfnet.lyapunov import DEFAULT_APPROACH_SCALE, DEFAULT_POSITION_SCALE
 from clfnet.sim.scene import CameraConfig, RenderConfig, SceneConfig, SimConfig
@@ -109,56 +107,6 @@ class DatasetConfig:
         return build(cls, data)
 
 
-def build(cls, data, where: str = "config"):
-    """Build a (nested, frozen) dataclass from plain data, refusing unknown keys by name."""
-    if not isinstance(data, dict):
-        raise ValueError(f"{where} must be a mapping, got {type(data).__name__}")
-    hints = typing.get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = set(data) - names
-    if unknown:
-        raise ValueError(f"unknown key(s) in {where}: {', '.join(sorted(unknown))}")
-    kwargs = {}
-    for name, value in data.items():
-        hint = hints[name]
-        options = [h for h in typing.get_args(hint) if dataclasses.is_dataclass(h)]  # Optional[dataclass]
-        if options and isinstance(value, dict):
-            hint = options[0]
-        if dataclasses.is_dataclass(hint):
-            kwargs[name] = build(hint, value, f"{where}.{name}")
-        elif typing.get_origin(hint) is tuple:
-            kwargs[name] = tuple(value)
-        elif hint is float and isinstance(value, int):
-            kwargs[name] = float(value)
-        else:
-            kwargs[name] = value
-    return cls(**kwargs)
-
-
-def load_yaml(path: str | os.PathLike) -> dict:
-    """A YAML config file as a mapping (safe_load: a config cannot run code)."""
-    import yaml
-
-    p = Path(path)
-    if not p.is_file():
-        raise ValueError(f"no config file at {path}")
-    data = yaml.safe_load(p.read_text()) or {}
-    if not isinstance(data, dict):
-        raise ValueError(f"{path} must hold a mapping of config keys")
-    return data
-
-
-def merge(base: dict, override: dict) -> dict:
-    """Nested dict update (override wins)."""
-    out = dict(base)
-    for key, value in override.items():
-        if isinstance(value, dict) and isinstance(out.get(key), dict):
-            out[key] = merge(out[key], value)
-        else:
-            out[key] = value
-    return out
-
-
 __all__ = [
     "CameraConfig",
     "DatasetConfig",
@@ -166,5 +114,4 @@ __all__ = [
     "SamplingConfig",
     "SceneConfig",
     "SimConfig",
-    "merge",
 ]

@@ -161,10 +161,17 @@ def generate_blocks(path: str, blocks: list[int], config: DatasetConfig, progres
                 timing.labels += time.perf_counter() - t2
                 timing.samples += 1
                 buffer.add(
-                    left=left, right=right, joints=draw.joints, cubes=draw.cubes, present=draw.present,
-                    visibility=visibility, anchor=np.int8(draw.anchor), attempts=np.int32(draw.attempts),
-                    rejected_ik=np.int32(draw.rejected_ik), rejected_collision=np.int32(draw.rejected_collision),
-                )  # fmt: skip
+                    left=left,
+                    right=right,
+                    joints=draw.joints,
+                    cubes=draw.cubes,
+                    present=draw.present,
+                    visibility=visibility,
+                    anchor=np.int8(draw.anchor),
+                    attempts=np.int32(draw.attempts),
+                    rejected_ik=np.int32(draw.rejected_ik),
+                    rejected_collision=np.int32(draw.rejected_collision),
+                )
                 if progress is not None:
                     with progress.get_lock():
                         progress.value += 1

@@ -11,9 +11,8 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-import torch
 
-from clfnet.kinematics import inverse_kinematics
+from clfnet.kinematics import euler_to_matrix, nearest_ik
 from clfnet.sim.scene import PARKED_POSE, Scene
 
 NUM_CUBES = 3
@@ -36,25 +35,6 @@ class Draw:
 
 def sample_rng(seed: int, index: int) -> np.random.Generator:
     return np.random.default_rng([seed, index])
-
-
-def euler_to_matrix(roll: float, pitch: float, yaw: float) -> np.ndarray:
-    """``Rz(yaw) Ry(pitch) Rx(roll)`` (pybullet's Euler convention)."""
-    cr, sr, cp, sp, cy, sy = (
-        math.cos(roll),
-        math.sin(roll),
-        math.cos(pitch),
-        math.sin(pitch),
-        math.cos(yaw),
-        math.sin(yaw),
-    )
-    return np.array(
-        [
-            [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-            [-sp, cp * sr, cp * cr],
-        ]
-    )
 
 
 def draw_cubes(rng: np.random.Generator, scene, sampling) -> tuple[np.ndarray, np.ndarray]:
@@ -106,18 +86,6 @@ def draw_tool_pose(rng: np.random.Generator, centre: np.ndarray, sampling) -> np
     )
     H[:3, 3] = centre + radius * direction
     return H
-
-
-def nearest_ik(H: np.ndarray, reference) -> list[np.ndarray | None]:
-    """For tool poses ``H (k, 4, 4)``, the IK solution nearest (wrapped joint distance) to
-    ``reference`` for each, or None where the pose is out of reach."""
-    theta, valid = inverse_kinematics(torch.from_numpy(H))
-    ref = torch.tensor(reference, dtype=theta.dtype)
-    diff = torch.remainder(theta - ref + math.pi, 2 * math.pi) - math.pi
-    best = diff.norm(dim=-1).masked_fill(~valid, math.inf).argmin(-1)
-    nearest = (ref + diff[torch.arange(len(H)), best]).numpy()  # the representative nearest the reference
-    reachable = valid.any(-1).tolist()
-    return [nearest[i] if reachable[i] else None for i in range(len(H))]
 
 
 #: Tool poses drawn (and solved by IK in one batched call) per round; the first valid one wins.

@@ -20,6 +20,7 @@ import zarr
 from zarr.codecs import ZstdCodec
 
 import clfnet
+from clfnet.config import relative_to_cwd
 from clfnet.data.config import DatasetConfig
 from clfnet.sim.scene import camera_poses
 
@@ -84,15 +85,28 @@ def _create_arrays(group: zarr.Group, config: DatasetConfig) -> None:
         attrs = {"meaning": f.meaning, "units": f.units, "frame": f.frame}
         if name in IMAGE_FIELDS:
             group.create_array(
-                name, shape=(n, *per), dtype=f.dtype, chunks=(1, *per), shards=(block, *per),
-                compressors=ZstdCodec(level=3), fill_value=0, chunk_key_encoding=flat_keys, attributes=attrs,
-            )  # fmt: skip
+                name,
+                shape=(n, *per),
+                dtype=f.dtype,
+                chunks=(1, *per),
+                shards=(block, *per),
+                compressors=ZstdCodec(level=3),
+                fill_value=0,
+                chunk_key_encoding=flat_keys,
+                attributes=attrs,
+            )
         else:
             fill = False if f.dtype == "bool" else 0
             group.create_array(
-                name, shape=(n, *per), dtype=f.dtype, chunks=(block, *per), compressors=ZstdCodec(level=3),
-                fill_value=fill, chunk_key_encoding=flat_keys, attributes=attrs,
-            )  # fmt: skip
+                name,
+                shape=(n, *per),
+                dtype=f.dtype,
+                chunks=(block, *per),
+                compressors=ZstdCodec(level=3),
+                fill_value=fill,
+                chunk_key_encoding=flat_keys,
+                attributes=attrs,
+            )
 
 
 def create(path: str | os.PathLike, config: DatasetConfig) -> zarr.Group:
@@ -143,7 +157,7 @@ def open_store(path: str | os.PathLike, mode: str = "r", expect: DatasetConfig |
     """Open a dataset, checking that it is one and of this schema (and of ``expect``'s config)."""
     path = Path(path)
     if not path.exists():
-        raise StoreError(f"no dataset at {path}: the path does not exist")
+        raise StoreError(f"no dataset at {relative_to_cwd(path)}: the path does not exist")
     try:
         group = zarr.open_group(path, mode=mode, zarr_format=3)
     except Exception as err:  # zarr raises several kinds for a folder that is not a group

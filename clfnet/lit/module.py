@@ -56,6 +56,7 @@ class NonFiniteLoss(RuntimeError):
 class ClfLitModule(pl.LightningModule):
     def __init__(
         self,
+        *,
         mode: str = "stereo",
         init: str = "auto",
         weights_path: str | None = None,
@@ -134,8 +135,13 @@ class ClfLitModule(pl.LightningModule):
 
     def _terms(self, batch) -> dict:
         grasp = self.hparams.head == "grasp"
-        out, pred = self(batch["images"], batch["joints"], batch["cubes"], batch["present"],
-                         mask=batch["present"] if grasp else None)  # fmt: skip
+        out, pred = self(
+            batch["images"],
+            batch["joints"],
+            batch["cubes"],
+            batch["present"],
+            mask=batch["present"] if grasp else None,
+        )
         h = self.hparams
         terms = clf_loss(
             out.float(), batch["V"], batch["dV"], alpha=h.alpha, beta=h.beta, gamma=h.gamma, dtheta=h.dtheta

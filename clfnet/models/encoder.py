@@ -94,8 +94,15 @@ class ImageEncoder(nn.Module):
     before the pooling option existed, so they still load.
     """
 
-    def __init__(self, views: int, pool: str = "avg", init: str = "auto", weights_path: str | None = None,
-                 channels_last: bool = False, trunk_size: int | None = None):  # fmt: skip
+    def __init__(
+        self,
+        views: int,
+        pool: str = "avg",
+        init: str = "auto",
+        weights_path: str | None = None,
+        channels_last: bool = False,
+        trunk_size: int | None = None,
+    ):
         """``trunk_size``: the side the ResNet sees; larger inputs are downsampled to it first
         (the full-size input stays for whoever crops from it: the grasp head's glimpses)."""
         super().__init__()
@@ -124,8 +131,13 @@ class ImageEncoder(nn.Module):
             raise ValueError(f"this encoder takes {self.views} view(s) per sample, got {v}")
         x = images.flatten(0, 1)
         if self.trunk_size is not None and x.shape[-1] != self.trunk_size:
-            x = F.interpolate(x, size=(self.trunk_size, self.trunk_size), mode="bilinear", antialias=True,
-                              align_corners=False)  # fmt: skip
+            x = F.interpolate(
+                x,
+                size=(self.trunk_size, self.trunk_size),
+                mode="bilinear",
+                antialias=True,
+                align_corners=False,
+            )
         if self.channels_last:
             x = x.contiguous(memory_format=torch.channels_last)
         if self.pool == "avg":

@@ -102,12 +102,17 @@ class GraspGeometry(NamedTuple):
         poses = camera_poses(scene, camera)
         views = ("left", "right")
         return cls(
-            (x0 + x1) / 2, (y0 + y1) / 2, (x1 - x0) / 2, (y1 - y0) / 2, scene.table_top_z + scene.cube_size / 2,
+            (x0 + x1) / 2,
+            (y0 + y1) / 2,
+            (x1 - x0) / 2,
+            (y1 - y0) / 2,
+            scene.table_top_z + scene.cube_size / 2,
             tuple(tuple(poses[v][:3, :3].ravel().tolist()) for v in views),
             tuple(tuple(poses[v][:3, 3].tolist()) for v in views),
             tuple(np.linalg.inv(camera.intrinsics()).ravel().tolist()),
-            (camera.width, camera.height), pad_rows(camera.height),
-        )  # fmt: skip
+            (camera.width, camera.height),
+            pad_rows(camera.height),
+        )
 
 
 class GraspPrediction(NamedTuple):
@@ -147,9 +152,17 @@ def yaw_error_deg(yaw: torch.Tensor, other: torch.Tensor) -> torch.Tensor:
 class GraspRegressor(Perceiving):
     """images ``(B, V, 3, H, W)`` + descriptor ``(B, 72)`` -> :class:`GraspPrediction`."""
 
-    def __init__(self, mode: str = "stereo", init: str = "auto", weights_path: str | None = None,
-                 channels_last: bool = False, pool: str = "avg", perception: str = "images",
-                 geometry: GraspGeometry | None = None, trunk_size: int | None = None):  # fmt: skip
+    def __init__(
+        self,
+        mode: str = "stereo",
+        init: str = "auto",
+        weights_path: str | None = None,
+        channels_last: bool = False,
+        pool: str = "avg",
+        perception: str = "images",
+        geometry: GraspGeometry | None = None,
+        trunk_size: int | None = None,
+    ):
         super().__init__()
         width = self._perceive(mode, perception, pool, init, weights_path, channels_last, trunk_size)
         if geometry is None:
@@ -289,8 +302,9 @@ class GraspRegressor(Perceiving):
         centres = keypoints.reshape(b * v, n, 1, 1, 2).to(images.dtype)
         grid = centres + torch.stack([grid_x, grid_y], -1)  # (B V, n, P, P, 2)
         grid = grid.reshape(b * v, n * GLIMPSE_PIXELS, GLIMPSE_PIXELS, 2)
-        patches = F.grid_sample(images.flatten(0, 1), grid, mode="bilinear", padding_mode="zeros",
-                                align_corners=False)  # (B V, 3, n P, P)  # fmt: skip
+        patches = F.grid_sample(
+            images.flatten(0, 1), grid, mode="bilinear", padding_mode="zeros", align_corners=False
+        )  # (B V, 3, n P, P)
         patches = patches.reshape(b * v, 3, n, GLIMPSE_PIXELS, GLIMPSE_PIXELS).transpose(1, 2)
         feats = self.patch_net(patches.flatten(0, 1))  # (B V n, C)
         feats = feats.reshape(b, v, n, -1).permute(0, 2, 1, 3).flatten(2)  # (B, n, V C)
@@ -317,9 +331,14 @@ def predicted_present(logit: torch.Tensor) -> torch.Tensor:
     return torch.where(mask.any(-1, keepdim=True), mask, best)
 
 
-def siamese_clf(joints: torch.Tensor, cubes: torch.Tensor, present: torch.Tensor, dtheta: float,
-                position_scale: float = DEFAULT_POSITION_SCALE,
-                approach_scale: float = DEFAULT_APPROACH_SCALE) -> torch.Tensor:  # fmt: skip
+def siamese_clf(
+    joints: torch.Tensor,
+    cubes: torch.Tensor,
+    present: torch.Tensor,
+    dtheta: float,
+    position_scale: float = DEFAULT_POSITION_SCALE,
+    approach_scale: float = DEFAULT_APPROACH_SCALE,
+) -> torch.Tensor:
     """The exact cLf of predicted cubes at the 7 Siamese rows: ``(B, 7, 7)`` as the thesis head's output.
 
     joints ``(B, 6)`` rad, cubes ``(B, 3, 7)``, present ``(B, 3)`` bool. Row 0 at theta, row i at
@@ -328,11 +347,18 @@ def siamese_clf(joints: torch.Tensor, cubes: torch.Tensor, present: torch.Tensor
     device_type = joints.device.type
     with torch.autocast(device_type, enabled=False):
         theta = joints.double()[:, None, :] + dtheta * torch.cat(
-            [torch.zeros(1, 6, dtype=torch.float64, device=joints.device),
-             torch.eye(6, dtype=torch.float64, device=joints.device)]
-        )  # fmt: skip
-        r = cube_clf(theta, cubes.double()[:, None], present[:, None],
-                     position_scale=position_scale, approach_scale=approach_scale)  # fmt: skip
+            [
+                torch.zeros(1, 6, dtype=torch.float64, device=joints.device),
+                torch.eye(6, dtype=torch.float64, device=joints.device),
+            ]
+        )
+        r = cube_clf(
+            theta,
+            cubes.double()[:, None],
+            present[:, None],
+            position_scale=position_scale,
+            approach_scale=approach_scale,
+        )
         return torch.cat([r.V[..., None], r.dV], -1)
 
 

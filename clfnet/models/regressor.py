@@ -62,8 +62,15 @@ class ClfRegressor(Perceiving):
     With ``perception="true_state"`` pass ``cubes (B, 3, 7)`` and ``present (B, 3)``; images are ignored.
     """
 
-    def __init__(self, mode: str = "stereo", init: str = "auto", weights_path: str | None = None,
-                 channels_last: bool = False, pool: str = "avg", perception: str = "images"):  # fmt: skip
+    def __init__(
+        self,
+        mode: str = "stereo",
+        init: str = "auto",
+        weights_path: str | None = None,
+        channels_last: bool = False,
+        pool: str = "avg",
+        perception: str = "images",
+    ):
         super().__init__()
         width = self._perceive(mode, perception, pool, init, weights_path, channels_last)
         self.head = nn.Sequential(

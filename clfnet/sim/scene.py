@@ -16,10 +16,13 @@ import tempfile
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
-import pybullet
-from pybullet_utils.bullet_client import BulletClient
 
+from clfnet.sim.quiet import c_output_silenced
 from clfnet.sim.robot import ARM_LINKS, GRIPPER, ur5_urdf
+
+with c_output_silenced():  # its build time (stderr)
+    import pybullet
+    from pybullet_utils.bullet_client import BulletClient
 
 CUBE_COLOURS = {"red": (0.85, 0.1, 0.1, 1.0), "green": (0.1, 0.7, 0.15, 1.0), "blue": (0.1, 0.2, 0.85, 1.0)}
 CUBE_NAMES = tuple(CUBE_COLOURS)
@@ -151,7 +154,8 @@ class Scene:
     def __init__(self, config: SimConfig | None = None):
         self.config = config or SimConfig()
         self.config.check()
-        self.client = BulletClient(connection_mode=pybullet.DIRECT)
+        with c_output_silenced():  # argv[0]= (stdout)
+            self.client = BulletClient(connection_mode=pybullet.DIRECT)
         self._egl = None
         if self.config.render.renderer == "egl":
             self._load_egl()

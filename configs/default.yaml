@@ -1,4 +1,5 @@
-# The thesis's set-up (SPEC §6-§8): stereo ResNet18 Siamese regressor on the default dataset.
+# The thesis's set-up (SPEC §6-§8): stereo ResNet18 Siamese regressor on the default dataset
+# (`make data`); the monocular variant (left camera only) is `--set data.mode=mono`.
 data:
   path: data/default.zarr      # `make data`; validation = its last 1/15 (10,000 of 150,000)
   mode: stereo

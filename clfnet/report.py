@@ -48,10 +48,13 @@ def load_tables(run_id: str, tracking_uri: str) -> tuple[pd.DataFrame, dict]:
         raise ValueError(f"run {run_id} has no per-sample tables (per_sample/epoch_NNN.parquet) yet")
     with tempfile.TemporaryDirectory() as tmp:
         frames = [
-            pd.read_parquet(mlflow.artifacts.download_artifacts(
-                run_id=run_id, artifact_path=name, dst_path=tmp, tracking_uri=tracking_uri))
+            pd.read_parquet(
+                mlflow.artifacts.download_artifacts(
+                    run_id=run_id, artifact_path=name, dst_path=tmp, tracking_uri=tracking_uri
+                )
+            )
             for name in names
-        ]  # fmt: skip
+        ]
     return pd.concat(frames, ignore_index=True), dict(run.data.params)
 
 

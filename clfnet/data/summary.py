@@ -1,10 +1,9 @@
-"""Reading a dataset for people: summary statistics, a picture of one sample, HDF5 conversion."""
+"""A dataset for people to read: its summary statistics (``clfnet info``) and a picture of one sample
+(``clfnet show``)."""
 
 from __future__ import annotations
 
-import json
 import os
-from pathlib import Path
 
 import numpy as np
 
@@ -104,66 +103,25 @@ def show(path: str | os.PathLike, index: int, out: str | os.PathLike) -> None:
     left, right = group["left"][index], group["right"][index]
     V, grad, target, margin = (group[k][index] for k in ("clf", "clf_grad", "target", "margin"))
     vis, present, joints = group["visibility"][index], group["present"][index], group["joints"][index]
-    fig, axes = plt.subplots(1, 2, figsize=(2 * left.shape[1] / 80, left.shape[0] / 80 + 1.3), dpi=100)
+    # A fixed width, whatever the resolution: every label stays readable and inside the figure.
+    width = 9.0
+    fig, axes = plt.subplots(
+        1, 2, figsize=(width, width / 2 * left.shape[0] / left.shape[1] + 1.3), layout="constrained"
+    )
     for ax, img, name, m in ((axes[0], left, "left", 0), (axes[1], right, "right", 1)):
         ax.imshow(img)
         ax.set_axis_off()
         seen = ", ".join(f"{c} {vis[j, m]:.2f}" for j, c in enumerate(CUBE_NAMES) if present[j])
-        ax.set_title(f"{name}: visible {seen}", fontsize=8)
+        ax.set_title(f"{name} camera\nvisible fraction: {seen}", fontsize=9)
     fig.suptitle(
-        f"sample {index}: V={V:.3f}  target={CUBE_NAMES[target]}  margin={margin:.3g}\n"
-        f"theta={np.array2string(joints, precision=2)}  dV={np.array2string(grad, precision=2)}",
-        fontsize=8,
+        f"sample {index}: V = {V:.3f}, target {CUBE_NAMES[target]}, margin {margin:.3g}", fontsize=10
     )
-    fig.tight_layout()
-    fig.savefig(out)
+
+    def numbers(x):
+        return np.array2string(x, precision=2, separator=", ", floatmode="fixed")
+
+    fig.supxlabel(
+        f"theta (rad) = {numbers(joints)}\ndV/dtheta   = {numbers(grad)}", fontsize=9, family="monospace"
+    )
+    fig.savefig(out, dpi=100)
     plt.close(fig)
-
-
-def export_hdf5(path: str | os.PathLike, out: str | os.PathLike, chunk: int = 1024) -> None:
-    """Write the dataset to one HDF5 file: same array names, dtypes and values; attributes as JSON."""
-    import h5py
-
-    group = store_mod.open_store(path)
-    out = Path(out)
-    if out.exists():
-        raise ValueError(f"{out} exists; clfnet export-hdf5 never overwrites a file")
-    tmp = out.with_name(f".{out.name}.partial")
-    with h5py.File(tmp, "w") as h5:
-        h5.attrs["zarr_attrs"] = json.dumps(group.attrs.asdict(), sort_keys=True)
-        for name in store_mod.SCHEMA:
-            arr = group[name]
-            dset = h5.create_dataset(name, shape=arr.shape, dtype=arr.dtype, chunks=(1, *arr.shape[1:]) if
-                                     arr.ndim > 2 else None, compression="gzip", compression_opts=4)  # fmt: skip
-            dset.attrs["zarr_attrs"] = json.dumps(arr.attrs.asdict(), sort_keys=True)
-            for s in range(0, arr.shape[0], chunk):
-                dset[s : s + chunk] = arr[s : s + chunk]
-    os.replace(tmp, out)
-
-
-def import_hdf5(source: str | os.PathLike, path: str | os.PathLike, chunk: int = 1024) -> None:
-    """Rebuild a zarr dataset from an HDF5 export (the inverse of :func:`export_hdf5`)."""
-    import h5py
-
-    from clfnet.data.config import DatasetConfig
-
-    source, path = Path(source), Path(path)
-    if not source.exists():
-        raise ValueError(f"no HDF5 file at {source}")
-    if path.exists():
-        raise ValueError(f"{path} exists; clfnet import-hdf5 never overwrites a dataset")
-    with h5py.File(source, "r") as h5:
-        if "zarr_attrs" not in h5.attrs:
-            raise ValueError(f"{source} is not a clfnet HDF5 export (no zarr_attrs attribute)")
-        attrs = json.loads(h5.attrs["zarr_attrs"])
-        if attrs.get("schema_version") != store_mod.SCHEMA_VERSION:
-            raise ValueError(
-                f"{source} has schema version {attrs.get('schema_version')}, not {store_mod.SCHEMA_VERSION}"
-            )
-        config = DatasetConfig.from_dict(attrs["config"])
-        group = store_mod.create(path, config)
-        group.attrs.update(attrs)  # keep the original creation time and versions
-        for name in store_mod.SCHEMA:
-            dset = h5[name]
-            for s in range(0, dset.shape[0], chunk):
-                group[name][s : s + chunk] = dset[s : s + chunk]

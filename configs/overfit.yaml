@@ -1,10 +1,11 @@
-# Sanity run, mono (`make overfit`): 256 samples, no augmentation; the training loss must fall 100-fold
-# from its first-epoch value. Small images (80x60 stored, 32x32 network input) keep it to minutes
-# on a CPU; the learning rate halves when the training loss stalls for 10 epochs (with 3 it had
-# decayed to 1e-6 by epoch 100 and the loss stalled at 84-fold).
+# Sanity run (`make overfit`): 256 samples, no augmentation; the training loss must fall 100-fold
+# from its first-epoch value; stereo, and `--set data.mode=mono` for the monocular variant. Small
+# images (80x60 stored, 32x32 network input) keep it to minutes on a CPU; the learning rate halves
+# when the training loss stalls for 10 epochs (with 3 it had decayed to 1e-6 by epoch 100 and the
+# loss stalled at 84-fold).
 data:
   path: data/overfit.zarr       # `make overfit` generates it: 256 samples at 80x60
-  mode: mono
+  mode: stereo
   val_fraction: 0.0
   val_path: data/overfit.zarr   # unused: overfit runs skip validation
   limit_train: 256

@@ -1,0 +1,196 @@
+"""The checkpoint folder of a training run, the one place that knows its layout.
+
+``<run.root>/checkpoints/<run name>/`` holds:
+
+- ``run.json``: ``{"mlflow_run_id", "tracking_uri"}``, and ``"finished"`` (epochs, max_epochs,
+  the final metrics, the best checkpoint) once the run has finished;
+- ``last.ckpt``: written at the end of every epoch, what an interrupted run resumes from;
+- ``best-epoch=NNN.ckpt``: the best epoch by ``val/mse_dV`` (none for an overfit run).
+
+A fresh run of the same config (``run.fresh``) gets ``<run name>-r2``, ``-r3``, ...; "latest"
+means the ``last.ckpt`` of the run whose ``run.json`` was written last.
+"""
+
+from __future__ import annotations
+
+import glob
+import json
+import os
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import torch
+
+if TYPE_CHECKING:
+    from clfnet.lit.run import TrainConfig
+
+RECORD = "run.json"
+LAST = "last.ckpt"
+BEST = "best-{epoch:03d}"  # Lightning's filename pattern: best-epoch=007.ckpt
+
+#: The run folder rank 0 chose, for the DDP processes Lightning starts by rerunning the command
+#: (by then rank 0 has made a fresh run's folder, and they would choose the next one).
+RUN_DIR_ENV = "CLFNET_RUN_DIR"
+
+
+def base_run_dir(config: TrainConfig, dataset_hash: str | None = None) -> Path:
+    """``<root>/checkpoints/<run name>``: the checkpoint folder of the first run of ``config``."""
+    if dataset_hash is None:
+        from clfnet.data import store
+
+        dataset_hash = store.fingerprint(store.open_store(config.data.path))["config_hash"]
+    return Path(config.run.root) / "checkpoints" / config.run_name(dataset_hash)
+
+
+def run_checkpoint_dirs(base: Path) -> list[Path]:
+    """The checkpoint folders that exist of the runs whose first is ``base``, oldest first:
+    ``base``, then ``<base>-r2``, ``-r3``, ... (the fresh runs)."""
+    numbered = {}
+    for path in base.parent.glob(glob.escape(base.name) + "-r*"):
+        number = path.name[len(base.name) + 2 :]
+        if number.isdigit() and path.is_dir():
+            numbered[int(number)] = path
+    return ([base] if base.is_dir() else []) + [numbered[n] for n in sorted(numbered)]
+
+
+def run_checkpoint_dir(config: TrainConfig, dataset_hash: str | None = None) -> Path:
+    """Where the newest run of ``config`` keeps its checkpoints (where its first would, if none)."""
+    base = base_run_dir(config, dataset_hash)
+    dirs = run_checkpoint_dirs(base)
+    return dirs[-1] if dirs else base
+
+
+def _next_run_dir(dirs: list[Path], base: Path) -> Path:
+    """The folder of a fresh run after ``dirs`` (those of the same config, oldest first)."""
+    if not dirs:
+        return base
+    number = 1 if dirs[-1] == base else int(dirs[-1].name.rsplit("-r", 1)[1])
+    return base.parent / f"{base.name}-r{number + 1}"
+
+
+def choose_run_dir(config: TrainConfig, dataset_hash: str) -> Path:
+    """The checkpoint folder of a fit of ``config``: its newest run's, a new one for ``run.fresh``,
+    and in a DDP process that Lightning started, the folder its rank 0 chose."""
+    if int(os.environ.get("LOCAL_RANK", "0")) > 0 and RUN_DIR_ENV in os.environ:
+        return Path(os.environ[RUN_DIR_ENV])
+    base = base_run_dir(config, dataset_hash)
+    dirs = run_checkpoint_dirs(base)
+    run_dir = (_next_run_dir(dirs, base) if config.run.fresh else dirs[-1]) if dirs else base
+    os.environ[RUN_DIR_ENV] = str(run_dir)  # inherited by the processes trainer.fit starts
+    return run_dir
+
+
+def read_record(run_dir: Path) -> dict:
+    """A run folder's ``run.json`` (``{}`` when it has none yet)."""
+    path = Path(run_dir) / RECORD
+    return json.loads(path.read_text()) if path.is_file() else {}
+
+
+def write_record(run_dir: Path, run_id: str, uri: str, finished: dict | None = None) -> None:
+    record = {"mlflow_run_id": run_id, "tracking_uri": uri}
+    if finished is not None:
+        record["finished"] = finished
+    Path(run_dir).mkdir(parents=True, exist_ok=True)
+    (Path(run_dir) / RECORD).write_text(json.dumps(record))
+
+
+def training_run_id(checkpoint: str | os.PathLike) -> str | None:
+    """The MLflow run that wrote ``checkpoint`` (from its folder's ``run.json``), if known."""
+    return read_record(Path(checkpoint).parent).get("mlflow_run_id")
+
+
+def latest_checkpoint(root: str = "runs") -> str:
+    """``last.ckpt`` of the training run that started, resumed or finished last under
+    ``<root>/checkpoints`` (each of those rewrites the run's ``run.json``)."""
+    runs = sorted(Path(root, "checkpoints").glob(f"*/{RECORD}"), key=lambda p: p.stat().st_mtime)
+    found = [p.parent / LAST for p in runs if (p.parent / LAST).is_file()]
+    if not found:
+        raise ValueError(f"no checkpoint under {root}/checkpoints: train one first (make train-cpu)")
+    return str(found[-1])
+
+
+def resolve_checkpoint(spec: str) -> str:
+    """A checkpoint path, ``latest``, or a training config file (the last checkpoint of its run)."""
+    if spec == "latest":
+        return latest_checkpoint()
+    if spec.endswith((".yaml", ".yml")):
+        from clfnet.lit.run import load_config
+
+        last = run_checkpoint_dir(load_config(spec)) / LAST
+        if not last.is_file():
+            raise ValueError(
+                f"the run of {spec} has no checkpoint yet ({last}): train it first (clfnet fit --config {spec})"
+            )
+        return str(last)
+    return str(Path(spec))
+
+
+def checkpoint_callbacks(run_dir: Path, overfit: bool) -> list:
+    """``last.ckpt`` at the end of every epoch (what an interrupted run resumes from) and, unless
+    overfitting (no validation), ``best-epoch=NNN.ckpt`` by ``val/mse_dV``. Two callbacks: one
+    with a monitor and ``save_last`` writes ``last.ckpt`` only in the epochs that improve."""
+    from lightning.pytorch.callbacks import ModelCheckpoint
+
+    last = ModelCheckpoint(
+        dirpath=run_dir, filename=Path(LAST).stem, save_top_k=1, enable_version_counter=False
+    )
+    if overfit:
+        return [last]
+    best = ModelCheckpoint(dirpath=run_dir, filename=BEST, monitor="val/mse_dV", mode="min")
+    return [best, last]
+
+
+def read_checkpoint(path: str | os.PathLike) -> dict:
+    """A Lightning checkpoint read safely (``weights_only=True``)."""
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"no checkpoint at {path}")
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:
+        raise ValueError(
+            f"{path} is not a readable clfnet checkpoint ({type(err).__name__}: {err})"
+        ) from None
+
+
+def checkpoint_hparams(ckpt: dict, path, mode: str | None = None) -> dict:
+    """A checkpoint's ClfLitModule hyperparameters, refusing one of another mode than ``mode``."""
+    hparams = ckpt.get("hyper_parameters")
+    if not isinstance(hparams, dict) or "mode" not in hparams:
+        raise ValueError(f"{path} has no clfnet hyperparameters: not a ClfLitModule checkpoint")
+    from clfnet.lit.module import HEADS
+    from clfnet.models.encoder import PERCEPTIONS, POOLS
+
+    for key, known, default in (
+        ("head", HEADS, "thesis"),
+        ("pool", POOLS, "avg"),
+        ("perception", PERCEPTIONS, "images"),
+    ):
+        if hparams.get(key, default) not in known:
+            raise ValueError(
+                f"{path} is a checkpoint of {key} {hparams[key]!r}, which this clfnet does not know "
+                f"({', '.join(known)}): evaluate it with the clfnet version that trained it"
+            )
+    if mode is not None and hparams["mode"] != mode:
+        raise ValueError(f"{path} is a {hparams['mode']} checkpoint; a {mode} model was asked for")
+    return hparams
+
+
+def load_module(path: str | os.PathLike, mode: str | None = None):
+    """The ``ClfLitModule`` of a checkpoint, refusing one of another mode than ``mode``."""
+    from clfnet.lit.module import ClfLitModule
+
+    ckpt = read_checkpoint(path)
+    hparams = checkpoint_hparams(ckpt, path, mode)
+    module = ClfLitModule(**{**hparams, "init": "none", "weights_path": None})
+    # Checkpoints from before the pooling option kept the backbone and its norm on the model itself.
+    renamed = {
+        "model.backbone.": "model.encoder.backbone.",
+        "model.feature_norm.": "model.encoder.feature_norm.",
+    }
+    state = {}
+    for key, value in ckpt["state_dict"].items():
+        old = next((o for o in renamed if key.startswith(o)), None)
+        state[renamed[old] + key[len(old) :] if old else key] = value
+    module.load_state_dict(state)
+    return module

@@ -1,0 +1,133 @@
+"""MLflow for every layer: the tracking URI, the health check, experiments and the run lifecycle.
+
+Training logs through Lightning's ``MLFlowLogger`` (:func:`clfnet.lit.run.fit`); the runs that
+are not a training (a sweep's parent and trials, an evaluation, a comparison) start and end
+here, so every run is tagged with the commit that made it and ends with a status that says how.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import subprocess
+import time
+from contextlib import contextmanager
+from pathlib import Path
+
+DEFAULT_ROOT = "runs"
+PARENT_TAG = "mlflow.parentRunId"
+
+
+def resolve_tracking_uri(explicit: str | None = None, root: str | os.PathLike = DEFAULT_ROOT) -> str:
+    """``explicit``, else ``$MLFLOW_TRACKING_URI``, else the embedded ``sqlite:///<root>/mlflow.db``."""
+    uri = explicit or os.environ.get("MLFLOW_TRACKING_URI")
+    if uri:
+        return uri
+    return f"sqlite:///{Path(root).resolve() / 'mlflow.db'}"
+
+
+def artifact_location(uri: str) -> str | None:
+    """Where a new experiment keeps its artifacts: beside an SQLite store, else the server's choice."""
+    if uri.startswith("sqlite:///"):
+        db = Path(uri[len("sqlite:///") :])
+        db.parent.mkdir(parents=True, exist_ok=True)
+        return (db.parent / "artifacts").as_uri()
+    return None
+
+
+def check_tracking(uri: str, timeout: float = 5.0) -> None:
+    """Fail fast (seconds, not minutes of retries) when a tracking server does not answer."""
+    os.environ.setdefault("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "2")
+    os.environ.setdefault("MLFLOW_HTTP_REQUEST_TIMEOUT", "20")
+    if not uri.startswith(("http://", "https://")):
+        return
+    import urllib.error
+    import urllib.request
+
+    try:
+        urllib.request.urlopen(f"{uri.rstrip('/')}/health", timeout=timeout)
+    except (urllib.error.URLError, OSError) as err:
+        raise ValueError(
+            f"the MLflow tracking server {uri} does not answer ({err}); start it or unset MLFLOW_TRACKING_URI"
+        ) from None
+
+
+def flatten(d: dict, prefix: str = "") -> dict:
+    """``{"a": {"b": 1}}`` -> ``{"a.b": 1}``: nested config as MLflow params."""
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def git_commit() -> str:
+    """The commit of this clfnet checkout, ``-dirty`` when it has changes; ``unknown`` outside git."""
+    here = Path(__file__).resolve().parent
+    try:
+        sha = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, timeout=5
+        )
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain"], cwd=here, capture_output=True, text=True, timeout=5
+        )
+    except (OSError, subprocess.TimeoutExpired):
+        return "unknown"
+    if sha.returncode != 0:
+        return "unknown"
+    return sha.stdout.strip() + ("-dirty" if dirty.stdout.strip() else "")
+
+
+class Tracking:
+    """One tracking store (checked once) and the runs clfnet starts in it."""
+
+    def __init__(self, uri: str):
+        from mlflow import MlflowClient
+
+        check_tracking(uri)
+        self.uri = uri
+        self.client = MlflowClient(uri)
+
+    def experiment(self, name: str) -> str:
+        """The id of experiment ``name``, made if missing."""
+        found = self.client.get_experiment_by_name(name)
+        if found is not None:
+            return found.experiment_id
+        return self.client.create_experiment(name, artifact_location=artifact_location(self.uri))
+
+    def start(
+        self, experiment: str, name: str, *, parent: str | None = None, tags: dict | None = None
+    ) -> str:
+        """A new run (its id), tagged with its name, its parent run and the clfnet commit."""
+        tags = {"mlflow.runName": name, "clfnet.git_commit": git_commit(), **(tags or {})}
+        if parent:
+            tags[PARENT_TAG] = parent
+        return self.client.create_run(self.experiment(experiment), tags=tags).info.run_id
+
+    def log(self, run_id: str, *, metrics: dict | None = None, params: dict | None = None) -> None:
+        """Metrics (the finite numbers of ``metrics``) and params (as text) in one batch."""
+        from mlflow.entities import Metric, Param
+
+        now = int(time.time() * 1000)
+        finite = {k: float(v) for k, v in (metrics or {}).items() if v is not None and math.isfinite(v)}
+        self.client.log_batch(
+            run_id,
+            metrics=[Metric(k, v, now, 0) for k, v in finite.items()],
+            params=[Param(k, str(v)) for k, v in (params or {}).items()],
+        )
+
+    def end(self, run_id: str, status: str = "FINISHED") -> None:
+        self.client.set_terminated(run_id, status)
+
+    @contextmanager
+    def run(self, experiment: str, name: str, **kwargs):
+        """``start`` ... ``end``: FINISHED, KILLED on Ctrl-C, FAILED on an error."""
+        run_id = self.start(experiment, name, **kwargs)
+        try:
+            yield run_id
+        except BaseException as err:
+            self.end(run_id, "KILLED" if isinstance(err, KeyboardInterrupt) else "FAILED")
+            raise
+        self.end(run_id)

@@ -1,0 +1,128 @@
+"""Configs: typed checks by dotted key, overrides, the README's reference, and every command's
+bad-input path (one line on stderr, exit 2, no traceback)."""
+
+import dataclasses
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+from clfnet.config import ConfigError, build, parse_overrides
+from clfnet.lit.run import TrainConfig, load_config
+from clfnet.sweep import load_sweep
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_values_are_checked_by_type_with_the_dotted_key():
+    cases = [
+        ({"trainer": {"max_epochs": "abc"}}, "trainer.max_epochs must be an integer, got 'abc'"),
+        ({"trainer": {"progress_bar": 1}}, "trainer.progress_bar must be true or false"),
+        ({"data": {"mode": 3}}, "data.mode must be a string"),
+        ({"data": {"augment_config": {"scale": [1.0]}}}, "data.augment_config.scale must be a list of 2"),
+        (
+            {"data": {"augment_config": {"scale": [1.0, "x"]}}},
+            "data.augment_config.scale[1] must be a number",
+        ),
+        ({"trainer": 3}, "trainer must be a mapping"),
+        ({"loss": {"alpah": 1.0}}, "unknown key(s): loss.alpah"),
+    ]
+    for data, message in cases:
+        with pytest.raises(ConfigError, match=re.escape(message)):
+            build(TrainConfig, data)
+
+
+def test_conversions_keep_what_the_value_means():
+    config = build(
+        TrainConfig,
+        {
+            "loss": {"alpha": 2},  # an int where a float is asked for
+            "trainer": {"limit_train_batches": 5, "limit_val_batches": 0.25, "devices": "auto"},
+            "model": {"trunk_size": None},
+            "overfit": {"factor": 10},
+            "data": {"augment_config": {"scale": [1, 1]}},
+        },
+    )
+    assert config.loss.alpha == 2.0 and isinstance(config.loss.alpha, float)
+    # Lightning reads an int as a number of batches and a float as a fraction: 5 must stay an int.
+    assert config.trainer.limit_train_batches == 5 and isinstance(config.trainer.limit_train_batches, int)
+    assert config.trainer.limit_val_batches == 0.25 and config.trainer.devices == "auto"
+    assert config.overfit.factor == 10.0 and config.data.augment_config.scale == (1.0, 1.0)
+
+
+def test_overrides_nest_and_parse_as_yaml():
+    assert parse_overrides(["a.b=3", "a.c=x", "d=[1, 2]", "e=null"]) == {
+        "a": {"b": 3, "c": "x"},
+        "d": [1, 2],
+        "e": None,
+    }
+    with pytest.raises(ConfigError, match="key=value"):
+        parse_overrides(["trainer.max_epochs"])
+    with pytest.raises(ConfigError, match="a is set to a value"):
+        parse_overrides(["a=1", "a.b=2"])
+
+
+def test_sweep_files_are_typed_too():
+    with pytest.raises(ConfigError, match="trials must be an integer, got 'abc'"):
+        load_sweep(ROOT / "sweeps/default.yaml", parse_overrides(["trials=abc"]))
+    assert load_sweep(ROOT / "sweeps/default.yaml", {"trials": 3}).trials == 3
+
+
+def test_the_readme_configuration_block_is_every_key_at_its_default():
+    text = (ROOT / "README.md").read_text()
+    section = text[text.index("## Configuration") :]
+    block = re.search(r"```yaml\n(.*?)```", section, re.S).group(1)
+    data = yaml.safe_load(block)
+    assert build(TrainConfig, data) == TrainConfig()
+
+    def keys(d, prefix=""):
+        return {
+            k2
+            for k, v in d.items()
+            for k2 in (keys(v, f"{prefix}{k}.") if isinstance(v, dict) else [prefix + k])
+        }
+
+    assert keys(data) == keys(dataclasses.asdict(TrainConfig()))  # none missing, none extra
+
+
+def test_every_recipe_in_configs_builds():
+    for path in sorted((ROOT / "configs").glob("*.yaml")):
+        load_config(path)
+    assert load_config(ROOT / "configs/cpu.yaml", {"data": {"mode": "mono"}}).data.mode == "mono"
+
+
+BAD_INPUTS = [
+    (["sweep", "--config", "sweeps/default.yaml", "--set", "trials=abc"], "trials must be an integer"),
+    (["fit", "--config", "configs/cpu.yaml", "--set", "trainer.max_epochs=abc"], "trainer.max_epochs"),
+    (["overfit", "--config", "configs/overfit.yaml", "--set", "loss.alpah=1"], "loss.alpah"),
+    (["fit", "--config", "configs/missing.yaml"], "relative to the current folder"),
+    (["evaluate", "--set", "time_limit=abc"], "episode.time_limit must be a number"),
+    (["compare", "--config", "configs/cpu.yaml", "--set", "data.batch_size=many"], "data.batch_size"),
+    (["generate", "--out", "x.zarr", "--config", "BAD_DATASET"], "sampling.sigma must be a number"),
+    (["info", "missing.zarr"], "no dataset at missing.zarr"),
+]
+
+
+@pytest.mark.parametrize("argv, message", BAD_INPUTS, ids=[" ".join(a[:1] + a[-1:]) for a, _ in BAD_INPUTS])
+def test_bad_input_is_one_line_and_exit_2(argv, message, tmp_path):
+    bad = tmp_path / "dataset.yaml"
+    bad.write_text("samples: 4\nsampling: {sigma: abc}\n")
+    argv = [str(bad) if a == "BAD_DATASET" else a for a in argv]
+    env = {**os.environ, "MLFLOW_TRACKING_URI": f"sqlite:///{tmp_path}/mlflow.db"}
+    proc = subprocess.run(
+        [sys.executable, "-m", "clfnet", *argv],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    lines = proc.stderr.strip().splitlines()
+    assert proc.returncode == 2, proc.stderr
+    assert len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr
+    assert lines[0].startswith(f"clfnet {argv[0]}: error:") and message in lines[0], lines[0]
+    assert not (ROOT / "x.zarr").exists()
