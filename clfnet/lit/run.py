@@ -19,6 +19,7 @@ import dataclasses
 import hashlib
 import json
 import os
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -150,6 +151,45 @@ def make_logger(config: TrainConfig, uri: str, run_id: str | None, run_name: str
 
 
 # --- fit ----------------------------------------------------------------------------------
+class EpochReport(pl.Callback):
+    """What a terminal or a job's log shows of a fit: one line at the start and, when there is no
+    progress bar, one per epoch with its metrics (the command line silences Lightning's notices)."""
+
+    METRICS = (
+        "train/loss",
+        "val/loss",
+        "val/mse_V",
+        "val/mse_dV",
+        "val/cosine",
+        "val/position_error_m",
+        "val/yaw_error_deg",
+        "val/presence_accuracy",
+    )
+
+    def __init__(self, start: str, per_epoch: bool):
+        self.start, self.per_epoch, self.started = start, per_epoch, 0.0
+
+    def on_fit_start(self, trainer, module):
+        if trainer.is_global_zero:
+            epochs = f"epochs {trainer.current_epoch + 1}-{trainer.max_epochs}"
+            print(
+                f"{self.start}; {sum(p.numel() for p in module.parameters()) / 1e6:.1f} M parameters, {epochs}"
+            )
+
+    def on_train_epoch_start(self, trainer, module):
+        self.started = time.perf_counter()
+
+    def on_train_epoch_end(self, trainer, module):
+        if not (self.per_epoch and trainer.is_global_zero):
+            return
+        found = {k: float(trainer.callback_metrics[k]) for k in self.METRICS if k in trainer.callback_metrics}
+        figures = ", ".join(f"{k} {v:.4g}" for k, v in found.items())
+        seconds = time.perf_counter() - self.started
+        print(
+            f"epoch {trainer.current_epoch + 1}/{trainer.max_epochs}: {figures} ({seconds:.0f} s)", flush=True
+        )
+
+
 class OverfitCheck(pl.Callback):
     """Stops when the epoch training loss has fallen ``factor``-fold; ``passed`` says if it did."""
 
@@ -193,7 +233,7 @@ def _finished_result(run_dir: Path, record: dict) -> FitResult:
         run_dir.name,
         run_dir,
         done.get("best_checkpoint"),
-        str(last) if last.is_file() else None,
+        str(last.resolve()) if last.is_file() else None,
         record["tracking_uri"],
         metrics=done["metrics"],
         already_finished=True,
@@ -241,6 +281,7 @@ def build_trainer(config: TrainConfig, run_dir: Path, logger, callbacks: list) -
         callbacks=callbacks,
         default_root_dir=str(run_dir),
         enable_progress_bar=config.trainer.progress_bar,
+        enable_model_summary=False,  # EpochReport says the size in one line
         log_every_n_steps=1,
         deterministic=False,
         **{k: v for k, v in limits.items() if v is not None},
@@ -294,9 +335,16 @@ def fit(config: TrainConfig, extra_callbacks: list | None = None) -> FitResult:
     logger = make_logger(config, uri, run_id, run_dir.name)
     checkpoints = checkpoint_callbacks(run_dir, bool(config.overfit))
     overfit = [OverfitCheck(config.overfit.factor)] if config.overfit else []
+    start = (
+        f"{'resuming' if resume else 'training'} run {run_dir.name}: {config.model.head} head, {config.data.mode}, "
+        f"backbone {module.model.init_used}; {len(datamodule.train_indices)} training and "
+        f"{len(datamodule.val_indices)} validation samples"
+    )
+    report = EpochReport(start, per_epoch=not config.trainer.progress_bar)
     callbacks = [
         *checkpoints,
         LearningRateMonitor(logging_interval="epoch"),
+        report,
         *(extra_callbacks or []),
         *overfit,
     ]
@@ -319,7 +367,7 @@ def fit(config: TrainConfig, extra_callbacks: list | None = None) -> FitResult:
         run_dir.name,
         run_dir,
         best,
-        str(last) if last.is_file() else None,
+        str(last.resolve()) if last.is_file() else None,
         uri,
         rank_zero_only.rank,  # this process's global rank (set by Lightning's launcher)
         epochs=trainer.current_epoch,
