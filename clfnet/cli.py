@@ -191,6 +191,8 @@ def cmd_evaluate(args) -> int:
             controller = model if name == "learned" else TeacherForced(model, oracle)
             controllers.append((controller, f"{controller.name}-{Path(model.checkpoint).parent.name}"))
     for controller, tag in controllers:
+        weights = getattr(controller, "weights_sha256", None)  # a retrained last.ckpt: a new folder
+        tag += f"-w{weights[:8]}" if weights else ""
         out = root / f"{tag}-scene{dataset.fingerprint()[:8]}-n{args.episodes}"  # one folder per setting
         summary = evaluate(
             controller,

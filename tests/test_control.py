@@ -253,3 +253,92 @@ def test_cubes_that_cannot_be_placed_fail_before_anything_is_written(tmp_path):
     with pytest.raises(ValueError, match="cannot place 3 cubes"):
         evaluate(OracleController(), cramped, episodes=2, out_dir=tmp_path / "out", progress=False)
     assert not (tmp_path / "out").exists()
+
+
+def _rows(out):
+    """The episodes of an evaluation folder without their wall-clock timing."""
+    lines = (out / "episodes.jsonl").read_text().splitlines()
+    return [{k: v for k, v in json.loads(x).items() if k != "timing"} for x in lines[1:]]
+
+
+def test_a_line_cut_by_an_interruption_is_run_again_not_glued_on(tmp_path):
+    config = EpisodeConfig(time_limit=1.0)
+
+    def run(out, episodes):
+        return evaluate(
+            OracleController(),
+            DATASET,
+            episodes=episodes,
+            out_dir=out,
+            config=config,
+            record=0,
+            progress=False,
+        )
+
+    run(tmp_path / "whole", 3)
+    run(tmp_path / "cut", 2)
+    log = tmp_path / "cut" / "episodes.jsonl"
+    log.write_bytes(log.read_bytes()[:-25])  # the second episode's row, cut mid-line
+    summary = run(tmp_path / "cut", 3)
+    assert log.read_text().endswith("\n") and len(log.read_text().splitlines()) == 4  # header + 3
+    assert _rows(tmp_path / "cut") == _rows(tmp_path / "whole") and summary["episodes"] == 3
+    run(tmp_path / "cut", 3)  # and a later resume finds three whole rows, adding none
+    assert _rows(tmp_path / "cut") == _rows(tmp_path / "whole")
+
+
+@pytest.mark.slow
+def test_an_evaluation_killed_mid_run_resumes_to_the_same_episodes(tmp_path):
+    import os
+    import signal
+    import time
+
+    def command(out):
+        args = "evaluate --controller oracle --episodes 4 --record 0 --no-mlflow --quiet --set time_limit=1.0"
+        return [sys.executable, "-m", "clfnet", *args.split(), "--out", str(out)]
+
+    subprocess.run(command(tmp_path / "whole"), check=True, capture_output=True, timeout=300)
+    proc = subprocess.Popen(
+        command(tmp_path / "killed"), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
+
+    def log(out):  # --out holds one folder per controller
+        return next(out.glob("*/episodes.jsonl"), None)
+
+    def lines(out):
+        return log(out).read_text().splitlines()
+
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and not (
+        log(tmp_path / "killed") and len(lines(tmp_path / "killed")) >= 3
+    ):
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait(timeout=30)
+    assert 3 <= len(lines(tmp_path / "killed")) < 5, "the kill should land part-way"
+    subprocess.run(command(tmp_path / "killed"), check=True, capture_output=True, timeout=300)
+    assert _rows(log(tmp_path / "killed").parent) == _rows(log(tmp_path / "whole").parent)
+
+
+def test_evaluating_rewritten_weights_under_the_same_path_is_refused(tiny_checkpoint, tmp_path):
+    import shutil
+
+    import torch
+
+    path = tmp_path / "last.ckpt"
+    shutil.copy(tiny_checkpoint.last_checkpoint, path)
+    same = LearnedController.load(tiny_checkpoint.last_checkpoint)
+    controller = LearnedController.load(path)
+    assert controller.weights_sha256 == same.weights_sha256  # the weights, not where they are
+    config = EpisodeConfig(time_limit=0.2)
+    out = tmp_path / "eval"
+    evaluate(controller, controller.dataset, episodes=1, out_dir=out, config=config, record=0, progress=False)
+    ckpt = torch.load(path, weights_only=True)
+    name = next(k for k, v in ckpt["state_dict"].items() if v.is_floating_point())
+    ckpt["state_dict"][name] = ckpt["state_dict"][name] + 1.0  # as a resumed training rewrites last.ckpt
+    torch.save(ckpt, path)
+    retrained = LearnedController.load(path)
+    assert retrained.weights_sha256 != controller.weights_sha256
+    with pytest.raises(ValueError, match="other weights"):
+        evaluate(
+            retrained, retrained.dataset, episodes=2, out_dir=out, config=config, record=0, progress=False
+        )

@@ -128,3 +128,67 @@ def test_siamese_rows_differ_only_through_their_joint(rng):
 def test_bad_input_is_rejected_clearly(call, message):
     with pytest.raises(ValueError, match=message):
         call()
+
+
+# --- inverse kinematics (the dataset's tool poses and the episodes' starts depend on it) ---------
+def random_angles(n: int, seed: int = 0) -> torch.Tensor:
+    gen = torch.Generator().manual_seed(seed)
+    return (torch.rand(n, 6, generator=gen, dtype=torch.float64) * 2 - 1) * math.pi
+
+
+def wrapped_distance(a, b):
+    return (torch.remainder(a - b + math.pi, 2 * math.pi) - math.pi).abs().amax(-1)
+
+
+def test_every_ik_branch_solves_the_pose_and_the_original_is_among_them():
+    theta = random_angles(2000)
+    H = K.tcp_pose(theta)
+    branches, valid = K.inverse_kinematics(H)
+    assert branches.shape == (2000, 8, 6) and valid.shape == (2000, 8)
+    error = (K.tcp_pose(branches) - H[:, None]).abs().amax((-1, -2))
+    assert error[valid].max() < 1e-9
+    assert (wrapped_distance(branches, theta[:, None]) < 1e-7).logical_and(valid).any(-1).all()
+    counts = valid.sum(-1)
+    # Branches come in wrist pairs (theta5 and -theta5 give the same pose): never an odd count.
+    assert (counts % 2 == 0).all() and (counts >= 2).all()
+    assert (counts == 8).float().mean() > 0.6  # most poses of the arm's range have all eight
+    assert branches.abs().max() <= math.pi
+
+
+def test_each_valid_branch_finds_itself_again():
+    branches, valid = K.inverse_kinematics(K.tcp_pose(random_angles(50, seed=1)))
+    solved = branches[valid]  # (k, 6)
+    again, again_valid = K.inverse_kinematics(K.tcp_pose(solved))
+    assert ((wrapped_distance(again, solved[:, None]) < 1e-7) & again_valid).any(-1).all()
+
+
+def test_ik_refuses_the_wrist_singularity_and_poses_out_of_reach():
+    theta = torch.tensor([K.UR5_HOME], dtype=torch.float64)
+    theta[0, 4] = 0.0  # sin(theta5) = 0: theta4 and theta6 turn about one axis, their split is arbitrary
+    branches, valid = K.inverse_kinematics(K.tcp_pose(theta))
+    # The four branches of this shoulder are singular and refused; the other shoulder's are not.
+    assert valid.sum() == 4 and (branches[valid][:, 4].sin().abs() > 1e-3).all()
+    assert not ((wrapped_distance(branches, theta[:, None]) < 1e-6) & valid).any()
+    far = torch.eye(4, dtype=torch.float64)
+    far[0, 3] = -2.0  # 2 m from the base; the UR5 reaches about 1.05 m with the tool
+    assert not K.inverse_kinematics(far)[1].any()
+    # The wrist centre on the shoulder's axis: it must lie d4 = 0.109 m beside it.
+    axis = torch.eye(4, dtype=torch.float64)
+    axis[:3, :3] = torch.diag(torch.tensor([1.0, -1.0, -1.0], dtype=torch.float64))  # tool pointing down
+    axis[2, 3] = 0.3 - K.UR5_D[5] - K.TCP_OFFSET_M  # the wrist centre 0.3 m above the base, on its axis
+    assert not K.inverse_kinematics(axis)[1].any()
+    assert K.nearest_ik(torch.stack([far, axis]).numpy(), K.UR5_HOME) == [None, None]
+
+
+def test_nearest_ik_takes_the_branch_nearest_the_reference():
+    theta = random_angles(200, seed=2)
+    H = K.tcp_pose(theta).numpy()
+    nearest = K.nearest_ik(H, K.UR5_HOME)
+    branches, valid = K.inverse_kinematics(torch.from_numpy(H))
+    home = torch.tensor(K.UR5_HOME, dtype=torch.float64)
+    for i, solution in enumerate(nearest):
+        distances = (torch.remainder(branches[i] - home + math.pi, 2 * math.pi) - math.pi).norm(dim=-1)
+        best = distances[valid[i]].min()
+        assert solution is not None
+        assert math.isclose(float((torch.from_numpy(solution) - home).norm()), float(best), abs_tol=1e-9)
+        assert (K.tcp_pose(torch.from_numpy(solution)) - torch.from_numpy(H[i])).abs().max() < 1e-9

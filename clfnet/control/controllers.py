@@ -19,6 +19,7 @@ import torch
 from clfnet.control.episode import Observation, Prediction
 from clfnet.data.augment import AugmentConfig, prepare_images
 from clfnet.data.config import DatasetConfig
+from clfnet.lit.checkpoints import weights_sha256
 from clfnet.lyapunov import DEFAULT_APPROACH_SCALE, DEFAULT_POSITION_SCALE, cube_clf
 
 
@@ -57,6 +58,7 @@ class LearnedController:
         self.dataset = dataset
         self.checkpoint = checkpoint
         self.training_run_id = None
+        self.weights_sha256 = weights_sha256(module.state_dict())  # what it is, wherever it was saved
         self.prediction: Prediction | None = None
 
     @classmethod
@@ -104,6 +106,7 @@ class TeacherForced:
         self.views = learned.views
         self.checkpoint = learned.checkpoint
         self.training_run_id = learned.training_run_id
+        self.weights_sha256 = learned.weights_sha256
 
     @property
     def prediction(self) -> Prediction | None:

@@ -201,20 +201,38 @@ def _plot_V(path: Path, rows: list[dict], period: float, title: str) -> None:
 
 
 def _read_done(path: Path, header: dict) -> list[dict]:
+    """The episodes an earlier run of this evaluation finished. A line cut by an interruption is
+    cut off the file (that episode runs again), so the next row starts on a line of its own."""
     if not path.is_file():
         return []
-    lines = path.read_text().splitlines()
-    if not lines or json.loads(lines[0]) != header:
+    data = path.read_bytes()
+    lines, end = [], 0
+    for line in data.splitlines(keepends=True):
+        try:
+            lines.append(json.loads(line) if line.endswith(b"\n") else None)
+        except json.JSONDecodeError:
+            lines.append(None)
+        if lines[-1] is None:
+            lines.pop()
+            break
+        end += len(line)
+    if not lines:
+        return []  # not even the header was written whole: start again
+    if lines[0] != header:
+        if {k: v for k, v in lines[0].items() if k != "weights_sha256"} == {
+            k: v for k, v in header.items() if k != "weights_sha256"
+        }:
+            raise ValueError(
+                f"{path} holds episodes of other weights of {header['checkpoint']} (rewritten since, by a "
+                "resumed training?): give another --out or delete the folder"
+            )
         raise ValueError(
             f"{path} holds an evaluation with other settings; give another --out or delete the folder"
         )
-    rows = []
-    for line in lines[1:]:
-        try:
-            rows.append(json.loads(line))
-        except json.JSONDecodeError:
-            break  # a line cut by an interruption: that episode runs again
-    return rows
+    if end < len(data):
+        with path.open("r+b") as f:
+            f.truncate(end)
+    return lines[1:]
 
 
 def evaluate(
@@ -245,6 +263,7 @@ def evaluate(
     header = {
         "controller": controller.name,
         "checkpoint": str(getattr(controller, "checkpoint", "")),
+        "weights_sha256": getattr(controller, "weights_sha256", None),  # the path alone can be rewritten
         "scenes": scenes,
         "seed": seed,
         "dataset_config_hash": dataset.fingerprint(),

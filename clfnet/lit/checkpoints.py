@@ -176,6 +176,19 @@ def checkpoint_hparams(ckpt: dict, path, mode: str | None = None) -> dict:
     return hparams
 
 
+def weights_sha256(state_dict: dict) -> str:
+    """SHA-256 of a state dict's names, dtypes, shapes and values: the same weights, the same hash,
+    wherever and however often they were saved."""
+    import hashlib
+
+    digest = hashlib.sha256()
+    for name in sorted(state_dict):
+        tensor = state_dict[name].detach().cpu().contiguous()
+        digest.update(f"{name}:{tensor.dtype}:{tuple(tensor.shape)};".encode())
+        digest.update(tensor.reshape(-1).view(torch.uint8).numpy().tobytes())
+    return digest.hexdigest()
+
+
 def load_module(path: str | os.PathLike, mode: str | None = None):
     """The ``ClfLitModule`` of a checkpoint, refusing one of another mode than ``mode``."""
     from clfnet.lit.module import ClfLitModule
