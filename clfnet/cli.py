@@ -432,7 +432,8 @@ def main(argv=None) -> int:
     try:
         return args.func(args)
     except (ValueError, RuntimeError, FileNotFoundError) as err:
-        print(f"clfnet {args.command}: error: {err}", file=sys.stderr)
+        message = " / ".join(line.strip() for line in str(err).splitlines() if line.strip())  # one line
+        print(f"clfnet {args.command}: error: {message}", file=sys.stderr)
         return 2
 
 

@@ -19,6 +19,7 @@ from __future__ import annotations
 import base64
 import html
 import io
+import re
 import tempfile
 from pathlib import Path
 
@@ -136,11 +137,15 @@ def figure_factors(last: pd.DataFrame, worst: set[int]) -> str:
 
 def image_strip(dataset_path: str | None, rows: pd.DataFrame) -> str | None:
     """Left and right images of ``rows`` (one column each) with labels and predictions."""
-    import zarr
+
+    from clfnet.data.store import StoreError, open_store
 
     if not dataset_path or not Path(dataset_path).exists():
         return None
-    group = zarr.open_group(dataset_path, mode="r")
+    try:
+        group = open_store(dataset_path)  # a clfnet store of this schema, or no strip
+    except StoreError:
+        return None
     plt = _plt()
     n = len(rows)
     fig, axes = plt.subplots(2, n, figsize=(2.6 * n, 4.6), squeeze=False)
@@ -202,7 +207,9 @@ def build_report(tables: pd.DataFrame, params: dict, run_id: str, k: int = 20, s
     if strip_png:
         parts.append(f"<img id='strip' alt='worst samples' src='data:image/png;base64,{strip_png}'>")
     else:
-        parts.append("<p id='strip-missing'>The dataset is not on this machine: no image strip.</p>")
+        parts.append(
+            "<p id='strip-missing'>The run's dataset is not on this machine (or is not a clfnet store): no image strip.</p>"
+        )
     parts.append(_table_html(worst_rows.set_index("index")))
     # For browser checks: how many figures decoded (tests/test_report.py reads it with Chromium).
     parts.append(
@@ -215,6 +222,8 @@ def build_report(tables: pd.DataFrame, params: dict, run_id: str, k: int = 20, s
 
 def inspect_run(run_id: str, tracking_uri: str, out: str | Path, k: int = 20, log: bool = True) -> Path:
     """Write the report of ``run_id`` to ``out`` and (``log``) attach it to the run."""
+    if not re.fullmatch(r"[A-Za-z0-9_-]{1,64}", run_id):  # it names the default output file too
+        raise ValueError(f"{run_id!r} is not an MLflow run id (letters, digits, - and _ only)")
     tables, params = load_tables(run_id, tracking_uri)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)

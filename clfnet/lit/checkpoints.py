@@ -16,6 +16,7 @@ from __future__ import annotations
 import glob
 import json
 import os
+import re
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -148,9 +149,15 @@ def read_checkpoint(path: str | os.PathLike) -> dict:
     try:
         return torch.load(path, map_location="cpu", weights_only=True)
     except Exception as err:
-        raise ValueError(
-            f"{path} is not a readable clfnet checkpoint ({type(err).__name__}: {err})"
-        ) from None
+        text = str(err)
+        unsafe = re.search(r"Unsupported global: GLOBAL (\S+)", text)
+        if unsafe:  # a pickle that would call code on loading: never loaded
+            reason = (
+                f"it holds a Python object ({unsafe.group(1)}) that only an unrestricted load would build"
+            )
+        else:
+            reason = f"{type(err).__name__}: {text.strip().splitlines()[0] if text.strip() else 'no message'}"
+        raise ValueError(f"{path} is not a readable clfnet checkpoint ({reason})") from None
 
 
 def checkpoint_hparams(ckpt: dict, path, mode: str | None = None) -> dict:
