@@ -43,6 +43,8 @@ def cmd_generate(args) -> int:
             file=sys.stderr,
         )
         return 130
+    for damage in timing.lost:
+        print(f"{args.out}: regenerated {damage}", file=sys.stderr)
     if timing.samples:
         print(f"generated {timing.samples} samples into {args.out}")
     else:
@@ -62,6 +64,28 @@ def cmd_show(args) -> int:
 
     show(args.path, args.index, args.out)
     print(f"wrote {args.out}")
+    return 0
+
+
+def cmd_verify(args) -> int:
+    from clfnet.data.store import mark_unfinished, open_store, verify
+
+    group = open_store(args.path, mode="r+" if args.repair else "r", check_chunks=False)
+    damage = verify(group, args.path, full=args.full)
+    for d in damage:
+        print(d)
+    if damage:
+        if args.repair:
+            mark_unfinished(group, {d.block for d in damage})
+        what = "marked unfinished" if args.repair else "damaged (--repair marks their blocks unfinished)"
+        print(
+            f"{args.path}: {len(damage)} chunk file(s) of finished blocks {what}; `clfnet generate` with "
+            "the same settings regenerates the missing and the unfinished ones",
+            file=sys.stderr,
+        )
+        return 1
+    checked = "present and decodable" if args.full else "present (--full also decodes them)"
+    print(f"{args.path}: every chunk file of the finished blocks is {checked}")
     return 0
 
 
@@ -303,6 +327,14 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--index", type=int, required=True)
     s.add_argument("--out", required=True)
     s.set_defaults(func=cmd_show)
+
+    r = sub.add_parser(
+        "verify", help="check that no chunk file of a finished block is lost (exit 1 if one is)"
+    )
+    r.add_argument("path")
+    r.add_argument("--full", action="store_true", help="also decode every block (reads the whole store)")
+    r.add_argument("--repair", action="store_true", help="mark the damaged blocks unfinished for generate")
+    r.set_defaults(func=cmd_verify)
 
     e = sub.add_parser("export-hdf5", help="write a dataset to one HDF5 file")
     e.add_argument("path")

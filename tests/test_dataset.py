@@ -294,3 +294,45 @@ def test_full_thesis_resolution_works(tmp_path):
     data = store_arrays(path)
     assert data["left"].shape == (2, 768, 1024, 3) and data["done"].all()
     assert (data["visibility"][data["present"]] > 0).any()
+
+
+def one_error_line(proc):
+    lines = proc.stderr.strip().splitlines()
+    assert proc.returncode == 2 and len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr
+    return lines[0]
+
+
+def test_a_lost_chunk_is_found_named_and_regenerated(tiny_store, tiny_config, tmp_path):
+    import shutil
+
+    from clfnet.data.datamodule import ClfDataModule, DataConfig
+
+    path = tmp_path / "lost.zarr"
+    shutil.copytree(tiny_store, path)
+    (path / "clf" / "1").unlink()  # block 1 of the labels and of the left images
+    (path / "left" / "1.0.0.0").unlink()
+    assert "block 1: clf/1 missing" in one_error_line(run_cli("info", str(path)))  # not V = 0
+    with pytest.raises(store_mod.StoreError, match="lost 2 chunk file"):
+        ClfDataModule(DataConfig(path=str(path)))
+    proc = run_cli("verify", str(path))
+    assert proc.returncode == 1
+    assert proc.stdout.splitlines() == ["block 1: clf/1 missing", "block 1: left/1.0.0.0 missing"]
+    timing = generate(path, tiny_config, show_progress=False)  # only block 1 is made again
+    assert timing.samples == tiny_config.block and len(timing.lost) == 2
+    assert_same_store(path, tiny_store)
+    assert run_cli("verify", str(path), "--full").returncode == 0
+
+
+def test_an_undecodable_chunk_is_one_line_and_repaired(tiny_store, tiny_config, tmp_path):
+    import shutil
+
+    path = tmp_path / "bad.zarr"
+    shutil.copytree(tiny_store, path)
+    chunk = path / "clf" / "2"
+    chunk.write_bytes(chunk.read_bytes()[:5])  # cut short, as by a full disk
+    assert "clf does not decode" in one_error_line(run_cli("info", str(path)))
+    assert run_cli("verify", str(path)).returncode == 0  # present: only --full decodes
+    proc = run_cli("verify", str(path), "--full", "--repair")
+    assert proc.returncode == 1 and proc.stdout.startswith("block 2: clf/2 undecodable")
+    assert generate(path, tiny_config, show_progress=False).samples == tiny_config.block
+    assert_same_store(path, tiny_store)

@@ -45,8 +45,14 @@ class ClfDataset(Dataset):
     def _open(self):
         if self._labels is None or self._pid != os.getpid():  # a fresh handle in every worker
             group = store_mod.open_store(self.path)
-            self._labels = {key: group[name][:] for name, key in LABELS.items()}
-            self._images = {v: group[v][:] if self.in_memory else group[v] for v in self.views}
+            self._labels = {
+                key: store_mod.read(group, name, slice(None), self.path) for name, key in LABELS.items()
+            }
+            self._group = group
+            self._images = {
+                v: store_mod.read(group, v, slice(None), self.path) if self.in_memory else group[v]
+                for v in self.views
+            }
             self._pid = os.getpid()
         return self._images
 
@@ -57,7 +63,12 @@ class ClfDataset(Dataset):
         images = self._open()
         index = int(self.indices[i])
         if self.views:
-            pixels = torch.from_numpy(np.stack([images[v][index] for v in self.views]))
+            if self.in_memory:
+                pixels = torch.from_numpy(np.stack([images[v][index] for v in self.views]))
+            else:
+                pixels = torch.from_numpy(
+                    np.stack([store_mod.read(self._group, v, index, self.path) for v in self.views])
+                )
         else:  # true-state perception: no image is read
             pixels = torch.zeros(0, dtype=torch.uint8)
         item = {"index": index, "images": pixels}

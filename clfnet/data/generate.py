@@ -19,7 +19,7 @@ import multiprocessing as mp
 import os
 import signal
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -42,6 +42,7 @@ class Timing:
     write: float = 0.0
     samples: int = 0
     busy: float = 0.0  # wall time from a process's first sample to its last write (max over processes)
+    lost: list[str] = field(default_factory=list)  # chunk files of finished blocks found lost, made again
 
     def add(self, other: Timing) -> None:
         for k in ("sample", "render", "labels", "write", "samples"):
@@ -104,10 +105,11 @@ def write_block(group, buffer: BlockBuffer, config: DatasetConfig, timing: Timin
     data.update(labels(data["joints"], data["cubes"], data["present"], config))
     t1 = time.perf_counter()
     sl = slice(buffer.start, buffer.start + len(buffer))
-    for name in store_mod.SCHEMA:
-        if name != "done":
-            group[name][sl] = data[name]
-    group["done"][sl] = True  # last: a sample marked done is complete
+    with store_mod.writing():
+        for name in store_mod.SCHEMA:
+            if name != "done":
+                group[name][sl] = data[name]
+        group["done"][sl] = True  # last: a sample marked done is complete
     timing.labels += t1 - t0
     timing.write += time.perf_counter() - t1
 
@@ -223,13 +225,15 @@ def generate(
         raise ValueError(f"--workers must be at least 1, got {workers}")
     group = prepare(path, config)
     k, m = shard
+    lost = store_mod.verify(group, path, blocks=range(k, config.blocks, m))
+    store_mod.mark_unfinished(group, {d.block for d in lost})
     done = group["done"][:]
     ours = (np.arange(config.samples) // config.block) % m == k  # samples of this shard's blocks
     todo = [
         b for b in range(k, config.blocks, m) if not done[b * config.block : (b + 1) * config.block].all()
     ]
     mine, already = int(ours.sum()), int((done & ours).sum())
-    timing = Timing()
+    timing = Timing(lost=[str(d) for d in lost])
     if not todo:
         return timing
     ctx = mp.get_context("spawn")

@@ -59,7 +59,8 @@ def import_hdf5(source: str | os.PathLike, path: str | os.PathLike, chunk: int =
         config = DatasetConfig.from_dict(attrs["config"])
         group = store_mod.create(path, config)
         group.attrs.update(attrs)  # keep the original creation time and versions
-        for name in store_mod.SCHEMA:
-            dset = h5[name]
-            for s in range(0, dset.shape[0], chunk):
-                group[name][s : s + chunk] = dset[s : s + chunk]
+        with store_mod.writing():
+            for name in store_mod.SCHEMA:
+                dset = h5[name]
+                for s in range(0, dset.shape[0], chunk):
+                    group[name][s : s + chunk] = dset[s : s + chunk]

@@ -131,6 +131,7 @@ def create(path: str | os.PathLike, config: DatasetConfig) -> zarr.Group:
             "created": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
             "camera": camera_attrs(config),
             "fields": {k: {"dtype": f.dtype, "shape": f.shape, "units": f.units} for k, f in SCHEMA.items()},
+            "every_chunk_written": True,  # see writing(): a missing chunk file is a lost one
         }
     )
     _create_arrays(group, config)
@@ -153,8 +154,16 @@ def camera_attrs(config: DatasetConfig) -> dict:
     }
 
 
-def open_store(path: str | os.PathLike, mode: str = "r", expect: DatasetConfig | None = None) -> zarr.Group:
-    """Open a dataset, checking that it is one and of this schema (and of ``expect``'s config)."""
+def open_store(
+    path: str | os.PathLike,
+    mode: str = "r",
+    expect: DatasetConfig | None = None,
+    check_chunks: bool | None = None,
+) -> zarr.Group:
+    """Open a dataset, checking that it is one and of this schema (and of ``expect``'s config).
+
+    A reader (``mode="r"``, or ``check_chunks``) is also refused a store that has lost a chunk file
+    of a finished block: zarr would read the fill value, zeros, in its place."""
     path = Path(path)
     if not path.exists():
         raise StoreError(f"no dataset at {relative_to_cwd(path)}: the path does not exist")
@@ -180,7 +189,90 @@ def open_store(path: str | os.PathLike, mode: str = "r", expect: DatasetConfig |
         raise StoreError(
             f"{path} was made with another config ({diff}); resume with the same settings, or pick a new --out"
         )
+    if check_chunks if check_chunks is not None else mode == "r":
+        damage = verify(group, path)
+        if damage:
+            raise StoreError(
+                f"{path} has lost {len(damage)} chunk file(s) of finished blocks (first: {damage[0]}); "
+                f"`clfnet verify {path}` lists them, `clfnet generate` with the same settings regenerates them"
+            )
     return group
+
+
+#: Arrays whose block can hold only the fill value (all zeros or False). Zarr does not write such a
+#: chunk unless told to (:func:`writing`); in a store made before clfnet did, their absence proves
+#: nothing, and verify skips them there.
+MAY_BE_FILL = ("anchor", "target", "rejected_ik", "rejected_collision", "visibility")
+
+
+def writing():
+    """The context in which clfnet writes a store: every chunk is written, even one that holds only
+    the fill value, so that a missing chunk file always means a lost one."""
+    return zarr.config.set({"array.write_empty_chunks": True})
+
+
+@dataclass(frozen=True)
+class Damage:
+    """A chunk file of a finished block that is missing or cannot be decoded."""
+
+    block: int
+    array: str
+    file: Path
+    problem: str  # "missing", or "undecodable (the decoder's message)"
+
+    def __str__(self) -> str:
+        return f"block {self.block}: {self.array}/{self.file.name} {self.problem}"
+
+
+def verify(group: zarr.Group, path: str | os.PathLike, full: bool = False, blocks=None) -> list[Damage]:
+    """The chunk files of finished blocks (those with a sample marked done) that are missing and,
+    with ``full``, those that do not decode (every block is read: slow on a large store). A lost
+    ``done`` chunk reads as "not done": that block is regenerated like an unfinished one. ``blocks``
+    limits the check (a shard's)."""
+    path = Path(path)
+    size = int(group.attrs["block_size"])
+    done = group["done"][:]
+    finished = [
+        b
+        for b in (range(-(-len(done) // size)) if blocks is None else blocks)
+        if done[b * size : (b + 1) * size].any()
+    ]
+    damage = []
+    every = group.attrs.get("every_chunk_written", False)
+    for name in SCHEMA:
+        if name in MAY_BE_FILL and not every:
+            continue
+        array = group[name]
+        for b in finished:
+            file = path / name / array.metadata.encode_chunk_key((b,) + (0,) * (array.ndim - 1))
+            if not file.is_file():
+                damage.append(Damage(b, name, file, "missing"))
+            elif full:
+                try:
+                    array[b * size : (b + 1) * size]
+                except Exception as err:  # zstd and zarr raise several kinds
+                    damage.append(Damage(b, name, file, f"undecodable ({type(err).__name__}: {err})"))
+    return sorted(damage, key=lambda d: (d.block, d.array))
+
+
+def mark_unfinished(group: zarr.Group, blocks) -> None:
+    """Mark every sample of ``blocks`` not done, so that ``clfnet generate`` makes them again
+    (a sample is a pure function of the seed and its index: the same values come back)."""
+    size = int(group.attrs["block_size"])
+    with writing():
+        for b in sorted(set(blocks)):
+            group["done"][b * size : (b + 1) * size] = False
+
+
+def read(group: zarr.Group, name: str, selection, path: str | os.PathLike = ""):
+    """``group[name][selection]``; a chunk that does not decode is one StoreError naming the array."""
+    try:
+        return group[name][selection]
+    except Exception as err:
+        raise StoreError(
+            f"{path or 'the dataset'}: {name} does not decode ({type(err).__name__}: {err}); "
+            f"`clfnet verify --full {path}` names the damaged blocks"
+        ) from None
 
 
 def config_of(group: zarr.Group) -> DatasetConfig:

@@ -29,6 +29,7 @@ import torch
 import clfnet
 from clfnet.config import build, load_yaml, merge
 from clfnet.data.datamodule import ClfDataModule, DataConfig
+from clfnet.data.store import StoreError
 from clfnet.lit.checkpoints import (
     LAST,
     checkpoint_callbacks,
@@ -360,6 +361,10 @@ def fit(config: TrainConfig, extra_callbacks: list | None = None) -> FitResult:
         if trainer.is_global_zero:  # Lightning turns Ctrl-C into SystemExit(1) after a clean shutdown
             killed = isinstance(err, KeyboardInterrupt | SystemExit)
             logger.experiment.set_terminated(logger.run_id, status="KILLED" if killed else "FAILED")
+        if isinstance(err, StoreError):  # from a DataLoader worker: its traceback is in the message
+            raise StoreError(
+                str(err).strip().splitlines()[-1].removeprefix(f"{StoreError.__module__}.StoreError: ")
+            ) from None
         raise
     best = None if config.overfit else (checkpoints[0].best_model_path or None)
     result = FitResult(
