@@ -122,7 +122,7 @@ def cmd_fit(args) -> int:
     except (KeyboardInterrupt, SystemExit) as stop:  # Lightning ends a Ctrl-C'd fit with SystemExit(1)
         if isinstance(stop, SystemExit) and stop.code not in (1, None):
             raise
-        print("interrupted: run the same command to resume from the last finished epoch", file=sys.stderr)
+        print("interrupted: where it stopped is saved in its last.ckpt; run the same command to resume", file=sys.stderr)
         return 130
     if result.global_rank != 0:
         return 0

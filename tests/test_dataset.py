@@ -138,8 +138,12 @@ def generate_command(path, tiny_config, *extra):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("how", [signal.SIGINT, signal.SIGKILL], ids=["interrupt", "kill"])
-def test_resume_after_a_stopped_run_gives_the_identical_store(how, tiny_store, tiny_config, tmp_path):
+@pytest.mark.parametrize(
+    "how, group",
+    [(signal.SIGINT, True), (signal.SIGKILL, True), (signal.SIGTERM, False)],
+    ids=["interrupt", "kill", "terminate-the-parent-alone"],
+)
+def test_resume_after_a_stopped_run_gives_the_identical_store(how, group, tiny_store, tiny_config, tmp_path):
     config_file = tmp_path / "config.yaml"
     config_file.write_text("block_size: 4\n")
     path = tmp_path / "resumed.zarr"
@@ -150,12 +154,24 @@ def test_resume_after_a_stopped_run_gives_the_identical_store(how, tiny_store, t
         if (path / "done").exists() and zarr.open_group(path, mode="r")["done"][:].any():
             break
         time.sleep(0.05)
-    os.killpg(proc.pid, how)
+    if group:  # Ctrl-C in a terminal signals every process of the command
+        os.killpg(proc.pid, how)
+    else:  # `kill PID` of the command: its workers must stop too, not run on as orphans
+        os.kill(proc.pid, how)
     proc.wait(timeout=60)
     partial = zarr.open_group(path, mode="r")["done"][:]
     assert partial.any() and not partial.all(), "the run should have stopped part-way"
-    if how == signal.SIGINT:
+    if how != signal.SIGKILL:
         assert proc.returncode == 130
+        # no worker outlives the command (a few seconds for them to write their part and exit)
+        for _ in range(100):
+            left = subprocess.run(
+                ["ps", "-o", "pid=,args=", "-s", str(proc.pid)], capture_output=True, text=True
+            )
+            if not left.stdout.strip():
+                break
+            time.sleep(0.1)
+        assert not left.stdout.strip(), f"processes of the stopped command still run: {left.stdout}"
     result = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr
     assert_same_store(path, tiny_store)

@@ -75,34 +75,51 @@ def test_a_finished_fit_is_reported_and_fresh_starts_a_new_run_beside_it(tiny_st
     assert run_checkpoint_dir(load_config(config)) == new_dir  # a rerun now concerns the newest
 
 
-def test_an_interrupted_fit_resumes_where_it_stopped(tiny_store, tmp_path):
+@pytest.mark.parametrize("how", [signal.SIGINT, signal.SIGTERM], ids=["ctrl-c", "sigterm"])
+def test_an_interrupted_fit_resumes_where_it_stopped(how, tiny_store, tmp_path):
+    import torch
+
     root = tmp_path / "runs"
-    epochs = 40
+    epochs, steps_per_epoch = 40, 7  # batch 1 over the 7 training samples: most of the time is training
     config = write_config(
-        tiny_train_config(tiny_store, root, trainer={"max_epochs": epochs}), tmp_path / "fit.yaml"
+        tiny_train_config(
+            tiny_store, root, data={"batch_size": 1}, trainer={"max_epochs": epochs, "limit_val_batches": 1}
+        ),
+        tmp_path / "fit.yaml",
     )
     run_dir = run_checkpoint_dir(load_config(config))
     env = {**os.environ, "MLFLOW_TRACKING_URI": ""}
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "clfnet", "fit", "--config", config],
-        env=env,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    deadline = time.time() + 240
-    while not (run_dir / "last.ckpt").is_file() and proc.poll() is None and time.time() < deadline:
-        time.sleep(0.05)
-    time.sleep(1.0)  # a few epochs in
-    proc.send_signal(signal.SIGINT)
-    _, stderr = proc.communicate(timeout=120)
-    assert proc.returncode == 130, f"the run finished before the interrupt: make it longer\n{stderr[-2000:]}"
-    assert "interrupted: run the same command to resume" in stderr
-    state = json.loads((run_dir / "run.json").read_text())
-    assert "finished" not in state
     from mlflow.tracking import MlflowClient
 
-    assert MlflowClient(f"sqlite:///{root}/mlflow.db").get_run(state["mlflow_run_id"]).info.status == "KILLED"
+    steps = []
+    for attempt in range(3):  # a stop can land between two epochs; one of three lands inside one
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "clfnet", "fit", "--config", config],
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        before = (run_dir / "last.ckpt").stat().st_mtime if (run_dir / "last.ckpt").is_file() else 0
+        deadline = time.time() + 240
+        while proc.poll() is None and time.time() < deadline:
+            if (run_dir / "last.ckpt").is_file() and (run_dir / "last.ckpt").stat().st_mtime > before:
+                break
+            time.sleep(0.02)
+        time.sleep(0.3 + 0.2 * attempt)  # an epoch or so in
+        proc.send_signal(how)
+        _, stderr = proc.communicate(timeout=120)
+        assert proc.returncode == 130, f"the run finished before the stop: make it longer\n{stderr[-2000:]}"
+        assert "interrupted: where it stopped is saved" in stderr
+        state = json.loads((run_dir / "run.json").read_text())
+        assert "finished" not in state
+        run = MlflowClient(f"sqlite:///{root}/mlflow.db").get_run(state["mlflow_run_id"])
+        assert run.info.status == "KILLED"
+        steps.append(torch.load(run_dir / "last.ckpt", weights_only=True)["global_step"])
+        if steps[-1] % steps_per_epoch:
+            break
+    assert steps[-1] % steps_per_epoch, f"no stop saved a state inside an epoch: optimizer steps {steps}"
+    assert steps == sorted(steps) and len(set(steps)) == len(steps)  # each resume went on from the last
     done = len(val_history(root, state["mlflow_run_id"]))
     assert 1 <= done < epochs, stderr[-2000:]
 
@@ -110,6 +127,7 @@ def test_an_interrupted_fit_resumes_where_it_stopped(tiny_store, tmp_path):
     assert resumed.returncode == 0, resumed.stderr[-2000:]
     state = json.loads((run_dir / "run.json").read_text())
     assert state["finished"]["epochs"] == epochs
+    assert torch.load(run_dir / "last.ckpt", weights_only=True)["global_step"] == epochs * steps_per_epoch
     history = val_history(root, state["mlflow_run_id"])  # the same MLflow run, no epoch twice
     assert sorted(m.step for m in history) == sorted({m.step for m in history})
     assert len(history) in (epochs, epochs + 1)  # + 1: stopped between validation and its checkpoint

@@ -20,6 +20,7 @@ import re
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+import lightning.pytorch as pl
 import torch
 
 if TYPE_CHECKING:
@@ -139,6 +140,24 @@ def checkpoint_callbacks(run_dir: Path, overfit: bool) -> list:
         return [last]
     best = ModelCheckpoint(dirpath=run_dir, filename=BEST, monitor="val/mse_dV", mode="min")
     return [best, last]
+
+
+class InterruptCheckpoint(pl.Callback):
+    """Ctrl-C or SIGTERM (Lightning turns it into ``SIGTERMException`` at the next batch): ``last.ckpt``
+    of where training is, mid-epoch included, so that rerunning the command resumes from there.
+    Written beside and renamed into place: a second signal cannot leave a half-written file. An
+    error is not a stop: its state may be what went wrong, and the last epoch's checkpoint stays."""
+
+    def __init__(self, run_dir: Path):
+        self.path = Path(run_dir) / LAST
+
+    def on_exception(self, trainer, module, exception):
+        if not isinstance(exception, KeyboardInterrupt | SystemExit):
+            return
+        partial = self.path.with_name(f".{LAST}.partial")
+        trainer.save_checkpoint(partial)
+        if trainer.is_global_zero:
+            os.replace(partial, self.path)
 
 
 def read_checkpoint(path: str | os.PathLike) -> dict:

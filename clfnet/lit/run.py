@@ -32,6 +32,7 @@ from clfnet.data.datamodule import ClfDataModule, DataConfig
 from clfnet.data.store import StoreError
 from clfnet.lit.checkpoints import (
     LAST,
+    InterruptCheckpoint,
     checkpoint_callbacks,
     checkpoint_hparams,
     choose_run_dir,
@@ -344,6 +345,7 @@ def fit(config: TrainConfig, extra_callbacks: list | None = None) -> FitResult:
     report = EpochReport(start, per_epoch=not config.trainer.progress_bar)
     callbacks = [
         *checkpoints,
+        InterruptCheckpoint(run_dir),
         LearningRateMonitor(logging_interval="epoch"),
         report,
         *(extra_callbacks or []),
