@@ -122,7 +122,10 @@ def cmd_fit(args) -> int:
     except (KeyboardInterrupt, SystemExit) as stop:  # Lightning ends a Ctrl-C'd fit with SystemExit(1)
         if isinstance(stop, SystemExit) and stop.code not in (1, None):
             raise
-        print("interrupted: where it stopped is saved in its last.ckpt; run the same command to resume", file=sys.stderr)
+        print(
+            "interrupted: where it stopped is saved in its last.ckpt; run the same command to resume",
+            file=sys.stderr,
+        )
         return 130
     if result.global_rank != 0:
         return 0
@@ -463,6 +466,9 @@ def main(argv=None) -> int:
     quiet_libraries()
     try:
         return args.func(args)
+    except KeyboardInterrupt:  # what is finished is kept by every command: the rerun resumes
+        print(f"clfnet {args.command}: interrupted; run the same command to resume", file=sys.stderr)
+        return 130
     except (ValueError, RuntimeError, FileNotFoundError) as err:
         message = " / ".join(line.strip() for line in str(err).splitlines() if line.strip())  # one line
         print(f"clfnet {args.command}: error: {message}", file=sys.stderr)

@@ -22,6 +22,7 @@ import numpy as np
 from clfnet.control.episode import EpisodeConfig, EpisodeResult, draw_scenario, run_episode
 from clfnet.data.config import DatasetConfig
 from clfnet.data.sampling import check_reachable
+from clfnet.locks import exclusive
 from clfnet.sim.scene import Scene
 
 
@@ -269,33 +270,37 @@ def evaluate(
         "dataset_config_hash": dataset.fingerprint(),
         "episode": dataclasses.asdict(config),
     }
-    log = out / "episodes.jsonl"
-    rows = _read_done(log, json.loads(json.dumps(header)))
-    if not rows:
-        log.write_text(json.dumps(header) + "\n")
-    from tqdm import tqdm
+    # Two evaluations appending to one log would interleave their episodes: the second is refused.
+    with exclusive(out.with_name(f".{out.name}.lock"), f"the evaluation in {out}"):
+        log = out / "episodes.jsonl"
+        rows = _read_done(log, json.loads(json.dumps(header)))
+        if not rows:
+            log.write_text(json.dumps(header) + "\n")
+        from tqdm import tqdm
 
-    bar = tqdm(
-        total=episodes,
-        initial=min(len(rows), episodes),
-        desc=f"evaluate {controller.name}",
-        unit="episode",
-        disable=not progress,
-    )
-    with log.open("a") as f:
-        for index in range(len(rows), episodes):
-            with Scene(dataset.sim) as scene:
-                scenario = draw_scenario(seed, index, scenes, scene, dataset, config)
-                result = run_episode(scene, scenario, controller, config, dataset, record=index < record)
-            if result.frames:
-                _gif(out / f"episode_{index:03d}.gif", result, config.control_period)
-            row = result.summary()
-            f.write(json.dumps(row) + "\n")
-            f.flush()
-            rows.append(row)
-            bar.update(1)
-            bar.set_postfix(reached=sum(r["reached"] for r in rows), grasped=sum(r["grasped"] for r in rows))
-    bar.close()
+        bar = tqdm(
+            total=episodes,
+            initial=min(len(rows), episodes),
+            desc=f"evaluate {controller.name}",
+            unit="episode",
+            disable=not progress,
+        )
+        with log.open("a") as f:
+            for index in range(len(rows), episodes):
+                with Scene(dataset.sim) as scene:
+                    scenario = draw_scenario(seed, index, scenes, scene, dataset, config)
+                    result = run_episode(scene, scenario, controller, config, dataset, record=index < record)
+                if result.frames:
+                    _gif(out / f"episode_{index:03d}.gif", result, config.control_period)
+                row = result.summary()
+                f.write(json.dumps(row) + "\n")
+                f.flush()
+                rows.append(row)
+                bar.update(1)
+                bar.set_postfix(
+                    reached=sum(r["reached"] for r in rows), grasped=sum(r["grasped"] for r in rows)
+                )
+        bar.close()
     rows = rows[:episodes]
     summary = {**header, **summarise(rows, config)}
     (out / "summary.json").write_text(json.dumps(summary, indent=2))

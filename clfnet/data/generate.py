@@ -29,6 +29,7 @@ from clfnet.data import store as store_mod
 from clfnet.data.config import DatasetConfig
 from clfnet.data.sampling import check_reachable, draw_sample
 from clfnet.kinematics import siamese_descriptors
+from clfnet.locks import exclusive
 from clfnet.lyapunov import cube_clf
 
 
@@ -224,6 +225,18 @@ def generate(
     if workers < 1:
         raise ValueError(f"--workers must be at least 1, got {workers}")
     group = prepare(path, config)
+    k, m = shard
+    # Two commands filling the same shard would write the same files: the second is refused.
+    lock = Path(path).with_name(
+        f".{Path(path).name}.lock-shard-{k}-of-{m}"
+    )  # beside it: zarr lists what is inside
+    with exclusive(lock, f"shard {k}/{m} of {path}"):
+        return _generate(path, group, config, workers, shard, show_progress)
+
+
+def _generate(
+    path, group, config: DatasetConfig, workers: int, shard: tuple[int, int], show_progress
+) -> Timing:
     k, m = shard
     lost = store_mod.verify(group, path, blocks=range(k, config.blocks, m))
     store_mod.mark_unfinished(group, {d.block for d in lost})

@@ -15,6 +15,7 @@ config unless given, and what running the same command again does depends on how
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import json
@@ -40,6 +41,7 @@ from clfnet.lit.checkpoints import (
     read_record,
     write_record,
 )
+from clfnet.locks import exclusive
 from clfnet.tracking import DEFAULT_ROOT, Tracking, flatten, git_commit, resolve_tracking_uri
 
 
@@ -317,13 +319,22 @@ def run_params(config: TrainConfig, datamodule: ClfDataModule, module, trainer: 
 
 def fit(config: TrainConfig, extra_callbacks: list | None = None) -> FitResult:
     """Train, resume or report the run of ``config`` (see the module's docstring);
-    ``extra_callbacks`` join Lightning's."""
+    ``extra_callbacks`` join Lightning's. A second fit of the same run while one trains is refused."""
+    datamodule = ClfDataModule(config.data)  # checks the dataset before anything is logged
+    run_dir = choose_run_dir(config, datamodule.fingerprint["config_hash"])
+    first = int(os.environ.get("LOCAL_RANK", "0")) == 0 and int(os.environ.get("NODE_RANK", "0")) == 0
+    lock = run_dir.with_name(f".{run_dir.name}.lock")  # the DDP processes Lightning starts share rank 0's
+    with exclusive(lock, f"run {run_dir.name}") if first else contextlib.nullcontext():
+        return _fit(config, datamodule, run_dir, extra_callbacks)
+
+
+def _fit(
+    config: TrainConfig, datamodule: ClfDataModule, run_dir: Path, extra_callbacks: list | None
+) -> FitResult:
     from lightning.pytorch.callbacks import LearningRateMonitor
     from lightning.pytorch.trainer.states import TrainerStatus
     from lightning.pytorch.utilities import rank_zero_only
 
-    datamodule = ClfDataModule(config.data)  # checks the dataset before anything is logged
-    run_dir = choose_run_dir(config, datamodule.fingerprint["config_hash"])
     record, last = read_record(run_dir), run_dir / LAST
     resume = last.is_file()
     if resume:
