@@ -469,7 +469,7 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:  # what is finished is kept by every command: the rerun resumes
         print(f"clfnet {args.command}: interrupted; run the same command to resume", file=sys.stderr)
         return 130
-    except (ValueError, RuntimeError, FileNotFoundError) as err:
+    except (ValueError, RuntimeError, OSError) as err:  # OSError: a full disk, a lost mount, a permission
         message = " / ".join(line.strip() for line in str(err).splitlines() if line.strip())  # one line
         print(f"clfnet {args.command}: error: {message}", file=sys.stderr)
         return 2

@@ -44,11 +44,13 @@ class Timing:
     samples: int = 0
     busy: float = 0.0  # wall time from a process's first sample to its last write (max over processes)
     lost: list[str] = field(default_factory=list)  # chunk files of finished blocks found lost, made again
+    error: str | None = None  # why a worker could not write
 
     def add(self, other: Timing) -> None:
         for k in ("sample", "render", "labels", "write", "samples"):
             setattr(self, k, getattr(self, k) + getattr(other, k))
         self.busy = max(self.busy, other.busy)
+        self.error = self.error or other.error
 
 
 class BlockBuffer:
@@ -192,11 +194,19 @@ def generate_blocks(path: str, blocks: list[int], config: DatasetConfig, progres
 STOPPED = 130
 
 
+#: Exit code of a worker that could not write (a full disk, a lost mount); it says why in its Timing.
+WRITE_FAILED = 3
+
+
 def _worker(path, blocks, config_dict, progress, timings):
     _Stop.install()
     torch.set_num_threads(1)
     config = DatasetConfig.from_dict(config_dict)
-    timing = generate_blocks(path, blocks, config, progress)
+    try:
+        timing = generate_blocks(path, blocks, config, progress)
+    except OSError as err:  # what was written stays; the samples of the unwritten part are not done
+        timings.put(Timing(error=f"{err.strerror or err} ({err.filename or path})"))
+        raise SystemExit(WRITE_FAILED) from None
     timings.put(timing)
     if _Stop.requested:
         raise SystemExit(STOPPED)
@@ -292,6 +302,11 @@ def _generate(
     failed = [p.exitcode for p in procs if p.exitcode not in (0, STOPPED, None)]
     if interrupted or any(stopped):  # a worker may see the signal before this process does
         raise KeyboardInterrupt
+    if timing.error:
+        raise RuntimeError(
+            f"could not write {path}: {timing.error}; the finished samples are kept, rerun the same "
+            "command to resume once there is room"
+        )
     if failed:
         raise RuntimeError(
             f"{len(failed)} generator process(es) failed (exit codes {failed}); rerun to resume"
