@@ -211,11 +211,6 @@ def build_report(tables: pd.DataFrame, params: dict, run_id: str, k: int = 20, s
             "<p id='strip-missing'>The run's dataset is not on this machine (or is not a clfnet store): no image strip.</p>"
         )
     parts.append(_table_html(worst_rows.set_index("index")))
-    # For browser checks: how many figures decoded (tests/test_report.py reads it with Chromium).
-    parts.append(
-        "<script>window.addEventListener('load', () => { document.body.dataset.imagesRendered = "
-        "[...document.images].filter(i => i.complete && i.naturalWidth > 0).length; });</script>"
-    )
     parts.append("</body></html>")
     return "\n".join(parts)
 

@@ -342,3 +342,37 @@ def test_evaluating_rewritten_weights_under_the_same_path_is_refused(tiny_checkp
         evaluate(
             retrained, retrained.dataset, episodes=2, out_dir=out, config=config, record=0, progress=False
         )
+
+
+def test_the_loop_feeds_the_network_exactly_what_validation_does(tiny_checkpoint, tiny_store):
+    import torch
+    import zarr
+
+    from clfnet.control.episode import Observation
+    from clfnet.data.augment import AugmentConfig
+    from clfnet.data.datamodule import ClfDataModule, DataConfig
+
+    controller = LearnedController.load(tiny_checkpoint.last_checkpoint)
+    data = DataConfig(
+        path=str(tiny_store),
+        val_fraction=5 / 12,
+        batch_size=1,
+        num_workers=0,
+        augment_config=AugmentConfig(size=32),
+    )  # the checkpoint's training data config
+    datamodule = ClfDataModule(data)
+    datamodule.setup("fit")
+    batch = datamodule.on_after_batch_transfer(next(iter(datamodule.val_dataloader())), 0)
+    with torch.inference_mode():
+        expected, _ = controller.module(batch["images"], batch["joints"])
+    group = zarr.open_group(tiny_store, mode="r")
+    i = int(batch["index"][0])
+    obs = Observation(
+        theta=group["joints"][i],
+        images={v: group[v][i] for v in ("left", "right")},
+        cubes=group["cubes"][i],
+        present=group["present"][i],
+    )
+    V, dV = controller(obs)  # the rendered pair as the loop gets it: uint8 (H, W, 3) per camera
+    assert V == pytest.approx(float(expected[0, 0, 0]), rel=1e-6, abs=1e-6)
+    np.testing.assert_allclose(dV, expected[0, 0, 1:].double().numpy(), rtol=1e-5, atol=1e-6)

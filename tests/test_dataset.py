@@ -1,5 +1,6 @@
 import dataclasses
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -249,6 +250,7 @@ def test_existing_store_is_never_overwritten_or_changed(tiny_store, tiny_config,
     cmd = generate_command(copy, tiny_config)[3:]  # another config: automatic block size
     result = run_cli(*cmd, timeout=60)
     assert result.returncode == 2 and "another config" in result.stderr and "block_size" in result.stderr
+    assert snapshot(copy) == before
     group = zarr.open_group(copy, mode="r+")
     group.attrs["schema_version"] = 99
     before = snapshot(copy)
@@ -291,9 +293,13 @@ def test_readme_documents_every_schema_field():
 
     readme = (Path(__file__).parent.parent / "README.md").read_text()
     section = readme[readme.index(f"### Dataset schema (version {store_mod.SCHEMA_VERSION})") :]
-    for name, field in store_mod.SCHEMA.items():
-        assert f"`{name}`" in section, name
-        assert field.dtype in section, name
+    table = section[section.index("| array |") :].split("\n\n")[0].splitlines()[2:]
+    documented = {}
+    for row in table:  # | `left`, `right` | uint8 | N x H x W x 3 | ... |
+        names, dtype = [cell.strip() for cell in row.strip("|").split("|")][:2]
+        for name in re.findall(r"`(\w+)`", names):
+            documented[name] = dtype
+    assert documented == {name: field.dtype for name, field in store_mod.SCHEMA.items()}
 
 
 @pytest.mark.slow

@@ -122,7 +122,15 @@ CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 @pytest.mark.skipif(CHROMIUM is None, reason="Chromium is not installed here (.ci/run installs it)")
 def test_the_report_renders_in_headless_chromium(tiny_run, tmp_path):
     run_id, uri, _ = tiny_run
-    out = inspect_run(run_id, uri, tmp_path / "report.html", k=2, log=False)
+    report = inspect_run(run_id, uri, tmp_path / "report.html", k=2, log=False)
+    # The probe is the test's: a copy of the report with a script that counts the decoded images.
+    out = tmp_path / "probed.html"
+    probe = (
+        "<script>window.addEventListener('load', () => { document.body.dataset.imagesRendered = "
+        "[...document.images].filter(i => i.complete && i.naturalWidth > 0).length; });</script>"
+    )
+    out.write_text(report.read_text().replace("</body>", probe + "</body>"))
+    assert "<script" not in report.read_text()
     flags = [
         "--headless",
         "--no-sandbox",

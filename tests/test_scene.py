@@ -3,7 +3,7 @@ import pytest
 import torch
 
 from clfnet import kinematics as K
-from clfnet.sim.scene import CUBE_COLOURS, Scene, SceneConfig, SimConfig, _convex_hull_area
+from clfnet.sim.scene import Scene, SceneConfig, SimConfig, _convex_hull_area
 
 
 @pytest.fixture(scope="module")
@@ -69,7 +69,6 @@ def test_both_cameras_see_the_cubes_from_different_viewpoints(scene):
     assert cols_left > cols_right + 1  # disparity: the left camera sees it further right
     red = (left[..., 0] > 150) & (left[..., 1] < 80) & (left[..., 2] < 80)
     assert red[seg_left == red_body].mean() > 0.5  # the segmented pixels are the red cube's colour
-    assert CUBE_COLOURS["red"][0] > 0.5
 
 
 def test_hidden_cube_has_zero_visibility(scene):

@@ -1,6 +1,7 @@
 import subprocess
 import sys
 
+import numpy as np
 import optuna
 import pytest
 import yaml
@@ -47,9 +48,17 @@ def test_sweep_logs_parent_and_child_runs_reports_to_the_pruner_and_resumes(tiny
     assert summary["trials"]["COMPLETE"] + summary["trials"]["PRUNED"] == 3
     for t in trials:
         assert set(t.params) == {"loss.alpha", "optim.lr"} and 0.5 <= t.params["loss.alpha"] <= 2.0
-        # Every epoch reports to the pruner; a pruned trial stops at the epoch it was pruned.
-        expected = [0, 1] if t.state == TrialState.COMPLETE else [0]
-        assert sorted(t.intermediate_values) == expected
+        # Every epoch reports to the pruner, in order; a pruned trial stops at the epoch it was pruned,
+        # where its best value so far was worse than the median of the trials completed before it.
+        steps = sorted(t.intermediate_values)
+        assert steps == list(range(len(steps))) and len(steps) <= 2
+        if t.state == TrialState.COMPLETE:
+            assert len(steps) == 2
+        else:
+            earlier = [
+                u.intermediate_values[steps[-1]] for u in trials[: t.number] if u.state == TrialState.COMPLETE
+            ]
+            assert min(t.intermediate_values.values()) > np.median(earlier)
     client = MlflowClient(f"sqlite:///{tmp_path}/runs/mlflow.db")
     parent = summary["mlflow_parent_run_id"]
     assert parent == study.user_attrs["mlflow_parent_run_id"]
@@ -192,6 +201,9 @@ def test_compare_trains_and_evaluates_both_modes_of_both_heads(tiny_store, tmp_p
     assert all(client.get_run(r["run_id"]).data.tags["mlflow.parentRunId"] == parent for r in rows)
     assert all(r["shadow_cosine_mean"] is not None for r in rows)  # the learned models' shadow diagnostics
     assert "thesis-stereo/val_mse_dV" in client.get_run(parent).data.metrics
+    for head in ("thesis", "grasp"):  # the two modes of a head differ in data.mode alone
+        stereo, mono = (client.get_run(r["run_id"]).data.params for r in rows if r["head"] == head)
+        assert {k for k in stereo.keys() | mono.keys() if stereo.get(k) != mono.get(k)} == {"data.mode"}
     # The same command again reports the finished training runs instead of retraining them.
     again = subprocess.run(command, capture_output=True, text=True, timeout=600)
     assert again.returncode == 0, again.stderr
@@ -199,3 +211,49 @@ def test_compare_trains_and_evaluates_both_modes_of_both_heads(tiny_store, tmp_p
     assert [r["run_id"] for r in rerun] == [r["run_id"] for r in rows]
     assert all(len(client.get_metric_history(r["run_id"], "val/mse_dV")) == 1 for r in rows)
     assert [r["reach_rate"] for r in rerun] == [r["reach_rate"] for r in rows]
+
+
+def test_compare_reports_mean_and_spread_over_seeds(tmp_path):
+    from clfnet.compare import write_report
+    from clfnet.tracking import Tracking
+
+    tracking = Tracking(f"sqlite:///{tmp_path}/mlflow.db")
+    rows = []
+    for seed, (mse, reach) in enumerate([(1.0, 0.25), (3.0, 0.75)]):
+        run = tracking.start("test-compare", f"seed{seed}")
+        row = {
+            "variant": "grasp-stereo",
+            "head": "grasp",
+            "mode": "stereo",
+            "seed": seed,
+            "run_id": run,
+            "train_s": 10.0 + seed,
+            "inference_hz": 50.0,
+            "loop_hz": 20.0,
+            "reach_rate": reach,
+        }
+        rows.append(
+            {
+                **{
+                    k: None
+                    for k in (
+                        "val/mse_V",
+                        "val/cosine",
+                        "val/descent_fraction",
+                        "grasp_rate",
+                        "V_decrease_fraction",
+                        "shadow_cosine_mean",
+                        "shadow_target_error_median_m",
+                    )
+                },
+                **row,
+                "val/mse_dV": mse,
+            }
+        )
+    (tmp_path / "report").mkdir()
+    result = write_report(rows, tmp_path / "report", tracking, "test-compare", ["a.yaml"], 5)
+    lines = result["report"].splitlines()
+    assert "| val/mse_dV | 2 ± 1.4 |" in lines  # mean 2, sample standard deviation sqrt(2)
+    assert "| reach_rate | 0.5 ± 0.35 |" in lines and "| val/cosine | - |" in lines
+    metrics = tracking.client.get_run(result["mlflow_parent_run_id"]).data.metrics
+    assert metrics["grasp-stereo/val_mse_dV"] == 2.0 and metrics["grasp-stereo/reach_rate"] == 0.5

@@ -1,5 +1,6 @@
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -161,7 +162,7 @@ def test_fit_tracks_metrics_params_per_sample_tables_and_resumes(tiny_store, tmp
     assert params["dataset.config_hash"] == zarr.open_group(tiny_store, mode="r").attrs["config_hash"]
     assert params["backbone_init"] == "random" and params["device"] == "cpu"
     assert params["loss.beta"] == "6.0" and params["dataset.val_samples"] == "5"
-    assert len(params["git_commit"]) >= 7
+    assert re.fullmatch(r"[0-9a-f]{40}(-dirty)?", params["git_commit"]), params["git_commit"]  # not "unknown"
     table = per_sample_table(client, first.run_id, 0)
     assert sorted(table["index"]) == list(range(7, 12))
     for col in (
