@@ -80,6 +80,14 @@ def git_commit() -> str:
     return sha.stdout.strip() + ("-dirty" if dirty.stdout.strip() else "")
 
 
+def unreachable(err: BaseException) -> bool:
+    """Whether ``err`` is the tracking server not answering (MLflow's REST client reports a failed
+    request, after its retries, as ``API request to ... failed``)."""
+    from mlflow.exceptions import MlflowException
+
+    return isinstance(err, MlflowException) and "API request to" in str(err)
+
+
 class Tracking:
     """One tracking store (checked once) and the runs clfnet starts in it."""
 

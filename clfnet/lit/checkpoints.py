@@ -146,7 +146,9 @@ class InterruptCheckpoint(pl.Callback):
     """Ctrl-C or SIGTERM (Lightning turns it into ``SIGTERMException`` at the next batch): ``last.ckpt``
     of where training is, mid-epoch included, so that rerunning the command resumes from there.
     Written beside and renamed into place: a second signal cannot leave a half-written file. An
-    error is not a stop: its state may be what went wrong, and the last epoch's checkpoint stays."""
+    error is not a stop: its state may be what went wrong, and the last epoch's checkpoint stays.
+    (A tracking server that stops answering fails the logging of an epoch's metrics; the epoch's
+    ``last.ckpt`` is written before them, so the rerun trains that epoch again and logs it.)"""
 
     def __init__(self, run_dir: Path):
         self.path = Path(run_dir) / LAST

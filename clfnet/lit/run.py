@@ -42,7 +42,7 @@ from clfnet.lit.checkpoints import (
     write_record,
 )
 from clfnet.locks import exclusive
-from clfnet.tracking import DEFAULT_ROOT, Tracking, flatten, git_commit, resolve_tracking_uri
+from clfnet.tracking import DEFAULT_ROOT, Tracking, flatten, git_commit, resolve_tracking_uri, unreachable
 
 
 @dataclass
@@ -371,9 +371,18 @@ def _fit(
     try:
         trainer.fit(module, datamodule=datamodule, ckpt_path=str(last) if resume else None)
     except BaseException as err:
-        if trainer.is_global_zero:  # Lightning turns Ctrl-C into SystemExit(1) after a clean shutdown
+        lost = unreachable(err)
+        if (
+            trainer.is_global_zero and not lost
+        ):  # Lightning turns Ctrl-C into SystemExit(1) after a clean shutdown
             killed = isinstance(err, KeyboardInterrupt | SystemExit)
             logger.experiment.set_terminated(logger.run_id, status="KILLED" if killed else "FAILED")
+        if lost:  # the MLflow run stays RUNNING: the rerun logs into it again
+            raise RuntimeError(
+                f"the MLflow tracking server {uri} stopped answering during training; the checkpoint of "
+                f"the last epoch it logged is {run_dir / LAST}: run the same command once the server is "
+                f"back to resume in the same MLflow run {logger.run_id}"
+            ) from None
         if isinstance(err, StoreError):  # from a DataLoader worker: its traceback is in the message
             raise StoreError(
                 str(err).strip().splitlines()[-1].removeprefix(f"{StoreError.__module__}.StoreError: ")
