@@ -42,7 +42,15 @@ from clfnet.lit.checkpoints import (
     write_record,
 )
 from clfnet.locks import exclusive
-from clfnet.tracking import DEFAULT_ROOT, Tracking, flatten, git_commit, resolve_tracking_uri, unreachable
+from clfnet.tracking import (
+    DEFAULT_ROOT,
+    Tracking,
+    check_tracking,
+    flatten,
+    git_commit,
+    resolve_tracking_uri,
+    unreachable,
+)
 
 
 @dataclass
@@ -322,19 +330,6 @@ def fit(config: TrainConfig, extra_callbacks: list | None = None) -> FitResult:
     ``extra_callbacks`` join Lightning's. A second fit of the same run while one trains is refused."""
     datamodule = ClfDataModule(config.data)  # checks the dataset before anything is logged
     run_dir = choose_run_dir(config, datamodule.fingerprint["config_hash"])
-    first = int(os.environ.get("LOCAL_RANK", "0")) == 0 and int(os.environ.get("NODE_RANK", "0")) == 0
-    lock = run_dir.with_name(f".{run_dir.name}.lock")  # the DDP processes Lightning starts share rank 0's
-    with exclusive(lock, f"run {run_dir.name}") if first else contextlib.nullcontext():
-        return _fit(config, datamodule, run_dir, extra_callbacks)
-
-
-def _fit(
-    config: TrainConfig, datamodule: ClfDataModule, run_dir: Path, extra_callbacks: list | None
-) -> FitResult:
-    from lightning.pytorch.callbacks import LearningRateMonitor
-    from lightning.pytorch.trainer.states import TrainerStatus
-    from lightning.pytorch.utilities import rank_zero_only
-
     record, last = read_record(run_dir), run_dir / LAST
     resume = last.is_file()
     if resume:
@@ -342,7 +337,22 @@ def _fit(
     if record.get("finished") and config.trainer.max_epochs <= record["finished"]["max_epochs"]:
         return _finished_result(run_dir, record)
     pl.seed_everything(config.trainer.seed, workers=True, verbose=False)
-    module = build_module(config, datamodule)
+    module = build_module(config, datamodule)  # checks the model config: nothing is written before
+    check_tracking(tracking_uri(config))  # a server that does not answer: refused before anything is written
+    first = int(os.environ.get("LOCAL_RANK", "0")) == 0 and int(os.environ.get("NODE_RANK", "0")) == 0
+    with exclusive(run_dir / ".lock", f"run {run_dir.name}") if first else contextlib.nullcontext():
+        return _train(config, datamodule, module, run_dir, record, resume, extra_callbacks)
+
+
+def _train(
+    config: TrainConfig, datamodule, module, run_dir: Path, record: dict, resume: bool, extra_callbacks
+):
+    """The part of :func:`fit` that writes: the run record, the MLflow run, the checkpoints."""
+    from lightning.pytorch.callbacks import LearningRateMonitor
+    from lightning.pytorch.trainer.states import TrainerStatus
+    from lightning.pytorch.utilities import rank_zero_only
+
+    last = run_dir / LAST
     uri = tracking_uri(config)
     run_id = record.get("mlflow_run_id", config.run.run_id) if resume else config.run.run_id
     logger = make_logger(config, uri, run_id, run_dir.name)
