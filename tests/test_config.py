@@ -104,6 +104,16 @@ BAD_INPUTS = [
     (["compare", "--config", "configs/cpu.yaml", "--set", "data.batch_size=many"], "data.batch_size"),
     (["generate", "--out", "x.zarr", "--config", "BAD_DATASET"], "sampling.sigma must be a number"),
     (["info", "missing.zarr"], "no dataset at missing.zarr"),
+    (["show", "missing.zarr", "--index", "0", "--out", "x.png"], "no dataset at missing.zarr"),
+    (["verify", "missing.zarr"], "no dataset at missing.zarr"),
+    (["export-hdf5", "missing.zarr", "x.h5"], "no dataset at missing.zarr"),
+    (["import-hdf5", "missing.h5", "x.zarr"], "no HDF5 file at missing.h5"),
+    (["inspect", "../x"], "is not an MLflow run id"),
+    (["evaluate", "--controller", "learned"], "needs --checkpoint"),
+    (["evaluate", "--controller", "learned", "--checkpoint", "missing.ckpt"], "no checkpoint at missing.ckpt"),
+    (["sweep", "--workers", "0"], "workers must be at least 1"),
+    (["generate", "--out", "x.zarr", "--samples", "0"], "samples must be a positive integer"),
+    (["generate", "--out", "x.zarr", "--samples", "4", "--shard", "3/2"], "shard"),
 ]
 
 
