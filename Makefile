@@ -103,9 +103,14 @@ compare: data-learn
 sweep-ui: $(STAMP)
 	$(VENV)/bin/optuna-dashboard runs/optuna/journal.log --host 127.0.0.1 --port 8080
 
-# The MLflow UI over the embedded store, on this machine only.
+# The MLflow UI over the embedded store written last (runs/mlflow.db, or the demo's
+# runs/demo/mlflow.db; UI_DB= picks one), on this machine only, with MLflow's background job runner
+# off (by default it starts 9 job workers, about 2.2 GB, for features clfnet does not use).
+UI_DB ?= $(firstword $(shell ls -t runs/mlflow.db runs/demo/mlflow.db 2>/dev/null) runs/mlflow.db)
 ui: $(STAMP)
-	$(VENV)/bin/mlflow ui --backend-store-uri sqlite:///$(CURDIR)/runs/mlflow.db --host 127.0.0.1 --port 5000
+	@echo "MLflow UI over $(UI_DB): http://127.0.0.1:5000"
+	MLFLOW_SERVER_ENABLE_JOB_EXECUTION=false $(VENV)/bin/mlflow ui \
+		--backend-store-uri sqlite:///$(abspath $(UI_DB)) --host 127.0.0.1 --port 5000
 
 # The main job on an embedded default: a small dataset, its summary, a few CPU epochs of training,
 # then the oracle and the model just trained in a few closed-loop episodes. Starts afresh every

@@ -169,8 +169,11 @@ def _table_html(df: pd.DataFrame) -> str:
     return df.to_html(float_format=lambda v: f"{v:.4g}", border=0, classes="t")
 
 
-def build_report(tables: pd.DataFrame, params: dict, run_id: str, k: int = 20, strip: int = 8) -> str:
-    """The HTML report (a string, images inlined)."""
+def build_report(
+    tables: pd.DataFrame, params: dict, run_id: str, k: int = 20, strip: int = 8
+) -> tuple[str, str | None]:
+    """The HTML report (a string, images inlined) and the image strip of the worst samples (a
+    base64 PNG, None without the dataset)."""
     last_epoch = int(tables["epoch"].max())
     last = tables[tables["epoch"] == last_epoch]
     outliers = persistent_outliers(tables, k)
@@ -212,22 +215,29 @@ def build_report(tables: pd.DataFrame, params: dict, run_id: str, k: int = 20, s
         )
     parts.append(_table_html(worst_rows.set_index("index")))
     parts.append("</body></html>")
-    return "\n".join(parts)
+    return "\n".join(parts), strip_png
 
 
 def inspect_run(run_id: str, tracking_uri: str, out: str | Path, k: int = 20, log: bool = True) -> Path:
-    """Write the report of ``run_id`` to ``out`` and (``log``) attach it to the run."""
+    """Write the report of ``run_id`` to ``out`` and (``log``) attach it to the run, where the
+    MLflow UI shows it: ``report/per_sample_report.html`` and ``report/worst_samples.png``."""
     if not re.fullmatch(r"[A-Za-z0-9_-]{1,64}", run_id):  # it names the default output file too
         raise ValueError(f"{run_id!r} is not an MLflow run id (letters, digits, - and _ only)")
     tables, params = load_tables(run_id, tracking_uri)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(build_report(tables, params, run_id, k))
+    text, strip_png = build_report(tables, params, run_id, k)
+    out.write_text(text)
     if log:
         import mlflow
 
         with tempfile.TemporaryDirectory() as tmp:
             path = Path(tmp) / "per_sample_report.html"
             path.write_bytes(out.read_bytes())
-            mlflow.MlflowClient(tracking_uri).log_artifact(run_id, str(path), "report")
+            client = mlflow.MlflowClient(tracking_uri)
+            client.log_artifact(run_id, str(path), "report")
+            if strip_png:
+                png = Path(tmp) / "worst_samples.png"
+                png.write_bytes(base64.b64decode(strip_png))
+                client.log_artifact(run_id, str(png), "report")
     return out

@@ -355,6 +355,38 @@ def sweep(
     return report(config, storage_url, name, uri)
 
 
+def sweep_markdown(summary: dict, importance_rows: list[str]) -> str:
+    """The parent run's ``report.md``: the study, its trials by state, the best trial, importances."""
+    states = ", ".join(f"{n} {state.lower()}" for state, n in summary["trials"].items() if n)
+    lines = [
+        f"# Sweep {summary['study']}",
+        "",
+        f"Objective `{summary['objective']}` ({summary['direction']}); "
+        f"trials: {states}; storage `{summary['storage']}`.",
+        "",
+    ]
+    if "best_value" in summary:
+        lines += [
+            f"Best: {summary['best_value']:.4g} (trial {summary['best_trial']}, MLflow run "
+            f"{summary['best_mlflow_run_id']}).",
+            "",
+            "| parameter | best value |",
+            "|---|---|",
+        ]
+        lines += [f"| {k} | {v:.4g} |" for k, v in summary["best_params"].items()]
+    else:
+        lines.append("No trial completed: see the failed trials' runs.")
+    lines += [
+        "",
+        "## Parameter importance (fANOVA)",
+        "",
+        *importance_rows,
+        "",
+        "`history.png`: the objective per trial; `importance.png`: the importances; `trials.csv`: every trial.",
+    ]
+    return "\n".join(lines) + "\n"
+
+
 def report(config: SweepConfig, storage_url: str, name: str, uri: str) -> dict:
     """Best params, parameter importances and the optimisation history, logged to the parent run."""
     import matplotlib
@@ -396,11 +428,15 @@ def report(config: SweepConfig, storage_url: str, name: str, uri: str) -> dict:
             f"| {k} | {v:.3f} |" for k, v in importance.items()
         ]
         (out / "importance.md").write_text("\n".join(rows) + "\n")
+        (out / "report.md").write_text(sweep_markdown(summary, rows))  # what the MLflow UI shows first
         study.trials_dataframe().to_csv(out / "trials.csv", index=False)
-        if complete:
-            ax = optuna.visualization.matplotlib.plot_optimization_history(study)
+        plots = {"history.png": optuna.visualization.matplotlib.plot_optimization_history}
+        if importance:
+            plots["importance.png"] = optuna.visualization.matplotlib.plot_param_importances
+        for name, plot in plots.items() if complete else ():
+            ax = plot(study)
             ax.figure.tight_layout()
-            ax.figure.savefig(out / "history.png", dpi=110)
+            ax.figure.savefig(out / name, dpi=110)
             plt.close(ax.figure)
         if parent:
             tracking.client.log_artifacts(parent, str(out))

@@ -110,7 +110,10 @@ BAD_INPUTS = [
     (["import-hdf5", "missing.h5", "x.zarr"], "no HDF5 file at missing.h5"),
     (["inspect", "../x"], "is not an MLflow run id"),
     (["evaluate", "--controller", "learned"], "needs --checkpoint"),
-    (["evaluate", "--controller", "learned", "--checkpoint", "missing.ckpt"], "no checkpoint at missing.ckpt"),
+    (
+        ["evaluate", "--controller", "learned", "--checkpoint", "missing.ckpt"],
+        "no checkpoint at missing.ckpt",
+    ),
     (["sweep", "--workers", "0"], "workers must be at least 1"),
     (["generate", "--out", "x.zarr", "--samples", "0"], "samples must be a positive integer"),
     (["generate", "--out", "x.zarr", "--samples", "4", "--shard", "3/2"], "shard"),

@@ -73,6 +73,40 @@ def tiny_run(tiny_store, tmp_path_factory):
 
 
 @pytest.mark.slow
+def test_fit_ends_with_the_report_tables_and_worst_samples_in_its_run(tiny_run, tmp_path):
+    # (defined before the inspect test, which logs the report again: this checks what fit alone did)
+    run_id, uri, _ = tiny_run
+    client = mlflow.MlflowClient(uri)
+    names = {a.path for a in client.list_artifacts(run_id, "report")}
+    assert names == {"report/per_sample_report.html", "report/worst_samples.png"}
+    local = client.download_artifacts(run_id, "report", str(tmp_path))
+    assert "Persistent outliers" in (Path(local) / "per_sample_report.html").read_text()
+    from PIL import Image
+
+    assert Image.open(Path(local) / "worst_samples.png").size[0] > 100  # a real picture
+    tables = {a.path for a in client.list_artifacts(run_id, "per_sample")}
+    assert {f"per_sample/epoch_{e:03d}.json" for e in range(3)} <= tables  # MLflow's table format
+    experiment = client.get_run(run_id).info.experiment_id
+    table = client.load_table(experiment, "per_sample/epoch_002.json", run_ids=[run_id])
+    parquet = pd.read_parquet(
+        client.download_artifacts(run_id, "per_sample/epoch_002.parquet", str(tmp_path))
+    )
+    assert sorted(table["index"]) == sorted(parquet["index"]) and set(table.columns) >= set(parquet.columns)
+    worst = [int(i) for i in client.get_run(run_id).data.tags["worst_val_samples"].split(",")]
+    assert worst == list(parquet.nlargest(2, "loss")["index"])
+
+
+def test_a_report_that_cannot_be_built_only_warns(tmp_path):
+    from clfnet.lit.run import log_report
+    from clfnet.tracking import Tracking
+
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    run_id = Tracking(uri).start("test", "no-tables")  # a run that logged no per-sample table
+    with pytest.warns(UserWarning, match=f"report of run {run_id} was not built.*clfnet inspect {run_id}"):
+        log_report(run_id, uri, tmp_path, k=2)
+
+
+@pytest.mark.slow
 def test_inspect_writes_the_report_and_logs_it_to_the_run(tiny_run, tmp_path):
     run_id, uri, _ = tiny_run
     out = inspect_run(run_id, uri, tmp_path / "report.html", k=2)
@@ -81,7 +115,7 @@ def test_inspect_writes_the_report_and_logs_it_to_the_run(tiny_run, tmp_path):
         assert anchor in page, anchor
     assert len(re.findall(r"data:image/png;base64,", page)) == 3
     names = [a.path for a in mlflow.MlflowClient(uri).list_artifacts(run_id, "report")]
-    assert names == ["report/per_sample_report.html"]
+    assert names == ["report/per_sample_report.html", "report/worst_samples.png"]
     result = subprocess.run(
         [sys.executable, "-m", "clfnet", "inspect", "0123456789abcdef", "--tracking-uri", uri, "--no-log"],
         capture_output=True,

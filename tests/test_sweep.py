@@ -1,5 +1,6 @@
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import optuna
@@ -77,7 +78,10 @@ def test_sweep_logs_parent_and_child_runs_reports_to_the_pruner_and_resumes(tiny
         )
     assert summary["best_value"] == min(t.value for t in complete)
     names = {a.path for a in client.list_artifacts(parent)}
-    assert {"best_params.json", "importance.md", "trials.csv", "history.png"} <= names
+    assert {"best_params.json", "importance.md", "trials.csv", "history.png", "report.md"} <= names
+    assert ("importance.png" in names) == bool(summary["importance"])
+    report = (Path(client.download_artifacts(parent, "report.md", str(tmp_path)))).read_text()
+    assert f"Best: {summary['best_value']:.4g} (trial {summary['best_trial']}" in report
     # The same command again: the study is complete, nothing runs; a larger budget resumes it.
     assert sum(sweep(config)["trials"].values()) == 3
     more = load_sweep(write_sweep(tmp_path, tiny_store), {"trials": 4})
@@ -203,7 +207,8 @@ def test_compare_trains_and_evaluates_both_modes_of_both_heads(tiny_store, tmp_p
     assert "thesis-stereo/val_mse_dV" in client.get_run(parent).data.metrics
     for head in ("thesis", "grasp"):  # the two modes of a head differ in data.mode alone
         stereo, mono = (client.get_run(r["run_id"]).data.params for r in rows if r["head"] == head)
-        assert {k for k in stereo.keys() | mono.keys() if stereo.get(k) != mono.get(k)} == {"data.mode"}
+        differ = {k for k in stereo.keys() | mono.keys() if stereo.get(k) != mono.get(k)}
+        assert differ == {"data.mode", "mode"}  # mode: the LightningModule's own copy of data.mode
     # The same command again reports the finished training runs instead of retraining them.
     again = subprocess.run(command, capture_output=True, text=True, timeout=600)
     assert again.returncode == 0, again.stderr

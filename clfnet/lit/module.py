@@ -248,6 +248,8 @@ class ClfLitModule(pl.LightningModule):
             ):
                 for path in (table_path, worst_path):
                     logger.experiment.log_artifact(logger.run_id, str(path), artifact_path="per_sample")
+                # MLflow's own table format too: the UI sorts, filters and compares it across runs.
+                logger.experiment.log_table(logger.run_id, table, f"per_sample/epoch_{epoch:03d}.json")
                 worst_ids = ",".join(str(int(i)) for i in worst["index"])
                 logger.experiment.set_tag(logger.run_id, "worst_val_samples", worst_ids)
             else:

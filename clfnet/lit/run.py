@@ -21,6 +21,7 @@ import hashlib
 import json
 import os
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -325,6 +326,22 @@ def run_params(config: TrainConfig, datamodule: ClfDataModule, module, trainer: 
     return {k: ("None" if v is None else v) for k, v in record.items()}
 
 
+def log_report(run_id: str, uri: str, run_dir: Path, k: int) -> None:
+    """The per-sample report of a finished run into the run, where the MLflow UI shows it
+    (``report/per_sample_report.html``, ``report/worst_samples.png``). A failure only warns: the
+    training is done, and ``clfnet inspect RUN_ID`` builds the report later."""
+    from clfnet.report import inspect_run
+
+    try:
+        inspect_run(run_id, uri, run_dir / "per_sample_report.html", k)
+    except Exception as err:
+        warnings.warn(
+            f"the per-sample report of run {run_id} was not built ({type(err).__name__}: {err}); "
+            f"`clfnet inspect {run_id}` builds it later",
+            stacklevel=2,
+        )
+
+
 def fit(config: TrainConfig, extra_callbacks: list | None = None) -> FitResult:
     """Train, resume or report the run of ``config`` (see the module's docstring);
     ``extra_callbacks`` join Lightning's. A second fit of the same run while one trains is refused."""
@@ -410,6 +427,8 @@ def _train(
         epochs=trainer.current_epoch,
     )
     result.metrics = {k: float(v) for k, v in trainer.callback_metrics.items() if v.numel() == 1}
+    if trainer.is_global_zero and trainer.state.status == TrainerStatus.FINISHED and not config.overfit:
+        log_report(logger.run_id, uri, run_dir, config.run.top_k)
     if trainer.is_global_zero and trainer.state.status == TrainerStatus.FINISHED:
         finished = {
             "epochs": result.epochs,

@@ -1,0 +1,78 @@
+"""Both UIs in a real browser (issue 15): the MLflow UI (as ``make ui`` runs it) shows a training
+run's per-sample report, its worst-samples picture and its per-sample tables without any other
+command; optuna-dashboard (as ``make sweep-ui`` runs it) shows a sweep's study and trials. Servers on
+127.0.0.1 started and stopped here, headless Chromium over the DevTools protocol, waits bounded."""
+
+import pytest
+from browser import BIN, CHROMIUM, Browser, Server, mlflow_ui
+from conftest import tiny_train_config
+
+pytestmark = [
+    pytest.mark.slow,
+    pytest.mark.skipif(CHROMIUM is None, reason="Chromium is not installed here (.ci/run installs it)"),
+]
+
+
+@pytest.fixture
+def browser():
+    b = Browser()
+    yield b
+    b.close()
+
+
+def test_the_mlflow_ui_shows_a_fit_s_report_and_tables(browser, tiny_store, tmp_path):
+    from mlflow import MlflowClient
+
+    from clfnet.lit.run import fit, load_config
+
+    db = tmp_path / "mlflow.db"
+    cfg = tiny_train_config(
+        tiny_store, tmp_path / "runs", trainer={"max_epochs": 3}, run={"tracking_uri": f"sqlite:///{db}"}
+    )
+    run_id = fit(load_config(overrides=cfg)).run_id  # and nothing else: fit logs the report itself
+    experiment = MlflowClient(f"sqlite:///{db}").get_run(run_id).info.experiment_id
+    server = mlflow_ui(db, tmp_path / "ui.log").start()
+    try:
+        run_page = f"{server.url}/#/experiments/{experiment}/runs/{run_id}/artifacts"
+        browser.goto(f"{run_page}/report/per_sample_report.html")
+        # The report, previewed in the UI's sandboxed iframe: its three figures decoded.
+        decoded = browser.wait_for(
+            "document.title === 'clfnet per-sample report' && document.images.length === 3 && "
+            "[...document.images].every(i => i.complete && i.naturalWidth > 0) && document.images.length",
+            frames=True,
+        )
+        assert decoded == 3
+        browser.wait_for(
+            "['per_sample_report.html', 'worst_samples.png', 'per_sample']"
+            ".every(name => document.body.innerText.includes(name))"
+        )
+        shot = browser.screenshot(tmp_path / "mlflow-ui-report.png")
+        assert shot.stat().st_size > 20_000  # a rendered page, not a blank one
+        # The per-sample table of the last epoch, in MLflow's table format, shown by the UI.
+        browser.goto(f"{run_page}/per_sample/epoch_002.json")
+        browser.wait_for(
+            "document.body.innerText.includes('epoch_002.json') && "
+            "document.body.innerText.includes('target_visibility')"
+        )
+        browser.screenshot(tmp_path / "mlflow-ui-table.png")
+    finally:
+        server.stop()
+
+
+def test_optuna_dashboard_shows_the_sweep_and_its_trials(browser, tiny_store, tmp_path):
+    from test_sweep import write_sweep
+
+    from clfnet.sweep import load_sweep, sweep
+
+    summary = sweep(load_sweep(write_sweep(tmp_path, tiny_store), {"trials": 2, "pruner": "none"}))
+    journal = summary["storage"]
+    command = [str(BIN / "optuna-dashboard"), journal, "--host", "127.0.0.1"]  # as make sweep-ui runs it
+    server = Server(command, tmp_path / "dashboard.log", health="/api/studies").start()
+    try:
+        browser.goto(f"{server.url}/dashboard")
+        browser.wait_for("document.body.innerText.includes('tiny')")
+        browser.goto(f"{server.url}/dashboard/studies/0/trials")
+        browser.wait_for("['2 Trials', 'Trial 0', 'Trial 1'].every(t => document.body.innerText.includes(t))")
+        assert browser.screenshot(tmp_path / "optuna-dashboard.png").stat().st_size > 10_000
+    finally:
+        server.stop()
