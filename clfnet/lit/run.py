@@ -1,16 +1,20 @@
 """Training runs: a YAML config, an MLflow-tracked Lightning fit that resumes, the overfit check.
 
-``fit(config)`` validates everything first (dataset, tracking server, checkpoint), so a bad
-input fails before anything is written to the tracking store. A run's name is derived from its
-config unless given, and what running the same command again does depends on how the run ended:
+``fit(config)`` validates everything first (dataset, model config, tracking server,
+checkpoint), so a bad input fails before anything is written. While it trains, it holds its run
+folder's lock: a second fit of the same run is refused. A run's name is derived from its config
+unless given, and what running the same command again does depends on how the run ended:
 
-- interrupted (Ctrl-C, a crash, a killed job): it resumes from its ``last.ckpt``, written at the
-  end of every epoch, and logs into the same MLflow run;
+- interrupted (Ctrl-C, SIGTERM, a crash, a killed job, a tracking server that stopped answering):
+  it resumes from its ``last.ckpt`` (written at the end of every epoch, and on Ctrl-C or SIGTERM
+  where training stopped) and logs into the same MLflow run;
 - finished: nothing is trained; :class:`FitResult` (``already_finished``) reports the run, its
   final metrics and checkpoints. A config that asks for more epochs than it ran continues it;
 - ``run.fresh`` (``clfnet fit --fresh``): a new MLflow run in a new checkpoint folder
   (``<name>-r2``, ``-r3``, ...); the earlier runs are left as they are. A rerun then concerns the
   newest folder.
+
+A finished fit ends by logging its per-sample report into its MLflow run (:func:`log_report`).
 """
 
 from __future__ import annotations
