@@ -457,6 +457,10 @@ def quiet_libraries() -> None:
     own use of a torch API that torch deprecated)."""
     logging.getLogger("lightning.pytorch.utilities.rank_zero").setLevel(logging.WARNING)
     logging.getLogger("mlflow.store.db.utils").setLevel(logging.WARNING)
+    # A chunk that fails to decode aborts zarr's other reads of the call: at exit asyncio reports
+    # each as a pending task destroyed, after the command has said what failed in its one line.
+    logging.getLogger("asyncio").setLevel(logging.CRITICAL)
+    warnings.filterwarnings("ignore", message=r"coroutine .* was never awaited")
     warnings.filterwarnings("ignore", message=r"Checkpoint directory .* exists and is not empty")
     warnings.filterwarnings("ignore", message=r".*isinstance\(treespec, LeafSpec\)` is deprecated")
 

@@ -75,16 +75,18 @@ def test_a_second_fit_of_a_training_run_is_refused(tiny_store, tmp_path):
     first = start(cmd)
     wait_for(lambda: (run_dir / "last.ckpt").is_file(), first)
     assert f"run {run_dir.name} is in use" in refused(cmd, first)
+    assert first.poll() is None, "the first fit ended before it was stopped: make it longer"
     first.send_signal(signal.SIGINT)
-    assert first.wait(timeout=120) == 130
+    assert first.wait(timeout=120) == 130, first.stderr.read()[-3000:]
 
 
 def test_a_second_evaluation_into_the_same_folder_is_refused(tmp_path):
     out = tmp_path / "eval"
-    args = "evaluate --controller oracle --episodes 40 --record 0 --no-mlflow --quiet --set time_limit=2.0"
+    args = "evaluate --controller oracle --episodes 400 --record 0 --no-mlflow --quiet --set time_limit=2.0"
     cmd = [sys.executable, "-m", "clfnet", *args.split(), "--out", str(out)]
     first = start(cmd)
     wait_for(lambda: any(out.glob("*/episodes.jsonl")), first)
     assert "the evaluation in" in refused(cmd, first)
+    assert first.poll() is None, "the first evaluation ended before it was stopped: make it longer"
     first.send_signal(signal.SIGINT)
     assert first.wait(timeout=120) == 130 and "interrupted; run the same command" in first.stderr.read()
