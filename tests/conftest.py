@@ -1,6 +1,13 @@
+import signal
+
 import numpy as np
 import pytest
 import torch
+
+# A test run started in the background of a non-interactive shell inherits SIGINT ignored, and so
+# would every process it starts (an ignored signal stays ignored across exec): the tests that stop
+# a real process with Ctrl-C need it delivered.
+signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 @pytest.fixture
