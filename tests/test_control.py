@@ -347,20 +347,13 @@ def test_evaluating_rewritten_weights_under_the_same_path_is_refused(tiny_checkp
 def test_the_loop_feeds_the_network_exactly_what_validation_does(tiny_checkpoint, tiny_store):
     import torch
     import zarr
+    from test_training import data_config
 
     from clfnet.control.episode import Observation
-    from clfnet.data.augment import AugmentConfig
-    from clfnet.data.datamodule import ClfDataModule, DataConfig
+    from clfnet.data.datamodule import ClfDataModule
 
     controller = LearnedController.load(tiny_checkpoint.last_checkpoint)
-    data = DataConfig(
-        path=str(tiny_store),
-        val_fraction=5 / 12,
-        batch_size=1,
-        num_workers=0,
-        augment_config=AugmentConfig(size=32),
-    )  # the checkpoint's training data config
-    datamodule = ClfDataModule(data)
+    datamodule = ClfDataModule(data_config(tiny_store, batch_size=1))  # the checkpoint's data config
     datamodule.setup("fit")
     batch = datamodule.on_after_batch_transfer(next(iter(datamodule.val_dataloader())), 0)
     with torch.inference_mode():

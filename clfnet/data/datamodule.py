@@ -46,11 +46,10 @@ class ClfDataset(Dataset):
         if self._labels is None or self._pid != os.getpid():  # a fresh handle in every worker
             group = store_mod.open_store(self.path)
             self._labels = {
-                key: store_mod.read(group, name, slice(None), self.path) for name, key in LABELS.items()
+                key: store_mod.read(group[name], slice(None), self.path) for name, key in LABELS.items()
             }
-            self._group = group
             self._images = {
-                v: store_mod.read(group, v, slice(None), self.path) if self.in_memory else group[v]
+                v: store_mod.read(group[v], slice(None), self.path) if self.in_memory else group[v]
                 for v in self.views
             }
             self._pid = os.getpid()
@@ -63,12 +62,12 @@ class ClfDataset(Dataset):
         images = self._open()
         index = int(self.indices[i])
         if self.views:
-            if self.in_memory:
-                pixels = torch.from_numpy(np.stack([images[v][index] for v in self.views]))
-            else:
-                pixels = torch.from_numpy(
-                    np.stack([store_mod.read(self._group, v, index, self.path) for v in self.views])
-                )
+            # numpy arrays in memory, else the zarr arrays opened once per worker (decoded here)
+            views = [
+                images[v][index] if self.in_memory else store_mod.read(images[v], index, self.path)
+                for v in self.views
+            ]
+            pixels = torch.from_numpy(np.stack(views))
         else:  # true-state perception: no image is read
             pixels = torch.zeros(0, dtype=torch.uint8)
         item = {"index": index, "images": pixels}

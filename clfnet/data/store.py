@@ -264,13 +264,13 @@ def mark_unfinished(group: zarr.Group, blocks) -> None:
             group["done"][b * size : (b + 1) * size] = False
 
 
-def read(group: zarr.Group, name: str, selection, path: str | os.PathLike = ""):
-    """``group[name][selection]``; a chunk that does not decode is one StoreError naming the array."""
+def read(array: zarr.Array, selection, path: str | os.PathLike = ""):
+    """``array[selection]``; a chunk that does not decode is one StoreError naming the array."""
     try:
-        return group[name][selection]
+        return array[selection]
     except Exception as err:
         raise StoreError(
-            f"{path or 'the dataset'}: {name} does not decode ({type(err).__name__}: {err}); "
+            f"{path or 'the dataset'}: {array.basename} does not decode ({type(err).__name__}: {err}); "
             f"`clfnet verify --full {path}` names the damaged blocks"
         ) from None
 

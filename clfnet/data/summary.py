@@ -58,7 +58,7 @@ def summary(path: str | os.PathLike) -> str:
     idx = np.flatnonzero(done)
 
     def read(name):
-        return store_mod.read(group, name, slice(None), path)[idx]
+        return store_mod.read(group[name], slice(None), path)[idx]
 
     V, grad, margin, target = read("clf"), read("clf_grad"), read("margin"), read("target")
     present, vis = read("present"), read("visibility")
