@@ -119,7 +119,9 @@ def test_an_interrupted_fit_resumes_where_it_stopped(how, tiny_store, tmp_path):
         if steps[-1] % steps_per_epoch:
             break
     assert steps[-1] % steps_per_epoch, f"no stop saved a state inside an epoch: optimizer steps {steps}"
-    assert steps == sorted(steps) and len(set(steps)) == len(steps)  # each resume went on from the last
+    # No resume went back. Two equal steps are right: a stop that lands before the resumed run's first
+    # optimizer step saves the state it resumed from (seen in CI: steps [7, 7, 16]).
+    assert steps == sorted(steps), f"a resume started over: optimizer steps {steps}"
     done = len(val_history(root, state["mlflow_run_id"]))
     assert 1 <= done < epochs, stderr[-2000:]
 
