@@ -7,9 +7,11 @@ cosine, or closed-loop reach), never the weighted loss L that alpha, beta and ga
 
 Storage: Optuna's journal file by default (``runs/optuna/journal.log``; safe for several worker
 processes on one machine or on a shared file system), or any RDB URL for workers on many
-machines, with heartbeats so that a killed worker's trial is failed and retried once. With the
+machines (PostgreSQL: ``pip install 'clfnet[postgres]'``), with heartbeats so that a killed
+worker's trial is failed after the grace period and retried once by a surviving worker. With the
 journal file a worker that starts fails the trials of dead worker processes on its own host
-and retries them once. Rerunning the same command resumes the study up to its trial budget.
+and retries them once. Rerunning the same command resumes the study up to its trial budget; a
+failed trial that was retried does not count against the budget, its retry does.
 
 Tracking: one MLflow parent run per study, one child run per trial (params, objective, Optuna
 state and trial number); the child's run id is the trial's ``mlflow_run_id`` user attribute.
@@ -24,6 +26,7 @@ import multiprocessing
 import os
 import socket
 import tempfile
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -63,6 +66,8 @@ class SweepConfig:
     pruner_warmup_epochs: int = 1
     pruner_upper: float | None = None  # threshold pruner: prune when the objective is above this
     episodes: int = 20  # closed-loop objective: held-out episodes on the best checkpoint
+    heartbeat_interval: int = 30  # RDB storage: seconds between a running trial's heartbeats ...
+    grace_period: int = 120  # ... and without one before the trial is failed and retried
     space: dict[str, Param] = field(default_factory=dict)  # dotted training-config key -> range
     overrides: dict = field(default_factory=dict)  # training-config keys set in every trial
     root: str = "runs"
@@ -75,6 +80,8 @@ class SweepConfig:
             )
         if self.trials < 1 or self.max_epochs < 1:
             raise ValueError("trials and max_epochs must be at least 1")
+        if not 0 < self.heartbeat_interval < self.grace_period:
+            raise ValueError("need 0 < heartbeat_interval < grace_period (seconds)")
         if self.sampler not in ("tpe", "random") or self.pruner not in ("median", "threshold", "none"):
             raise ValueError(f"unknown sampler {self.sampler!r} or pruner {self.pruner!r}")
         if self.pruner == "threshold" and self.pruner_upper is None:
@@ -108,19 +115,57 @@ def default_storage(config: SweepConfig) -> str:
     return str(Path(config.root) / "optuna" / "journal.log")
 
 
-def open_storage(url: str):
-    """A journal file path (the default) or an RDB URL (with heartbeats and one retry)."""
+def shown(url: str) -> str:
+    """``url`` with its password hidden, for messages and reports."""
+    if "://" not in url:
+        return url
+    from sqlalchemy.engine import make_url
+
+    return make_url(url).render_as_string(hide_password=True)
+
+
+def open_storage(url: str, heartbeat: tuple[int, int] = (30, 120), on_fail=None):
+    """A journal file path (the default) or an RDB URL with heartbeats: ``heartbeat`` is (interval,
+    grace period) in seconds. A trial without a heartbeat for the grace period is failed and retried
+    once; ``on_fail(study, trial)`` is then called too."""
+    import warnings
+
     import optuna
-    from optuna.storages import JournalStorage, RDBStorage, RetryFailedTrialCallback
+    from optuna.storages import JournalStorage, RDBStorage, RetryHeartbeatStaleTrialCallback
     from optuna.storages.journal import JournalFileBackend, JournalFileOpenLock
 
     if "://" in url:
-        return RDBStorage(
-            url,
-            heartbeat_interval=30,
-            grace_period=120,
-            failed_trial_callback=RetryFailedTrialCallback(max_retry=1),
-        )
+        import sqlalchemy.exc
+        from sqlalchemy.engine import make_url
+
+        warnings.filterwarnings("ignore", category=optuna.exceptions.ExperimentalWarning)  # heartbeats
+        retry = RetryHeartbeatStaleTrialCallback(max_retry=1)
+
+        def failed(study, trial):
+            retry(study, trial)
+            if on_fail is not None:
+                on_fail(study, trial)
+
+        # A host that drops packets fails in 10 s, not after the kernel's minutes of retries.
+        timeout = {"connect_args": {"connect_timeout": 10}} if url.startswith("postgresql") else {}
+        try:
+            make_url(url)
+            return RDBStorage(
+                url,
+                engine_kwargs=timeout,
+                heartbeat_interval=heartbeat[0],
+                grace_period=heartbeat[1],
+                heartbeat_stale_trial_callback=failed,
+            )
+        except ImportError as err:  # Optuna raises it from the driver's ModuleNotFoundError
+            driver = getattr(err, "name", None) or getattr(err.__cause__, "name", None) or "of its database"
+            extra = " (pip install 'clfnet[postgres]')" if url.startswith("postgresql") else ""
+            raise ValueError(f"the storage {shown(url)} needs the driver {driver}{extra}") from None
+        except sqlalchemy.exc.ArgumentError as err:
+            raise ValueError(f"not a storage URL: {url!r} ({err})") from None
+        except (sqlalchemy.exc.SQLAlchemyError, optuna.exceptions.StorageInternalError) as err:
+            reason = str(getattr(err, "orig", None) or err).strip().splitlines()[0]
+            raise ValueError(f"cannot open the Optuna storage {shown(url)}: {reason}") from None
     path = Path(url)
     path.parent.mkdir(parents=True, exist_ok=True)
     optuna.logging.set_verbosity(optuna.logging.WARNING)
@@ -158,6 +203,30 @@ def fail_dead_trials(study, storage) -> list[int]:
             if RETRY_KEY not in t.user_attrs and t.params:
                 study.enqueue_trial(t.params, user_attrs={RETRY_KEY: t.number})
     return failed
+
+
+def check_space(study, config: SweepConfig) -> None:
+    """A study keeps the search space and objective it was made with: a sweep file that asks for
+    others under the same study name is refused, instead of mixing two searches in one study."""
+    made = {
+        "objective": config.objective,
+        "space": {k: [p.low, p.high, p.log] for k, p in sorted(config.space.items())},
+    }
+    found = study.user_attrs.get("clfnet.search")
+    if found is None:
+        study.set_user_attr("clfnet.search", made)
+    elif found != made:
+
+        def brief(search):
+            ranges = ", ".join(
+                f"{k} {lo:g}..{hi:g}{' log' if log else ''}" for k, (lo, hi, log) in search["space"].items()
+            )
+            return f"{search['objective']} over {ranges}"
+
+        raise ValueError(
+            f"study {study.study_name} exists with another search space ({brief(found)}; this sweep "
+            f"asks for {brief(made)}): give another --study name, or the sweep file it was made with"
+        )
 
 
 # --- tracking ------------------------------------------------------------------------------------
@@ -285,34 +354,61 @@ def make_study(config: SweepConfig, storage, study_name: str):
 
 
 def _counted(study) -> int:
+    """Trials that count against the budget: every finished or running one, except a failure that
+    was retried (its retry counts instead)."""
     from optuna.trial import TrialState
 
-    done = (TrialState.COMPLETE, TrialState.PRUNED, TrialState.FAIL, TrialState.RUNNING)
-    return len(study.get_trials(deepcopy=False, states=done))
+    trials = study.get_trials(deepcopy=False)
+    retried = {t.user_attrs.get(RETRY_KEY, t.system_attrs.get("failed_trial")) for t in trials}
+    counted = (TrialState.COMPLETE, TrialState.PRUNED, TrialState.RUNNING)
+    return sum(t.state in counted or (t.state == TrialState.FAIL and t.number not in retried) for t in trials)
+
+
+def _end_lost_trial(tracking: Tracking, trial) -> None:
+    """The MLflow run of a trial whose worker died (no heartbeat for the grace period) ends FAILED."""
+    run_id = trial.user_attrs.get("mlflow_run_id")
+    if run_id:
+        tracking.client.set_tag(run_id, "optuna.state", "FAIL")
+        tracking.end(run_id, "FAILED")
 
 
 def run_worker(config: SweepConfig, storage_url: str, study_name: str, uri: str, threads: int = 0) -> None:
-    """One worker process: trials until the study has ``config.trials`` of them."""
+    """One worker process: trials until the study has ``config.trials`` of them. With heartbeats
+    (RDB storage) it then stays until the other workers' trials end, so that the trial of a worker
+    that died is failed after the grace period and retried here."""
+    import optuna
     import torch
-    from optuna.study import MaxTrialsCallback
     from optuna.trial import TrialState
 
     if threads:
         torch.set_num_threads(threads)
-    storage = open_storage(storage_url)
+    tracking = Tracking(uri)
+    heartbeat = (config.heartbeat_interval, config.grace_period)
+    storage = open_storage(storage_url, heartbeat, on_fail=lambda _, trial: _end_lost_trial(tracking, trial))
     study = make_study(config, storage, study_name)
     fail_dead_trials(study, storage)
-    tracking = Tracking(uri)
     parent = parent_run(study, config, tracking)
-    if _counted(study) >= config.trials:
-        return
-    states = (TrialState.COMPLETE, TrialState.PRUNED, TrialState.FAIL, TrialState.RUNNING)
-    study.optimize(
-        lambda trial: objective(trial, config, tracking, parent),
-        callbacks=[MaxTrialsCallback(config.trials, states=states)],
-        catch=(Exception,),
-        gc_after_trial=True,
-    )
+
+    def stop_at_budget(study, _trial):
+        if _counted(study) >= config.trials:
+            study.stop()
+
+    while True:
+        if _counted(study) < config.trials:
+            study.optimize(
+                lambda trial: objective(trial, config, tracking, parent),
+                callbacks=[stop_at_budget],
+                catch=(Exception,),
+                gc_after_trial=True,
+            )
+        if "://" not in storage_url:
+            return
+        if not study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
+            if _counted(study) >= config.trials:
+                return
+            continue
+        time.sleep(config.heartbeat_interval)
+        optuna.storages.fail_stale_trials(study)
 
 
 def sweep(
@@ -333,7 +429,9 @@ def sweep(
     name = study_name or config.study
     config = dataclasses.replace(config, study=name)
     # The study and its parent run are made here once, before the workers race for them.
-    parent_run(make_study(config, open_storage(storage_url), name), config, tracking)
+    study = make_study(config, open_storage(storage_url), name)
+    check_space(study, config)
+    parent_run(study, config, tracking)
     if workers == 1:
         run_worker(config, storage_url, name, uri)
     else:
@@ -402,7 +500,7 @@ def report(config: SweepConfig, storage_url: str, name: str, uri: str) -> dict:
     complete = [t for t in trials if t.state == TrialState.COMPLETE]
     summary = {
         "study": name,
-        "storage": storage_url,
+        "storage": shown(storage_url),
         "objective": config.objective,
         "direction": config.direction,
         "trials": counts,

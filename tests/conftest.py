@@ -93,3 +93,31 @@ def _own_tracking_store(monkeypatch):
     """mlflow.set_tracking_uri (called by Lightning's logger) exports MLFLOW_TRACKING_URI; a test
     must not inherit the store of the test before it."""
     monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
+
+
+@pytest.fixture(scope="session")
+def postgres():
+    """One private PostgreSQL cluster for the session (see tests/postgres.py)."""
+    import pwd
+
+    from postgres import Cluster, binaries
+
+    found = binaries()
+    if found is None:
+        pytest.skip("PostgreSQL is not installed (Debian: apt-get install postgresql; .ci/run does it)")
+    try:
+        pwd.getpwnam("postgres")
+    except KeyError:
+        if __import__("os").geteuid() == 0:
+            pytest.skip("PostgreSQL will not run as root and there is no postgres user to run it as")
+    cluster = Cluster(found).start()
+    yield cluster
+    cluster.stop()
+
+
+@pytest.fixture
+def pg_database(postgres, request):
+    """A fresh database on the session's cluster, named after the test; its URL."""
+    import re
+
+    return postgres.database(re.sub(r"\W", "_", request.node.name)[:60].lower())

@@ -1,0 +1,175 @@
+"""Optuna sweeps on a real PostgreSQL server (issue 14): two workers on one study, a worker killed
+in the middle of a trial, and the bad inputs a lab meets first (a database that does not answer,
+a wrong password, a study name taken by another search, no driver)."""
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import optuna
+import pytest
+from mlflow import MlflowClient
+from optuna.trial import TrialState
+from postgres import free_port
+from test_sweep import write_sweep
+
+from clfnet.sweep import check_space, load_sweep, make_study, open_storage
+
+pytestmark = pytest.mark.slow
+HOST = socket.gethostname()
+
+
+def clfnet(*args, timeout=600, **kw):
+    return subprocess.run(
+        [sys.executable, "-m", "clfnet", *args], capture_output=True, text=True, timeout=timeout, **kw
+    )
+
+
+def trials_of(url, name="tiny"):
+    return optuna.load_study(study_name=name, storage=open_storage(url)).get_trials()
+
+
+def test_two_workers_share_one_postgresql_study_and_a_rerun_resumes_it(pg_database, tiny_store, tmp_path):
+    path = write_sweep(tmp_path, tiny_store, trials=4, pruner="none")
+    sweep = ["sweep", "--config", str(path), "--storage", pg_database]
+    result = clfnet(*sweep, "--workers", "2")
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert "clfnet-test-password" not in result.stdout  # the storage is shown without its password
+    trials = trials_of(pg_database)
+    assert sorted(t.number for t in trials) == [0, 1, 2, 3]
+    assert {t.state for t in trials} == {TrialState.COMPLETE}  # the budget, no more
+    assert len({t.user_attrs["worker"] for t in trials}) == 2  # both processes took trials
+    client = MlflowClient(f"sqlite:///{tmp_path}/runs/mlflow.db")
+    assert {client.get_run(t.user_attrs["mlflow_run_id"]).info.status for t in trials} == {"FINISHED"}
+
+    again = clfnet(*sweep)
+    assert again.returncode == 0 and len(trials_of(pg_database)) == 4  # done: nothing new runs
+    more = clfnet(*sweep, "--trials", "5")
+    assert more.returncode == 0, more.stderr[-3000:]
+    trials = trials_of(pg_database)
+    assert len(trials) == 5 and trials[4].state == TrialState.COMPLETE
+
+
+def test_a_killed_worker_s_trial_is_failed_after_the_grace_period_and_run_again(
+    pg_database, tiny_store, tmp_path
+):
+    path = write_sweep(
+        tmp_path, tiny_store, trials=4, max_epochs=6, pruner="none", heartbeat_interval=1, grace_period=4
+    )
+    command = [sys.executable, "-m", "clfnet", "sweep", "--config", str(path), "--storage", pg_database]
+
+    def start():
+        return subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+    def running(pid):
+        try:
+            trials = trials_of(pg_database)
+        except KeyError:  # the first worker has not made the study yet
+            return []
+        return [
+            t
+            for t in trials
+            if t.state == TrialState.RUNNING and t.user_attrs.get("worker") == f"{HOST}:{pid}"
+        ]
+
+    def wait_for(condition, seconds, what):
+        deadline = time.time() + seconds
+        while time.time() < deadline:
+            found = condition()
+            if found:
+                return found
+            time.sleep(0.1)
+        raise AssertionError(f"no {what} within {seconds} s")
+
+    survivor = start()
+    wait_for(lambda: running(survivor.pid), 180, "trial of the first worker")  # the study exists
+    victim = start()
+    lost = wait_for(lambda: running(victim.pid), 180, "trial of the second worker")[0]
+    victim.send_signal(signal.SIGKILL)
+    killed = time.time()
+    victim.communicate(timeout=30)
+
+    def failed():
+        t = optuna.load_study(study_name="tiny", storage=open_storage(pg_database)).trials[lost.number]
+        return t.state == TrialState.FAIL
+
+    wait_for(failed, 120, "FAIL state for the killed worker's trial")
+    to_fail = time.time() - killed
+    _, stderr = survivor.communicate(timeout=600)
+    to_done = time.time() - killed
+    assert survivor.returncode == 0, stderr[-3000:]
+    print(f"\nkilled worker's trial: FAIL after {to_fail:.1f} s, study complete after {to_done:.1f} s")
+
+    trials = trials_of(pg_database)
+    retries = [t for t in trials if t.system_attrs.get("failed_trial") == lost.number]
+    assert len(retries) == 1  # run again once
+    retry = retries[0]
+    assert retry.state == TrialState.COMPLETE and retry.params == lost.params
+    assert retry.user_attrs["worker"] == f"{HOST}:{survivor.pid}"
+    assert [t.state for t in trials].count(TrialState.COMPLETE) == 4  # the retried failure is not counted
+    assert len(trials) == 5 and trials[lost.number].state == TrialState.FAIL
+    assert to_fail >= 4  # not before the grace period
+    client = MlflowClient(f"sqlite:///{tmp_path}/runs/mlflow.db")
+    assert client.get_run(lost.user_attrs["mlflow_run_id"]).info.status == "FAILED"
+
+
+def test_bad_storage_inputs_fail_in_one_line_within_seconds(postgres, pg_database, tiny_store, tmp_path):
+    path = write_sweep(tmp_path, tiny_store)
+    cases = [
+        (f"postgresql://clfnet:x@127.0.0.1:{free_port()}/nowhere", "cannot open the Optuna storage"),
+        (postgres.url("postgres", password="wrong"), "password authentication failed"),
+    ]
+    for url, message in cases:
+        start = time.time()
+        result = clfnet("sweep", "--config", str(path), "--storage", url, timeout=120)
+        seconds = time.time() - start
+        lines = result.stderr.strip().splitlines()
+        assert result.returncode == 2 and len(lines) == 1 and message in lines[0], result.stderr[-2000:]
+        assert (
+            lines[0].startswith("clfnet sweep: error:") and ":x@" not in lines[0] and "wrong" not in lines[0]
+        )
+        assert seconds < 30, f"{url}: {seconds:.0f} s"
+
+    # The study name is taken by a search over another space.
+    other = load_sweep(
+        write_sweep(tmp_path, tiny_store, name="other.yaml", space={"optim.lr": {"low": 1e-5, "high": 1e-4}})
+    )
+    check_space(make_study(other, open_storage(pg_database), "tiny"), other)
+    result = clfnet("sweep", "--config", str(path), "--storage", pg_database, timeout=120)
+    assert result.returncode == 2 and "study tiny exists with another search space" in result.stderr
+    assert "optim.lr 1e-05..0.0001 log" in result.stderr and "loss.alpha 0.5..2 log" in result.stderr
+    assert trials_of(pg_database) == []  # nothing ran
+
+    # No driver: what a user without the extra sees.
+    code = (
+        "import sys; sys.modules['psycopg'] = None; from clfnet.cli import main; sys.exit(main(sys.argv[1:]))"
+    )
+    result = subprocess.run(
+        [sys.executable, "-c", code, "sweep", "--config", str(path), "--storage", pg_database],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env={**os.environ, "MLFLOW_TRACKING_URI": ""},
+    )
+    assert result.returncode == 2, result.stderr[-2000:]
+    assert "needs the driver psycopg (pip install 'clfnet[postgres]')" in result.stderr
+
+
+def test_a_tracking_server_down_at_the_start_of_a_sweep_is_one_line(pg_database, tiny_store, tmp_path):
+    path = write_sweep(tmp_path, tiny_store)
+    start = time.time()
+    result = clfnet(
+        "sweep",
+        "--config",
+        str(path),
+        "--storage",
+        pg_database,
+        "--tracking-uri",
+        f"http://127.0.0.1:{free_port()}",
+    )
+    assert result.returncode == 2 and "does not answer" in result.stderr and "Traceback" not in result.stderr
+    assert time.time() - start < 30
+    assert optuna.get_all_study_names(open_storage(pg_database)) == []  # nothing was made
