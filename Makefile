@@ -4,7 +4,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: setup test lint demo data data-cpu data-learn train train-cpu evaluate overfit ui bench-labels bench-data bench-train bench-control sweep sweep-ui compare learn-cpu
+.PHONY: setup test lint demo data data-cpu data-learn train train-cpu evaluate overfit ui bench-labels bench-data bench-train bench-control sweep sweep-ui server compare learn-cpu
 
 # The default dataset: the thesis's size (140,000 training + 10,000 validation samples).
 SAMPLES ?= 150000
@@ -98,6 +98,14 @@ SEEDS ?= 2
 compare: data-learn
 	$(PY) -m clfnet compare --config configs/learn-thesis.yaml --config configs/learn-grasp.yaml \
 		--seeds $(SEEDS) --episodes 20
+
+# An MLflow tracking server for several machines: runs in runs/server/mlflow.db (PostgreSQL when
+# CLFNET_DB_URL=postgresql://... is set), artifacts proxied into runs/server/artifacts. It prints
+# the MLFLOW_TRACKING_URI to export; SERVER_HOST=0.0.0.0 serves other machines (MLflow has no login).
+SERVER_HOST ?= 127.0.0.1
+SERVER_PORT ?= 5001
+server: $(STAMP)
+	$(PY) -m clfnet server --host $(SERVER_HOST) --port $(SERVER_PORT)
 
 # optuna-dashboard over the default journal storage, on this machine only.
 sweep-ui: $(STAMP)

@@ -8,6 +8,7 @@ import sys
 import warnings
 
 from clfnet.config import load_yaml, merge, parse_overrides
+from clfnet.servers import DEFAULT_ARTIFACTS, DEFAULT_PORT, DEFAULT_STORE
 
 
 def dataset_config(args) -> object:
@@ -302,6 +303,13 @@ def cmd_compare(args) -> int:
     return 0
 
 
+def cmd_server(args) -> int:
+    from clfnet.servers import serve
+
+    serve(args.store, args.artifacts, args.host, args.port, args.workers)  # becomes mlflow server
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="clfnet", description="stereo cLf learning for UR5 reaching")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -442,6 +450,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     n.add_argument("--no-log", action="store_true", help="do not attach the report to the run")
     n.set_defaults(func=cmd_inspect)
+
+    t = sub.add_parser("server", help="an MLflow tracking server for several machines (make server)")
+    t.add_argument("--store", help=f"database URL (default $CLFNET_DB_URL, else sqlite:///{DEFAULT_STORE})")
+    t.add_argument("--artifacts", default=DEFAULT_ARTIFACTS, help="folder the server keeps artifacts in")
+    t.add_argument("--host", default="127.0.0.1", help="address to bind (default: this machine only)")
+    t.add_argument("--port", type=int, default=DEFAULT_PORT)
+    t.add_argument("--workers", type=int, default=2, help="server worker processes")
+    t.set_defaults(func=cmd_server)
 
     m = sub.add_parser("import-hdf5", help="rebuild a dataset from an HDF5 export")
     m.add_argument("source")

@@ -31,6 +31,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from clfnet.config import build, load_yaml, merge, parse_overrides, relative_to_cwd
+from clfnet.servers import database_error, engine_options, shown
 from clfnet.tracking import Tracking, resolve_tracking_uri
 
 #: Objectives and the direction that is better.
@@ -115,15 +116,6 @@ def default_storage(config: SweepConfig) -> str:
     return str(Path(config.root) / "optuna" / "journal.log")
 
 
-def shown(url: str) -> str:
-    """``url`` with its password hidden, for messages and reports."""
-    if "://" not in url:
-        return url
-    from sqlalchemy.engine import make_url
-
-    return make_url(url).render_as_string(hide_password=True)
-
-
 def open_storage(url: str, heartbeat: tuple[int, int] = (30, 120), on_fail=None):
     """A journal file path (the default) or an RDB URL with heartbeats: ``heartbeat`` is (interval,
     grace period) in seconds. A trial without a heartbeat for the grace period is failed and retried
@@ -136,7 +128,6 @@ def open_storage(url: str, heartbeat: tuple[int, int] = (30, 120), on_fail=None)
 
     if "://" in url:
         import sqlalchemy.exc
-        from sqlalchemy.engine import make_url
 
         warnings.filterwarnings("ignore", category=optuna.exceptions.ExperimentalWarning)  # heartbeats
         retry = RetryHeartbeatStaleTrialCallback(max_retry=1)
@@ -146,26 +137,16 @@ def open_storage(url: str, heartbeat: tuple[int, int] = (30, 120), on_fail=None)
             if on_fail is not None:
                 on_fail(study, trial)
 
-        # A host that drops packets fails in 10 s, not after the kernel's minutes of retries.
-        timeout = {"connect_args": {"connect_timeout": 10}} if url.startswith("postgresql") else {}
         try:
-            make_url(url)
             return RDBStorage(
                 url,
-                engine_kwargs=timeout,
+                engine_kwargs=engine_options(url),
                 heartbeat_interval=heartbeat[0],
                 grace_period=heartbeat[1],
                 heartbeat_stale_trial_callback=failed,
             )
-        except ImportError as err:  # Optuna raises it from the driver's ModuleNotFoundError
-            driver = getattr(err, "name", None) or getattr(err.__cause__, "name", None) or "of its database"
-            extra = " (pip install 'clfnet[postgres]')" if url.startswith("postgresql") else ""
-            raise ValueError(f"the storage {shown(url)} needs the driver {driver}{extra}") from None
-        except sqlalchemy.exc.ArgumentError as err:
-            raise ValueError(f"not a storage URL: {url!r} ({err})") from None
-        except (sqlalchemy.exc.SQLAlchemyError, optuna.exceptions.StorageInternalError) as err:
-            reason = str(getattr(err, "orig", None) or err).strip().splitlines()[0]
-            raise ValueError(f"cannot open the Optuna storage {shown(url)}: {reason}") from None
+        except (ImportError, sqlalchemy.exc.SQLAlchemyError, optuna.exceptions.StorageInternalError) as err:
+            raise database_error(url, err, "the Optuna storage") from None
     path = Path(url)
     path.parent.mkdir(parents=True, exist_ok=True)
     optuna.logging.set_verbosity(optuna.logging.WARNING)

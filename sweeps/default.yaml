@@ -11,6 +11,8 @@ seed: 0
 pruner: median          # median | threshold | none
 pruner_startup_trials: 3
 pruner_warmup_epochs: 1
+heartbeat_interval: 30  # RDB storage (--storage postgresql://...): a trial's heartbeat, seconds;
+grace_period: 120       # a trial silent this long (its worker died) is failed and run again once
 space:
   loss.alpha:  {low: 0.25,   high: 4.0}
   loss.beta:   {low: 1.5,    high: 24.0}

@@ -1,59 +1,44 @@
-"""A real MLflow tracking server on 127.0.0.1 that dies during training (issue 12, item 6): the fit
-ends in one line that says how to resume, keeps its checkpoint, and the rerun continues the same
-MLflow run once the server is back."""
+"""A real MLflow tracking server on 127.0.0.1, started as users start it (``clfnet server``, what
+``make server`` runs; issues 12 and 14): training, inspection and a sweep log through it, with
+artifacts proxied into the server's folder; a server over PostgreSQL; a server that dies during
+training ends the fit in one line, and the rerun continues the same MLflow run once it is back."""
 
 import json
 import os
-import shutil
 import signal
-import socket
 import subprocess
 import sys
 import time
 import urllib.request
+from pathlib import Path
 
 import pytest
 import yaml
 from conftest import tiny_train_config
+from mlflow.tracking import MlflowClient
+from postgres import free_port
+from test_sweep import write_sweep
 
 from clfnet.lit.checkpoints import run_checkpoint_dir
 from clfnet.lit.run import load_config
 
 pytestmark = pytest.mark.slow
-MLFLOW = shutil.which("mlflow", path=os.path.dirname(sys.executable))
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class Server:
-    """``mlflow server`` over an SQLite store and a local artifact folder, bound to loopback."""
+    """``clfnet server`` over a database (SQLite in ``root`` unless ``store`` names one) with
+    artifacts proxied into ``root/artifacts``."""
 
-    def __init__(self, root, port):
-        self.root, self.port, self.proc = root, port, None
-        self.uri = f"http://127.0.0.1:{port}"
+    def __init__(self, root, store=None):
+        self.root, self.port, self.proc = Path(root), free_port(), None
+        self.store = store or f"sqlite:///{self.root}/server.db"
+        self.uri = f"http://127.0.0.1:{self.port}"
 
     def start(self, seconds=90):
-        command = [
-            MLFLOW,
-            "server",
-            "--host",
-            "127.0.0.1",
-            "--port",
-            str(self.port),
-            "--workers",
-            "1",
-            "--backend-store-uri",
-            f"sqlite:///{self.root}/server.db",
-            "--artifacts-destination",
-            str(self.root / "artifacts"),
-        ]
-        env = {**os.environ, "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"}
+        command = [sys.executable, "-m", "clfnet", "server", "--store", self.store, "--port", str(self.port)]
+        command += ["--artifacts", str(self.root / "artifacts"), "--workers", "1"]
         log = open(self.root / "server.log", "ab")
-        self.proc = subprocess.Popen(command, env=env, stdout=log, stderr=log, start_new_session=True)
+        self.proc = subprocess.Popen(command, stdout=log, stderr=log, start_new_session=True)
         deadline = time.time() + seconds
         while time.time() < deadline:
             try:
@@ -72,10 +57,84 @@ class Server:
 
 @pytest.fixture
 def server(tmp_path):
-    s = Server(tmp_path, free_port())
+    s = Server(tmp_path)
     s.start()
     yield s
     s.stop()
+
+
+def clfnet(*args, uri, timeout=600):
+    env = {**os.environ, "MLFLOW_TRACKING_URI": uri}
+    command = [sys.executable, "-m", "clfnet", *args]
+    return subprocess.run(command, env=env, capture_output=True, text=True, timeout=timeout)
+
+
+def test_a_fit_on_a_postgresql_backed_server_can_be_downloaded_and_inspected(
+    pg_database, tiny_store, tmp_path
+):
+    server = Server(tmp_path, store=pg_database)
+    server.start()
+    try:
+        out = server.root / "server.log"
+        assert f"export MLFLOW_TRACKING_URI={server.uri}" in out.read_text()
+        assert "clfnet-test-password" not in out.read_text()
+        config = tmp_path / "fit.yaml"
+        config.write_text(
+            yaml.safe_dump(tiny_train_config(tiny_store, tmp_path / "runs", trainer={"max_epochs": 2}))
+        )
+        fit = clfnet("fit", "--config", str(config), uri=server.uri)
+        assert fit.returncode == 0, fit.stderr[-3000:]
+        run_id = json.loads((run_checkpoint_dir(load_config(config)) / "run.json").read_text())[
+            "mlflow_run_id"
+        ]
+
+        # Another machine needs nothing but the URI: every artifact comes through the server.
+        client = MlflowClient(server.uri)
+        run = client.get_run(run_id)
+        assert run.info.status == "FINISHED" and run.info.artifact_uri.startswith("mlflow-artifacts:")
+        assert "val/mse_dV" in run.data.metrics and run.data.params["git_commit"]
+        got = tmp_path / "downloaded"
+        parquet = client.download_artifacts(run_id, "per_sample/epoch_001.parquet", str(got))
+        import pandas as pd
+
+        assert len(pd.read_parquet(parquet)) == 5  # the tiny store's validation samples
+        report = client.download_artifacts(run_id, "report/per_sample_report.html", str(got))
+        assert "<html" in Path(report).read_text()[:500].lower()
+
+        def files(path=""):
+            for item in client.list_artifacts(run_id, path):
+                yield from files(item.path) if item.is_dir else [item.path]
+
+        checkpoints = [p for p in files() if p.endswith(".ckpt")]
+        assert checkpoints, list(files())
+        import torch
+
+        state = torch.load(client.download_artifacts(run_id, checkpoints[0], str(got)), weights_only=False)
+        assert state["epoch"] >= 0 and "state_dict" in state
+        stored = [p for p in (server.root / "artifacts").rglob("*") if p.is_file()]
+        assert any(p.name == "epoch_001.parquet" for p in stored)  # proxied into the server's folder
+
+        inspect = clfnet("inspect", run_id, "--out", str(tmp_path / "inspect.html"), uri=server.uri)
+        assert inspect.returncode == 0, inspect.stderr[-3000:]
+        assert (tmp_path / "inspect.html").stat().st_size > 1000
+    finally:
+        server.stop()
+
+
+def test_a_two_trial_sweep_logs_its_parent_and_trials_to_the_server(server, tiny_store, tmp_path):
+    path = write_sweep(tmp_path, tiny_store, trials=2, pruner="none")
+    result = clfnet("sweep", "--config", str(path), uri=server.uri)
+    assert result.returncode == 0, result.stderr[-3000:]
+    client = MlflowClient(server.uri)
+    experiment = client.get_experiment_by_name("tiny")
+    runs = client.search_runs([experiment.experiment_id])
+    parent = [r for r in runs if "mlflow.parentRunId" not in r.data.tags]
+    trials = [r for r in runs if r.data.tags.get("mlflow.parentRunId") == parent[0].info.run_id]
+    assert len(parent) == 1 and len(trials) == 2
+    assert {r.data.tags["optuna.state"] for r in trials} == {"COMPLETE"}
+    report = Path(client.download_artifacts(parent[0].info.run_id, "report.md", str(tmp_path))).read_text()
+    assert "trials: 2 complete" in report
+    assert not (tmp_path / "runs" / "mlflow.db").exists()  # nothing went to the embedded store
 
 
 def test_training_survives_the_tracking_server_dying_and_resumes_in_the_same_run(
@@ -120,3 +179,32 @@ def test_training_survives_the_tracking_server_dying_and_resumes_in_the_same_run
     steps = [m.step for m in history]
     assert len(steps) == len(set(steps)) and len(steps) in (epochs, epochs + 1)
     assert client.get_run(run_id).info.status == "FINISHED"
+
+
+def test_server_bad_inputs_fail_in_one_line_within_seconds(tmp_path):
+    import socket
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        cases = [
+            (["--port", str(port)], f"cannot listen on 127.0.0.1:{port} (Address already in use)"),
+            (
+                ["--store", f"postgresql://clfnet:secret@127.0.0.1:{free_port()}/x"],
+                "cannot open the tracking store",
+            ),
+            (["--store", "runs/mlflow.db"], "--store must be a database URL"),
+        ]
+        for args, message in cases:
+            start = time.time()
+            result = subprocess.run(
+                [sys.executable, "-m", "clfnet", "server", *args, "--artifacts", str(tmp_path / "a")],
+                capture_output=True,
+                text=True,
+                timeout=60,
+                cwd=tmp_path,
+            )
+            lines = result.stderr.strip().splitlines()
+            assert result.returncode == 2 and len(lines) == 1 and message in lines[0], result.stderr
+            assert "secret" not in lines[0] and time.time() - start < 30
