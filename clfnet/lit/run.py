@@ -346,6 +346,13 @@ def log_report(run_id: str, uri: str, run_dir: Path, k: int) -> None:
         )
 
 
+def first_process() -> bool:
+    """Whether this is DDP's rank 0 (or the only process): the one that holds the run's lock. The
+    ranks come from Lightning's own launcher (LOCAL_RANK, NODE_RANK) or from SLURM's srun
+    (SLURM_PROCID), whichever started the processes."""
+    return all(int(os.environ.get(key, "0")) == 0 for key in ("LOCAL_RANK", "NODE_RANK", "SLURM_PROCID"))
+
+
 def fit(config: TrainConfig, extra_callbacks: list | None = None) -> FitResult:
     """Train, resume or report the run of ``config`` (see the module's docstring);
     ``extra_callbacks`` join Lightning's. A second fit of the same run while one trains is refused."""
@@ -360,8 +367,7 @@ def fit(config: TrainConfig, extra_callbacks: list | None = None) -> FitResult:
     pl.seed_everything(config.trainer.seed, workers=True, verbose=False)
     module = build_module(config, datamodule)  # checks the model config: nothing is written before
     check_tracking(tracking_uri(config))  # a server that does not answer: refused before anything is written
-    first = int(os.environ.get("LOCAL_RANK", "0")) == 0 and int(os.environ.get("NODE_RANK", "0")) == 0
-    with exclusive(run_dir / ".lock", f"run {run_dir.name}") if first else contextlib.nullcontext():
+    with exclusive(run_dir / ".lock", f"run {run_dir.name}") if first_process() else contextlib.nullcontext():
         return _train(config, datamodule, module, run_dir, record, resume, extra_callbacks)
 
 
