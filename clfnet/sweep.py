@@ -346,7 +346,7 @@ def _counted(study) -> int:
 
 
 def _end_lost_trial(tracking: Tracking, trial) -> None:
-    """The MLflow run of a trial whose worker died (no heartbeat for the grace period) ends FAILED."""
+    """The MLflow run of a trial whose worker died ends FAILED."""
     run_id = trial.user_attrs.get("mlflow_run_id")
     if run_id:
         tracking.client.set_tag(run_id, "optuna.state", "FAIL")
@@ -367,7 +367,8 @@ def run_worker(config: SweepConfig, storage_url: str, study_name: str, uri: str,
     heartbeat = (config.heartbeat_interval, config.grace_period)
     storage = open_storage(storage_url, heartbeat, on_fail=lambda _, trial: _end_lost_trial(tracking, trial))
     study = make_study(config, storage, study_name)
-    fail_dead_trials(study, storage)
+    for number in fail_dead_trials(study, storage):
+        _end_lost_trial(tracking, study.trials[number])
     parent = parent_run(study, config, tracking)
 
     def stop_at_budget(study, _trial):
