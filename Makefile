@@ -104,8 +104,9 @@ compare: data-learn
 # the MLFLOW_TRACKING_URI to export; SERVER_HOST=0.0.0.0 serves other machines (MLflow has no login).
 SERVER_HOST ?= 127.0.0.1
 SERVER_PORT ?= 5001
+SERVER_ARTIFACTS ?= runs/server/artifacts
 server: $(STAMP)
-	$(PY) -m clfnet server --host $(SERVER_HOST) --port $(SERVER_PORT)
+	$(PY) -m clfnet server --host $(SERVER_HOST) --port $(SERVER_PORT) --artifacts $(SERVER_ARTIFACTS)
 
 # optuna-dashboard over the default journal storage, on this machine only.
 sweep-ui: $(STAMP)

@@ -7,6 +7,7 @@ here, so every run is tagged with the commit that made it and ends with a status
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import subprocess
@@ -86,6 +87,22 @@ def unreachable(err: BaseException) -> bool:
     from mlflow.exceptions import MlflowException
 
     return isinstance(err, MlflowException) and "API request to" in str(err)
+
+
+TABLES_TAG = "mlflow.loggedArtifacts"  # MLflow's index of a run's tables, a tag of <= 8,000 characters
+TABLES_KEPT = 100
+
+
+def log_table(client, run_id: str, table, path: str, keep: int = TABLES_KEPT) -> None:
+    """``client.log_table``, with the run's index of tables kept to the newest ``keep`` entries.
+
+    MLflow appends every table to one tag, cuts it at 8,000 characters and then fails to parse it:
+    a fit that logs a table per epoch would crash at about epoch 143. Tables dropped from the index
+    stay in the run as files; only the UI's table view and ``load_table`` forget them."""
+    index = json.loads(client.get_run(run_id).data.tags.get(TABLES_TAG, "[]"))
+    if len(index) >= keep:
+        client.set_tag(run_id, TABLES_TAG, json.dumps(index[len(index) - keep + 1 :]))
+    client.log_table(run_id, table, path)
 
 
 class Tracking:

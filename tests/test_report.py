@@ -1,3 +1,4 @@
+import json
 import os
 import re
 import shutil
@@ -191,3 +192,28 @@ def test_the_report_renders_in_headless_chromium(tiny_run, tmp_path):
 
     pixels = np.asarray(Image.open(shot).convert("L"))
     assert pixels.std() > 10  # a page with plots on it, not a blank one
+
+
+def test_a_table_per_epoch_fits_mlflow_s_index_of_tables_past_its_8000_characters(tmp_path):
+    """MLflow alone fails at about the 143rd table of a run (its index tag is cut, then unparsable):
+    a fit of 150 epochs must not crash, and the newest tables stay viewable."""
+    from clfnet.tracking import TABLES_KEPT, TABLES_TAG, log_table
+
+    client = mlflow.MlflowClient(f"sqlite:///{tmp_path}/mlflow.db")
+    experiment = client.create_experiment("tables", artifact_location=(tmp_path / "artifacts").as_uri())
+    run_id = client.create_run(experiment).info.run_id
+    epochs = 150
+    for epoch in range(epochs):
+        log_table(
+            client,
+            run_id,
+            pd.DataFrame({"epoch": [epoch] * 2, "loss": [0.5, 1.5]}),
+            f"t/epoch_{epoch:03d}.json",
+        )
+    index = json.loads(client.get_run(run_id).data.tags[TABLES_TAG])
+    assert [e["path"] for e in index] == [
+        f"t/epoch_{e:03d}.json" for e in range(epochs - TABLES_KEPT, epochs)
+    ]
+    newest = client.load_table(experiment, f"t/epoch_{epochs - 1:03d}.json", run_ids=[run_id])
+    assert newest["epoch"].tolist() == [epochs - 1] * 2
+    assert len(client.list_artifacts(run_id, "t")) == epochs  # the older tables are still files of the run

@@ -23,22 +23,41 @@ from clfnet.lit.checkpoints import run_checkpoint_dir
 from clfnet.lit.run import load_config
 
 pytestmark = pytest.mark.slow
+REPO = Path(__file__).resolve().parents[1]
 
 
 class Server:
-    """``clfnet server`` over a database (SQLite in ``root`` unless ``store`` names one) with
-    artifacts proxied into ``root/artifacts``."""
+    """``clfnet server`` over SQLite in ``root``, or, given ``database``, ``make server`` over it
+    as a user starts it (``CLFNET_DB_URL=... make server``); artifacts go into ``root/artifacts``."""
 
-    def __init__(self, root, store=None):
-        self.root, self.port, self.proc = Path(root), free_port(), None
-        self.store = store or f"sqlite:///{self.root}/server.db"
+    def __init__(self, root, database=None):
+        self.root, self.port, self.proc, self.database = Path(root), free_port(), None, database
         self.uri = f"http://127.0.0.1:{self.port}"
 
     def start(self, seconds=90):
-        command = [sys.executable, "-m", "clfnet", "server", "--store", self.store, "--port", str(self.port)]
-        command += ["--artifacts", str(self.root / "artifacts"), "--workers", "1"]
+        artifacts, env = self.root / "artifacts", dict(os.environ)
+        if self.database:
+            command = [
+                "make",
+                "-C",
+                str(REPO),
+                "server",
+                f"SERVER_PORT={self.port}",
+                f"SERVER_ARTIFACTS={artifacts}",
+            ]
+            env["CLFNET_DB_URL"] = self.database
+        else:
+            command = [
+                sys.executable,
+                "-m",
+                "clfnet",
+                "server",
+                "--store",
+                f"sqlite:///{self.root}/server.db",
+            ]
+            command += ["--port", str(self.port), "--artifacts", str(artifacts), "--workers", "1"]
         log = open(self.root / "server.log", "ab")
-        self.proc = subprocess.Popen(command, stdout=log, stderr=log, start_new_session=True)
+        self.proc = subprocess.Popen(command, env=env, stdout=log, stderr=log, start_new_session=True)
         deadline = time.time() + seconds
         while time.time() < deadline:
             try:
@@ -72,7 +91,7 @@ def clfnet(*args, uri, timeout=600):
 def test_a_fit_on_a_postgresql_backed_server_can_be_downloaded_and_inspected(
     pg_database, tiny_store, tmp_path
 ):
-    server = Server(tmp_path, store=pg_database)
+    server = Server(tmp_path, database=pg_database)
     server.start()
     try:
         out = server.root / "server.log"

@@ -28,6 +28,7 @@ from clfnet.kinematics import joint_descriptor, siamese_descriptors, tcp_pose
 from clfnet.lit.loss import clf_loss
 from clfnet.models.grasp import GraspGeometry, GraspRegressor, pose_loss, siamese_clf
 from clfnet.models.regressor import ClfRegressor
+from clfnet.tracking import log_table
 
 HEADS = ("thesis", "grasp")
 #: The grasp head's extra metrics, per epoch and per validation sample.
@@ -249,7 +250,7 @@ class ClfLitModule(pl.LightningModule):
                 for path in (table_path, worst_path):
                     logger.experiment.log_artifact(logger.run_id, str(path), artifact_path="per_sample")
                 # MLflow's own table format too: the UI sorts, filters and compares it across runs.
-                logger.experiment.log_table(logger.run_id, table, f"per_sample/epoch_{epoch:03d}.json")
+                log_table(logger.experiment, logger.run_id, table, f"per_sample/epoch_{epoch:03d}.json")
                 worst_ids = ",".join(str(int(i)) for i in worst["index"])
                 logger.experiment.set_tag(logger.run_id, "worst_val_samples", worst_ids)
             else:
