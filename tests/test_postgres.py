@@ -84,6 +84,7 @@ def test_a_killed_worker_s_trial_is_failed_after_the_grace_period_and_run_again(
             time.sleep(0.1)
         raise AssertionError(f"no {what} within {seconds} s")
 
+    open_storage(pg_database)  # Optuna's tables, made once here: no one races to make them
     survivor = start()
     wait_for(lambda: running(survivor.pid), 180, "trial of the first worker")  # the study exists
     victim = start()
