@@ -306,7 +306,9 @@ def cmd_compare(args) -> int:
 def cmd_server(args) -> int:
     from clfnet.servers import serve
 
-    serve(args.store, args.artifacts, args.host, args.port, args.workers)  # becomes mlflow server
+    serve(
+        args.store, args.artifacts, args.host, args.port, args.workers, args.allowed_host or []
+    )  # becomes mlflow server
     return 0
 
 
@@ -457,6 +459,12 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--host", default="127.0.0.1", help="address to bind (default: this machine only)")
     t.add_argument("--port", type=int, default=DEFAULT_PORT)
     t.add_argument("--workers", type=int, default=2, help="server worker processes")
+    t.add_argument(
+        "--allowed-host",
+        action="append",
+        metavar="NAME",
+        help="another name clients reach the server by (repeatable; this machine's name is allowed)",
+    )
     t.set_defaults(func=cmd_server)
 
     m = sub.add_parser("import-hdf5", help="rebuild a dataset from an HDF5 export")

@@ -66,7 +66,19 @@ def loopback(host: str) -> bool:
     return host in ("localhost", "::1") or host.startswith("127.")
 
 
-def server_command(store: str, artifacts: str, host: str, port: int, workers: int) -> list[str]:
+def allowed_hosts(names: list[str]) -> str:
+    """The Host headers the server accepts: MLflow's defaults (localhost and private addresses,
+    against DNS rebinding) plus this machine's name and ``names``, with any port. Without them a
+    client that names the server by host name (``http://trackhost:5001``) is refused."""
+    from mlflow.server.security_utils import get_default_allowed_hosts
+
+    names = [socket.gethostname(), socket.getfqdn(), *names]
+    return ",".join(dict.fromkeys([*get_default_allowed_hosts(), *names, *(f"{n}:*" for n in names)]))
+
+
+def server_command(
+    store: str, artifacts: str, host: str, port: int, workers: int, names: list[str] = ()
+) -> list[str]:
     """``mlflow server`` over ``store`` with artifacts proxied into the folder ``artifacts``."""
     mlflow = shutil.which("mlflow", path=os.path.dirname(sys.executable)) or "mlflow"
     return [
@@ -83,10 +95,14 @@ def server_command(store: str, artifacts: str, host: str, port: int, workers: in
         str(port),
         "--workers",
         str(workers),
+        "--allowed-hosts",
+        allowed_hosts(list(names)),
     ]
 
 
-def serve(store: str | None, artifacts: str, host: str, port: int, workers: int) -> None:
+def serve(
+    store: str | None, artifacts: str, host: str, port: int, workers: int, names: list[str] = ()
+) -> None:
     """Check the store and the port, say where the server is, then become ``mlflow server``."""
     store = store or os.environ.get("CLFNET_DB_URL") or f"sqlite:///{Path(DEFAULT_STORE).resolve()}"
     if "://" not in store:
@@ -105,7 +121,7 @@ def serve(store: str | None, artifacts: str, host: str, port: int, workers: int)
                 f"cannot listen on {host}:{port} ({err.strerror}): another server? --port"
             ) from None
     Path(artifacts).mkdir(parents=True, exist_ok=True)
-    uri = f"http://{'127.0.0.1' if host in ('0.0.0.0', '::') else host}:{port}"
+    uri = f"http://{socket.gethostname() if host in ('0.0.0.0', '::') else host}:{port}"
     reach = (
         f"bound to {host}: this machine only (--host 0.0.0.0 to serve others)"
         if loopback(host)
@@ -114,5 +130,5 @@ def serve(store: str | None, artifacts: str, host: str, port: int, workers: int)
     print(f"MLflow tracking server: store {shown(store)}, artifacts {artifacts}; {reach}")
     print(f"export MLFLOW_TRACKING_URI={uri}", flush=True)
     env = {**os.environ, "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"}  # its job runner: ~2 GB unused
-    command = server_command(store, artifacts, host, port, workers)
+    command = server_command(store, artifacts, host, port, workers, names)
     os.execvpe(command[0], command, env)

@@ -6,6 +6,7 @@ training ends the fit in one line, and the rerun continues the same MLflow run o
 import json
 import os
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -30,8 +31,9 @@ class Server:
     """``clfnet server`` over SQLite in ``root``, or, given ``database``, ``make server`` over it
     as a user starts it (``CLFNET_DB_URL=... make server``); artifacts go into ``root/artifacts``."""
 
-    def __init__(self, root, database=None):
+    def __init__(self, root, database=None, args=()):
         self.root, self.port, self.proc, self.database = Path(root), free_port(), None, database
+        self.args = list(args)
         self.uri = f"http://127.0.0.1:{self.port}"
 
     def start(self, seconds=90):
@@ -55,7 +57,7 @@ class Server:
                 "--store",
                 f"sqlite:///{self.root}/server.db",
             ]
-            command += ["--port", str(self.port), "--artifacts", str(artifacts), "--workers", "1"]
+            command += ["--port", str(self.port), "--artifacts", str(artifacts), "--workers", "1", *self.args]
         log = open(self.root / "server.log", "ab")
         self.proc = subprocess.Popen(command, env=env, stdout=log, stderr=log, start_new_session=True)
         deadline = time.time() + seconds
@@ -201,7 +203,6 @@ def test_training_survives_the_tracking_server_dying_and_resumes_in_the_same_run
 
 
 def test_server_bad_inputs_fail_in_one_line_within_seconds(tmp_path):
-    import socket
 
     with socket.socket() as taken:
         taken.bind(("127.0.0.1", 0))
@@ -227,3 +228,28 @@ def test_server_bad_inputs_fail_in_one_line_within_seconds(tmp_path):
             lines = result.stderr.strip().splitlines()
             assert result.returncode == 2 and len(lines) == 1 and message in lines[0], result.stderr
             assert "secret" not in lines[0] and time.time() - start < 30
+
+
+def test_the_server_answers_clients_that_name_it_by_host_name(tmp_path):
+    """MLflow refuses Host headers other than localhost and private addresses (DNS rebinding): a
+    lab's jobs reach the server as http://trackhost:5001, so clfnet server allows this machine's
+    name and each --allowed-host."""
+    import http.client
+
+    server = Server(tmp_path, args=["--allowed-host", "trackhost"])
+    server.start()
+    try:
+
+        def status(host):
+            connection = http.client.HTTPConnection("127.0.0.1", server.port, timeout=30)
+            connection.request(
+                "GET", "/api/2.0/mlflow/experiments/search?max_results=1", headers={"Host": host}
+            )
+            return connection.getresponse().status
+
+        assert status(f"trackhost:{server.port}") == 200
+        assert status(f"{socket.gethostname()}:{server.port}") == 200
+        assert status(f"127.0.0.1:{server.port}") == 200
+        assert status(f"elsewhere.example:{server.port}") == 403  # MLflow's guard still stands
+    finally:
+        server.stop()
