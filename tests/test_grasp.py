@@ -348,3 +348,23 @@ def test_a_grasp_head_with_no_pose_term_is_refused(tiny_store, tmp_path):
     result = run("fit", "--config", str(tmp_path / "c.yaml"))
     assert one_error_line(result) and "leaves the grasp head's yaw untrained" in result.stderr, result.stderr
     assert not (tmp_path / "runs").exists()
+
+
+def test_the_ray_term_asks_for_ray_points_a_keypoint_can_give():
+    """table_points limits ray points softly (RAY_BOX tanh): the ray term's target is limited the
+    same way, so a keypoint exactly on a far cube costs nothing (the raw target cost 3.5% extra)."""
+    from clfnet.models.grasp import RAY_BOX, GraspPrediction, pose_loss
+    from clfnet.sim.scene import SimConfig
+
+    g = GraspGeometry.from_sim(SimConfig())
+    xy = torch.tensor([[[1.0, -1.0], [0.5, 0.2], [-1.0, 1.0]]])  # normalised: at the workspace's corners
+    cubes = torch.zeros(1, 3, 7)
+    cubes[..., 0], cubes[..., 1] = g.centre_x + xy[..., 0] * g.half_x, g.centre_y + xy[..., 1] * g.half_y
+    cubes[..., 6] = 1.0
+    present = torch.ones(1, 3, dtype=torch.bool)
+    on_cube = RAY_BOX * torch.tanh(xy / RAY_BOX)  # what table_points gives for a keypoint on each cube
+    pred = GraspPrediction(
+        torch.full((1, 3), 10.0), xy, yaw_code(torch.zeros(1, 3)), on_cube[:, None].repeat(1, 2, 1, 1)
+    )
+    assert pose_loss(pred, cubes, present, g)["pose_rays"].item() == pytest.approx(0.0, abs=1e-10)
+    assert (on_cube - xy).abs().max() > 0.03  # the raw target would have asked for more

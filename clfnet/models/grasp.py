@@ -52,7 +52,7 @@ from clfnet.lyapunov import DEFAULT_APPROACH_SCALE, DEFAULT_POSITION_SCALE, cube
 from clfnet.models.regressor import Perceiving
 
 NUM_CUBES = 3
-OUTPUTS_PER_CUBE = 5  # presence logit, x, y, cos 4 psi, sin 4 psi
+OUTPUTS_PER_CUBE = 5  # presence logit, x, y, cos 4 psi, sin 4 psi (with keypoints: the first 3)
 HIDDEN = (512, 512)
 #: The presence logit the true-state encoding gives a present (+) or absent (-) cube.
 STATE_LOGIT = 10.0
@@ -170,17 +170,19 @@ class GraspRegressor(Perceiving):
 
             geometry = GraspGeometry.from_sim(SimConfig())
         self.geometry = geometry
+        self.rays = perception == "images" and pool == "spatial_softmax"
+        # With keypoints the yaw is the glimpses' alone: the MLP gives presence and a position correction.
+        self.outputs = 3 if self.rays else OUTPUTS_PER_CUBE
         self.head = nn.Sequential(
             nn.Linear(width, HIDDEN[0]),
             nn.ReLU(),
             nn.Linear(HIDDEN[0], HIDDEN[1]),
             nn.ReLU(),
-            nn.Linear(HIDDEN[1], NUM_CUBES * OUTPUTS_PER_CUBE),
+            nn.Linear(HIDDEN[1], NUM_CUBES * self.outputs),
         )
         if perception == "true_state":  # the residual starts at zero: the oracle before training
             nn.init.zeros_(self.head[-1].weight)
             nn.init.zeros_(self.head[-1].bias)
-        self.rays = perception == "images" and pool == "spatial_softmax"
         if self.rays:
             # Per cube: its patch in every view and which cube it is -> presence and yaw code.
             self.patch_net = nn.Sequential(
@@ -212,9 +214,9 @@ class GraspRegressor(Perceiving):
             self.register_buffer("intrinsics_inverse", inverse)
             self.register_buffer("intrinsics", torch.linalg.inv(inverse), persistent=False)  # derived
             with torch.no_grad():  # the MLP's position outputs start as a zero correction of the rays
-                rows = self.head[-1].weight.view(NUM_CUBES, OUTPUTS_PER_CUBE, -1)
+                rows = self.head[-1].weight.view(NUM_CUBES, self.outputs, -1)
                 rows[:, 1:3].zero_()
-                self.head[-1].bias.view(NUM_CUBES, OUTPUTS_PER_CUBE)[:, 1:3].zero_()
+                self.head[-1].bias.view(NUM_CUBES, self.outputs)[:, 1:3].zero_()
 
     def table_points(self, keypoints: torch.Tensor) -> torch.Tensor:
         """Keypoints ``(B, V, n, 2)`` in [-1, 1] of the network input -> where their camera rays
@@ -266,16 +268,16 @@ class GraspRegressor(Perceiving):
         out = self.head(torch.cat([feats, descriptor.to(feats.dtype)], -1))
         if self.perception == "true_state":  # in float64, so that untrained it is the oracle to 1e-12
             out = out.double() + self.encode(cubes.double(), present)
-        out = out.reshape(-1, NUM_CUBES, OUTPUTS_PER_CUBE)
-        logit, xy, code = out[..., 0], out[..., 1:3], out[..., 3:5]
+        out = out.reshape(-1, NUM_CUBES, self.outputs)
+        logit, xy = out[..., 0], out[..., 1:3]
         if not self.rays:
-            return GraspPrediction(logit, xy, code)
+            return GraspPrediction(logit, xy, out[..., 3:5])
         keypoints = self.encoder.keypoints_of(feats, NUM_CUBES)  # (B, V, 3, 2)
         rays = self.table_points(keypoints)
         xy = xy + rays.mean(1).to(xy.dtype)  # the views' ray points, averaged, plus the MLP's correction
         # The glimpses look where the keypoints are but do not move them (the ray term places them),
-        # and the yaw is theirs alone: the MLP's own yaw output, driven by features that change
-        # from sample to sample, was noise the glimpses had to cancel, and the yaw was not learned.
+        # and the yaw is theirs alone: an MLP yaw output, driven by features that change from
+        # sample to sample, was noise the glimpses had to cancel, and the yaw was not learned.
         centres = keypoints.detach()
         if self.training and cubes is not None:
             # Teacher forcing: a present cube's glimpses are cut around its true image position,
@@ -386,7 +388,10 @@ def pose_loss(pred: GraspPrediction, cubes: torch.Tensor, present: torch.Tensor,
     position = ((error_m / POSE_POSITION_UNIT) ** 2 * weight).sum(-1) / count
     rays = torch.zeros_like(position)
     if pred.rays is not None:
-        ray_error_m = ((pred.rays.float() - xy_true[:, None].float()) * scale).norm(dim=-1)  # (B, V, 3)
+        # Against the target as table_points limits it: a far cube's raw target would ask the
+        # keypoint to sit further out than any ray point can (3.5% at the workspace edge).
+        ray_true = RAY_BOX * torch.tanh(xy_true[:, None].float() / RAY_BOX)
+        ray_error_m = ((pred.rays.float() - ray_true) * scale).norm(dim=-1)  # (B, V, 3)
         rays = ((ray_error_m / POSE_POSITION_UNIT) ** 2 * weight[:, None]).sum(-1).mean(-1) / count
     yaw = (((pred.yaw_code.float() - code_true) ** 2).sum(-1) * weight).sum(-1) / count
     presence = nn.functional.binary_cross_entropy_with_logits(
