@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 import warnings
 
@@ -479,6 +480,7 @@ def quiet_libraries() -> None:
     found, its litlogger tip, why it stopped), MLflow's database set-up, and two warnings that say
     nothing about the run (a run folder holds ``run.json`` before its first checkpoint; Lightning's
     own use of a torch API that torch deprecated)."""
+    os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")  # the report's downloads
     logging.getLogger("lightning.pytorch.utilities.rank_zero").setLevel(logging.WARNING)
     logging.getLogger("mlflow.store.db.utils").setLevel(logging.WARNING)
     # A chunk that fails to decode aborts zarr's other reads of the call: at exit asyncio reports
