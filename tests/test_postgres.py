@@ -2,6 +2,7 @@
 in the middle of a trial, and the bad inputs a lab meets first (a database that does not answer,
 a wrong password, a study name taken by another search, no driver)."""
 
+import functools
 import os
 import signal
 import socket
@@ -28,8 +29,15 @@ def clfnet(*args, timeout=600, **kw):
     )
 
 
+@functools.cache
+def storage_of(url):
+    """One storage (one connection pool) per database: the tests poll, and an engine per poll would
+    leave its connections open until PostgreSQL refuses more (max_connections)."""
+    return open_storage(url)
+
+
 def trials_of(url, name="tiny"):
-    return optuna.load_study(study_name=name, storage=open_storage(url)).get_trials()
+    return optuna.load_study(study_name=name, storage=storage_of(url)).get_trials()
 
 
 def test_two_workers_share_one_postgresql_study_and_a_rerun_resumes_it(pg_database, tiny_store, tmp_path):
@@ -84,7 +92,7 @@ def test_a_killed_worker_s_trial_is_failed_after_the_grace_period_and_run_again(
             time.sleep(0.1)
         raise AssertionError(f"no {what} within {seconds} s")
 
-    open_storage(pg_database)  # Optuna's tables, made once here: no one races to make them
+    storage_of(pg_database)  # Optuna's tables, made once here: no one races to make them
     survivor = start()
     wait_for(lambda: running(survivor.pid), 180, "trial of the first worker")  # the study exists
     victim = start()
@@ -94,7 +102,7 @@ def test_a_killed_worker_s_trial_is_failed_after_the_grace_period_and_run_again(
     victim.communicate(timeout=30)
 
     def failed():
-        t = optuna.load_study(study_name="tiny", storage=open_storage(pg_database)).trials[lost.number]
+        t = optuna.load_study(study_name="tiny", storage=storage_of(pg_database)).trials[lost.number]
         return t.state == TrialState.FAIL
 
     wait_for(failed, 120, "FAIL state for the killed worker's trial")

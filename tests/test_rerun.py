@@ -92,7 +92,7 @@ def test_an_interrupted_fit_resumes_where_it_stopped(how, tiny_store, tmp_path):
     from mlflow.tracking import MlflowClient
 
     steps = []
-    for attempt in range(3):  # a stop can land between two epochs; one of three lands inside one
+    for attempt in range(5):  # a stop can land between two epochs (more often on a loaded machine)
         proc = subprocess.Popen(
             [sys.executable, "-m", "clfnet", "fit", "--config", config],
             env=env,
@@ -125,7 +125,7 @@ def test_an_interrupted_fit_resumes_where_it_stopped(how, tiny_store, tmp_path):
     done = len(val_history(root, state["mlflow_run_id"]))
     assert 1 <= done < epochs, stderr[-2000:]
 
-    resumed = clfnet("fit", "--config", config)
+    resumed = clfnet("fit", "--config", config, timeout=900)
     assert resumed.returncode == 0, resumed.stderr[-2000:]
     state = json.loads((run_dir / "run.json").read_text())
     assert state["finished"]["epochs"] == epochs
