@@ -111,9 +111,8 @@ def serve(
         Path(store[len("sqlite:///") :]).parent.mkdir(parents=True, exist_ok=True)
     check_database(store, "the tracking store")
     with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET) as s:
-        s.setsockopt(
-            socket.SOL_SOCKET, socket.SO_REUSEADDR, 1
-        )  # as the server will: TIME_WAIT is no obstacle
+        # As the server will: a port whose last connections are in TIME_WAIT is free.
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
             s.bind((host, port))
         except OSError as err:
