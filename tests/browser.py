@@ -31,10 +31,13 @@ def free_port() -> int:
 class Server:
     """A UI server process on 127.0.0.1 (``command`` gets ``--port``), up once ``health`` answers."""
 
-    def __init__(self, command: list[str], log: Path, health: str = "/health", env: dict | None = None):
+    def __init__(
+        self, command: list[str], log: Path, health: str = "/health", env: dict | None = None, port_args=None
+    ):
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
-        self.command, self.log, self.health, self.env = [*command, "--port", str(self.port)], log, health, env
+        port_args = port_args or (lambda port: ["--port", str(port)])  # make takes SERVER_PORT=N instead
+        self.command, self.log, self.health, self.env = [*command, *port_args(self.port)], log, health, env
         self.proc = None
 
     def start(self, seconds: float = 90):

@@ -12,9 +12,9 @@ import time
 
 import optuna
 import pytest
+from browser import free_port
 from mlflow import MlflowClient
 from optuna.trial import TrialState
-from postgres import free_port
 from test_sweep import write_sweep
 
 from clfnet.sweep import check_space, load_sweep, make_study, open_storage

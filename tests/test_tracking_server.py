@@ -5,19 +5,18 @@ training ends the fit in one line, and the rerun continues the same MLflow run o
 
 import json
 import os
-import signal
 import socket
 import subprocess
 import sys
 import time
-import urllib.request
 from pathlib import Path
 
 import pytest
 import yaml
+from browser import Server as UIServer
+from browser import free_port
 from conftest import tiny_train_config
 from mlflow.tracking import MlflowClient
-from postgres import free_port
 from test_sweep import write_sweep
 
 from clfnet.lit.checkpoints import run_checkpoint_dir
@@ -27,27 +26,18 @@ pytestmark = pytest.mark.slow
 REPO = Path(__file__).resolve().parents[1]
 
 
-class Server:
+class Server(UIServer):
     """``clfnet server`` over SQLite in ``root``, or, given ``database``, ``make server`` over it
     as a user starts it (``CLFNET_DB_URL=... make server``); artifacts go into ``root/artifacts``."""
 
     def __init__(self, root, database=None, args=()):
-        self.root, self.port, self.proc, self.database = Path(root), free_port(), None, database
-        self.args = list(args)
-        self.uri = f"http://127.0.0.1:{self.port}"
-
-    def start(self, seconds=90):
-        artifacts, env = self.root / "artifacts", dict(os.environ)
-        if self.database:
-            command = [
-                "make",
-                "-C",
-                str(REPO),
-                "server",
-                f"SERVER_PORT={self.port}",
-                f"SERVER_ARTIFACTS={artifacts}",
-            ]
-            env["CLFNET_DB_URL"] = self.database
+        self.root = Path(root)
+        artifacts, log = self.root / "artifacts", self.root / "server.log"
+        if database:
+            command = ["make", "-C", str(REPO), "server", f"SERVER_ARTIFACTS={artifacts}"]
+            super().__init__(
+                command, log, env={"CLFNET_DB_URL": database}, port_args=lambda port: [f"SERVER_PORT={port}"]
+            )
         else:
             command = [
                 sys.executable,
@@ -57,23 +47,8 @@ class Server:
                 "--store",
                 f"sqlite:///{self.root}/server.db",
             ]
-            command += ["--port", str(self.port), "--artifacts", str(artifacts), "--workers", "1", *self.args]
-        log = open(self.root / "server.log", "ab")
-        self.proc = subprocess.Popen(command, env=env, stdout=log, stderr=log, start_new_session=True)
-        deadline = time.time() + seconds
-        while time.time() < deadline:
-            try:
-                urllib.request.urlopen(f"{self.uri}/health", timeout=2)
-                return
-            except OSError:
-                assert self.proc.poll() is None, (self.root / "server.log").read_text()[-2000:]
-                time.sleep(0.2)
-        raise AssertionError("the MLflow server did not answer in time")
-
-    def stop(self):
-        if self.proc is not None and self.proc.poll() is None:
-            os.killpg(self.proc.pid, signal.SIGTERM)
-            self.proc.wait(timeout=60)
+            super().__init__([*command, "--artifacts", str(artifacts), "--workers", "1", *args], log)
+        self.uri = self.url
 
 
 @pytest.fixture
