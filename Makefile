@@ -66,7 +66,8 @@ train-cpu: $(STAMP)
 # The last trained checkpoint and the oracle, on the same held-out scenes, side by side.
 EPISODES ?= 100
 evaluate: $(STAMP)
-	$(PY) -m clfnet evaluate --controller oracle --controller learned --checkpoint latest --episodes $(EPISODES)
+	$(PY) -m clfnet evaluate --controller oracle --controller learned --checkpoint latest --episodes $(EPISODES) \
+		--workers $(WORKERS)
 
 # The learned controller on this CPU (issue 11): 10,000 samples, the grasp head, the thesis head with
 # images and with the true cube poses, then 100 held-out episodes of each beside the oracle.
@@ -76,7 +77,7 @@ learn-cpu: data-learn
 	$(PY) -m clfnet fit --config configs/learn-grasp.yaml --set trainer.progress_bar=false
 	$(PY) -m clfnet fit --config configs/learn-thesis.yaml --set trainer.progress_bar=false
 	$(PY) -m clfnet fit --config configs/learn-thesis-state.yaml --set trainer.progress_bar=false
-	$(PY) -m clfnet evaluate --controller oracle --controller learned --episodes $(LEARN_EPISODES) --record 3 \
+	$(PY) -m clfnet evaluate --controller oracle --controller learned --episodes $(LEARN_EPISODES) --record 3 --workers $(WORKERS) \
 		--checkpoint configs/learn-grasp.yaml --checkpoint configs/learn-thesis.yaml \
 		--checkpoint configs/learn-thesis-state.yaml --out runs/learn-cpu/evaluate
 
@@ -94,10 +95,11 @@ sweep: data-cpu
 	$(PY) -m clfnet sweep --config sweeps/default.yaml --workers $(SWEEP_WORKERS)
 
 # Stereo versus mono for both heads on data/learn.zarr (made first if missing): same data, budget, seeds.
+# The stereo runs of seed 0 are make learn-cpu's (reported, not retrained); rerun to resume.
 SEEDS ?= 2
 compare: data-learn
-	$(PY) -m clfnet compare --config configs/learn-thesis.yaml --config configs/learn-grasp.yaml \
-		--seeds $(SEEDS) --episodes 20
+	$(PY) -m clfnet compare --config configs/learn-grasp.yaml --config configs/learn-thesis.yaml \
+		--seeds $(SEEDS) --episodes 20 --workers $(WORKERS)
 
 # An MLflow tracking server for several machines: runs in runs/server/mlflow.db (PostgreSQL when
 # CLFNET_DB_URL=postgresql://... is set), artifacts proxied into runs/server/artifacts. It prints

@@ -233,6 +233,7 @@ def cmd_evaluate(args) -> int:
             config=episode,
             record=args.record,
             progress=not args.quiet,
+            workers=args.workers,
         )
         if uri is not None:
             training = getattr(controller, "training_run_id", None)
@@ -298,6 +299,7 @@ def cmd_compare(args) -> int:
         parse_overrides(args.episode_set),
         args.out,
         args.tracking_uri,
+        args.workers,
     )
     print(result["report"])
     print(f"wrote {result['path']}; MLflow parent run {result['mlflow_parent_run_id']}")
@@ -398,6 +400,9 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--dataset", help="take the scene (cameras, workspace, gripper) from this dataset")
     v.add_argument("--device", default="cpu", help="torch device of the learned controller")
     v.add_argument("--record", type=int, default=3, help="GIFs of the first N episodes")
+    v.add_argument(
+        "--workers", type=int, default=1, help="processes running episodes side by side (one per core)"
+    )
     v.add_argument("--out", help="output folder (default runs/evaluate/<scenes>-seed<S>)")
     v.add_argument(
         "--tracking-uri", help="MLflow tracking URI (default $MLFLOW_TRACKING_URI or runs/mlflow.db)"
@@ -437,6 +442,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--seeds", type=int, default=2)
     c.add_argument("--episodes", type=int, default=20, help="held-out closed-loop episodes per model")
     c.add_argument("--out", default="runs/compare", help="report folder")
+    c.add_argument("--workers", type=int, default=1, help="processes running the episodes side by side")
     c.add_argument(
         "--tracking-uri", help="MLflow tracking URI (default $MLFLOW_TRACKING_URI or runs/mlflow.db)"
     )

@@ -5,6 +5,10 @@ every recipe trains in both modes on the same data with the same budget and seed
 ``data.mode`` differs), is measured on the same validation split (unweighted metrics) and in the
 same held-out closed-loop scenes, and the results go to a Markdown report and to an MLflow parent
 run whose children are the training runs: mean +- std over seeds, training time, inference rate.
+
+A variant is an ordinary training run of its config (the config's own experiment, ``trainer.seed``
+and ``data.mode`` set): the stereo run of seed 0 is the run ``clfnet fit --config`` makes, so a
+model ``make learn-cpu`` trained is reported, not trained again, and an interrupted compare resumes.
 """
 
 from __future__ import annotations
@@ -37,14 +41,15 @@ def compare(
     episode_overrides: dict,
     out_dir: str | Path,
     tracking_uri: str | None = None,
+    workers: int = 1,
 ) -> dict:
     from clfnet.control.controllers import LearnedController
     from clfnet.control.episode import EpisodeConfig
     from clfnet.control.evaluate import evaluate
     from clfnet.lit.run import fit, load_config
 
-    if seeds < 1 or episodes < 1:
-        raise ValueError("--seeds and --episodes must be at least 1")
+    if seeds < 1 or episodes < 1 or workers < 1:
+        raise ValueError("--seeds, --episodes and --workers must be at least 1")
     episode = build(EpisodeConfig, episode_overrides, where="episode")
     bases = [load_config(path, overrides) for path in config_paths]  # a bad config fails before anything runs
     if len({str(Path(b.data.path).resolve()) for b in bases}) > 1:
@@ -52,7 +57,6 @@ def compare(
     base = bases[0]
     tracking = Tracking(resolve_tracking_uri(tracking_uri or base.run.tracking_uri, base.run.root))
     uri = tracking.uri
-    experiment = f"{base.run.experiment}-compare"
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     rows = []
@@ -60,17 +64,10 @@ def compare(
         head = head_config.model.head
         for mode in MODES:
             for seed in range(seeds):
-                cfg = load_config(
-                    config_path,
-                    merge(
-                        overrides,
-                        {
-                            "data": {"mode": mode},
-                            "trainer": {"seed": seed, "progress_bar": False},
-                            "run": {"experiment": experiment, "tracking_uri": uri},
-                        },
-                    ),
-                )
+                variant = {"data": {"mode": mode}, "trainer": {"seed": seed, "progress_bar": False}}
+                cfg = load_config(config_path, merge(overrides, variant))
+                if resolve_tracking_uri(cfg.run.tracking_uri, cfg.run.root) != uri:
+                    cfg.run.tracking_uri = uri  # the children go where their parent run goes
                 start = time.perf_counter()
                 result = fit(cfg)  # a rerun: the finished runs are reported, not retrained
                 run = tracking.client.get_run(result.run_id)
@@ -95,12 +92,13 @@ def compare(
                     config=episode,
                     record=1,
                     progress=False,
+                    workers=workers,
                 )
                 row.update({k: summary.get(k) for k in LOOP_METRICS})
                 row["inference_hz"] = 1000 / summary["step_ms"]["inference"]
                 row["loop_hz"] = summary["control_rate_hz"]
                 rows.append(row)
-    return write_report(rows, out, tracking, experiment, config_paths, episodes)
+    return write_report(rows, out, tracking, base.run.experiment, config_paths, episodes)
 
 
 def _mean_std(values) -> str:

@@ -286,6 +286,59 @@ def test_a_line_cut_by_an_interruption_is_run_again_not_glued_on(tmp_path):
     assert _rows(tmp_path / "cut") == _rows(tmp_path / "whole")
 
 
+def test_worker_processes_run_the_same_episodes_and_resume_the_missing_ones(tmp_path, tiny_checkpoint):
+    def run(out, workers, controller=None, episodes=3, time_limit=1.0):
+        controller = controller or OracleController()
+        return evaluate(
+            controller,
+            getattr(controller, "dataset", None) or DATASET,
+            episodes=episodes,
+            out_dir=tmp_path / out,
+            seed=5,
+            config=EpisodeConfig(time_limit=time_limit),
+            record=1,
+            progress=False,
+            workers=workers,
+        )
+
+    def in_order(out):
+        return sorted(_rows(tmp_path / out), key=lambda row: row["index"])
+
+    one, two = run("one", 1), run("two", 2)
+    assert in_order("two") == in_order("one") and [r["index"] for r in in_order("two")] == [0, 1, 2]
+    assert (tmp_path / "two" / "episode_000.gif").is_file() and not (
+        tmp_path / "two" / "episode_001.gif"
+    ).exists()
+    same = (
+        "reach_rate",
+        "grasp_rate",
+        "control_steps",
+        "V_decrease_fraction",
+        "final_position_error_median_m",
+    )
+    assert [two[k] for k in same] == [one[k] for k in same]
+    # A log whose rows finished out of order, one of them lost: only that one runs again.
+    log = tmp_path / "two" / "episodes.jsonl"
+    header, *rows = log.read_text().splitlines()
+    kept = sorted((r for r in rows if json.loads(r)["index"] != 1), key=lambda r: -json.loads(r)["index"])
+    log.write_text("\n".join([header, *kept]) + "\n")
+    assert [json.loads(r)["index"] for r in log.read_text().splitlines()[1:]] == [2, 0]
+    again = run("two", 2)
+    assert [json.loads(r)["index"] for r in log.read_text().splitlines()[1:]] == [2, 0, 1]
+    assert in_order("two") == in_order("one") and [again[k] for k in same] == [one[k] for k in same]
+    assert run("two", 2, episodes=2)["episodes"] == 2  # fewer episodes: the first ones, in index order
+    # A trained model crosses into the workers (pickled) and gives what it gives in this process.
+    learned = LearnedController.load(tiny_checkpoint.last_checkpoint)
+    run("learned-1", 1, learned, episodes=2, time_limit=0.2)
+    run("learned-2", 2, learned, episodes=2, time_limit=0.2)
+    a, b = in_order("learned-1"), in_order("learned-2")
+    assert [r["index"] for r in b] == [0, 1] and [r["steps"] for r in a] == [r["steps"] for r in b]
+    np.testing.assert_allclose([r["V_pred"] for r in b], [r["V_pred"] for r in a], rtol=1e-4)
+    with pytest.raises(ValueError, match="workers must be a positive integer"):
+        run("bad", 0)
+    assert not (tmp_path / "bad").exists()
+
+
 @pytest.mark.slow
 def test_an_evaluation_killed_mid_run_resumes_to_the_same_episodes(tmp_path):
     import os

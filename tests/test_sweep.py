@@ -1,3 +1,4 @@
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -190,6 +191,12 @@ def test_compare_trains_and_evaluates_both_modes_of_both_heads(tiny_store, tmp_p
         "--out",
         str(out),
     ]
+    # The thesis head's stereo run of seed 0, trained by `clfnet fit` first, is compare's own.
+    fit = [sys.executable, "-m", "clfnet", "fit", "--config", str(base), "--set", "data.mode=stereo"]
+    fit += ["--set", "trainer.max_epochs=1", "--set", f"run.root={tmp_path / 'runs'}"]
+    fitted = subprocess.run(fit, capture_output=True, text=True, timeout=600)
+    assert fitted.returncode == 0, fitted.stderr
+    fit_run = re.search(r"MLflow run id (\w+)", fitted.stdout + fitted.stderr).group(1)
     result = subprocess.run(command, capture_output=True, text=True, timeout=600)
     assert result.returncode == 0, result.stderr
     report = (out / "report.md").read_text()
@@ -201,6 +208,8 @@ def test_compare_trains_and_evaluates_both_modes_of_both_heads(tiny_store, tmp_p
     assert f"| metric | {' | '.join(variants)} |" in report
     assert all(r["val/mse_dV"] is not None and r["inference_hz"] > 0 for r in rows)
     client = MlflowClient(f"sqlite:///{tmp_path}/runs/mlflow.db")
+    experiments = [e.experiment_id for e in client.search_experiments()]
+    assert rows[0]["run_id"] == fit_run and len(client.search_runs(experiments)) == 4 + 1  # and a parent
     parent = client.get_run(rows[0]["run_id"]).data.tags["mlflow.parentRunId"]
     assert all(client.get_run(r["run_id"]).data.tags["mlflow.parentRunId"] == parent for r in rows)
     assert all(r["shadow_cosine_mean"] is not None for r in rows)  # the learned models' shadow diagnostics

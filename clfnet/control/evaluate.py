@@ -4,6 +4,11 @@ Every episode runs in a fresh pybullet world (reset state in pybullet is not bit
 seed gives the same scenes and, for the oracle, the same results. Episodes are appended to
 ``episodes.jsonl`` as they finish: an interrupted evaluation resumes where it stopped.
 
+``workers`` processes run episodes side by side, each with a copy of the controller and
+``cpus / workers`` torch threads. Rendering (TinyRenderer) runs on one core, so on a small CPU
+this is what keeps the cores busy. The log then holds the episodes in the order they finished,
+each row with its ``index``; the summary reads them in index order.
+
 Outputs in the evaluation's folder: ``episodes.jsonl``, ``summary.json``, ``V_t.png`` (true V
 against time for every episode) and ``episode_NNN.gif`` (left camera, V(t) beside it) for the
 first few episodes. The summary and the files go to MLflow as a run of their own, tagged with
@@ -15,6 +20,9 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import multiprocessing
+import os
+import signal
 from pathlib import Path
 
 import numpy as np
@@ -236,6 +244,52 @@ def _read_done(path: Path, header: dict) -> list[dict]:
     return lines[1:]
 
 
+class _Episodes:
+    """Runs episode ``index`` of an evaluation and returns its row (a GIF written if recorded)."""
+
+    def __init__(self, controller, dataset, seed, scenes, config, out: Path, record: int):
+        self.controller, self.dataset, self.seed, self.scenes = controller, dataset, seed, scenes
+        self.config, self.out, self.record = config, out, record
+
+    def __call__(self, index: int) -> dict:
+        with Scene(self.dataset.sim) as scene:
+            scenario = draw_scenario(self.seed, index, self.scenes, scene, self.dataset, self.config)
+            result = run_episode(
+                scene, scenario, self.controller, self.config, self.dataset, record=index < self.record
+            )
+        if result.frames:
+            _gif(self.out / f"episode_{index:03d}.gif", result, self.config.control_period)
+        return result.summary()
+
+
+_worker_episodes: _Episodes | None = None
+
+
+def _start_worker(episodes: _Episodes, threads: int) -> None:
+    global _worker_episodes
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C stops the parent, which ends the pool
+    import torch
+
+    torch.set_num_threads(threads)
+    _worker_episodes = episodes
+
+
+def _worker_episode(index: int) -> dict:
+    return _worker_episodes(index)
+
+
+def _rows(episodes: _Episodes, todo: list[int], workers: int):
+    """The rows of the episodes ``todo``, as they finish."""
+    if workers == 1 or len(todo) <= 1:
+        yield from map(episodes, todo)
+        return
+    cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    workers = min(workers, len(todo))
+    ctx = multiprocessing.get_context("spawn")  # as the generator's and the sweep's workers
+    with ctx.Pool(workers, _start_worker, (episodes, max(1, cpus // workers))) as pool:
+        yield from pool.imap_unordered(_worker_episode, todo)
+
+
 def evaluate(
     controller,
     dataset: DatasetConfig,
@@ -247,14 +301,18 @@ def evaluate(
     config: EpisodeConfig | None = None,
     record: int = 3,
     progress: bool = True,
+    workers: int = 1,
 ) -> dict:
     """Run ``episodes`` episodes of ``controller`` in the scenes of ``dataset`` (``scenes``: the
-    ``heldout`` or the ``train`` layouts of ``seed``); the first ``record`` are recorded as GIFs.
-    Returns the summary (also written to ``out_dir/summary.json``)."""
+    ``heldout`` or the ``train`` layouts of ``seed``); the first ``record`` are recorded as GIFs;
+    ``workers`` processes run them side by side. Returns the summary (also written to
+    ``out_dir/summary.json``)."""
     config = config or EpisodeConfig()
     config.check()
     if not isinstance(episodes, int) or episodes < 1:
         raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
+    if not isinstance(workers, int) or workers < 1:
+        raise ValueError(f"workers must be a positive integer, got {workers!r}")
     dataset.check()
     check_reachable(dataset.sim.scene, dataset.sampling)
     with Scene(dataset.sim) as scene:
@@ -278,21 +336,18 @@ def evaluate(
             log.write_text(json.dumps(header) + "\n")
         from tqdm import tqdm
 
+        done = {row["index"] for row in rows}
+        todo = [index for index in range(episodes) if index not in done]
         bar = tqdm(
             total=episodes,
-            initial=min(len(rows), episodes),
+            initial=episodes - len(todo),
             desc=f"evaluate {controller.name}",
             unit="episode",
             disable=not progress,
         )
+        run = _Episodes(controller, dataset, seed, scenes, config, out, record)
         with log.open("a") as f:
-            for index in range(len(rows), episodes):
-                with Scene(dataset.sim) as scene:
-                    scenario = draw_scenario(seed, index, scenes, scene, dataset, config)
-                    result = run_episode(scene, scenario, controller, config, dataset, record=index < record)
-                if result.frames:
-                    _gif(out / f"episode_{index:03d}.gif", result, config.control_period)
-                row = result.summary()
+            for row in _rows(run, todo, workers):
                 f.write(json.dumps(row) + "\n")
                 f.flush()
                 rows.append(row)
@@ -301,7 +356,7 @@ def evaluate(
                     reached=sum(r["reached"] for r in rows), grasped=sum(r["grasped"] for r in rows)
                 )
         bar.close()
-    rows = rows[:episodes]
+    rows = sorted((row for row in rows if row["index"] < episodes), key=lambda row: row["index"])
     summary = {**header, **summarise(rows, config)}
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     _plot_V(out / "V_t.png", rows, config.control_period, f"{controller.name}, {scenes} scenes")
