@@ -121,6 +121,13 @@ def test_summary_resume_and_mlflow_run(tmp_path):
     assert summary["episodes"] == 2 and (out / "V_t.png").is_file() and (out / "episode_000.gif").is_file()
     rows = [json.loads(x) for x in lines[1:]]
     assert summary["reach_rate"] == sum(r["reached"] for r in rows) / 2
+    header = json.loads(lines[0])
+    assert header.pop("weights_sha256") is None  # the oracle has no weights; logs before the key lack it
+    (out / "episodes.jsonl").write_text("\n".join([json.dumps(header), *lines[1:]]) + "\n")
+    again = evaluate(
+        OracleController(), DATASET, episodes=2, out_dir=out, seed=3, config=config, record=0, progress=False
+    )
+    assert again["reach_rate"] == summary["reach_rate"] and len(_rows(out)) == 2  # resumed, not refused
     assert summary["control_steps"] == sum(r["steps"] for r in rows)
     with pytest.raises(ValueError, match="other settings"):
         evaluate(OracleController(), DATASET, episodes=2, out_dir=out, seed=4, config=config, progress=False)

@@ -227,7 +227,8 @@ def _read_done(path: Path, header: dict) -> list[dict]:
         end += len(line)
     if not lines:
         return []  # not even the header was written whole: start again
-    if lines[0] != header:
+    # A log older than the weights' hash has no such key: right for a controller without weights.
+    if {"weights_sha256": None, **lines[0]} != header:
         if {k: v for k, v in lines[0].items() if k != "weights_sha256"} == {
             k: v for k, v in header.items() if k != "weights_sha256"
         }:
