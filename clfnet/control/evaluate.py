@@ -227,11 +227,10 @@ def _read_done(path: Path, header: dict) -> list[dict]:
         end += len(line)
     if not lines:
         return []  # not even the header was written whole: start again
-    # A log older than the weights' hash has no such key: right for a controller without weights.
-    if {"weights_sha256": None, **lines[0]} != header:
-        if {k: v for k, v in lines[0].items() if k != "weights_sha256"} == {
-            k: v for k, v in header.items() if k != "weights_sha256"
-        }:
+    # A log older than the weights' hash lacks the key: right for a controller without weights.
+    stored = {"weights_sha256": None, **lines[0]}
+    if stored != header:
+        if {**stored, "weights_sha256": None} == {**header, "weights_sha256": None}:
             raise ValueError(
                 f"{path} holds episodes of other weights of {header['checkpoint']} (rewritten since, by a "
                 "resumed training?): give another --out or delete the folder"
