@@ -108,7 +108,7 @@ def cmd_import(args) -> int:
 
 
 def _train_config(args):
-    from clfnet.lit.run import load_config
+    from clfnet.lit.config import load_config
 
     config = load_config(args.config, parse_overrides(args.set))
     if getattr(args, "fresh", False):
@@ -145,7 +145,8 @@ def cmd_fit(args) -> int:
 
 
 def cmd_overfit(args) -> int:
-    from clfnet.lit.run import OverfitConfig, fit
+    from clfnet.lit.config import OverfitConfig
+    from clfnet.lit.run import fit
 
     config = _train_config(args)
     if config.overfit is None:

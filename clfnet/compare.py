@@ -46,7 +46,8 @@ def compare(
     from clfnet.control.controllers import LearnedController
     from clfnet.control.episode import EpisodeConfig
     from clfnet.control.evaluate import evaluate
-    from clfnet.lit.run import fit, load_config
+    from clfnet.lit.config import load_config
+    from clfnet.lit.run import fit
 
     if seeds < 1 or episodes < 1 or workers < 1:
         raise ValueError("--seeds, --episodes and --workers must be at least 1")

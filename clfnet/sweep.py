@@ -235,7 +235,7 @@ def parent_run(study, config: SweepConfig, tracking: Tracking) -> str:
 
 # --- the objective -------------------------------------------------------------------------------
 def trial_config(config: SweepConfig, params: dict, number: int, run_id: str, uri: str):
-    from clfnet.lit.run import load_config
+    from clfnet.lit.config import load_config
 
     overrides = merge(
         config.overrides,

@@ -23,7 +23,8 @@ def browser():
 def test_the_mlflow_ui_shows_a_fit_s_report_and_tables(browser, tiny_store, tmp_path):
     from mlflow import MlflowClient
 
-    from clfnet.lit.run import fit, load_config
+    from clfnet.lit.config import load_config
+    from clfnet.lit.run import fit
 
     db = tmp_path / "mlflow.db"
     cfg = tiny_train_config(

@@ -15,7 +15,7 @@ from conftest import tiny_train_config
 from test_dataset import assert_same_store, generate_command
 
 from clfnet.lit.checkpoints import run_checkpoint_dir
-from clfnet.lit.run import load_config
+from clfnet.lit.config import load_config
 
 pytestmark = pytest.mark.slow
 ENV = {**os.environ, "MLFLOW_TRACKING_URI": ""}

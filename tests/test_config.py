@@ -12,7 +12,7 @@ import pytest
 import yaml
 
 from clfnet.config import ConfigError, build, parse_overrides
-from clfnet.lit.run import TrainConfig, load_config
+from clfnet.lit.config import TrainConfig, load_config
 from clfnet.sweep import load_sweep
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -180,7 +180,8 @@ def test_wilson_interval():
 
 @pytest.fixture(scope="module")
 def tiny_checkpoint(tiny_store, tmp_path_factory):
-    from clfnet.lit.run import fit, load_config
+    from clfnet.lit.config import load_config
+    from clfnet.lit.run import fit
 
     root = tmp_path_factory.mktemp("ckpt")
     cfg = tiny_train_config(

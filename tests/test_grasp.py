@@ -159,7 +159,8 @@ def test_convergence_ends_the_episode_and_the_grasp_is_attempted():
 
 
 def test_shadow_metrics_equal_the_values_recomputed_from_the_logged_states(tiny_store, tmp_path):
-    from clfnet.lit.run import fit, load_config
+    from clfnet.lit.config import load_config
+    from clfnet.lit.run import fit
 
     cfg = tiny_train_config(
         tiny_store,
@@ -252,7 +253,8 @@ def test_true_state_needs_the_cube_poses(tiny_store, tmp_path):
 
 
 def test_a_checkpoint_of_an_unknown_head_or_pool_is_refused(tiny_store, tmp_path):
-    from clfnet.lit.run import fit, load_config
+    from clfnet.lit.config import load_config
+    from clfnet.lit.run import fit
 
     cfg = tiny_train_config(tiny_store, tmp_path, trainer={"max_epochs": 1, "limit_train_batches": 1})
     ckpt = torch.load(fit(load_config(overrides=cfg)).last_checkpoint, map_location="cpu", weights_only=False)

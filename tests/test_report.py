@@ -59,7 +59,8 @@ def test_persistent_outliers_count_epochs_in_the_worst_k():
 
 @pytest.fixture(scope="module")
 def tiny_run(tiny_store, tmp_path_factory):
-    from clfnet.lit.run import fit, load_config
+    from clfnet.lit.config import load_config
+    from clfnet.lit.run import fit
 
     root = tmp_path_factory.mktemp("report")
     uri = f"sqlite:///{root}/mlflow.db"

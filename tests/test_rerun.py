@@ -15,7 +15,7 @@ import yaml
 from conftest import tiny_train_config
 
 from clfnet.lit.checkpoints import run_checkpoint_dir
-from clfnet.lit.run import load_config
+from clfnet.lit.config import load_config
 
 pytestmark = pytest.mark.slow
 REPO = Path(__file__).resolve().parents[1]

@@ -11,7 +11,8 @@ import pytest
 from clfnet.cli import build_parser
 from clfnet.config import parse_overrides
 from clfnet.data.generate import parse_shard
-from clfnet.lit.run import first_process, load_config
+from clfnet.lit.config import load_config
+from clfnet.lit.run import first_process
 from clfnet.sweep import load_sweep
 
 REPO = Path(__file__).resolve().parents[1]

@@ -20,7 +20,7 @@ from mlflow.tracking import MlflowClient
 from test_sweep import write_sweep
 
 from clfnet.lit.checkpoints import run_checkpoint_dir
-from clfnet.lit.run import load_config
+from clfnet.lit.config import load_config
 
 pytestmark = pytest.mark.slow
 REPO = Path(__file__).resolve().parents[1]

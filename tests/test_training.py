@@ -16,8 +16,9 @@ from conftest import tiny_train_config
 from clfnet.data.augment import AugmentConfig, prepare_images
 from clfnet.data.datamodule import ClfDataModule, DataConfig
 from clfnet.lit.checkpoints import load_module
+from clfnet.lit.config import load_config
 from clfnet.lit.loss import clf_loss
-from clfnet.lit.run import fit, load_config
+from clfnet.lit.run import fit
 from clfnet.models.regressor import ClfRegressor
 
 

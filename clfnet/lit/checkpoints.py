@@ -18,13 +18,11 @@ import json
 import os
 import re
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import lightning.pytorch as pl
 import torch
 
-if TYPE_CHECKING:
-    from clfnet.lit.run import TrainConfig
+from clfnet.lit.config import TrainConfig, load_config
 
 RECORD = "run.json"
 LAST = "last.ckpt"
@@ -116,8 +114,6 @@ def resolve_checkpoint(spec: str) -> str:
     if spec == "latest":
         return latest_checkpoint()
     if spec.endswith((".yaml", ".yml")):
-        from clfnet.lit.run import load_config
-
         last = run_checkpoint_dir(load_config(spec)) / LAST
         if not last.is_file():
             raise ValueError(

@@ -1,0 +1,109 @@
+"""The training config: the typed sections of a ``clfnet fit`` YAML file and how it is read.
+
+Below both the run (:mod:`clfnet.lit.run`, which trains) and the run folder
+(:mod:`clfnet.lit.checkpoints`, which only knows where a config's checkpoints are): each imports
+this module, never the other way round.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+from dataclasses import dataclass, field
+
+from clfnet.config import build, load_yaml, merge
+from clfnet.data.datamodule import DataConfig
+from clfnet.tracking import DEFAULT_ROOT
+
+
+@dataclass
+class ModelConfig:
+    head: str = "thesis"  # thesis (SPEC §6's FC head, the reproduction) | grasp (cube poses -> exact cLf)
+    pool: str = "avg"  # avg (the thesis's) | spatial_softmax (keypoints, for locating small cubes)
+    trunk_size: int | None = None  # grasp head: the ResNet sees the input downsampled to this side
+    init: str = "auto"  # imagenet | none | auto
+    weights_path: str | None = None
+
+
+@dataclass
+class LossConfig:
+    alpha: float = 1.0
+    beta: float = 6.0
+    gamma: float = 0.5
+    dtheta: float = 0.05
+    pose_weight: float = 1.0  # grasp head: weight of the direct pose term (position, rays, yaw, presence)
+    yaw_clf_gradient: bool = False  # grasp head: let the V/dV loss's gradient reach the yaw code too
+
+
+@dataclass
+class OptimConfig:
+    lr: float = 5e-4
+    plateau_factor: float = 0.5
+    plateau_patience: int = 5
+
+
+@dataclass
+class TrainerConfig:
+    max_epochs: int = 50
+    accelerator: str = "auto"
+    devices: int | str = 1
+    strategy: str = "auto"
+    num_nodes: int = 1
+    precision: str | None = None  # None: bf16-mixed on a GPU, 32-true on the CPU
+    seed: int = 0
+    channels_last: bool = True
+    limit_train_batches: float | int | None = None
+    limit_val_batches: float | int | None = None
+    progress_bar: bool = True
+
+
+@dataclass
+class RunConfig:
+    experiment: str = "clfnet"
+    name: str | None = None  # default: <mode>-<hash of the config>
+    root: str = DEFAULT_ROOT  # checkpoints and (for the embedded store) the MLflow database and artifacts
+    tracking_uri: str | None = None  # default: $MLFLOW_TRACKING_URI, else sqlite:///<root>/mlflow.db
+    top_k: int = 20  # worst validation samples recorded per epoch
+    fresh: bool = False  # a new run (MLflow run and checkpoint folder) even if this config's exists
+    run_id: str | None = None  # log into this existing MLflow run (a sweep's child run)
+
+
+@dataclass
+class OverfitConfig:
+    factor: float = 100.0  # the training loss must fall this much from its first-epoch value
+
+
+@dataclass
+class TrainConfig:
+    data: DataConfig = field(default_factory=DataConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    trainer: TrainerConfig = field(default_factory=TrainerConfig)
+    run: RunConfig = field(default_factory=RunConfig)
+    overfit: OverfitConfig | None = None
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    def fingerprint(self) -> str:
+        d = self.to_dict()
+        d["run"] = {
+            k: v for k, v in d["run"].items() if k in ("experiment",)
+        }  # where it goes is not what it is
+        del d["trainer"]["progress_bar"]  # nor how it is shown
+        return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()
+
+    def run_name(self, dataset_hash: str = "") -> str:
+        """``run.name``, else ``<head>-<mode>-<hash of this config and of the dataset's config>``: a run
+        resumes only with the same config on the same data (a regenerated dataset starts anew)."""
+        digest = hashlib.sha256((self.fingerprint() + dataset_hash).encode()).hexdigest()
+        return self.run.name or f"{self.model.head}-{self.data.mode}-{digest[:10]}"
+
+
+def load_config(path: str | os.PathLike | None = None, overrides: dict | None = None) -> TrainConfig:
+    """A TrainConfig from a YAML file (optional) with nested ``overrides`` applied on top."""
+    data = load_yaml(path) if path is not None else {}
+    return build(TrainConfig, merge(data, overrides or {}))
