@@ -7,9 +7,35 @@ import logging
 import os
 import sys
 import warnings
+from collections.abc import Callable
 
 from clfnet.config import load_yaml, merge, parse_overrides
 from clfnet.servers import DEFAULT_ARTIFACTS, DEFAULT_PORT, DEFAULT_STORE
+
+#: ``clfnet NAME``: (help, the function that declares its arguments, the function that runs it).
+COMMANDS: dict[str, tuple[str, Callable, Callable]] = {}
+
+
+def command(name: str, text: str, arguments: Callable[[argparse.ArgumentParser], None]):
+    """Registers the decorated ``cmd_*`` function as ``clfnet NAME``; ``arguments`` declares its
+    options, beside it, so that adding an option touches one place."""
+
+    def register(run: Callable[[argparse.Namespace], int]):
+        COMMANDS[name] = (text, arguments, run)
+        return run
+
+    return register
+
+
+def _tracking_uri_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--tracking-uri", help="MLflow tracking URI (default $MLFLOW_TRACKING_URI or runs/mlflow.db)"
+    )
+
+
+def _train_config_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", help="YAML with data/model/loss/optim/trainer/run sections")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config key (repeatable)")
 
 
 def dataset_config(args) -> object:
@@ -32,6 +58,22 @@ def dataset_config(args) -> object:
     return DatasetConfig.from_dict(data)
 
 
+def generate_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", required=True, help="dataset path (a zarr folder); resumed if it exists")
+    p.add_argument("--samples", type=int, help="number of samples N")
+    p.add_argument("--seed", type=int, help="dataset seed (default 0)")
+    p.add_argument("--workers", type=int, default=1, help="processes on this machine")
+    p.add_argument(
+        "--shard", help="K/M: fill only blocks b with b %% M == K (one job of M on shared storage)"
+    )
+    p.add_argument("--config", help="YAML with DatasetConfig keys (sim, sampling, ...)")
+    p.add_argument("--width", type=int, help="image width (px)")
+    p.add_argument("--height", type=int, help="image height (px)")
+    p.add_argument("--renderer", choices=("tiny", "egl"), help="pybullet renderer")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+@command("generate", "generate (or resume) a pybullet stereo dataset", generate_arguments)
 def cmd_generate(args) -> int:
     from clfnet.data.generate import generate, parse_shard
 
@@ -54,6 +96,11 @@ def cmd_generate(args) -> int:
     return 0
 
 
+def info_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("path")
+
+
+@command("info", "counts, completion and label statistics of a dataset", info_arguments)
 def cmd_info(args) -> int:
     from clfnet.data.summary import summary
 
@@ -61,6 +108,13 @@ def cmd_info(args) -> int:
     return 0
 
 
+def show_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("path")
+    p.add_argument("--index", type=int, required=True)
+    p.add_argument("--out", required=True)
+
+
+@command("show", "render one sample's stereo pair with its labels to a PNG", show_arguments)
 def cmd_show(args) -> int:
     from clfnet.data.summary import show
 
@@ -69,6 +123,15 @@ def cmd_show(args) -> int:
     return 0
 
 
+def verify_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("path")
+    p.add_argument("--full", action="store_true", help="also decode every block (reads the whole store)")
+    p.add_argument("--repair", action="store_true", help="mark the damaged blocks unfinished for generate")
+
+
+@command(
+    "verify", "check that no chunk file of a finished block is lost (exit 1 if one is)", verify_arguments
+)
 def cmd_verify(args) -> int:
     from clfnet.data.store import mark_unfinished, open_store, verify
 
@@ -91,6 +154,12 @@ def cmd_verify(args) -> int:
     return 0
 
 
+def export_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("path")
+    p.add_argument("out")
+
+
+@command("export-hdf5", "write a dataset to one HDF5 file", export_arguments)
 def cmd_export(args) -> int:
     from clfnet.data.hdf5 import export_hdf5
 
@@ -99,6 +168,12 @@ def cmd_export(args) -> int:
     return 0
 
 
+def import_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("source")
+    p.add_argument("out")
+
+
+@command("import-hdf5", "rebuild a dataset from an HDF5 export", import_arguments)
 def cmd_import(args) -> int:
     from clfnet.data.hdf5 import import_hdf5
 
@@ -116,6 +191,19 @@ def _train_config(args):
     return config
 
 
+def fit_arguments(p: argparse.ArgumentParser) -> None:
+    _train_config_options(p)
+    p.add_argument(
+        "--fresh",
+        action="store_true",
+        help="a new run (MLflow run and checkpoint folder) even if this config's exists "
+        "(run.fresh); the earlier ones are kept",
+    )
+
+
+@command(
+    "fit", "train a cLf regressor (rerun: resumes an interrupted run, reports a finished one)", fit_arguments
+)
 def cmd_fit(args) -> int:
     from clfnet.lit.run import fit
 
@@ -144,6 +232,15 @@ def cmd_fit(args) -> int:
     return 0
 
 
+def overfit_arguments(p: argparse.ArgumentParser) -> None:
+    _train_config_options(p)
+
+
+@command(
+    "overfit",
+    "sanity run, a new one each time: the training loss on a small set must fall 100-fold",
+    overfit_arguments,
+)
 def cmd_overfit(args) -> int:
     from clfnet.lit.config import OverfitConfig
     from clfnet.lit.run import fit
@@ -172,6 +269,43 @@ def cmd_overfit(args) -> int:
     return 0
 
 
+def evaluate_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--controller",
+        action="append",
+        choices=("oracle", "learned", "teacher"),
+        help="repeat to compare several on the same scenes (default oracle); teacher: the "
+        "oracle drives and the checkpoint only predicts (shadow diagnostics)",
+    )
+    p.add_argument(
+        "--checkpoint",
+        action="append",
+        help="a training checkpoint, 'latest' (under runs/checkpoints), or a training config "
+        "(its run's last checkpoint); repeat to evaluate several",
+    )
+    p.add_argument("--mode", choices=("stereo", "mono"), help="refuse a checkpoint of the other mode")
+    p.add_argument("--episodes", type=int, default=200)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--scenes", choices=("train", "heldout"), default="heldout")
+    p.add_argument("--dataset", help="take the scene (cameras, workspace, gripper) from this dataset")
+    p.add_argument("--device", default="cpu", help="torch device of the learned controller")
+    p.add_argument("--record", type=int, default=3, help="GIFs of the first N episodes")
+    p.add_argument(
+        "--workers", type=int, default=1, help="processes running episodes side by side (one per core)"
+    )
+    p.add_argument("--out", help="output folder (default runs/evaluate/<scenes>-seed<S>)")
+    _tracking_uri_option(p)
+    p.add_argument("--no-mlflow", action="store_true", help="write the files only")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--set",
+        action="append",
+        metavar="KEY=VALUE",
+        help="episode setting, for example time_limit=5 (repeatable)",
+    )
+
+
+@command("evaluate", "closed-loop reaching and grasping episodes in pybullet", evaluate_arguments)
 def cmd_evaluate(args) -> int:
     from pathlib import Path
 
@@ -248,6 +382,17 @@ def cmd_evaluate(args) -> int:
     return 0
 
 
+def sweep_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", default="sweeps/default.yaml", help="sweep file (see sweeps/default.yaml)")
+    p.add_argument("--trials", type=int, help="the study's trial budget (rerun to resume up to it)")
+    p.add_argument("--workers", type=int, default=1, help="worker processes on this machine")
+    p.add_argument("--storage", help="journal file path (default runs/optuna/journal.log) or an RDB URL")
+    p.add_argument("--study", help="study name (default: the sweep file's)")
+    _tracking_uri_option(p)
+    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a sweep-file key")
+
+
+@command("sweep", "Optuna search over loss weights, dtheta and learning rate", sweep_arguments)
 def cmd_sweep(args) -> int:
     from clfnet.sweep import load_sweep, sweep
 
@@ -274,6 +419,15 @@ def cmd_sweep(args) -> int:
     return 0
 
 
+def inspect_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("run_id")
+    p.add_argument("--out", help="HTML file (default runs/reports/RUN_ID.html)")
+    p.add_argument("--top-k", type=int, default=20, help="worst samples per epoch that count as outliers")
+    _tracking_uri_option(p)
+    p.add_argument("--no-log", action="store_true", help="do not attach the report to the run")
+
+
+@command("inspect", "HTML report of a training run's per-sample validation losses", inspect_arguments)
 def cmd_inspect(args) -> int:
     from clfnet.report import inspect_run
     from clfnet.tracking import resolve_tracking_uri
@@ -289,6 +443,26 @@ def cmd_inspect(args) -> int:
     return 0
 
 
+def compare_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--config",
+        required=True,
+        action="append",
+        help="training config of one head (its data.mode is set to each mode); repeat for "
+        "several heads, on the same data",
+    )
+    p.add_argument("--seeds", type=int, default=2)
+    p.add_argument("--episodes", type=int, default=20, help="held-out closed-loop episodes per model")
+    p.add_argument("--out", default="runs/compare", help="report folder")
+    p.add_argument("--workers", type=int, default=1, help="processes running the episodes side by side")
+    _tracking_uri_option(p)
+    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="training config override")
+    p.add_argument("--episode-set", action="append", metavar="KEY=VALUE", help="episode setting")
+
+
+@command(
+    "compare", "train and evaluate stereo and mono, per head, on the same data and seeds", compare_arguments
+)
 def cmd_compare(args) -> int:
     from clfnet.compare import compare
 
@@ -307,6 +481,21 @@ def cmd_compare(args) -> int:
     return 0
 
 
+def server_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--store", help=f"database URL (default $CLFNET_DB_URL, else sqlite:///{DEFAULT_STORE})")
+    p.add_argument("--artifacts", default=DEFAULT_ARTIFACTS, help="folder the server keeps artifacts in")
+    p.add_argument("--host", default="127.0.0.1", help="address to bind (default: this machine only)")
+    p.add_argument("--port", type=int, default=DEFAULT_PORT)
+    p.add_argument("--workers", type=int, default=2, help="server worker processes")
+    p.add_argument(
+        "--allowed-host",
+        action="append",
+        metavar="NAME",
+        help="another name clients reach the server by (repeatable; this machine's name is allowed)",
+    )
+
+
+@command("server", "an MLflow tracking server for several machines (make server)", server_arguments)
 def cmd_server(args) -> int:
     from clfnet.servers import serve
 
@@ -317,168 +506,13 @@ def cmd_server(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """Every registered command (see :func:`command`) as a subcommand, in the order they are defined."""
     parser = argparse.ArgumentParser(prog="clfnet", description="stereo cLf learning for UR5 reaching")
     sub = parser.add_subparsers(dest="command", required=True)
-
-    g = sub.add_parser("generate", help="generate (or resume) a pybullet stereo dataset")
-    g.add_argument("--out", required=True, help="dataset path (a zarr folder); resumed if it exists")
-    g.add_argument("--samples", type=int, help="number of samples N")
-    g.add_argument("--seed", type=int, help="dataset seed (default 0)")
-    g.add_argument("--workers", type=int, default=1, help="processes on this machine")
-    g.add_argument(
-        "--shard", help="K/M: fill only blocks b with b %% M == K (one job of M on shared storage)"
-    )
-    g.add_argument("--config", help="YAML with DatasetConfig keys (sim, sampling, ...)")
-    g.add_argument("--width", type=int, help="image width (px)")
-    g.add_argument("--height", type=int, help="image height (px)")
-    g.add_argument("--renderer", choices=("tiny", "egl"), help="pybullet renderer")
-    g.add_argument("--quiet", action="store_true", help="no progress bar")
-    g.set_defaults(func=cmd_generate)
-
-    i = sub.add_parser("info", help="counts, completion and label statistics of a dataset")
-    i.add_argument("path")
-    i.set_defaults(func=cmd_info)
-
-    s = sub.add_parser("show", help="render one sample's stereo pair with its labels to a PNG")
-    s.add_argument("path")
-    s.add_argument("--index", type=int, required=True)
-    s.add_argument("--out", required=True)
-    s.set_defaults(func=cmd_show)
-
-    r = sub.add_parser(
-        "verify", help="check that no chunk file of a finished block is lost (exit 1 if one is)"
-    )
-    r.add_argument("path")
-    r.add_argument("--full", action="store_true", help="also decode every block (reads the whole store)")
-    r.add_argument("--repair", action="store_true", help="mark the damaged blocks unfinished for generate")
-    r.set_defaults(func=cmd_verify)
-
-    e = sub.add_parser("export-hdf5", help="write a dataset to one HDF5 file")
-    e.add_argument("path")
-    e.add_argument("out")
-    e.set_defaults(func=cmd_export)
-
-    for name, func, text in (
-        ("fit", cmd_fit, "train a cLf regressor (rerun: resumes an interrupted run, reports a finished one)"),
-        (
-            "overfit",
-            cmd_overfit,
-            "sanity run, a new one each time: the training loss on a small set must fall 100-fold",
-        ),
-    ):
-        f = sub.add_parser(name, help=text)
-        f.add_argument("--config", help="YAML with data/model/loss/optim/trainer/run sections")
-        f.add_argument(
-            "--set", action="append", metavar="KEY=VALUE", help="override a config key (repeatable)"
-        )
-        if name == "fit":
-            f.add_argument(
-                "--fresh",
-                action="store_true",
-                help="a new run (MLflow run and checkpoint folder) even if this config's exists "
-                "(run.fresh); the earlier ones are kept",
-            )
-        f.set_defaults(func=func)
-
-    v = sub.add_parser("evaluate", help="closed-loop reaching and grasping episodes in pybullet")
-    v.add_argument(
-        "--controller",
-        action="append",
-        choices=("oracle", "learned", "teacher"),
-        help="repeat to compare several on the same scenes (default oracle); teacher: the "
-        "oracle drives and the checkpoint only predicts (shadow diagnostics)",
-    )
-    v.add_argument(
-        "--checkpoint",
-        action="append",
-        help="a training checkpoint, 'latest' (under runs/checkpoints), or a training config "
-        "(its run's last checkpoint); repeat to evaluate several",
-    )
-    v.add_argument("--mode", choices=("stereo", "mono"), help="refuse a checkpoint of the other mode")
-    v.add_argument("--episodes", type=int, default=200)
-    v.add_argument("--seed", type=int, default=0)
-    v.add_argument("--scenes", choices=("train", "heldout"), default="heldout")
-    v.add_argument("--dataset", help="take the scene (cameras, workspace, gripper) from this dataset")
-    v.add_argument("--device", default="cpu", help="torch device of the learned controller")
-    v.add_argument("--record", type=int, default=3, help="GIFs of the first N episodes")
-    v.add_argument(
-        "--workers", type=int, default=1, help="processes running episodes side by side (one per core)"
-    )
-    v.add_argument("--out", help="output folder (default runs/evaluate/<scenes>-seed<S>)")
-    v.add_argument(
-        "--tracking-uri", help="MLflow tracking URI (default $MLFLOW_TRACKING_URI or runs/mlflow.db)"
-    )
-    v.add_argument("--no-mlflow", action="store_true", help="write the files only")
-    v.add_argument("--quiet", action="store_true", help="no progress bar")
-    v.add_argument(
-        "--set",
-        action="append",
-        metavar="KEY=VALUE",
-        help="episode setting, for example time_limit=5 (repeatable)",
-    )
-    v.set_defaults(func=cmd_evaluate)
-
-    w = sub.add_parser("sweep", help="Optuna search over loss weights, dtheta and learning rate")
-    w.add_argument("--config", default="sweeps/default.yaml", help="sweep file (see sweeps/default.yaml)")
-    w.add_argument("--trials", type=int, help="the study's trial budget (rerun to resume up to it)")
-    w.add_argument("--workers", type=int, default=1, help="worker processes on this machine")
-    w.add_argument("--storage", help="journal file path (default runs/optuna/journal.log) or an RDB URL")
-    w.add_argument("--study", help="study name (default: the sweep file's)")
-    w.add_argument(
-        "--tracking-uri", help="MLflow tracking URI (default $MLFLOW_TRACKING_URI or runs/mlflow.db)"
-    )
-    w.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a sweep-file key")
-    w.set_defaults(func=cmd_sweep)
-
-    c = sub.add_parser(
-        "compare", help="train and evaluate stereo and mono, per head, on the same data and seeds"
-    )
-    c.add_argument(
-        "--config",
-        required=True,
-        action="append",
-        help="training config of one head (its data.mode is set to each mode); repeat for "
-        "several heads, on the same data",
-    )
-    c.add_argument("--seeds", type=int, default=2)
-    c.add_argument("--episodes", type=int, default=20, help="held-out closed-loop episodes per model")
-    c.add_argument("--out", default="runs/compare", help="report folder")
-    c.add_argument("--workers", type=int, default=1, help="processes running the episodes side by side")
-    c.add_argument(
-        "--tracking-uri", help="MLflow tracking URI (default $MLFLOW_TRACKING_URI or runs/mlflow.db)"
-    )
-    c.add_argument("--set", action="append", metavar="KEY=VALUE", help="training config override")
-    c.add_argument("--episode-set", action="append", metavar="KEY=VALUE", help="episode setting")
-    c.set_defaults(func=cmd_compare)
-
-    n = sub.add_parser("inspect", help="HTML report of a training run's per-sample validation losses")
-    n.add_argument("run_id")
-    n.add_argument("--out", help="HTML file (default runs/reports/RUN_ID.html)")
-    n.add_argument("--top-k", type=int, default=20, help="worst samples per epoch that count as outliers")
-    n.add_argument(
-        "--tracking-uri", help="MLflow tracking URI (default $MLFLOW_TRACKING_URI or runs/mlflow.db)"
-    )
-    n.add_argument("--no-log", action="store_true", help="do not attach the report to the run")
-    n.set_defaults(func=cmd_inspect)
-
-    t = sub.add_parser("server", help="an MLflow tracking server for several machines (make server)")
-    t.add_argument("--store", help=f"database URL (default $CLFNET_DB_URL, else sqlite:///{DEFAULT_STORE})")
-    t.add_argument("--artifacts", default=DEFAULT_ARTIFACTS, help="folder the server keeps artifacts in")
-    t.add_argument("--host", default="127.0.0.1", help="address to bind (default: this machine only)")
-    t.add_argument("--port", type=int, default=DEFAULT_PORT)
-    t.add_argument("--workers", type=int, default=2, help="server worker processes")
-    t.add_argument(
-        "--allowed-host",
-        action="append",
-        metavar="NAME",
-        help="another name clients reach the server by (repeatable; this machine's name is allowed)",
-    )
-    t.set_defaults(func=cmd_server)
-
-    m = sub.add_parser("import-hdf5", help="rebuild a dataset from an HDF5 export")
-    m.add_argument("source")
-    m.add_argument("out")
-    m.set_defaults(func=cmd_import)
+    for name, (text, arguments, run) in COMMANDS.items():
+        p = sub.add_parser(name, help=text)
+        arguments(p)
+        p.set_defaults(func=run)
     return parser
 
 
