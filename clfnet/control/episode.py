@@ -282,6 +282,31 @@ def _failure(scene: Scene, theta: np.ndarray, cubes: np.ndarray, present: np.nda
     return None
 
 
+@dataclass
+class _Trace:
+    """What the reach phase records, step by step (the fields of :class:`EpisodeResult` it fills)."""
+
+    V: list[float] = field(default_factory=list)
+    V_pred: list[float] = field(default_factory=list)
+    frames: list[np.ndarray] = field(default_factory=list)
+    states: list[dict] = field(default_factory=list)
+    shadow: dict[str, list] = field(
+        default_factory=lambda: {"cosine": [], "descent": [], "target_error_m": [], "target_error_deg": []}
+    )
+    timing: dict[str, float] = field(
+        default_factory=lambda: {"render": 0.0, "inference": 0.0, "physics": 0.0}
+    )
+
+
+@dataclass
+class _Stop:
+    """How and when the reach phase ended."""
+
+    outcome: str
+    step: int
+    reached_cube: int | None = None
+
+
 def run_episode(
     scene: Scene,
     scenario: Scenario,
@@ -292,105 +317,140 @@ def run_episode(
 ) -> EpisodeResult:
     """Run one episode from ``scenario``; ``dataset`` gives the cLf's scales and the gripper opening.
 
-    ``record`` keeps the left image of every step.
+    The phases: start (the scene set to the scenario), reach (the servo loop until the stop test
+    ends it), judge (the errors at the end of the reach), then grasp and lift unless the reach
+    failed. ``record`` keeps the left image and the state of every step.
     """
+    _start(scene, scenario, config, dataset)
+    trace = _Trace()
+    stop = _reach(scene, scenario, controller, config, dataset, record, trace)
+    result, nearest = _judge(scene, scenario, stop, trace, config, dataset)
+    if result.grasp_attempted:
+        result.lift = grasp_and_lift(scene, nearest, config, record, trace.frames)
+        result.grasped = result.lift >= config.lift_success
+    return result
+
+
+def _start(scene: Scene, scenario: Scenario, config: EpisodeConfig, dataset: DatasetConfig) -> None:
+    """The scene as the scenario says: cubes, the arm's start, the fingers open."""
     half_opening = dataset.sampling.half_opening
     scene.set_cubes(scenario.cubes, scenario.present)
     scene.set_joints(scenario.start, half_opening)
     scene.drive_fingers(half_opening, config.grip_force)
-    present = scenario.present
-    start = cube_clf(scenario.start, scenario.cubes, present, **dataset.clf_scales)
-    timing = {"render": 0.0, "inference": 0.0, "physics": 0.0}
-    V_true, V_pred, frames = [], [], []
-    shadow: dict[str, list] = {"cosine": [], "descent": [], "target_error_m": [], "target_error_deg": []}
-    states: list[dict] = []
+
+
+def _reach(scene, scenario, controller, config: EpisodeConfig, dataset, record: bool, trace: _Trace) -> _Stop:
+    """The servo loop: the stop test, then one control step, every control period."""
     steps = int(round(config.time_limit / config.control_period))
     dwell = int(round(config.converge_dwell / config.control_period)) if config.converge_dwell > 0 else 0
     settled = 0  # consecutive steps below the convergence thresholds
-    outcome, reached_at, reached_cube = "timeout", None, None
     for step in range(steps + 1):
         theta, cubes = scene.joint_angles(), scene.cube_poses()
-        true = cube_clf(theta, cubes, present, **dataset.clf_scales)
-        V_true.append(float(true.V))
-        position, angle = grasp_errors(scene.tcp_pose(), cubes, present)
-        close = (position <= config.reach_position) & (angle <= config.reach_angle_deg)
-        if close.any():
-            outcome, reached_at, reached_cube = "reached", step, int(np.flatnonzero(close)[0])
-            break
-        failure = _failure(scene, theta, cubes, present, config)
-        if failure is not None or step == steps:
-            outcome = failure or "timeout"
-            break
-        if dwell and settled >= dwell:
-            outcome = "converged"
-            break
-        t0 = time.perf_counter()
-        images = {name: scene.render(name)[0] for name in controller.views}
-        t1 = time.perf_counter()
-        V, dV = controller(Observation(theta, images, cubes, present))
-        t2 = time.perf_counter()
-        if record:  # not timed: the oracle renders nothing otherwise
-            frames.append(images["left"] if "left" in images else scene.render("left")[0])
-        V_pred.append(float(V))
-        velocity = velocity_command(torch.tensor(max(float(V), 0.0)), torch.as_tensor(dV), config.max_speed)
-        settled = (
-            settled + 1 if (velocity.abs().max() < config.converge_speed or V < config.converge_V) else 0
+        true = cube_clf(theta, cubes, scenario.present, **dataset.clf_scales)
+        trace.V.append(float(true.V))
+        stop = _stop_test(
+            scene, theta, cubes, scenario.present, config, step, steps, dwell and settled >= dwell
         )
-        prediction = getattr(controller, "prediction", None)
-        if prediction is not None:
-            for key, value in shadow_metrics(
-                theta, true, prediction, cubes, present, dataset.clf_scales
-            ).items():
-                shadow[key].append(value)
-            if record:
-                states.append(
-                    {
-                        "theta": theta.tolist(),
-                        "cubes": cubes.tolist(),
-                        "dV_pred": np.asarray(prediction.dV).tolist(),
-                        "cubes_pred": None if prediction.cubes is None else prediction.cubes.tolist(),
-                        "present_pred": None if prediction.present is None else prediction.present.tolist(),
-                    }
-                )
-        scene.drive_arm(velocity.numpy())
-        scene.step(config.physics_substeps)
-        timing["render"] += t1 - t0
-        timing["inference"] += t2 - t1
-        timing["physics"] += time.perf_counter() - t2
-    decreasing = int((np.diff(V_true) < 0).sum())
-    cubes = scene.cube_poses()
+        if stop is not None:
+            return stop
+        V, velocity = _control_step(
+            scene, controller, theta, cubes, scenario.present, true, config, dataset, record, trace
+        )
+        slow = velocity.abs().max() < config.converge_speed or V < config.converge_V
+        settled = settled + 1 if slow else 0
+    raise AssertionError("the stop test ends the loop at its last step")
+
+
+def _stop_test(
+    scene, theta, cubes, present, config: EpisodeConfig, step: int, steps: int, settled: bool
+) -> _Stop | None:
+    """Whether the reach phase ends at this step: reached (checked first), a failure, the time
+    limit, or converged."""
     position, angle = grasp_errors(scene.tcp_pose(), cubes, present)
-    nearest = reached_cube
+    close = (position <= config.reach_position) & (angle <= config.reach_angle_deg)
+    if close.any():
+        return _Stop("reached", step, int(np.flatnonzero(close)[0]))
+    failure = _failure(scene, theta, cubes, present, config)
+    if failure is not None or step == steps:
+        return _Stop(failure or "timeout", step)
+    if settled:
+        return _Stop("converged", step)
+    return None
+
+
+def _control_step(
+    scene, controller, theta, cubes, present, true: ClfResult, config, dataset, record, trace: _Trace
+):
+    """Render, ask the controller, command the arm and step the physics; the shadow diagnostics
+    and (when recording) the frame and state go into ``trace``. Returns the controller's V and the
+    commanded joint velocity."""
+    t0 = time.perf_counter()
+    images = {name: scene.render(name)[0] for name in controller.views}
+    t1 = time.perf_counter()
+    V, dV = controller(Observation(theta, images, cubes, present))
+    t2 = time.perf_counter()
+    if record:  # not timed: the oracle renders nothing otherwise
+        trace.frames.append(images["left"] if "left" in images else scene.render("left")[0])
+    trace.V_pred.append(float(V))
+    velocity = velocity_command(torch.tensor(max(float(V), 0.0)), torch.as_tensor(dV), config.max_speed)
+    prediction = getattr(controller, "prediction", None)
+    if prediction is not None:
+        for key, value in shadow_metrics(theta, true, prediction, cubes, present, dataset.clf_scales).items():
+            trace.shadow[key].append(value)
+        if record:
+            trace.states.append(
+                {
+                    "theta": theta.tolist(),
+                    "cubes": cubes.tolist(),
+                    "dV_pred": np.asarray(prediction.dV).tolist(),
+                    "cubes_pred": None if prediction.cubes is None else prediction.cubes.tolist(),
+                    "present_pred": None if prediction.present is None else prediction.present.tolist(),
+                }
+            )
+    scene.drive_arm(velocity.numpy())
+    scene.step(config.physics_substeps)
+    trace.timing["render"] += t1 - t0
+    trace.timing["inference"] += t2 - t1
+    trace.timing["physics"] += time.perf_counter() - t2
+    return V, velocity
+
+
+def _judge(
+    scene, scenario, stop: _Stop, trace: _Trace, config: EpisodeConfig, dataset
+) -> tuple[EpisodeResult, int]:
+    """The reach phase's result: how it ended, the errors to the reached (else the nearest) cube;
+    and that cube, the one a grasp closes on."""
+    present = scenario.present
+    start = cube_clf(scenario.start, scenario.cubes, present, **dataset.clf_scales)
+    position, angle = grasp_errors(scene.tcp_pose(), scene.cube_poses(), present)
+    nearest = stop.reached_cube
     if nearest is None:  # the present cube closest in reach-threshold units
         nearest = int(np.argmin(position / config.reach_position + angle / config.reach_angle_deg))
     result = EpisodeResult(
         index=scenario.index,
-        outcome=outcome,
-        reached=outcome == "reached",
+        outcome=stop.outcome,
+        reached=stop.outcome == "reached",
         grasped=False,
-        grasp_attempted=not failed(outcome),
-        time_to_reach=None if reached_at is None else reached_at * config.control_period,
+        grasp_attempted=not failed(stop.outcome),
+        time_to_reach=stop.step * config.control_period if stop.outcome == "reached" else None,
         position_error=float(position[nearest]),
         angle_error_deg=float(angle[nearest]),
-        reached_cube=reached_cube,
+        reached_cube=stop.reached_cube,
         smallest_V_cube=int(start.target),
-        steps=len(V_true) - 1,
-        decreasing_steps=decreasing,
+        steps=len(trace.V) - 1,
+        decreasing_steps=int((np.diff(trace.V) < 0).sum()),
         lift=None,
-        V=V_true,
-        V_pred=V_pred,
-        timing=timing,
-        shadow_cosine=shadow["cosine"],
-        shadow_descent=shadow["descent"],
-        shadow_target_error_m=shadow["target_error_m"],
-        shadow_target_error_deg=shadow["target_error_deg"],
-        states=states,
-        frames=frames,
+        V=trace.V,
+        V_pred=trace.V_pred,
+        timing=trace.timing,
+        shadow_cosine=trace.shadow["cosine"],
+        shadow_descent=trace.shadow["descent"],
+        shadow_target_error_m=trace.shadow["target_error_m"],
+        shadow_target_error_deg=trace.shadow["target_error_deg"],
+        states=trace.states,
+        frames=trace.frames,
     )
-    if result.grasp_attempted:
-        result.lift = grasp_and_lift(scene, nearest, config, record, frames)
-        result.grasped = result.lift >= config.lift_success
-    return result
+    return result, nearest
 
 
 def grasp_and_lift(scene: Scene, cube: int, config: EpisodeConfig, record: bool, frames: list) -> float:
