@@ -17,7 +17,9 @@ from mlflow import MlflowClient
 from optuna.trial import TrialState
 from test_sweep import write_sweep
 
-from clfnet.sweep import check_space, load_sweep, make_study, open_storage
+from clfnet.sweep import load_sweep
+from clfnet.sweep.storage import check_space, open_storage
+from clfnet.sweep.workers import make_study
 
 pytestmark = pytest.mark.slow
 HOST = socket.gethostname()

@@ -11,7 +11,8 @@ from conftest import tiny_train_config
 from mlflow import MlflowClient
 from optuna.trial import TrialState
 
-from clfnet.sweep import fail_dead_trials, load_sweep, open_storage, sweep
+from clfnet.sweep import load_sweep, sweep
+from clfnet.sweep.storage import fail_dead_trials, open_storage
 
 pytestmark = pytest.mark.slow
 

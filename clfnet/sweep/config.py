@@ -1,0 +1,85 @@
+"""The sweep file: the training config every trial starts from, the search space, the sampler and
+pruner, the per-trial budget and the objective (checked when it is read)."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from dataclasses import dataclass, field
+
+from clfnet.config import build, load_yaml, merge
+
+#: Objectives and the direction that is better.
+OBJECTIVES = {
+    "val/mse_dV": "minimize",
+    "val/mse_V": "minimize",
+    "val/cosine": "maximize",
+    "val/descent_fraction": "maximize",
+    "closed_loop_reach": "maximize",
+}
+
+
+@dataclass(frozen=True)
+class Param:
+    low: float
+    high: float
+    log: bool = True
+
+
+@dataclass(frozen=True)
+class SweepConfig:
+    study: str = "clfnet-default"
+    base_config: str = "configs/cpu.yaml"  # the training config each trial starts from
+    objective: str = "val/mse_dV"
+    trials: int = 20
+    max_epochs: int = 5  # the per-trial budget ...
+    limit_train: int | None = None  # ... in epochs and training samples (None: all)
+    sampler: str = "tpe"  # tpe | random
+    seed: int = 0
+    pruner: str = "median"  # median | threshold | none
+    pruner_startup_trials: int = 3
+    pruner_warmup_epochs: int = 1
+    pruner_upper: float | None = None  # threshold pruner: prune when the objective is above this
+    episodes: int = 20  # closed-loop objective: held-out episodes on the best checkpoint
+    heartbeat_interval: int = 30  # RDB storage: seconds between a running trial's heartbeats ...
+    grace_period: int = 120  # ... and without one before the trial is failed and retried
+    space: dict[str, Param] = field(default_factory=dict)  # dotted training-config key -> range
+    overrides: dict = field(default_factory=dict)  # training-config keys set in every trial
+    root: str = "runs"
+
+    def check(self) -> None:
+        if self.objective not in OBJECTIVES:
+            raise ValueError(
+                f"objective must be one of {', '.join(OBJECTIVES)} (never the weighted loss L, which "
+                f"alpha, beta and gamma change), got {self.objective!r}"
+            )
+        if self.trials < 1 or self.max_epochs < 1:
+            raise ValueError("trials and max_epochs must be at least 1")
+        if not 0 < self.heartbeat_interval < self.grace_period:
+            raise ValueError("need 0 < heartbeat_interval < grace_period (seconds)")
+        if self.sampler not in ("tpe", "random") or self.pruner not in ("median", "threshold", "none"):
+            raise ValueError(f"unknown sampler {self.sampler!r} or pruner {self.pruner!r}")
+        if self.pruner == "threshold" and self.pruner_upper is None:
+            raise ValueError("the threshold pruner needs pruner_upper")
+        if not self.space:
+            raise ValueError("the sweep's space is empty: give at least one parameter range")
+        for name, p in self.space.items():
+            if not (p.low < p.high) or (p.log and p.low <= 0):
+                raise ValueError(f"space.{name}: need 0 < low < high for a log range, low < high otherwise")
+
+    @property
+    def direction(self) -> str:
+        return OBJECTIVES[self.objective]
+
+
+def load_sweep(path: str | os.PathLike, overrides: dict | None = None) -> SweepConfig:
+    data = merge(load_yaml(path), overrides or {})
+    space = data.pop("space", {}) or {}
+    if not isinstance(space, dict):
+        raise ValueError(f"{path}: space must map config keys to {{low, high, log}}")
+    config = build(SweepConfig, data)
+    config = dataclasses.replace(
+        config, space={k: build(Param, v, where=f"space.{k}") for k, v in space.items()}
+    )
+    config.check()
+    return config

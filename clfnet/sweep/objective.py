@@ -1,0 +1,84 @@
+"""What one trial does: its training config, the fit with the pruner's callback, the objective
+value, and its MLflow child run."""
+
+from __future__ import annotations
+
+import math
+import tempfile
+from pathlib import Path
+
+from clfnet.config import merge, parse_overrides
+from clfnet.sweep.config import SweepConfig
+from clfnet.sweep.storage import worker_id
+from clfnet.tracking import Tracking
+
+
+def trial_config(config: SweepConfig, params: dict, number: int, run_id: str, uri: str):
+    from clfnet.lit.config import load_config
+
+    overrides = merge(
+        config.overrides,
+        {
+            "trainer": {"max_epochs": config.max_epochs, "progress_bar": False},
+            "run": {
+                "name": f"{config.study}-trial{number:04d}",
+                "experiment": config.study,
+                "fresh": True,
+                "run_id": run_id,
+                "tracking_uri": uri,
+                "root": config.root,
+            },
+        },
+    )
+    if config.limit_train is not None:
+        overrides = merge(overrides, {"data": {"limit_train": config.limit_train}})
+    overrides = merge(overrides, parse_overrides([f"{k}={v}" for k, v in params.items()]))
+    return load_config(config.base_config, overrides)
+
+
+def closed_loop_reach(checkpoint: str, episodes: int, out_dir: Path) -> float:
+    from clfnet.control.controllers import LearnedController
+    from clfnet.control.evaluate import evaluate
+
+    controller = LearnedController.load(checkpoint)
+    summary = evaluate(
+        controller, controller.dataset, episodes=episodes, out_dir=out_dir, record=0, progress=False
+    )
+    return summary["reach_rate"]
+
+
+def objective(trial, config: SweepConfig, tracking: Tracking, parent: str) -> float:
+    import optuna
+    from optuna_integration import PyTorchLightningPruningCallback
+
+    from clfnet.lit.run import fit
+
+    params = {k: trial.suggest_float(k, p.low, p.high, log=p.log) for k, p in config.space.items()}
+    tags = {"optuna.study": config.study, "optuna.trial": str(trial.number)}
+    run_id = tracking.start(config.study, f"trial-{trial.number:04d}", parent=parent, tags=tags)
+    trial.set_user_attr("mlflow_run_id", run_id)
+    trial.set_user_attr("worker", worker_id())
+    state, value = "FAIL", None
+    try:
+        train = trial_config(config, params, trial.number, run_id, tracking.uri)
+        # The pruner compares per-epoch values in the study's direction: only a val/ objective has them.
+        prunable = config.pruner != "none" and config.objective.startswith("val/")
+        pruning = [PyTorchLightningPruningCallback(trial, monitor=config.objective)] if prunable else []
+        result = fit(train, extra_callbacks=pruning)
+        if config.objective == "closed_loop_reach":
+            checkpoint = result.best_checkpoint or result.last_checkpoint
+            with tempfile.TemporaryDirectory() as tmp:
+                value = closed_loop_reach(checkpoint, config.episodes, Path(tmp))
+        else:
+            value = result.metrics.get(config.objective)
+        if value is None or not math.isfinite(value):
+            raise RuntimeError(f"trial {trial.number}: objective {config.objective} is {value}")
+        state = "COMPLETE"
+        return value
+    except BaseException as err:
+        state = "PRUNED" if isinstance(err, optuna.TrialPruned) else "FAIL"
+        raise
+    finally:
+        tracking.client.set_tag(run_id, "optuna.state", state)
+        tracking.log(run_id, metrics={"objective": value})
+        tracking.end(run_id, {"COMPLETE": "FINISHED", "PRUNED": "KILLED"}.get(state, "FAILED"))

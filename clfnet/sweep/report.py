@@ -1,0 +1,127 @@
+"""The study in MLflow: its parent run, made once, and the report logged to it (best trial,
+importances, history, every trial)."""
+
+from __future__ import annotations
+
+import json
+import tempfile
+from pathlib import Path
+
+from clfnet.servers import shown
+from clfnet.sweep.config import SweepConfig
+from clfnet.sweep.storage import open_storage
+from clfnet.tracking import Tracking
+
+
+def parent_run(study, config: SweepConfig, tracking: Tracking) -> str:
+    """The study's MLflow parent run: made once, found again through a study user attribute."""
+    run_id = study.user_attrs.get("mlflow_parent_run_id")
+    if run_id:
+        return run_id
+    run_id = tracking.start(config.study, f"sweep-{config.study}", tags={"optuna.study": config.study})
+    params = {
+        "objective": config.objective,
+        "direction": config.direction,
+        "trials": config.trials,
+        "max_epochs": config.max_epochs,
+        "limit_train": config.limit_train,
+        "sampler": config.sampler,
+        "pruner": config.pruner,
+        "base_config": config.base_config,
+        **{f"space.{k}": f"{p.low}..{p.high}{' log' if p.log else ''}" for k, p in config.space.items()},
+    }
+    tracking.log(run_id, params=params)
+    study.set_user_attr("mlflow_parent_run_id", run_id)
+    return run_id
+
+
+def sweep_markdown(summary: dict, importance_rows: list[str]) -> str:
+    """The parent run's ``report.md``: the study, its trials by state, the best trial, importances."""
+    states = ", ".join(f"{n} {state.lower()}" for state, n in summary["trials"].items() if n)
+    lines = [
+        f"# Sweep {summary['study']}",
+        "",
+        f"Objective `{summary['objective']}` ({summary['direction']}); "
+        f"trials: {states}; storage `{summary['storage']}`.",
+        "",
+    ]
+    if "best_value" in summary:
+        lines += [
+            f"Best: {summary['best_value']:.4g} (trial {summary['best_trial']}, MLflow run "
+            f"{summary['best_mlflow_run_id']}).",
+            "",
+            "| parameter | best value |",
+            "|---|---|",
+        ]
+        lines += [f"| {k} | {v:.4g} |" for k, v in summary["best_params"].items()]
+    else:
+        lines.append("No trial completed: see the failed trials' runs.")
+    lines += [
+        "",
+        "## Parameter importance (fANOVA)",
+        "",
+        *importance_rows,
+        "",
+        "`history.png`: the objective per trial; `importance.png`: the importances; `trials.csv`: every trial.",
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def report(config: SweepConfig, storage_url: str, name: str, uri: str) -> dict:
+    """Best params, parameter importances and the optimisation history, logged to the parent run."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import optuna
+    from optuna.trial import TrialState
+
+    study = optuna.load_study(study_name=name, storage=open_storage(storage_url))
+    trials = study.get_trials(deepcopy=False)
+    counts = {s.name: sum(t.state == s for t in trials) for s in TrialState}
+    complete = [t for t in trials if t.state == TrialState.COMPLETE]
+    summary = {
+        "study": name,
+        "storage": shown(storage_url),
+        "objective": config.objective,
+        "direction": config.direction,
+        "trials": counts,
+    }
+    if complete:
+        summary["best_value"] = study.best_value
+        summary["best_params"] = study.best_params
+        summary["best_trial"] = study.best_trial.number
+        summary["best_mlflow_run_id"] = study.best_trial.user_attrs.get("mlflow_run_id")
+    importance = {}
+    if len(complete) >= 2:
+        try:
+            importance = optuna.importance.get_param_importances(study)
+        except (RuntimeError, ValueError) as err:  # too few distinct values
+            summary["importance_error"] = str(err)
+    summary["importance"] = importance
+    tracking = Tracking(uri)
+    parent = study.user_attrs.get("mlflow_parent_run_id")
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp)
+        (out / "best_params.json").write_text(json.dumps(summary, indent=2))
+        rows = ["| parameter | importance |", "|---|---|"] + [
+            f"| {k} | {v:.3f} |" for k, v in importance.items()
+        ]
+        (out / "importance.md").write_text("\n".join(rows) + "\n")
+        (out / "report.md").write_text(sweep_markdown(summary, rows))  # what the MLflow UI shows first
+        study.trials_dataframe().to_csv(out / "trials.csv", index=False)
+        plots = {"history.png": optuna.visualization.matplotlib.plot_optimization_history}
+        if importance:
+            plots["importance.png"] = optuna.visualization.matplotlib.plot_param_importances
+        for name, plot in plots.items() if complete else ():
+            ax = plot(study)
+            ax.figure.tight_layout()
+            ax.figure.savefig(out / name, dpi=110)
+            plt.close(ax.figure)
+        if parent:
+            tracking.client.log_artifacts(parent, str(out))
+            metrics = {f"trials_{state.lower()}": n for state, n in counts.items()}
+            metrics["best_value"] = study.best_value if complete else None
+            tracking.log(parent, metrics=metrics)
+    summary["mlflow_parent_run_id"] = parent
+    return summary

@@ -1,0 +1,147 @@
+"""The worker loop: local worker processes take trials from one study until its budget is met,
+and with heartbeats stay until every other worker's trial has ended."""
+
+from __future__ import annotations
+
+import dataclasses
+import multiprocessing
+import os
+import time
+from pathlib import Path
+
+from clfnet.config import relative_to_cwd
+from clfnet.sweep.config import SweepConfig
+from clfnet.sweep.objective import objective
+from clfnet.sweep.report import parent_run, report
+from clfnet.sweep.storage import RETRY_KEY, check_space, default_storage, fail_dead_trials, open_storage
+from clfnet.tracking import Tracking, resolve_tracking_uri
+
+
+def make_study(config: SweepConfig, storage, study_name: str):
+    import optuna
+
+    sampler = (
+        optuna.samplers.TPESampler(seed=config.seed, n_startup_trials=min(5, config.trials))
+        if config.sampler == "tpe"
+        else optuna.samplers.RandomSampler(seed=config.seed)
+    )
+    if config.pruner == "median":
+        pruner = optuna.pruners.MedianPruner(config.pruner_startup_trials, config.pruner_warmup_epochs)
+    elif config.pruner == "threshold":
+        bound = (
+            {"upper": config.pruner_upper}
+            if config.direction == "minimize"
+            else {"lower": config.pruner_upper}
+        )
+        pruner = optuna.pruners.ThresholdPruner(**bound)
+    else:
+        pruner = optuna.pruners.NopPruner()
+    return optuna.create_study(
+        storage=storage,
+        study_name=study_name,
+        direction=config.direction,
+        sampler=sampler,
+        pruner=pruner,
+        load_if_exists=True,
+    )
+
+
+def _counted(study) -> int:
+    """Trials that count against the budget: every finished or running one, except a failure that
+    was retried (its retry counts instead)."""
+    from optuna.trial import TrialState
+
+    trials = study.get_trials(deepcopy=False)
+    retried = {t.user_attrs.get(RETRY_KEY, t.system_attrs.get("failed_trial")) for t in trials}
+    counted = (TrialState.COMPLETE, TrialState.PRUNED, TrialState.RUNNING)
+    return sum(t.state in counted or (t.state == TrialState.FAIL and t.number not in retried) for t in trials)
+
+
+def _end_lost_trial(tracking: Tracking, trial) -> None:
+    """The MLflow run of a trial whose worker died ends FAILED."""
+    run_id = trial.user_attrs.get("mlflow_run_id")
+    if run_id:
+        tracking.client.set_tag(run_id, "optuna.state", "FAIL")
+        tracking.end(run_id, "FAILED")
+
+
+def run_worker(config: SweepConfig, storage_url: str, study_name: str, uri: str, threads: int = 0) -> None:
+    """One worker process: trials until the study has ``config.trials`` of them. With heartbeats
+    (RDB storage) it then stays until the other workers' trials end, so that the trial of a worker
+    that died is failed after the grace period and retried here."""
+    import optuna
+    import torch
+    from optuna.trial import TrialState
+
+    if threads:
+        torch.set_num_threads(threads)
+    tracking = Tracking(uri)
+    heartbeat = (config.heartbeat_interval, config.grace_period)
+    storage = open_storage(storage_url, heartbeat, on_fail=lambda _, trial: _end_lost_trial(tracking, trial))
+    study = make_study(config, storage, study_name)
+    for number in fail_dead_trials(study, storage):
+        _end_lost_trial(tracking, study.trials[number])
+    parent = parent_run(study, config, tracking)
+
+    def stop_at_budget(study, _trial):
+        if _counted(study) >= config.trials:
+            study.stop()
+
+    while True:
+        if _counted(study) < config.trials:
+            study.optimize(
+                lambda trial: objective(trial, config, tracking, parent),
+                callbacks=[stop_at_budget],
+                catch=(Exception,),
+                gc_after_trial=True,
+            )
+        if "://" not in storage_url:
+            return
+        if not study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
+            if _counted(study) >= config.trials:
+                return
+            continue
+        time.sleep(config.heartbeat_interval)
+        optuna.storages.fail_stale_trials(study)
+
+
+def sweep(
+    config: SweepConfig,
+    workers: int = 1,
+    storage: str | None = None,
+    study_name: str | None = None,
+    tracking_uri: str | None = None,
+) -> dict:
+    """Run (or resume) the study with ``workers`` local processes; returns its summary."""
+    if workers < 1:
+        raise ValueError(f"workers must be at least 1, got {workers}")
+    if not Path(config.base_config).is_file():
+        raise ValueError(f"the sweep's base_config does not exist: {relative_to_cwd(config.base_config)}")
+    tracking = Tracking(resolve_tracking_uri(tracking_uri, config.root))
+    uri = tracking.uri
+    storage_url = storage or default_storage(config)
+    name = study_name or config.study
+    config = dataclasses.replace(config, study=name)
+    # The study and its parent run are made here once, before the workers race for them.
+    study = make_study(config, open_storage(storage_url), name)
+    check_space(study, config)
+    parent_run(study, config, tracking)
+    if workers == 1:
+        run_worker(config, storage_url, name, uri)
+    else:
+        threads = max(1, (os.cpu_count() or 1) // workers)
+        ctx = multiprocessing.get_context("spawn")
+        procs = [
+            ctx.Process(target=run_worker, args=(config, storage_url, name, uri, threads))
+            for _ in range(workers)
+        ]
+        for p in procs:
+            p.start()
+        try:
+            for p in procs:
+                p.join()
+        except KeyboardInterrupt:
+            for p in procs:
+                p.terminate()
+            raise
+    return report(config, storage_url, name, uri)
