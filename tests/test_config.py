@@ -1,4 +1,4 @@
-"""Configs: typed checks by dotted key, overrides, the README's reference, and every command's
+"""Configs: typed checks by dotted key, overrides, docs/training.md's reference, and every command's
 bad-input path (one line on stderr, exit 2, no traceback)."""
 
 import dataclasses
@@ -72,8 +72,8 @@ def test_sweep_files_are_typed_too():
     assert load_sweep(ROOT / "sweeps/default.yaml", {"trials": 3}).trials == 3
 
 
-def test_the_readme_configuration_block_is_every_key_at_its_default():
-    text = (ROOT / "README.md").read_text()
+def test_the_documented_configuration_block_is_every_key_at_its_default():
+    text = (ROOT / "docs/training.md").read_text()
     section = text[text.index("## Configuration") :]
     block = re.search(r"```yaml\n(.*?)```", section, re.S).group(1)
     data = yaml.safe_load(block)

@@ -288,10 +288,10 @@ def test_stop_mid_block_keeps_the_finished_samples_and_resume_completes(
     assert_same_store(path, tiny_store)
 
 
-def test_readme_documents_every_schema_field():
+def test_the_docs_document_every_schema_field():
     from pathlib import Path
 
-    readme = (Path(__file__).parent.parent / "README.md").read_text()
+    readme = (Path(__file__).parent.parent / "docs/dataset.md").read_text()
     section = readme[readme.index(f"### Dataset schema (version {store_mod.SCHEMA_VERSION})") :]
     table = section[section.index("| array |") :].split("\n\n")[0].splitlines()[2:]
     documented = {}
