@@ -236,6 +236,16 @@ def overfit_arguments(p: argparse.ArgumentParser) -> None:
     _train_config_options(p)
 
 
+def loss_curve(curve: list[float], points: int = 10) -> str:
+    """The epoch training losses at about ``points`` evenly spaced epochs (the first and the last
+    included), as two aligned rows, with the fall from the first epoch under each."""
+    epochs = sorted({round(i * (len(curve) - 1) / max(points - 1, 1)) for i in range(points)})
+    cells = [(str(e), f"{curve[e]:.3g}", f"{curve[0] / max(curve[e], 1e-30):.0f}x") for e in epochs]
+    width = max(len(c) for cell in cells for c in cell)
+    rows = [("epoch", 0), ("loss", 1), ("fall", 2)]
+    return "\n".join(f"{label:>6} " + " ".join(cell[i].rjust(width) for cell in cells) for label, i in rows)
+
+
 @command(
     "overfit",
     "sanity run, a new one each time: the training loss on a small set must fall 100-fold",
@@ -256,6 +266,7 @@ def cmd_overfit(args) -> int:
     if not curve:
         raise RuntimeError("the overfit run logged no training loss")
     drop = curve[0] / max(curve[-1], 1e-30)
+    print(loss_curve(curve))
     print(
         f"overfit {config.data.mode}: training loss {curve[0]:.4g} (epoch 0) -> {curve[-1]:.4g} "
         f"(epoch {len(curve) - 1}), {drop:.0f}-fold; run id {result.run_id}"

@@ -4,11 +4,11 @@
 # when the training loss stalls for 10 epochs (with 3 it had decayed to 1e-6 by epoch 100 and the
 # loss stalled at 84-fold).
 data:
-  path: data/overfit.zarr       # `make overfit` generates it: 256 samples at 80x60
+  path: data/overfit-32.zarr       # `make overfit` generates it: 32 samples at 80x60
   mode: stereo
   val_fraction: 0.0
-  val_path: data/overfit.zarr   # unused: overfit runs skip validation
-  limit_train: 256
+  val_path: data/overfit-32.zarr   # unused: overfit runs skip validation
+  limit_train: 32
   batch_size: 32
   num_workers: 0
   in_memory: true

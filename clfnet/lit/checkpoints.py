@@ -124,18 +124,30 @@ def resolve_checkpoint(spec: str) -> str:
 
 
 def checkpoint_callbacks(run_dir: Path, overfit: bool) -> list:
-    """``last.ckpt`` at the end of every epoch (what an interrupted run resumes from) and, unless
-    overfitting (no validation), ``best-epoch=NNN.ckpt`` by ``val/mse_dV``. Two callbacks: one
-    with a monitor and ``save_last`` writes ``last.ckpt`` only in the epochs that improve."""
+    """``last.ckpt`` at the end of every epoch (what an interrupted run resumes from) and
+    ``best-epoch=NNN.ckpt`` by ``val/mse_dV``. Two callbacks: one with a monitor and ``save_last``
+    writes ``last.ckpt`` only in the epochs that improve. An overfit run is a check that is never
+    resumed and has no validation: its ``last.ckpt`` is written once, when training ends."""
     from lightning.pytorch.callbacks import ModelCheckpoint
 
+    if overfit:
+        return [FinalCheckpoint(run_dir)]
     last = ModelCheckpoint(
         dirpath=run_dir, filename=Path(LAST).stem, save_top_k=1, enable_version_counter=False
     )
-    if overfit:
-        return [last]
     best = ModelCheckpoint(dirpath=run_dir, filename=BEST, monitor="val/mse_dV", mode="min")
     return [best, last]
+
+
+class FinalCheckpoint(pl.Callback):
+    """``last.ckpt`` once, when training ends. The thesis head's, with Adam's state, is 187 MB:
+    written every epoch it took 22 of an overfit run's 32 s of training (40 epochs of 8 samples)."""
+
+    def __init__(self, run_dir: Path):
+        self.path = Path(run_dir) / LAST
+
+    def on_train_end(self, trainer, module):
+        trainer.save_checkpoint(self.path)
 
 
 class InterruptCheckpoint(pl.Callback):

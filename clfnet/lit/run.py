@@ -205,6 +205,8 @@ def build_trainer(config: TrainConfig, run_dir: Path, logger, callbacks: list) -
         default_root_dir=str(run_dir),
         enable_progress_bar=config.trainer.progress_bar,
         enable_model_summary=False,  # EpochReport says the size in one line
+        # an overfit run's FinalCheckpoint writes last.ckpt itself: no default ModelCheckpoint beside it
+        enable_checkpointing=not config.overfit,
         log_every_n_steps=1,
         deterministic=False,
         **{k: v for k, v in limits.items() if v is not None},
