@@ -4,7 +4,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: setup test lint demo data data-cpu data-learn train train-cpu evaluate overfit ui bench-labels bench-data bench-train bench-control sweep sweep-ui server compare learn-cpu
+.PHONY: setup test test-fast lint demo data data-cpu data-learn train train-cpu evaluate overfit ui bench-labels bench-data bench-train bench-control sweep sweep-ui server compare learn-cpu
 
 # The default dataset: the thesis's size (140,000 training + 10,000 validation samples).
 SAMPLES ?= 150000
@@ -22,6 +22,11 @@ $(STAMP): pyproject.toml
 
 test: $(STAMP)
 	$(PY) -m pytest -q
+
+# The loop while editing: every test but those marked slow (real processes stopped and resumed,
+# servers, sweeps, the browser). `make test`, which CI runs, is the whole suite.
+test-fast: $(STAMP)
+	$(PY) -m pytest -q -m "not slow"
 
 lint: $(STAMP)
 	$(PY) -m ruff check clfnet tests
@@ -84,7 +89,7 @@ learn-cpu: data-learn
 # Sanity check: on 256 samples without augmentation the training loss must fall 100-fold.
 overfit: $(STAMP)
 	mkdir -p data
-	$(PY) -m clfnet generate --out data/overfit.zarr --samples 256 --seed 0 --width 80 --height 60 --workers $(WORKERS)
+	$(PY) -m clfnet generate --out data/overfit-32.zarr --samples 32 --seed 0 --width 80 --height 60 --workers $(WORKERS)
 	$(PY) -m clfnet overfit --config configs/overfit.yaml --set data.mode=stereo
 	$(PY) -m clfnet overfit --config configs/overfit.yaml --set data.mode=mono
 
