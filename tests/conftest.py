@@ -81,6 +81,23 @@ def tiny_store(tiny_config, tmp_path_factory):
     return path
 
 
+@pytest.fixture(scope="session")
+def tiny_checkpoint(tiny_store, tmp_path_factory):
+    """One epoch of one batch on the tiny store: a real checkpoint and MLflow run, trained once
+    for every test that only reads one (never write to it)."""
+    from clfnet.lit.config import load_config
+    from clfnet.lit.run import fit
+
+    root = tmp_path_factory.mktemp("ckpt")
+    cfg = tiny_train_config(
+        tiny_store,
+        root,
+        trainer={"max_epochs": 1, "limit_train_batches": 1},
+        run={"tracking_uri": f"sqlite:///{root}/mlflow.db"},
+    )
+    return fit(load_config(overrides=cfg))
+
+
 def store_arrays(path):
     import zarr
 

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import pytest
 import yaml
+from cli import clfnet
 
 from clfnet.config import ConfigError, build, parse_overrides
 from clfnet.lit.config import TrainConfig, load_config
@@ -126,16 +127,34 @@ def test_bad_input_is_one_line_and_exit_2(argv, message, tmp_path):
     bad.write_text("samples: 4\nsampling: {sigma: abc}\n")
     argv = [str(bad) if a == "BAD_DATASET" else a for a in argv]
     env = {**os.environ, "MLFLOW_TRACKING_URI": f"sqlite:///{tmp_path}/mlflow.db"}
-    proc = subprocess.run(
-        [sys.executable, "-m", "clfnet", *argv],
-        cwd=ROOT,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
+    proc = clfnet(*argv, cwd=ROOT, env=env, timeout=120)
     lines = proc.stderr.strip().splitlines()
     assert proc.returncode == 2, proc.stderr
     assert len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr
     assert lines[0].startswith(f"clfnet {argv[0]}: error:") and message in lines[0], lines[0]
     assert not (ROOT / "x.zarr").exists()
+
+
+def test_python_dash_m_clfnet_is_the_same_one_line_in_a_process_of_its_own(tmp_path):
+    # The test above forks its commands from preloaded modules (tests/cli.py); this one is the
+    # entry point users type, from a cold start.
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "clfnet",
+            "fit",
+            "--config",
+            "configs/cpu.yaml",
+            "--set",
+            "trainer.max_epochs=abc",
+        ],
+        cwd=ROOT,
+        env={**os.environ, "MLFLOW_TRACKING_URI": f"sqlite:///{tmp_path}/mlflow.db"},
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 2 and proc.stdout == "", proc.stderr
+    (line,) = proc.stderr.strip().splitlines()
+    assert line.startswith("clfnet fit: error:") and "trainer.max_epochs" in line

@@ -5,7 +5,7 @@ import sys
 
 import numpy as np
 import pytest
-from conftest import tiny_train_config
+from cli import clfnet
 
 from clfnet.control.controllers import LearnedController, OracleController
 from clfnet.control.episode import EpisodeConfig, Scenario, draw_scenario, run_episode
@@ -178,21 +178,6 @@ def test_wilson_interval():
     assert wilson(10, 10) == (pytest.approx(0.7225, abs=1e-4), pytest.approx(1.0))
 
 
-@pytest.fixture(scope="module")
-def tiny_checkpoint(tiny_store, tmp_path_factory):
-    from clfnet.lit.config import load_config
-    from clfnet.lit.run import fit
-
-    root = tmp_path_factory.mktemp("ckpt")
-    cfg = tiny_train_config(
-        tiny_store,
-        root,
-        trainer={"max_epochs": 1, "limit_train_batches": 1},
-        run={"tracking_uri": f"sqlite:///{root}/mlflow.db"},
-    )
-    return fit(load_config(overrides=cfg))
-
-
 def test_learned_controller_runs_end_to_end(tiny_checkpoint, tiny_config, tmp_path):
     controller = LearnedController.load(tiny_checkpoint.last_checkpoint, mode="stereo")
     assert controller.views == ("left", "right") and controller.augment.size == 32
@@ -222,13 +207,7 @@ def test_a_checkpoint_from_before_the_approach_scale_is_evaluated_on_its_isotrop
 
 
 def run_cli(*args, cwd=None):
-    return subprocess.run(
-        [sys.executable, "-m", "clfnet", "evaluate", *args],
-        capture_output=True,
-        text=True,
-        timeout=120,
-        cwd=cwd,
-    )
+    return clfnet("evaluate", *args, cwd=cwd, timeout=120)  # forked from preloaded modules (tests/cli.py)
 
 
 def test_bad_evaluation_inputs_fail_clearly(tiny_checkpoint, tmp_path):

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 import zarr
+from cli import clfnet
 from conftest import store_arrays
 
 from clfnet.data import store as store_mod
@@ -113,7 +114,7 @@ def test_different_seed_gives_different_data(tiny_store, tiny_config, tmp_path):
 
 
 def run_cli(*args, **kw):
-    return subprocess.run([sys.executable, "-m", "clfnet", *args], capture_output=True, text=True, **kw)
+    return clfnet(*args, **kw)  # forked from preloaded modules (tests/cli.py)
 
 
 def generate_command(path, tiny_config, *extra):
@@ -352,7 +353,9 @@ def test_an_undecodable_chunk_is_one_line_and_repaired(tiny_store, tiny_config, 
     shutil.copytree(tiny_store, path)
     chunk = path / "clf" / "2"
     chunk.write_bytes(chunk.read_bytes()[:5])  # cut short, as by a full disk
-    assert "clf does not decode" in one_error_line(run_cli("info", str(path)))
+    # A real process: at its exit asyncio would report zarr's aborted reads, after the one line.
+    cold = subprocess.run([sys.executable, "-m", "clfnet", "info", str(path)], capture_output=True, text=True)
+    assert "clf does not decode" in one_error_line(cold)
     assert run_cli("verify", str(path)).returncode == 0  # present: only --full decodes
     proc = run_cli("verify", str(path), "--full", "--repair")
     assert proc.returncode == 1 and proc.stdout.startswith("block 2: clf/2 undecodable")

@@ -1,13 +1,12 @@
 """The grasp-target head (issue 11): exact cLf of predicted cubes, yaw code, keypoints, the loop."""
 
 import math
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 import torch
 import yaml
+from cli import clfnet
 from conftest import random_cubes, store_arrays, tiny_train_config
 from test_control import DATASET, above_cube
 
@@ -209,9 +208,7 @@ def test_shadow_metrics_equal_the_values_recomputed_from_the_logged_states(tiny_
 
 
 def run(*args, cwd=None):
-    return subprocess.run(
-        [sys.executable, "-m", "clfnet", *args], capture_output=True, text=True, timeout=300, cwd=cwd
-    )
+    return clfnet(*args, cwd=cwd, timeout=300)  # forked from preloaded modules (tests/cli.py)
 
 
 def one_error_line(result):
@@ -252,12 +249,8 @@ def test_true_state_needs_the_cube_poses(tiny_store, tmp_path):
     assert not (tmp_path / "runs").exists()
 
 
-def test_a_checkpoint_of_an_unknown_head_or_pool_is_refused(tiny_store, tmp_path):
-    from clfnet.lit.config import load_config
-    from clfnet.lit.run import fit
-
-    cfg = tiny_train_config(tiny_store, tmp_path, trainer={"max_epochs": 1, "limit_train_batches": 1})
-    ckpt = torch.load(fit(load_config(overrides=cfg)).last_checkpoint, map_location="cpu", weights_only=False)
+def test_a_checkpoint_of_an_unknown_head_or_pool_is_refused(tiny_checkpoint, tmp_path):
+    ckpt = torch.load(tiny_checkpoint.last_checkpoint, map_location="cpu", weights_only=False)
     for key, value in (("head", "transformer"), ("pool", "attention")):
         bad = {**ckpt, "hyper_parameters": {**ckpt["hyper_parameters"], key: value}}
         torch.save(bad, tmp_path / f"{key}.ckpt")

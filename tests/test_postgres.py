@@ -13,6 +13,7 @@ import time
 import optuna
 import pytest
 from browser import free_port
+from cli import clfnet as forked
 from mlflow import MlflowClient
 from optuna.trial import TrialState
 from test_sweep import write_sweep
@@ -25,10 +26,8 @@ pytestmark = pytest.mark.slow
 HOST = socket.gethostname()
 
 
-def clfnet(*args, timeout=600, **kw):
-    return subprocess.run(
-        [sys.executable, "-m", "clfnet", *args], capture_output=True, text=True, timeout=timeout, **kw
-    )
+def clfnet(*args, timeout=600):  # forked from preloaded modules (tests/cli.py)
+    return forked(*args, timeout=timeout)
 
 
 @functools.cache

@@ -3,13 +3,13 @@ import os
 import re
 import shutil
 import subprocess
-import sys
 from pathlib import Path
 
 import mlflow
 import numpy as np
 import pandas as pd
 import pytest
+from cli import clfnet
 from conftest import tiny_train_config
 
 from clfnet.report import correlations, inspect_run, persistent_outliers
@@ -118,12 +118,7 @@ def test_inspect_writes_the_report_and_logs_it_to_the_run(tiny_run, tmp_path):
     assert len(re.findall(r"data:image/png;base64,", page)) == 3
     names = [a.path for a in mlflow.MlflowClient(uri).list_artifacts(run_id, "report")]
     assert names == ["report/per_sample_report.html", "report/worst_samples.png"]
-    result = subprocess.run(
-        [sys.executable, "-m", "clfnet", "inspect", "0123456789abcdef", "--tracking-uri", uri, "--no-log"],
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
+    result = clfnet("inspect", "0123456789abcdef", "--tracking-uri", uri, "--no-log", timeout=60)
     assert result.returncode == 2 and "no run 0123456789abcdef" in result.stderr
 
 

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import pytest
 import yaml
+from cli import clfnet as forked
 from conftest import tiny_train_config
 
 from clfnet.lit.checkpoints import run_checkpoint_dir
@@ -21,16 +22,9 @@ pytestmark = pytest.mark.slow
 REPO = Path(__file__).resolve().parents[1]
 
 
-def clfnet(*args, timeout=300, **kw):
-    env = {**os.environ, "MLFLOW_TRACKING_URI": ""}
-    return subprocess.run(
-        [sys.executable, "-m", "clfnet", *args],
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-        env=env,
-        **kw,
-    )
+def clfnet(*args, timeout=300):
+    # forked from preloaded modules (tests/cli.py); the stops below use real processes
+    return forked(*args, env={**os.environ, "MLFLOW_TRACKING_URI": ""}, timeout=timeout)
 
 
 def write_config(cfg, path):
@@ -75,12 +69,14 @@ def test_a_finished_fit_is_reported_and_fresh_starts_a_new_run_beside_it(tiny_st
     assert run_checkpoint_dir(load_config(config)) == new_dir  # a rerun now concerns the newest
 
 
-@pytest.mark.parametrize("how", [signal.SIGINT, signal.SIGTERM], ids=["ctrl-c", "sigterm"])
-def test_an_interrupted_fit_resumes_where_it_stopped(how, tiny_store, tmp_path):
+def test_an_interrupted_fit_resumes_where_it_stopped(tiny_store, tmp_path):
+    """Stopped by Ctrl-C, resumed and stopped again by SIGTERM (a scheduler's), each inside an
+    epoch, then resumed to the end: one MLflow run, no epoch twice, no step lost."""
     import torch
+    from mlflow.tracking import MlflowClient
 
     root = tmp_path / "runs"
-    epochs, steps_per_epoch = 40, 7  # batch 1 over the 7 training samples: most of the time is training
+    epochs, steps_per_epoch = 20, 7  # batch 1 over the 7 training samples: most of the time is training
     config = write_config(
         tiny_train_config(
             tiny_store, root, data={"batch_size": 1}, trainer={"max_epochs": epochs, "limit_val_batches": 1}
@@ -89,36 +85,40 @@ def test_an_interrupted_fit_resumes_where_it_stopped(how, tiny_store, tmp_path):
     )
     run_dir = run_checkpoint_dir(load_config(config))
     env = {**os.environ, "MLFLOW_TRACKING_URI": ""}
-    from mlflow.tracking import MlflowClient
 
     steps = []
-    for attempt in range(5):  # a stop can land between two epochs (more often on a loaded machine)
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "clfnet", "fit", "--config", config],
-            env=env,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
-        )
-        before = (run_dir / "last.ckpt").stat().st_mtime if (run_dir / "last.ckpt").is_file() else 0
-        deadline = time.time() + 240
-        while proc.poll() is None and time.time() < deadline:
-            if (run_dir / "last.ckpt").is_file() and (run_dir / "last.ckpt").stat().st_mtime > before:
+    for how in (signal.SIGINT, signal.SIGTERM):
+        for attempt in range(5):  # a stop can land between two epochs (more often on a loaded machine)
+            proc = subprocess.Popen(
+                [sys.executable, "-m", "clfnet", "fit", "--config", config],
+                env=env,
+                stdout=subprocess.PIPE,
+                stderr=subprocess.PIPE,
+                text=True,
+            )
+            before = (run_dir / "last.ckpt").stat().st_mtime if (run_dir / "last.ckpt").is_file() else 0
+            deadline = time.time() + 240
+            while proc.poll() is None and time.time() < deadline:
+                if (run_dir / "last.ckpt").is_file() and (run_dir / "last.ckpt").stat().st_mtime > before:
+                    break
+                time.sleep(0.02)
+            time.sleep(0.3 + 0.2 * attempt)  # an epoch or so in
+            proc.send_signal(how)
+            _, stderr = proc.communicate(timeout=120)
+            assert proc.returncode == 130, (
+                f"the run finished before the stop: make it longer\n{stderr[-2000:]}"
+            )
+            assert "interrupted: where it stopped is saved" in stderr
+            state = json.loads((run_dir / "run.json").read_text())
+            assert "finished" not in state
+            run = MlflowClient(f"sqlite:///{root}/mlflow.db").get_run(state["mlflow_run_id"])
+            assert run.info.status == "KILLED"
+            steps.append(torch.load(run_dir / "last.ckpt", weights_only=True)["global_step"])
+            if steps[-1] % steps_per_epoch:
                 break
-            time.sleep(0.02)
-        time.sleep(0.3 + 0.2 * attempt)  # an epoch or so in
-        proc.send_signal(how)
-        _, stderr = proc.communicate(timeout=120)
-        assert proc.returncode == 130, f"the run finished before the stop: make it longer\n{stderr[-2000:]}"
-        assert "interrupted: where it stopped is saved" in stderr
-        state = json.loads((run_dir / "run.json").read_text())
-        assert "finished" not in state
-        run = MlflowClient(f"sqlite:///{root}/mlflow.db").get_run(state["mlflow_run_id"])
-        assert run.info.status == "KILLED"
-        steps.append(torch.load(run_dir / "last.ckpt", weights_only=True)["global_step"])
-        if steps[-1] % steps_per_epoch:
-            break
-    assert steps[-1] % steps_per_epoch, f"no stop saved a state inside an epoch: optimizer steps {steps}"
+        assert steps[-1] % steps_per_epoch, (
+            f"no {how.name} saved a state inside an epoch: optimizer steps {steps}"
+        )
     # No resume went back. Two equal steps are right: a stop that lands before the resumed run's first
     # optimizer step saves the state it resumed from (seen in CI: steps [7, 7, 16]).
     assert steps == sorted(steps), f"a resume started over: optimizer steps {steps}"

@@ -1,12 +1,11 @@
 import re
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import optuna
 import pytest
 import yaml
+from cli import clfnet
 from conftest import tiny_train_config
 from mlflow import MlflowClient
 from optuna.trial import TrialState
@@ -103,12 +102,7 @@ def test_pruned_and_failing_trials_do_not_stop_the_study(tiny_store, tmp_path):
     path = write_sweep(
         tmp_path, tiny_store, name="nan.yaml", study="nan", space={"optim.lr": {"low": 1e8, "high": 1e9}}
     )
-    result = subprocess.run(
-        [sys.executable, "-m", "clfnet", "sweep", "--config", str(path)],
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
+    result = clfnet("sweep", "--config", path, timeout=300)
     assert result.returncode == 1 and "no trial completed" in result.stderr
     failed = study_of(tmp_path, "nan").trials
     assert [t.state for t in failed] == [TrialState.FAIL] * 3
@@ -149,12 +143,7 @@ def test_bad_sweep_files_fail_clearly(tmp_path, tiny_store):
     ]
     for extra, message in cases:
         path = write_sweep(tmp_path, tiny_store, name="bad.yaml", **extra)
-        result = subprocess.run(
-            [sys.executable, "-m", "clfnet", "sweep", "--config", str(path)],
-            capture_output=True,
-            text=True,
-            timeout=120,
-        )
+        result = clfnet("sweep", "--config", path, timeout=120)
         assert result.returncode == 2 and message in result.stderr, (extra, result.stderr)
 
 
@@ -171,9 +160,6 @@ def test_compare_trains_and_evaluates_both_modes_of_both_heads(tiny_store, tmp_p
     )
     out = tmp_path / "compare"
     command = [
-        sys.executable,
-        "-m",
-        "clfnet",
         "compare",
         "--config",
         str(base),
@@ -193,12 +179,12 @@ def test_compare_trains_and_evaluates_both_modes_of_both_heads(tiny_store, tmp_p
         str(out),
     ]
     # The thesis head's stereo run of seed 0, trained by `clfnet fit` first, is compare's own.
-    fit = [sys.executable, "-m", "clfnet", "fit", "--config", str(base), "--set", "data.mode=stereo"]
+    fit = ["fit", "--config", str(base), "--set", "data.mode=stereo"]
     fit += ["--set", "trainer.max_epochs=1", "--set", f"run.root={tmp_path / 'runs'}"]
-    fitted = subprocess.run(fit, capture_output=True, text=True, timeout=600)
+    fitted = clfnet(*fit, timeout=600)  # forked from preloaded modules (tests/cli.py)
     assert fitted.returncode == 0, fitted.stderr
     fit_run = re.search(r"MLflow run id (\w+)", fitted.stdout + fitted.stderr).group(1)
-    result = subprocess.run(command, capture_output=True, text=True, timeout=600)
+    result = clfnet(*command, timeout=600)
     assert result.returncode == 0, result.stderr
     report = (out / "report.md").read_text()
     for row in ("| val/mse_dV |", "| reach_rate |", "| train_s |", "| inference_hz |"):
@@ -220,7 +206,7 @@ def test_compare_trains_and_evaluates_both_modes_of_both_heads(tiny_store, tmp_p
         differ = {k for k in stereo.keys() | mono.keys() if stereo.get(k) != mono.get(k)}
         assert differ == {"data.mode", "mode"}  # mode: the LightningModule's own copy of data.mode
     # The same command again reports the finished training runs instead of retraining them.
-    again = subprocess.run(command, capture_output=True, text=True, timeout=600)
+    again = clfnet(*command, timeout=600)
     assert again.returncode == 0, again.stderr
     rerun = __import__("json").loads((out / "rows.json").read_text())
     assert [r["run_id"] for r in rerun] == [r["run_id"] for r in rows]

@@ -15,6 +15,7 @@ import pytest
 import yaml
 from browser import Server as UIServer
 from browser import free_port
+from cli import clfnet as forked
 from conftest import tiny_train_config
 from mlflow.tracking import MlflowClient
 from test_sweep import write_sweep
@@ -59,10 +60,8 @@ def server(tmp_path):
     s.stop()
 
 
-def clfnet(*args, uri, timeout=600):
-    env = {**os.environ, "MLFLOW_TRACKING_URI": uri}
-    command = [sys.executable, "-m", "clfnet", *args]
-    return subprocess.run(command, env=env, capture_output=True, text=True, timeout=timeout)
+def clfnet(*args, uri, timeout=600):  # forked from preloaded modules (tests/cli.py)
+    return forked(*args, env={**os.environ, "MLFLOW_TRACKING_URI": uri}, timeout=timeout)
 
 
 def test_a_fit_on_a_postgresql_backed_server_can_be_downloaded_and_inspected(
@@ -138,7 +137,7 @@ def test_training_survives_the_tracking_server_dying_and_resumes_in_the_same_run
 ):
     from mlflow.tracking import MlflowClient
 
-    epochs = 30
+    epochs = 10  # the lost server is noticed at the next epoch's metrics (2 quick retries)
     config = tmp_path / "fit.yaml"
     config.write_text(
         yaml.safe_dump(tiny_train_config(tiny_store, tmp_path / "runs", trainer={"max_epochs": epochs}))

@@ -11,6 +11,7 @@ import pandas as pd
 import pytest
 import torch
 import zarr
+from cli import clfnet
 from conftest import tiny_train_config
 
 from clfnet.data.augment import AugmentConfig, prepare_images
@@ -249,13 +250,7 @@ def run_fit(cfg, tmp_path, env=None, timeout=120):
     path.write_text(yaml.safe_dump(cfg))
     env = {**os.environ, **(env or {})}
     start = time.time()
-    result = subprocess.run(
-        [sys.executable, "-m", "clfnet", "fit", "--config", str(path)],
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-        env=env,
-    )
+    result = clfnet("fit", "--config", path, env=env, timeout=timeout)  # forked (tests/cli.py)
     return result, time.time() - start
 
 

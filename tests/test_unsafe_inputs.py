@@ -2,21 +2,18 @@
 nothing they carry is executed."""
 
 import os
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 import torch
+from cli import clfnet as forked
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def clfnet(*args, cwd=ROOT, tmp=None):
+def clfnet(*args, cwd=ROOT, tmp=None):  # forked from preloaded modules (tests/cli.py)
     env = {**os.environ, "MLFLOW_TRACKING_URI": f"sqlite:///{tmp}/mlflow.db"} if tmp else None
-    return subprocess.run(
-        [sys.executable, "-m", "clfnet", *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=180
-    )
+    return forked(*args, cwd=cwd, env=env, timeout=180)
 
 
 class WritesAFile:
