@@ -91,7 +91,9 @@ def write_record(run_dir: Path, run_id: str, uri: str, finished: dict | None = N
     if finished is not None:
         record["finished"] = finished
     Path(run_dir).mkdir(parents=True, exist_ok=True)
-    (Path(run_dir) / RECORD).write_text(json.dumps(record))
+    partial = Path(run_dir) / f"{RECORD}.partial"  # replaced whole: a reader or a crash never sees half
+    partial.write_text(json.dumps(record))
+    os.replace(partial, Path(run_dir) / RECORD)
 
 
 def training_run_id(checkpoint: str | os.PathLike) -> str | None:
