@@ -37,6 +37,14 @@ def _forkserver():
     return _context
 
 
+def warm() -> None:
+    """Starts the forkserver and waits for its imports: a test that races a real process against a
+    forked command calls this first, so that the race is not lost to the imports."""
+    child = _forkserver().Process(target=os.getpid)
+    child.start()
+    child.join()
+
+
 def _main(argv: list[str], cwd: str, env: dict[str, str], out: str, err: str) -> None:
     os.chdir(cwd)
     os.environ.clear()

@@ -11,6 +11,7 @@ import time
 
 import pytest
 import yaml
+from cli import clfnet, warm
 from conftest import tiny_train_config
 from test_dataset import assert_same_store, generate_command
 
@@ -19,6 +20,11 @@ from clfnet.lit.config import load_config
 
 pytestmark = pytest.mark.slow
 ENV = {**os.environ, "MLFLOW_TRACKING_URI": ""}
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _forked_commands_ready():
+    warm()  # the second command of each race is forked: its imports are paid before the first starts
 
 
 def start(args):
@@ -33,7 +39,7 @@ def wait_for(condition, proc, seconds=240):
 
 
 def refused(args, holder):
-    proc = subprocess.run(args, env=ENV, capture_output=True, text=True, timeout=300)
+    proc = clfnet(*args[3:], env=ENV, timeout=300)  # the second, forked (tests/cli.py); the first is real
     lines = proc.stderr.strip().splitlines()
     assert proc.returncode == 2 and len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr
     assert f"is in use by {socket.gethostname()}:{holder.pid}" in lines[0], lines[0]

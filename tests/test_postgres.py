@@ -66,7 +66,7 @@ def test_a_killed_worker_s_trial_is_failed_after_the_grace_period_and_run_again(
     pg_database, tiny_store, tmp_path
 ):
     path = write_sweep(
-        tmp_path, tiny_store, trials=4, max_epochs=6, pruner="none", heartbeat_interval=1, grace_period=4
+        tmp_path, tiny_store, trials=4, max_epochs=3, pruner="none", heartbeat_interval=1, grace_period=4
     )
     command = [sys.executable, "-m", "clfnet", "sweep", "--config", str(path), "--storage", pg_database]
 

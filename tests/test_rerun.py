@@ -162,6 +162,8 @@ def test_overfit_trains_anew_every_time(tiny_store, tmp_path):
 
 
 def test_make_demo_trains_every_time(tmp_path):
+    """The whole demo once; then a second ``make demo`` starts a new training run in a fresh
+    folder (instead of reporting the first as finished) and is stopped there."""
     demo = tmp_path / "demo"
     make = [
         "make",
@@ -173,15 +175,28 @@ def test_make_demo_trains_every_time(tmp_path):
         "DEMO_EPISODES=1",
         "WORKERS=2",
     ]
-    runs = []
-    for _ in range(2):
-        result = subprocess.run(
-            make, capture_output=True, text=True, timeout=600, env={**os.environ, "MLFLOW_TRACKING_URI": ""}
+    env = {**os.environ, "MLFLOW_TRACKING_URI": ""}
+    result = subprocess.run(make, capture_output=True, text=True, timeout=600, env=env)
+    assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-2000:]
+    assert "has finished" not in result.stdout
+    (state,) = (demo / "checkpoints").glob("*/run.json")
+    first = json.loads(state.read_text())
+    assert first["finished"]["epochs"] == 3
+    assert (demo / "mlflow.db").is_file() and (demo / "evaluate").is_dir()
+
+    again = subprocess.Popen(
+        make, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env, start_new_session=True
+    )
+    deadline, second = time.time() + 300, None
+    while second is None and again.poll() is None and time.time() < deadline:
+        found = list((demo / "checkpoints").glob("*/run.json")) if (demo / "checkpoints").is_dir() else []
+        records = [json.loads(p.read_text()) for p in found if p.stat().st_size]
+        second = next(
+            (r for r in records if r.get("mlflow_run_id") not in (None, first["mlflow_run_id"])), None
         )
-        assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-2000:]
-        assert "has finished" not in result.stdout
-        (state,) = (demo / "checkpoints").glob("*/run.json")
-        runs.append(json.loads(state.read_text()))
-        assert runs[-1]["finished"]["epochs"] == 3
-        assert (demo / "mlflow.db").is_file() and (demo / "evaluate").is_dir()
-    assert runs[0]["mlflow_run_id"] != runs[1]["mlflow_run_id"]
+        time.sleep(0.2)
+    os.killpg(again.pid, signal.SIGTERM)
+    output = again.communicate(timeout=60)[0].decode()
+    assert second is not None, output[-2000:]
+    assert "finished" not in second and "has finished" not in output
+    assert not (demo / "evaluate").exists()  # the first demo's results went with its folder

@@ -52,9 +52,11 @@ class Server(UIServer):
         self.uri = self.url
 
 
-@pytest.fixture
-def server(tmp_path):
-    s = Server(tmp_path)
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    """One server for the module's tests (each logs to its own experiment or run); the test that
+    stops it starts it again."""
+    s = Server(tmp_path_factory.mktemp("server"))
     s.start()
     yield s
     s.stop()
