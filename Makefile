@@ -86,7 +86,8 @@ learn-cpu: data-learn
 		--checkpoint configs/learn-grasp.yaml --checkpoint configs/learn-thesis.yaml \
 		--checkpoint configs/learn-thesis-state.yaml --out runs/learn-cpu/evaluate
 
-# Sanity check: on 256 samples without augmentation the training loss must fall 100-fold.
+# Sanity check: on one fixed batch of 32 samples without augmentation the training loss must fall
+# 100-fold (about 90 s for both modes on 2 cores; configs/overfit.yaml says why lr 1e-3).
 overfit: $(STAMP)
 	mkdir -p data
 	$(PY) -m clfnet generate --out data/overfit-32.zarr --samples 32 --seed 0 --width 80 --height 60 --workers $(WORKERS)
