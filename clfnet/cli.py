@@ -232,13 +232,9 @@ def cmd_fit(args) -> int:
     return 0
 
 
-def overfit_arguments(p: argparse.ArgumentParser) -> None:
-    _train_config_options(p)
-
-
 def loss_curve(curve: list[float], points: int = 10) -> str:
     """The epoch training losses at about ``points`` evenly spaced epochs (the first and the last
-    included), as two aligned rows, with the fall from the first epoch under each."""
+    included), as three aligned rows: the epoch, its loss, and the fall from epoch 0's loss."""
     epochs = sorted({round(i * (len(curve) - 1) / max(points - 1, 1)) for i in range(points)})
     cells = [(str(e), f"{curve[e]:.3g}", f"{curve[0] / max(curve[e], 1e-30):.0f}x") for e in epochs]
     width = max(len(c) for cell in cells for c in cell)
@@ -249,7 +245,7 @@ def loss_curve(curve: list[float], points: int = 10) -> str:
 @command(
     "overfit",
     "sanity run, a new one each time: the training loss on a small set must fall 100-fold",
-    overfit_arguments,
+    _train_config_options,
 )
 def cmd_overfit(args) -> int:
     from clfnet.lit.config import OverfitConfig

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 import zarr
-from cli import clfnet
+from cli import clfnet as run_cli  # forked from preloaded modules (tests/cli.py)
 from conftest import store_arrays
 
 from clfnet.data import store as store_mod
@@ -111,10 +111,6 @@ def test_different_seed_gives_different_data(tiny_store, tiny_config, tmp_path):
     path = tmp_path / "other.zarr"
     generate(path, other, show_progress=False)
     assert not np.array_equal(store_arrays(path)["joints"], store_arrays(tiny_store)["joints"][:4])
-
-
-def run_cli(*args, **kw):
-    return clfnet(*args, **kw)  # forked from preloaded modules (tests/cli.py)
 
 
 def generate_command(path, tiny_config, *extra):

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 import yaml
-from cli import clfnet
+from cli import clfnet as run  # forked from preloaded modules (tests/cli.py)
 from conftest import random_cubes, store_arrays, tiny_train_config
 from test_control import DATASET, above_cube
 
@@ -205,10 +205,6 @@ def test_shadow_metrics_equal_the_values_recomputed_from_the_logged_states(tiny_
         )
     assert teacher.V == oracle.V and len(teacher.shadow_cosine) == teacher.steps
     assert oracle.shadow_cosine == []
-
-
-def run(*args, cwd=None):
-    return clfnet(*args, cwd=cwd, timeout=300)  # forked from preloaded modules (tests/cli.py)
 
 
 def one_error_line(result):
