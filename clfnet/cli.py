@@ -291,6 +291,19 @@ def evaluate_arguments(p: argparse.ArgumentParser) -> None:
         "(its run's last checkpoint); repeat to evaluate several",
     )
     p.add_argument("--mode", choices=("stereo", "mono"), help="refuse a checkpoint of the other mode")
+    p.add_argument(
+        "--fusion",
+        action="append",
+        choices=("none", "mean"),
+        help="the grasp head's cube estimates: this step's (none, the default) or fused over the "
+        "episode (mean); repeat to evaluate both on the same scenes",
+    )
+    p.add_argument(
+        "--fusion-gate",
+        type=float,
+        help="m (default 0.03): a cube estimate further than this from the fused one is held out; three in a row "
+        "mean the cube moved and its fusion starts afresh",
+    )
     p.add_argument("--episodes", type=int, default=200)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--scenes", choices=("train", "heldout"), default="heldout")
@@ -317,7 +330,7 @@ def cmd_evaluate(args) -> int:
     from pathlib import Path
 
     from clfnet.config import build
-    from clfnet.control.controllers import LearnedController, OracleController, TeacherForced
+    from clfnet.control.controllers import FusionConfig, LearnedController, OracleController, TeacherForced
     from clfnet.control.episode import EpisodeConfig
     from clfnet.control.evaluate import evaluate, evaluate_table, log_to_mlflow
     from clfnet.data.config import DatasetConfig
@@ -328,6 +341,9 @@ def cmd_evaluate(args) -> int:
     names = args.controller or ["oracle"]
     if args.episodes < 1:
         raise ValueError(f"--episodes must be at least 1, got {args.episodes}")
+    fusion = FusionConfig() if args.fusion_gate is None else FusionConfig(gate_m=args.fusion_gate)
+    fusion.check()
+    fusions = [fusion if f == "mean" else None for f in dict.fromkeys(args.fusion or ["none"])]
     learned = []
     if "learned" in names or "teacher" in names:
         if not args.checkpoint:
@@ -338,6 +354,7 @@ def cmd_evaluate(args) -> int:
             LearnedController.load(resolve_checkpoint(c), device=args.device, mode=args.mode)
             for c in args.checkpoint
         ]
+        learned = [model.fused(f) for model in learned for f in fusions]
     scenes = {repr((c.dataset.sim, c.dataset.sampling, c.dataset.clf_scales)) for c in learned if c.dataset}
     if len(scenes) > 1 and not args.dataset:
         raise ValueError(

@@ -96,6 +96,7 @@ def compare(
                     workers=workers,
                 )
                 row.update({k: summary.get(k) for k in LOOP_METRICS})
+                row.update({f"unreached_{c}": n for c, n in summary["failure_classes"].items()})
                 row["inference_hz"] = 1000 / summary["step_ms"]["inference"]
                 row["loop_hz"] = summary["control_rate_hz"]
                 rows.append(row)
@@ -110,7 +111,10 @@ def _mean_std(values) -> str:
 
 
 def write_report(rows, out: Path, tracking: Tracking, experiment: str, config_paths, episodes: int) -> dict:
-    columns = [*VAL_METRICS, *LOOP_METRICS, "train_s", "inference_hz", "loop_hz"]
+    from clfnet.control.episode import FAILURE_CLASSES
+
+    failures = [f"unreached_{c}" for c in FAILURE_CLASSES]  # why the unreached episodes failed, counted
+    columns = [*VAL_METRICS, *LOOP_METRICS, *failures, "train_s", "inference_hz", "loop_hz"]
     variants = list(dict.fromkeys(r["variant"] for r in rows))
     seeds = len({r["seed"] for r in rows})
     configs = ", ".join(f"`{p}`" for p in config_paths)

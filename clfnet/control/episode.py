@@ -137,6 +137,9 @@ class Controller(Protocol):
     def __call__(self, obs: Observation) -> tuple[float, np.ndarray]:
         """V and dV/dtheta (6,) at the observed state: what the arm follows."""
 
+    # Optional: ``reset()``, called as every episode starts (a controller that keeps state across
+    # steps, such as the fusion of cube estimates, forgets the last episode's there).
+
 
 @dataclass
 class EpisodeResult:
@@ -155,6 +158,8 @@ class EpisodeResult:
     steps: int
     decreasing_steps: int  # control steps in which the true V fell
     lift: float | None  # m the reached cube rose
+    # Why a reach failed, from the true state (None when it reached): see ``failure_class``.
+    failure: str | None = None
     V: list[float] = field(default_factory=list)  # true V at every control step
     V_pred: list[float] = field(default_factory=list)  # the controller's V
     timing: dict[str, float] = field(default_factory=dict)  # s in total: render, inference, physics
@@ -173,11 +178,41 @@ class EpisodeResult:
 
 
 FAILED = ("collision", "joint_limit", "cube_knocked")
+#: Why a reach failed, in the order they are tested (``failure_class``).
+FAILURE_CLASSES = ("approach", "wrong_cube", "estimate", "stopped_short")
 
 
 def failed(outcome: str) -> bool:
     """Whether a reach phase that ended so is a failure (no grasp follows)."""
     return outcome.split(":")[0] in FAILED
+
+
+def failure_class(
+    outcome: str, final_error_m: float | None, final_error_deg: float | None, config: EpisodeConfig
+) -> str | None:
+    """Why a reach phase that ended in ``outcome`` did not reach, from the true state:
+
+    - ``approach``: it ended in a failure on the way (a collision, a joint limit, a knocked cube);
+    - ``wrong_cube``: the model's last target was a cube that is not there;
+    - ``estimate``: the model's last estimate of its target cube was off by more than the reach
+      test (``reach_position`` m or ``reach_angle_deg``), so even a perfect servo could not pass;
+    - ``stopped_short``: the estimate was within the reach test (or there was none: the oracle)
+      and the servo converged or timed out away from the cube.
+
+    ``final_error_m`` and ``final_error_deg``: the model's target-cube error at the last control
+    step (infinite for an absent cube; None without a cube estimate). None when it reached.
+    """
+    if outcome == "reached":
+        return None
+    if failed(outcome):
+        return "approach"
+    if final_error_m is None:
+        return "stopped_short"
+    if math.isinf(final_error_m):
+        return "wrong_cube"
+    if final_error_m > config.reach_position or final_error_deg > config.reach_angle_deg:
+        return "estimate"
+    return "stopped_short"
 
 
 def shadow_metrics(theta, true: ClfResult, prediction: Prediction, cubes, present, scales: dict) -> dict:
@@ -321,7 +356,7 @@ def run_episode(
     ends it), judge (the errors at the end of the reach), then grasp and lift unless the reach
     failed. ``record`` keeps the left image and the state of every step.
     """
-    _start(scene, scenario, config, dataset)
+    _start(scene, scenario, controller, config, dataset)
     trace = _Trace()
     stop = _reach(scene, scenario, controller, config, dataset, record, trace)
     result, nearest = _judge(scene, scenario, stop, trace, config, dataset)
@@ -331,8 +366,14 @@ def run_episode(
     return result
 
 
-def _start(scene: Scene, scenario: Scenario, config: EpisodeConfig, dataset: DatasetConfig) -> None:
-    """The scene as the scenario says: cubes, the arm's start, the fingers open."""
+def _start(
+    scene: Scene, scenario: Scenario, controller, config: EpisodeConfig, dataset: DatasetConfig
+) -> None:
+    """The scene as the scenario says: cubes, the arm's start, the fingers open; the controller
+    forgets what it saw in the last episode."""
+    reset = getattr(controller, "reset", None)
+    if reset is not None:
+        reset()
     half_opening = dataset.sampling.half_opening
     scene.set_cubes(scenario.cubes, scenario.present)
     scene.set_joints(scenario.start, half_opening)
@@ -424,6 +465,9 @@ def _judge(
     start = cube_clf(scenario.start, scenario.cubes, present, **dataset.clf_scales)
     position, angle = grasp_errors(scene.tcp_pose(), scene.cube_poses(), present)
     nearest = stop.reached_cube
+    errors = trace.shadow["target_error_m"]
+    final_m = errors[-1] if errors else None
+    final_deg = trace.shadow["target_error_deg"][-1] if errors else None
     if nearest is None:  # the present cube closest in reach-threshold units
         nearest = int(np.argmin(position / config.reach_position + angle / config.reach_angle_deg))
     result = EpisodeResult(
@@ -440,6 +484,7 @@ def _judge(
         steps=len(trace.V) - 1,
         decreasing_steps=int((np.diff(trace.V) < 0).sum()),
         lift=None,
+        failure=failure_class(stop.outcome, final_m, final_deg, config),
         V=trace.V,
         V_pred=trace.V_pred,
         timing=trace.timing,

@@ -27,7 +27,14 @@ from pathlib import Path
 
 import numpy as np
 
-from clfnet.control.episode import EpisodeConfig, EpisodeResult, draw_scenario, run_episode
+from clfnet.control.episode import (
+    FAILURE_CLASSES,
+    EpisodeConfig,
+    EpisodeResult,
+    draw_scenario,
+    failure_class,
+    run_episode,
+)
 from clfnet.data.config import DatasetConfig
 from clfnet.data.sampling import check_reachable
 from clfnet.locks import exclusive
@@ -78,6 +85,7 @@ def summarise(rows: list[dict], config: EpisodeConfig) -> dict:
         ),
         "failures": failures,
         "stops": stops,
+        **_failure_summary(rows, config),
         "grasp_attempts": sum(r.get("grasp_attempted", r["reached"]) for r in rows),
         **_shadow_summary(rows),
         "control_steps": steps,
@@ -95,6 +103,35 @@ def summarise(rows: list[dict], config: EpisodeConfig) -> dict:
             else None
         ),
     }
+
+
+def _failure_summary(rows: list[dict], config: EpisodeConfig) -> dict:
+    """Why the episodes that did not reach failed (``failure_class``): the counts, and per
+    episode the class, how the reach ended and how far off the tool and the model's last
+    estimate of its target cube were."""
+    unreached = []
+    for r in rows:
+        if r["reached"]:
+            continue
+        errors_m, errors_deg = (
+            r.get("shadow_target_error_m") or [None],
+            r.get("shadow_target_error_deg") or [None],
+        )
+        final_m, final_deg = errors_m[-1], errors_deg[-1]
+        unreached.append(
+            {
+                "index": r["index"],
+                # an episode logged before the field existed is classified from its row
+                "failure": r.get("failure") or failure_class(r["outcome"], final_m, final_deg, config),
+                "outcome": r["outcome"],
+                "position_error_m": r["position_error"],
+                "angle_error_deg": r["angle_error_deg"],
+                "final_estimate_error_m": final_m,
+                "final_estimate_error_deg": final_deg,
+            }
+        )
+    counts = {c: sum(u["failure"] == c for u in unreached) for c in FAILURE_CLASSES}
+    return {"failure_classes": counts, "unreached": unreached}
 
 
 def _shadow_summary(rows: list[dict]) -> dict:
@@ -133,6 +170,11 @@ EVALUATE_ROWS = (
     ("reached the smallest-V cube", "reached_smallest_V_cube", "{:.1%}"),
     ("steps where the true V fell", "V_decrease_fraction", "{:.2%}"),
     ("how the reach phase ended", "stops", "{}"),
+    (
+        "why not reached: approach / wrong cube / estimate / stopped short",
+        "failure_classes",
+        "{0[approach]} / {0[wrong_cube]} / {0[estimate]} / {0[stopped_short]}",
+    ),
     ("grasps attempted", "grasp_attempts", "{}"),
     ("shadow: cos(predicted dV, true dV), mean", "shadow_cosine_mean", "{:.3f}"),
     ("shadow: steps the prediction descends", "shadow_descent_fraction", "{:.1%}"),

@@ -1,0 +1,298 @@
+"""The levers of the learned controller's precision (issue 22): the fusion of cube estimates over
+an episode, why an unreached episode failed, and bf16 training on the CPU."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+import yaml
+from cli import clfnet as run  # forked from preloaded modules (tests/cli.py)
+from conftest import tiny_train_config
+from test_control import DATASET, above_cube
+from test_grasp import one_error_line
+
+from clfnet.control.controllers import CubeFusion, FusionConfig, LearnedController, OracleController
+from clfnet.control.episode import EpisodeConfig, Observation, Prediction, run_episode
+from clfnet.control.evaluate import summarise
+from clfnet.lit.config import TrainerConfig, cpu_bf16
+from clfnet.lit.module import ClfLitModule
+from clfnet.lyapunov import cube_clf
+from clfnet.models.grasp import yaw_code, yaw_from_code
+from clfnet.sim.scene import Scene
+
+SCALE = (0.25, 0.3)  # m per normalised unit, x and y
+
+
+def still_cube_estimates(rng, steps, noise_m=0.01, yaw=0.3, noise_deg=4.0):
+    """Noisy per-step estimates of three still cubes: xy (normalised), yaw code, logit."""
+    xy_true = torch.tensor([[0.1, -0.2], [0.5, 0.4], [-0.3, 0.0]], dtype=torch.float64)
+    out = []
+    for _ in range(steps):
+        xy = xy_true + torch.from_numpy(rng.normal(0, noise_m, (3, 2))) / torch.tensor(SCALE)
+        psi = yaw + np.radians(rng.normal(0, noise_deg, 3))
+        code = yaw_code(torch.from_numpy(psi)) * 0.8  # the head's code is not of unit length
+        out.append((xy, code, torch.tensor([3.0, 2.0, -4.0], dtype=torch.float64)))
+    return xy_true, out
+
+
+def test_fusion_is_the_identity_for_one_step_and_after_a_reset(rng):
+    fusion = CubeFusion(FusionConfig(), SCALE)
+    _, estimates = still_cube_estimates(rng, 5)
+    for xy, code, logit in estimates[:4]:
+        fusion(xy, code, logit)
+    fusion.reset()  # a new episode
+    xy, code, logit = estimates[4]
+    fused_xy, fused_code, fused_logit = fusion(xy, code, logit)
+    torch.testing.assert_close(fused_xy, xy, rtol=0, atol=1e-15)
+    torch.testing.assert_close(yaw_from_code(fused_code), yaw_from_code(code), rtol=0, atol=1e-12)
+    torch.testing.assert_close(fused_logit, logit, rtol=0, atol=0)
+
+
+def test_fusion_reduces_the_spread_of_noisy_estimates_of_a_still_cube(rng):
+    fusion = CubeFusion(FusionConfig(), SCALE)
+    xy_true, estimates = still_cube_estimates(rng, 40)
+    raw, fused = [], []
+    for xy, code, logit in estimates:
+        fused_xy, fused_code, _ = fusion(xy, code, logit)
+        raw.append(((xy - xy_true) * torch.tensor(SCALE)).norm(dim=-1))
+        fused.append(((fused_xy - xy_true) * torch.tensor(SCALE)).norm(dim=-1))
+    # 40 estimates of 1 cm noise: the mean is about sqrt(40) = 6x closer than one estimate.
+    assert fused[-1].max() < raw[-1].median() / 3 and raw[-1].median() > 0.005
+    # The yaw, a circular mean on the 4 psi code, likewise: 4 degrees of noise -> well under 2.
+    yaw = torch.rad2deg(yaw_from_code(fused_code))
+    assert (yaw - math.degrees(0.3)).abs().max() < 2.0
+
+
+def test_the_circular_mean_of_yaws_either_side_of_the_codes_wrap_is_not_their_average():
+    fusion = CubeFusion(FusionConfig(), SCALE)
+    xy, logit = torch.zeros(3, 2, dtype=torch.float64), torch.ones(3, dtype=torch.float64)
+    for degrees in (44.0, -44.0):  # 2 degrees apart modulo 90, their arithmetic mean 0 is 44 off
+        _, code, _ = fusion(xy, yaw_code(torch.full((3,), math.radians(degrees), dtype=torch.float64)), logit)
+    assert torch.rad2deg(yaw_from_code(code)).abs().min() > 44.0  # 45 = -45: the cube's symmetry
+
+
+def test_fusion_holds_out_an_outlier_and_starts_afresh_when_a_cube_moves(rng):
+    config = FusionConfig(gate_m=0.03, moved_steps=3)
+    fusion = CubeFusion(config, SCALE)
+    xy_true, estimates = still_cube_estimates(rng, 20, noise_m=0.002)
+    for xy, code, logit in estimates[:10]:
+        before, _, _ = fusion(xy, code, logit)
+    jump = torch.tensor([0.1 / SCALE[0], 0.0], dtype=torch.float64)  # cube 0 seen 10 cm away
+    xy, code, logit = estimates[10]
+    after, _, _ = fusion(xy + torch.stack([jump, 0 * jump, 0 * jump]), code, logit)
+    torch.testing.assert_close(after[0], before[0])  # one stray estimate: held out
+    assert not torch.equal(after[1], before[1])  # the other cubes go on fusing
+    moved = None
+    for xy, code, logit in estimates[11:13]:  # the third in a row: it moved
+        moved, _, _ = fusion(xy + torch.stack([jump, 0 * jump, 0 * jump]), code, logit)
+    torch.testing.assert_close(moved[0], estimates[12][0][0] + jump, rtol=0, atol=1e-15)  # afresh
+    still = ((moved[1:] - xy_true[1:]) * torch.tensor(SCALE)).norm(dim=-1)
+    assert still.max() < 0.002  # the still cubes kept their fusion
+
+
+@pytest.mark.parametrize("gate", [0.0, -0.01, math.inf, math.nan])
+def test_a_fusion_gate_out_of_range_is_refused(gate):
+    with pytest.raises(ValueError, match="fusion gate must be a positive distance"):
+        FusionConfig(gate_m=gate).check()
+
+
+def grasp_controller():
+    torch.manual_seed(0)
+    module = ClfLitModule(
+        mode="stereo",
+        head="grasp",
+        pool="spatial_softmax",
+        init="none",
+        image_size=32,
+        dataset=DATASET.to_dict(),
+    )
+    return LearnedController(module, DATASET)
+
+
+def test_the_fused_controller_follows_the_exact_clf_of_its_cubes_and_forgets_them_each_episode():
+    plain = grasp_controller()
+    fused = plain.fused(FusionConfig())
+    assert fused.name == "learned-grasp-stereo-fused" and plain.fusion is None
+    config = EpisodeConfig(time_limit=0.2)
+    runs = {}
+    for name, controller in (("plain", plain), ("fused", fused), ("fused again", fused)):
+        with Scene(DATASET.sim) as scene:
+            runs[name] = run_episode(scene, above_cube(), controller, config, DATASET)
+    # One step fused is this step's estimate: the same V at the start of every episode (reset).
+    assert runs["plain"].V_pred[0] == pytest.approx(runs["fused"].V_pred[0], rel=1e-12)
+    assert runs["fused again"].V_pred == runs["fused"].V_pred
+    assert runs["fused"].V_pred[1:] != runs["plain"].V_pred[1:]  # later steps pool the estimates
+    # What it follows is the exact cLf of the fused cubes it reports.
+    with Scene(DATASET.sim) as scene:
+        scenario = above_cube()
+        scene.set_cubes(scenario.cubes, scenario.present)
+        scene.set_joints(scenario.start, DATASET.sampling.half_opening)
+        images = {v: scene.render(v)[0] for v in fused.views}
+    fused.reset()
+    obs = Observation(scenario.start, images, scenario.cubes, scenario.present)
+    for _ in range(3):
+        V, dV = fused(obs)
+    r = cube_clf(scenario.start, fused.prediction.cubes, fused.prediction.present, **DATASET.clf_scales)
+    assert V == pytest.approx(float(r.V), rel=1e-12)
+    np.testing.assert_allclose(dV, r.dV.numpy(), rtol=1e-12, atol=1e-15)
+
+
+def test_fusion_needs_a_head_with_cube_estimates():
+    module = ClfLitModule(mode="stereo", head="thesis", init="none", image_size=32, dataset=DATASET.to_dict())
+    with pytest.raises(ValueError, match="fusion needs a grasp head"):
+        LearnedController(module, DATASET).fused(FusionConfig())
+
+
+def test_a_bad_fusion_gate_on_the_command_line_is_one_line_and_writes_nothing(tiny_checkpoint, tmp_path):
+    out = tmp_path / "eval"
+    result = run(
+        "evaluate", "--controller", "learned", "--checkpoint", tiny_checkpoint.last_checkpoint,
+        "--fusion", "mean", "--fusion-gate", "-0.01", "--out", str(out), "--no-mlflow",
+    )  # fmt: skip
+    assert one_error_line(result) and "fusion gate must be a positive distance" in result.stderr
+    assert not out.exists()
+
+
+class EstimatingOracle(OracleController):
+    """Follows the exact cLf of the cubes it 'estimates': the true ones moved by ``offset`` (m),
+    with the presence ``present`` (default the true one); ``gain`` scales the gradient it returns
+    (0: the arm stands still). Carries the estimate as a learned model's ``prediction``."""
+
+    def __init__(self, offset=(0.0, 0.0, 0.0), present=None, gain=1.0):
+        super().__init__()
+        self.offset, self.present, self.gain = np.asarray(offset), present, gain
+        self.prediction = None
+
+    def __call__(self, obs):
+        cubes = obs.cubes.copy()
+        cubes[:, :3] += self.offset
+        present = obs.present if self.present is None else np.asarray(self.present)
+        if self.present is not None:
+            cubes[~obs.present] = obs.cubes[obs.present][0] + [0.12, 0.0, 0, 0, 0, 0, 0]  # a phantom
+        V, dV = super().__call__(Observation(obs.theta, obs.images, cubes, present))
+        self.prediction = Prediction(V, dV, cubes, present)
+        return V, self.gain * dV
+
+
+def test_why_an_episode_failed_equals_what_its_logged_states_say():
+    config = EpisodeConfig(time_limit=3.0)
+    knocked = above_cube()
+    knocked.cubes[0, 3:] = [math.sin(math.pi / 8), 0, 0, math.cos(math.pi / 8)]  # tilted 45 degrees
+    cases = {
+        "reached": (above_cube(), EstimatingOracle()),
+        "estimate": (above_cube(), EstimatingOracle(offset=(0.0, 0.03, 0.0))),  # settles 3 cm off
+        "stopped_short": (above_cube(), EstimatingOracle(gain=0.0)),  # a right estimate, no motion
+        "wrong_cube": (above_cube(), EstimatingOracle(present=[False, True, False])),
+        "approach": (knocked, EstimatingOracle()),
+    }
+    rows = []
+    for expected, (scenario, controller) in cases.items():
+        with Scene(DATASET.sim) as scene:
+            r = run_episode(scene, scenario, controller, config, DATASET, record=True)
+        rows.append(r.summary())
+        assert r.failure == (None if expected == "reached" else expected), (expected, r.outcome)
+        if expected in ("reached", "approach"):
+            continue
+        # Recomputed from the last logged state: the estimate's target cube against the true one.
+        last = r.states[-1]
+        theta, cubes, cubes_pred = (np.array(last[k]) for k in ("theta", "cubes", "cubes_pred"))
+        present_pred = np.array(last["present_pred"])
+        target = int(cube_clf(theta, cubes_pred, present_pred, **DATASET.clf_scales).target)
+        error = (
+            np.linalg.norm(cubes_pred[target, :3] - cubes[target, :3])
+            if scenario.present[target]
+            else math.inf
+        )
+        assert r.shadow_target_error_m[-1] == pytest.approx(error, abs=1e-12)
+        assert (error > config.reach_position) == (expected in ("estimate", "wrong_cube"))
+    summary = summarise(rows, config)
+    assert summary["failure_classes"] == {"approach": 1, "wrong_cube": 1, "estimate": 1, "stopped_short": 1}
+    assert [u["failure"] for u in summary["unreached"]] == [
+        "estimate",
+        "stopped_short",
+        "wrong_cube",
+        "approach",
+    ]
+    estimate = summary["unreached"][0]
+    assert estimate["final_estimate_error_m"] == pytest.approx(0.03, abs=1e-3)
+
+
+def test_the_oracles_failures_are_classed_without_an_estimate():
+    config = EpisodeConfig(time_limit=0.2)
+    with Scene(DATASET.sim) as scene:
+        r = run_episode(scene, above_cube(height=0.3), OracleController(), config, DATASET)
+    assert r.outcome == "timeout" and r.failure == "stopped_short"
+
+
+def test_bf16_autocast_keeps_the_clf_and_the_camera_geometry_in_float64(gen):
+    from conftest import random_cubes
+
+    module = ClfLitModule(
+        mode="stereo",
+        head="grasp",
+        pool="spatial_softmax",
+        init="none",
+        image_size=32,
+        dataset=DATASET.to_dict(),
+    )
+    cubes = random_cubes(gen, 4)
+    present = torch.ones(4, 3, dtype=torch.bool)
+    joints = torch.rand(4, 6, generator=gen, dtype=torch.float64)
+    r = cube_clf(joints, cubes, present, **DATASET.clf_scales)
+    batch = {
+        "images": torch.randn(4, 2, 3, 32, 32, generator=gen),
+        "joints": joints,
+        "cubes": cubes,
+        "present": present,
+        "V": r.V.float(),
+        "dV": r.dV.float(),
+    }
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out, pred = module(batch["images"], joints, cubes, present, mask=present)
+        terms = module._terms(batch)
+    assert out.dtype == torch.float64 and pred.rays.dtype == torch.float64
+    assert pred.xy.dtype == torch.float32  # the position is not rounded to bf16
+    assert torch.isfinite(terms["loss"]).all()
+    # The autocast is real: the network's own layers ran in bf16.
+    assert pred.logit.dtype == torch.bfloat16
+
+
+def test_a_bf16_fit_on_the_tiny_store_trains_where_the_cpu_has_bf16(tiny_store, tmp_path):
+    cfg = tiny_train_config(
+        tiny_store,
+        tmp_path / "runs",
+        trainer={"max_epochs": 1, "limit_train_batches": 2, "precision": "bf16-mixed"},
+        model={"init": "none", "head": "grasp", "pool": "spatial_softmax"},
+    )
+    (tmp_path / "c.yaml").write_text(yaml.safe_dump(cfg))
+    result = run("fit", "--config", str(tmp_path / "c.yaml"))
+    if cpu_bf16() is None:  # refused, before anything is written
+        assert one_error_line(result) and "no bf16 support" in result.stderr
+        assert not (tmp_path / "runs").exists()
+        return
+    assert result.returncode == 0, result.stderr[-2000:]
+    from mlflow.tracking import MlflowClient
+
+    client = MlflowClient(f"sqlite:///{tmp_path / 'runs' / 'mlflow.db'}")
+    (run_,) = client.search_runs([client.get_experiment_by_name("test").experiment_id])
+    assert run_.data.params["precision"] == "bf16-mixed"
+    assert math.isfinite(run_.data.metrics["train/loss"]) and math.isfinite(run_.data.metrics["val/loss"])
+
+
+def test_a_precision_lightning_does_not_name_is_refused_before_anything_is_written(tiny_store, tmp_path):
+    cfg = tiny_train_config(tiny_store, tmp_path / "runs", trainer={"precision": "fp8"})
+    (tmp_path / "c.yaml").write_text(yaml.safe_dump(cfg))
+    result = run("fit", "--config", str(tmp_path / "c.yaml"))
+    assert one_error_line(result) and "trainer.precision must be one of 32-true, bf16-mixed" in result.stderr
+    assert not (tmp_path / "runs").exists()
+
+
+def test_bf16_where_the_cpu_has_none_is_refused(monkeypatch):
+    import clfnet.lit.config
+
+    monkeypatch.setattr(clfnet.lit.config, "cpu_bf16", lambda: None)
+    with pytest.raises(ValueError, match="this CPU has no bf16 support"):
+        TrainerConfig(precision="bf16-mixed").resolved_precision(gpu=False)
+    assert TrainerConfig(precision=None).resolved_precision(gpu=False) == "32-true"
+    assert TrainerConfig(precision="bf16-mixed").resolved_precision(gpu=True) == "bf16-mixed"
