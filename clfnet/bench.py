@@ -177,6 +177,8 @@ def bench_train(steps: int, batch: int, out_dir: str | None) -> None:
         f"shared-feature Siamese vs naive: {rates['stereo'] / rates['stereo, naive 7-pass Siamese']:.1f}x faster"
     )
 
+    bench_precision(steps, batch=32)
+
     root = Path(tempfile.mkdtemp(prefix="clfnet-bench-", dir=out_dir))
     try:
         path = root / "loader.zarr"
@@ -201,6 +203,75 @@ def bench_train(steps: int, batch: int, out_dir: str | None) -> None:
         f"loader with augmentation (2 workers, batched augmentation on {device}): {loader:.0f} samples/s "
         f"= {loader / rates['stereo']:.1f}x what the stereo training step consumes"
     )
+
+
+def bench_precision(steps: int, batch: int) -> None:
+    """Training samples/s of ``make learn-cpu``'s grasp head (configs/learn-grasp.yaml's model:
+    stereo, keypoints and glimpses, a 256 input, the ResNet at 128) in float32 and in bf16
+    autocast, Lightning's ``bf16-mixed``, in one run: the whole training step (the exact cLf and
+    the camera geometry stay in float64 in both)."""
+    import numpy as np
+
+    from clfnet.data.config import DatasetConfig
+    from clfnet.data.sampling import draw_cubes
+    from clfnet.lit.config import cpu_bf16
+    from clfnet.lit.module import ClfLitModule
+    from clfnet.lyapunov import cube_clf
+    from clfnet.sim.scene import CameraConfig, SimConfig
+
+    device = "cuda" if torch.cuda.is_available() else "cpu"
+    support = "a GPU" if device == "cuda" else (cpu_bf16() or "no bf16 support: emulated")
+    dataset = DatasetConfig(samples=1, sim=SimConfig(camera=CameraConfig(width=256, height=192)))
+    rng = np.random.default_rng(0)
+    layouts = [draw_cubes(rng, dataset.sim.scene, dataset.sampling) for _ in range(batch)]
+    cubes = torch.from_numpy(np.stack([c for c, _ in layouts]))
+    present = torch.from_numpy(np.stack([p for _, p in layouts]))
+    joints = torch.from_numpy(rng.uniform(-1, 1, (batch, 6)))
+    r = cube_clf(joints, cubes, present, **dataset.clf_scales)
+    gen = torch.Generator().manual_seed(0)
+    data = {
+        "images": torch.randn(batch, 2, 3, 256, 256, generator=gen),
+        "joints": joints,
+        "cubes": cubes,
+        "present": present,
+        "V": r.V.float(),
+        "dV": r.dV.float(),
+    }
+    data = {k: v.to(device) for k, v in data.items()}
+    print(f"precision: the grasp head of configs/learn-grasp.yaml, batch {batch}, bf16 on {support}")
+    print("| precision | training samples/s | loss after the steps |")
+    print("|---|---|---|")
+    rates = {}
+    for name, bf16 in (("32-true", False), ("bf16-mixed", True)):
+        torch.manual_seed(0)
+        module = ClfLitModule(
+            mode="stereo",
+            head="grasp",
+            pool="spatial_softmax",
+            trunk_size=128,
+            init="none",
+            image_size=256,
+            dataset=dataset.to_dict(),
+        ).to(device)
+        module.train()
+        opt = torch.optim.Adam(module.parameters(), lr=1e-3)
+        losses = []
+
+        def step(module=module, opt=opt, bf16=bf16, losses=losses):
+            with torch.autocast(device, dtype=torch.bfloat16, enabled=bf16):
+                loss = module._terms(data)["loss"].mean()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            losses.append(float(loss.detach()))
+            if device == "cuda":
+                torch.cuda.synchronize()
+
+        step()  # the first step allocates (and, in bf16, packs the weights)
+        seconds = best_of(lambda step=step: [step() for _ in range(steps)], repeats=2) / steps
+        rates[name] = batch / seconds
+        print(f"| {name} | {rates[name]:.1f} | {losses[-1]:.3f} |")
+    print(f"bf16-mixed vs 32-true: {rates['bf16-mixed'] / rates['32-true']:.2f}x the samples/s")
 
 
 def bench_control(episodes: int, seconds: float, out_dir: str | None) -> None:

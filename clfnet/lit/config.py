@@ -44,6 +44,21 @@ class OptimConfig:
     plateau_patience: int = 5
 
 
+#: Lightning's precision names that clfnet trains with.
+PRECISIONS = ("32-true", "bf16-mixed", "bf16-true", "16-mixed", "16-true", "64-true")
+
+
+def cpu_bf16() -> str | None:
+    """The CPU's bf16 matrix support (``amx_bf16`` or ``avx512_bf16``, from /proc/cpuinfo), or None:
+    without it, bf16 autocast on the CPU emulates bf16 and runs slower than float32."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            flags = next((line.split(":", 1)[1].split() for line in f if line.startswith("flags")), [])
+    except OSError:
+        return None
+    return next((flag for flag in ("amx_bf16", "avx512_bf16") if flag in flags), None)
+
+
 @dataclass
 class TrainerConfig:
     max_epochs: int = 50
@@ -51,12 +66,27 @@ class TrainerConfig:
     devices: int | str = 1
     strategy: str = "auto"
     num_nodes: int = 1
-    precision: str | None = None  # None: bf16-mixed on a GPU, 32-true on the CPU
+    precision: str | None = None  # one of PRECISIONS; None: bf16-mixed on a GPU, 32-true on the CPU
     seed: int = 0
     channels_last: bool = True
     limit_train_batches: float | int | None = None
     limit_val_batches: float | int | None = None
     progress_bar: bool = True
+
+    def resolved_precision(self, gpu: bool) -> str:
+        """``precision``, checked, or its default; bf16 on a CPU without bf16 support is refused."""
+        if self.precision is None:
+            return "bf16-mixed" if gpu else "32-true"
+        if self.precision not in PRECISIONS:
+            raise ValueError(
+                f"trainer.precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}"
+            )
+        if self.precision.startswith("bf16") and not gpu and cpu_bf16() is None:
+            raise ValueError(
+                f"trainer.precision {self.precision}: this CPU has no bf16 support (neither AMX nor "
+                "AVX512-BF16 in /proc/cpuinfo), where bf16 runs slower than float32: use 32-true"
+            )
+        return self.precision
 
 
 @dataclass

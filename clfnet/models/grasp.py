@@ -274,7 +274,9 @@ class GraspRegressor(Perceiving):
             return GraspPrediction(logit, xy, out[..., 3:5])
         keypoints = self.encoder.keypoints_of(feats, NUM_CUBES)  # (B, V, 3, 2)
         rays = self.table_points(keypoints)
-        xy = xy + rays.mean(1).to(xy.dtype)  # the views' ray points, averaged, plus the MLP's correction
+        # The views' ray points, averaged, plus the MLP's correction; in float32 at least (a bf16
+        # sum would round the position to about 1 mm).
+        xy = xy.float() + rays.mean(1).float()
         # The glimpses look where the keypoints are but do not move them (the ray term places them),
         # and the yaw is theirs alone: an MLP yaw output, driven by features that change from
         # sample to sample, was noise the glimpses had to cancel, and the yaw was not learned.
