@@ -308,8 +308,8 @@ def test_glimpses_are_cut_at_the_true_cubes_in_training_and_train_the_yaw_only(g
 
     model = GraspRegressor("stereo", init="none", pool="spatial_softmax")
     seen = []
-    glimpses = model.glimpses
-    model.glimpses = lambda images, centres: seen.append(centres) or glimpses(images, centres)
+    patches = model.patches
+    model.patches = lambda images, centres: seen.append(centres) or patches(images, centres)
     images = torch.randn(4, 2, 3, 64, 64, generator=gen)
     cubes, present = random_cubes(gen, 4), torch.tensor([[True, False, True]] * 4)
     pred = model.train()(images, torch.randn(4, 72, generator=gen), cubes, present)

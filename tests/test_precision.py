@@ -18,7 +18,7 @@ from clfnet.control.evaluate import summarise
 from clfnet.lit.config import TrainerConfig, cpu_bf16
 from clfnet.lit.module import ClfLitModule
 from clfnet.lyapunov import cube_clf
-from clfnet.models.grasp import yaw_code, yaw_from_code
+from clfnet.models.grasp import GLIMPSE_PIXELS, GraspGeometry, GraspRegressor, yaw_code, yaw_from_code
 from clfnet.sim.scene import Scene
 
 SCALE = (0.25, 0.3)  # m per normalised unit, x and y
@@ -258,12 +258,12 @@ def test_bf16_autocast_keeps_the_clf_and_the_camera_geometry_in_float64(gen):
     assert pred.logit.dtype == torch.bfloat16
 
 
-def test_a_bf16_fit_on_the_tiny_store_trains_where_the_cpu_has_bf16(tiny_store, tmp_path):
+def test_a_bf16_fit_of_the_refined_grasp_head_trains_where_the_cpu_has_bf16(tiny_store, tmp_path):
     cfg = tiny_train_config(
         tiny_store,
         tmp_path / "runs",
         trainer={"max_epochs": 1, "limit_train_batches": 2, "precision": "bf16-mixed"},
-        model={"init": "none", "head": "grasp", "pool": "spatial_softmax"},
+        model={"init": "none", "head": "grasp", "pool": "spatial_softmax", "refine": True},
     )
     (tmp_path / "c.yaml").write_text(yaml.safe_dump(cfg))
     result = run("fit", "--config", str(tmp_path / "c.yaml"))
@@ -277,7 +277,9 @@ def test_a_bf16_fit_on_the_tiny_store_trains_where_the_cpu_has_bf16(tiny_store, 
     client = MlflowClient(f"sqlite:///{tmp_path / 'runs' / 'mlflow.db'}")
     (run_,) = client.search_runs([client.get_experiment_by_name("test").experiment_id])
     assert run_.data.params["precision"] == "bf16-mixed"
-    assert math.isfinite(run_.data.metrics["train/loss"]) and math.isfinite(run_.data.metrics["val/loss"])
+    metrics = run_.data.metrics
+    assert all(math.isfinite(metrics[k]) for k in ("train/loss", "val/loss", "val/refined_error_px"))
+    assert metrics["val/keypoint_error_px"] > 0 and metrics["val/refined_error_px"] > 0
 
 
 def test_a_precision_lightning_does_not_name_is_refused_before_anything_is_written(tiny_store, tmp_path):
@@ -296,3 +298,66 @@ def test_bf16_where_the_cpu_has_none_is_refused(monkeypatch):
         TrainerConfig(precision="bf16-mixed").resolved_precision(gpu=False)
     assert TrainerConfig(precision=None).resolved_precision(gpu=False) == "32-true"
     assert TrainerConfig(precision="bf16-mixed").resolved_precision(gpu=True) == "bf16-mixed"
+
+
+def square_patch(centre, size=24, side=8.0, colour=(1.0, -0.5, -0.5), gen=None):
+    """A ``side``-pixel square at the sub-pixel ``centre`` (x, y; pixels from the patch's
+    centre) on a noisy grey patch, each pixel the square's exact area within it: (3, size, size)."""
+    c = (torch.arange(size, dtype=torch.float64) - (size - 1) / 2)[None]  # pixel centres
+
+    def cover(mid):  # overlap of [p - 0.5, p + 0.5] and [mid - side / 2, mid + side / 2]
+        lo, hi = torch.maximum(c - 0.5, mid - side / 2), torch.minimum(c + 0.5, mid + side / 2)
+        return (hi - lo).clamp(min=0)
+
+    area = cover(centre[:, 1:2])[:, :, None] * cover(centre[:, 0:1])[:, None, :]  # (B, y, x)
+    colour = torch.tensor(colour, dtype=torch.float64)[None, :, None, None]
+    patch = area[:, None] * colour + 0.05 * torch.randn(
+        len(centre), 3, size, size, generator=gen, dtype=torch.float64
+    )
+    return patch.float()
+
+
+def test_the_refined_keypoint_moves_with_a_sub_pixel_shift_of_the_image(gen):
+    model = GraspRegressor(
+        "stereo",
+        init="none",
+        pool="spatial_softmax",
+        geometry=GraspGeometry.from_sim(DATASET.sim),
+        refine=True,
+    )
+    opt = torch.optim.Adam(model.locator.parameters(), lr=3e-3)
+    half = GLIMPSE_PIXELS / 2
+
+    def locate(patches):  # the red cube's patch in one view -> its centre, pixels from the patch centre
+        return model.locate(patches[:, None, None].expand(-1, 1, 3, -1, -1, -1))[:, 0, 0] * half
+
+    for _ in range(300):  # the locator alone learns where a square is in its patch
+        centre = (torch.rand(32, 2, generator=gen, dtype=torch.float64) * 2 - 1) * 3
+        loss = ((locate(square_patch(centre, gen=gen)) - centre.float()) ** 2).sum(-1).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        base = torch.tensor([[0.3, -0.8]] * 16, dtype=torch.float64)
+        for shift in ((0.5, 0.0), (0.0, 0.5), (0.25, -0.25)):
+            moved = locate(square_patch(base + torch.tensor(shift), gen=gen)) - locate(
+                square_patch(base, gen=gen)
+            )
+            np.testing.assert_allclose(moved.mean(0).numpy(), shift, atol=0.12)
+
+
+def test_refined_points_place_the_position_and_start_where_the_keypoints_are(gen):
+    model = GraspRegressor(
+        "stereo",
+        init="none",
+        pool="spatial_softmax",
+        geometry=GraspGeometry.from_sim(DATASET.sim),
+        refine=True,
+    ).eval()
+    pred = model(torch.randn(2, 2, 3, 64, 64, generator=gen), torch.randn(2, 72, generator=gen))
+    torch.testing.assert_close(pred.refined, pred.keypoints.detach())  # the locator starts at no move
+    torch.testing.assert_close(pred.refined_rays, model.table_points(pred.refined))
+    # The MLP's position outputs start as a zero correction: the position is the refined rays' mean.
+    torch.testing.assert_close(pred.xy.double(), pred.refined_rays.mean(1), atol=1e-6, rtol=0)
+    with pytest.raises(ValueError, match="model.refine moves keypoints"):
+        GraspRegressor("stereo", init="none", pool="avg", refine=True)

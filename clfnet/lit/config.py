@@ -23,6 +23,7 @@ class ModelConfig:
     head: str = "thesis"  # thesis (SPEC §6's FC head, the reproduction) | grasp (cube poses -> exact cLf)
     pool: str = "avg"  # avg (the thesis's) | spatial_softmax (keypoints, for locating small cubes)
     trunk_size: int | None = None  # grasp head: the ResNet sees the input downsampled to this side
+    refine: bool = False  # grasp head with keypoints: each glimpse's soft-argmax moves its keypoint
     init: str = "auto"  # imagenet | none | auto
     weights_path: str | None = None
 

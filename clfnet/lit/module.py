@@ -79,6 +79,7 @@ class ClfLitModule(pl.LightningModule):
         pose_weight: float = 1.0,
         trunk_size: int | None = None,
         yaw_clf_gradient: bool = False,
+        refine: bool = False,
     ):
         """``image_size`` (the network's input side) and ``dataset`` (the training dataset's config,
         cameras and position scale included) are stored so that a checkpoint can be deployed in
@@ -99,18 +100,21 @@ class ClfLitModule(pl.LightningModule):
         scene = DatasetConfig.from_dict(dataset) if dataset else DatasetConfig(samples=1)
         self.clf_scales = scene.clf_scales
         if head == "thesis":
-            if trunk_size is not None:
+            if trunk_size is not None or refine:
                 raise ValueError(
-                    "model.trunk_size is for the grasp head's glimpses; the thesis head has none"
+                    "model.trunk_size and model.refine are for the grasp head's glimpses; the thesis head has none"
                 )
             self.model = ClfRegressor(mode, init, weights_path, channels_last, pool, perception)
         else:
             self.geometry = GraspGeometry.from_sim(scene.sim)
             self.model = GraspRegressor(
-                mode, init, weights_path, channels_last, pool, perception, self.geometry, trunk_size
+                mode, init, weights_path, channels_last, pool, perception, self.geometry, trunk_size, refine
             )
         self._val_rows: list[dict] = []
-        self.metric_names = EPOCH_METRICS + (POSE_METRICS if head == "grasp" else ())
+        self.pose_metrics = POSE_METRICS if head == "grasp" else ()
+        if head == "grasp" and pool == "spatial_softmax" and perception == "images":
+            self.pose_metrics += ("keypoint_error_px",) + (("refined_error_px",) if refine else ())
+        self.metric_names = EPOCH_METRICS + self.pose_metrics
 
     # --- forward and loss -----------------------------------------------------------------
     def forward(self, images, joints: torch.Tensor, cubes=None, present=None, mask=None):
@@ -151,12 +155,30 @@ class ClfLitModule(pl.LightningModule):
             pose = pose_loss(pred, batch["cubes"], batch["present"], self.geometry)
             terms.update(pose)
             terms["loss"] = terms["loss"] + h.pose_weight * pose["pose"]
+            if pred.keypoints is not None:
+                terms.update(
+                    self._keypoint_errors(pred, batch["cubes"], batch["present"], batch["images"].shape[-1])
+                )
         if not torch.isfinite(terms["loss"]).all():
             bad = batch["index"][~torch.isfinite(terms["loss"])].tolist()
             raise NonFiniteLoss(
                 f"non-finite loss for sample(s) {bad[:10]}: check the dataset and the learning rate"
             )
         return terms
+
+    @torch.no_grad()
+    def _keypoint_errors(self, pred, cubes, present, size: int) -> dict:
+        """Per sample, the keypoints' (and the refined points') distance in input pixels to where
+        the cameras see the present cubes' centroids, averaged over the views and those cubes."""
+        true = self.model.image_points(cubes[..., :3])  # (B, V, 3, 2) in [-1, 1]
+        weight = present.double()
+        count = weight.sum(-1).clamp(min=1)
+        out = {}
+        for name, points in (("keypoint_error_px", pred.keypoints), ("refined_error_px", pred.refined)):
+            if points is not None:
+                px = ((points.double() - true) * (size / 2)).norm(dim=-1).mean(1)  # (B, 3)
+                out[name] = ((px * weight).sum(-1) / count).float()
+        return out
 
     def _log_epoch(self, stage: str, terms: dict, batch_size: int) -> None:
         metrics = {
@@ -173,9 +195,7 @@ class ClfLitModule(pl.LightningModule):
     def validation_step(self, batch, batch_idx):
         terms = self._terms(batch)
         self._log_epoch("val", terms, len(batch["V"]))
-        row = {
-            k: terms[k].detach() for k in PER_SAMPLE + (POSE_METRICS if self.hparams.head == "grasp" else ())
-        }
+        row = {k: terms[k].detach() for k in PER_SAMPLE + self.pose_metrics}
         row["index"] = batch["index"]
         row["V_true"], row["target"], row["margin"] = batch["V"], batch["target"].long(), batch["margin"]
         row["visibility"] = batch["visibility"].flatten(1)  # (B, 3 cubes x 2 cameras)

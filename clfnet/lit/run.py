@@ -173,6 +173,7 @@ def build_module(config: TrainConfig, datamodule: ClfDataModule):
         head=config.model.head,
         pool=config.model.pool,
         trunk_size=config.model.trunk_size,
+        refine=config.model.refine,
         perception=config.data.perception,
         init=config.model.init,
         weights_path=config.model.weights_path,

@@ -49,6 +49,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from clfnet.lyapunov import DEFAULT_APPROACH_SCALE, DEFAULT_POSITION_SCALE, cube_clf
+from clfnet.models.encoder import SpatialSoftmax
 from clfnet.models.regressor import Perceiving
 
 NUM_CUBES = 3
@@ -63,6 +64,9 @@ GLIMPSE_HIDDEN = 128
 #: Gaussian jitter (input pixels, per axis: about the keypoints' median error, 1.6 px at 256 x 256);
 #: see GraspRegressor.forward.
 GLIMPSE_JITTER_PIXELS = 1.5
+#: ``refine``: the glimpse's own soft-argmax (SpatialSoftmax over a full-resolution score map of
+#: the patch) moves each keypoint to where in its glimpse the cube's centre is.
+LOCATOR_CHANNELS = 16
 #: Length (m) in whose units the pose term measures position errors: the cube's edge.
 POSE_POSITION_UNIT = 0.05
 
@@ -118,12 +122,17 @@ class GraspGeometry(NamedTuple):
 class GraspPrediction(NamedTuple):
     """Raw head outputs: ``logit (B, 3)``, ``xy (B, 3, 2)`` normalised, ``yaw_code (B, 3, 2)``;
     with keypoints also ``rays (B, V, 3, 2)``: each view's ray point alone, before the views are
-    averaged and corrected (normalised like ``xy``)."""
+    averaged and corrected (normalised like ``xy``), and the ``keypoints (B, V, 3, 2)`` in the
+    input's [-1, 1]; with ``refine`` also the ``refined`` points and their ``refined_rays``, which
+    then place ``xy``."""
 
     logit: torch.Tensor
     xy: torch.Tensor
     yaw_code: torch.Tensor
     rays: torch.Tensor | None = None
+    keypoints: torch.Tensor | None = None
+    refined: torch.Tensor | None = None
+    refined_rays: torch.Tensor | None = None
 
 
 def yaw_of(quaternions: torch.Tensor) -> torch.Tensor:
@@ -162,8 +171,11 @@ class GraspRegressor(Perceiving):
         perception: str = "images",
         geometry: GraspGeometry | None = None,
         trunk_size: int | None = None,
+        refine: bool = False,
     ):
         super().__init__()
+        if refine and not (perception == "images" and pool == "spatial_softmax"):
+            raise ValueError("model.refine moves keypoints: it needs model.pool spatial_softmax and images")
         width = self._perceive(mode, perception, pool, init, weights_path, channels_last, trunk_size)
         if geometry is None:
             from clfnet.sim.scene import SimConfig
@@ -171,6 +183,7 @@ class GraspRegressor(Perceiving):
             geometry = GraspGeometry.from_sim(SimConfig())
         self.geometry = geometry
         self.rays = perception == "images" and pool == "spatial_softmax"
+        self.refine = refine
         # With keypoints the yaw is the glimpses' alone: the MLP gives presence and a position correction.
         self.outputs = 3 if self.rays else OUTPUTS_PER_CUBE
         self.head = nn.Sequential(
@@ -205,6 +218,17 @@ class GraspRegressor(Perceiving):
                 nn.ReLU(),
                 nn.Linear(GLIMPSE_HIDDEN, 3),
             )
+            if refine:  # per cube, a score map of its patch at full resolution -> where its centre is
+                self.locator = nn.Sequential(
+                    nn.Conv2d(3, LOCATOR_CHANNELS, 3, padding=1),
+                    nn.ReLU(),
+                    nn.Conv2d(LOCATOR_CHANNELS, LOCATOR_CHANNELS, 3, padding=1),
+                    nn.ReLU(),
+                    SpatialSoftmax(LOCATOR_CHANNELS, NUM_CUBES),
+                )
+                # Uniform scores at the start: the expectation is the patch's centre, no move.
+                nn.init.zeros_(self.locator[-1].scores.weight)
+                nn.init.zeros_(self.locator[-1].scores.bias)
             g = geometry
             f64 = torch.float64  # exact camera geometry, kept out of any autocast or precision change
             rotations = torch.tensor(g.camera_rotations[: self.views], dtype=f64).reshape(-1, 3, 3)
@@ -274,9 +298,6 @@ class GraspRegressor(Perceiving):
             return GraspPrediction(logit, xy, out[..., 3:5])
         keypoints = self.encoder.keypoints_of(feats, NUM_CUBES)  # (B, V, 3, 2)
         rays = self.table_points(keypoints)
-        # The views' ray points, averaged, plus the MLP's correction; in float32 at least (a bf16
-        # sum would round the position to about 1 mm).
-        xy = xy.float() + rays.mean(1).float()
         # The glimpses look where the keypoints are but do not move them (the ray term places them),
         # and the yaw is theirs alone: an MLP yaw output, driven by features that change from
         # sample to sample, was noise the glimpses had to cancel, and the yaw was not learned.
@@ -286,34 +307,56 @@ class GraspRegressor(Perceiving):
             # jittered by about the keypoints' error, so the yaw learns from the first step instead
             # of waiting for the keypoints to settle (in the loop, and in validation, the keypoints
             # are used). An absent cube's glimpse stays at its keypoint, as in the loop, so that
-            # presence cannot be read off the glimpse's position.
+            # presence cannot be read off the glimpse's position. With ``refine`` the locator
+            # learns to undo the jitter: where in its glimpse the cube's centre is.
             true = self.image_points(cubes[..., :3]).to(centres.dtype)
             jitter = torch.randn_like(true) * (2 * GLIMPSE_JITTER_PIXELS / images.shape[-1])
             centres = torch.where(present[:, None, :, None], true + jitter, centres)
-        local = self.glimpse(self.glimpses(images, centres))  # (B, 3, 3)
-        return GraspPrediction(logit + local[..., 0], xy, local[..., 1:], rays)
+        patches = self.patches(images, centres)
+        local = self.glimpse(self.glimpse_features(patches))  # (B, 3, 3)
+        refined = refined_rays = None
+        placed = rays
+        if self.refine:
+            refined = centres + self.locate(patches) * (GLIMPSE_PIXELS / images.shape[-1])
+            refined_rays = placed = self.table_points(refined)
+        # The views' ray points, averaged, plus the MLP's correction; in float32 at least (a bf16
+        # sum would round the position to about 1 mm).
+        xy = xy.float() + placed.mean(1).float()
+        return GraspPrediction(
+            logit + local[..., 0], xy, local[..., 1:], rays, keypoints, refined, refined_rays
+        )
 
-    def glimpses(self, images: torch.Tensor, keypoints: torch.Tensor) -> torch.Tensor:
-        """Per cube, the features of its patch in each view and its one-hot identity: ``(B, 3, V C + 3)``.
-
-        images ``(B, V, 3, S, S)`` (the full-size input), keypoints ``(B, V, 3, 2)`` in [-1, 1].
-        """
-        b, v, n, _ = keypoints.shape
+    def patches(self, images: torch.Tensor, centres: torch.Tensor) -> torch.Tensor:
+        """Per view and cube, the ``GLIMPSE_PIXELS``-wide patch of the full-size input around its
+        centre: images ``(B, V, 3, S, S)``, centres ``(B, V, 3, 2)`` in [-1, 1] -> ``(B, V, 3, 3, P, P)``."""
+        b, v, n, _ = centres.shape
         size = images.shape[-1]
         step = torch.arange(GLIMPSE_PIXELS, device=images.device, dtype=images.dtype)
         offsets = (step - (GLIMPSE_PIXELS - 1) / 2) * (2 / size)  # pixel spacing in [-1, 1] units
         grid_y, grid_x = torch.meshgrid(offsets, offsets, indexing="ij")
-        centres = keypoints.reshape(b * v, n, 1, 1, 2).to(images.dtype)
-        grid = centres + torch.stack([grid_x, grid_y], -1)  # (B V, n, P, P, 2)
-        grid = grid.reshape(b * v, n * GLIMPSE_PIXELS, GLIMPSE_PIXELS, 2)
+        grid = centres.reshape(b * v, n, 1, 1, 2).to(images.dtype) + torch.stack([grid_x, grid_y], -1)
+        grid = grid.reshape(b * v, n * GLIMPSE_PIXELS, GLIMPSE_PIXELS, 2)  # (B V, n P, P, 2)
         patches = F.grid_sample(
             images.flatten(0, 1), grid, mode="bilinear", padding_mode="zeros", align_corners=False
         )  # (B V, 3, n P, P)
         patches = patches.reshape(b * v, 3, n, GLIMPSE_PIXELS, GLIMPSE_PIXELS).transpose(1, 2)
-        feats = self.patch_net(patches.flatten(0, 1))  # (B V n, C)
+        return patches.reshape(b, v, n, 3, GLIMPSE_PIXELS, GLIMPSE_PIXELS)
+
+    def glimpse_features(self, patches: torch.Tensor) -> torch.Tensor:
+        """Per cube, the features of its patch in each view and its one-hot identity: ``(B, 3, V C + 3)``."""
+        b, v, n = patches.shape[:3]
+        feats = self.patch_net(patches.flatten(0, 2))  # (B V n, C)
         feats = feats.reshape(b, v, n, -1).permute(0, 2, 1, 3).flatten(2)  # (B, n, V C)
         identity = torch.eye(n, dtype=feats.dtype, device=feats.device).expand(b, n, n)
         return torch.cat([feats, identity], -1)
+
+    def locate(self, patches: torch.Tensor) -> torch.Tensor:
+        """Where in each patch its cube's centre is: ``(B, V, 3, 2)`` in the patch's [-1, 1] (the
+        soft-argmax of cube j's score map, for the patch of cube j)."""
+        b, v, n = patches.shape[:3]
+        out = self.locator(patches.flatten(0, 2).float()).reshape(b, v, n, 3, NUM_CUBES)  # x, y, peak
+        own = torch.arange(n, device=patches.device)
+        return out[:, :, own, :2, own].permute(1, 2, 0, 3)  # (n, B, V, 2) -> (B, V, n, 2)
 
     def cube_poses(self, pred: GraspPrediction, yaw_gradient: bool = True) -> torch.Tensor:
         """Predicted cube poses ``(B, 3, 7)`` float64, world frame, upright at the table prior.
@@ -373,6 +416,7 @@ def pose_loss(pred: GraspPrediction, cubes: torch.Tensor, present: torch.Tensor,
     rays (with keypoints): the same for every view's ray point alone, averaged over the views, so
     that each keypoint sits on its cube's centre and the glimpse around it is centred (left to
     the MLP's correction, the red and green keypoints sat 5 px off and the yaw was not learned);
+    refined (with ``refine``): the same for the refined points;
     yaw: mean over present cubes of the squared error of the yaw code; presence: mean BCE over
     the three cubes. Also the per-sample metrics ``position_error_m`` (mean over present cubes)
     and ``yaw_error_deg`` (modulo 90 degrees).
@@ -395,15 +439,20 @@ def pose_loss(pred: GraspPrediction, cubes: torch.Tensor, present: torch.Tensor,
         ray_true = RAY_BOX * torch.tanh(xy_true[:, None].float() / RAY_BOX)
         ray_error_m = ((pred.rays.float() - ray_true) * scale).norm(dim=-1)  # (B, V, 3)
         rays = ((ray_error_m / POSE_POSITION_UNIT) ** 2 * weight[:, None]).sum(-1).mean(-1) / count
+    refined = torch.zeros_like(position)
+    if pred.refined_rays is not None:  # the same as the ray term, for the refined points
+        refined_error_m = ((pred.refined_rays.float() - ray_true) * scale).norm(dim=-1)
+        refined = ((refined_error_m / POSE_POSITION_UNIT) ** 2 * weight[:, None]).sum(-1).mean(-1) / count
     yaw = (((pred.yaw_code.float() - code_true) ** 2).sum(-1) * weight).sum(-1) / count
     presence = nn.functional.binary_cross_entropy_with_logits(
         pred.logit.float(), weight, reduction="none"
     ).mean(-1)
     yaw_error = yaw_error_deg(yaw_from_code(pred.yaw_code.float()), yaw_true)
     return {
-        "pose": position + rays + yaw + presence,
+        "pose": position + rays + refined + yaw + presence,
         "pose_position": position,
         "pose_rays": rays,
+        "pose_refined": refined,
         "pose_yaw": yaw,
         "pose_presence": presence,
         "position_error_m": (error_m * weight).sum(-1) / count,
