@@ -432,17 +432,19 @@ def pose_loss(pred: GraspPrediction, cubes: torch.Tensor, present: torch.Tensor,
     weight = present.float()
     count = weight.sum(-1).clamp(min=1)
     position = ((error_m / POSE_POSITION_UNIT) ** 2 * weight).sum(-1) / count
-    rays = torch.zeros_like(position)
+    rays, refined = torch.zeros_like(position), torch.zeros_like(position)
     if pred.rays is not None:
         # Against the target as table_points limits it: a far cube's raw target would ask the
         # keypoint to sit further out than any ray point can (3.5% at the workspace edge).
         ray_true = RAY_BOX * torch.tanh(xy_true[:, None].float() / RAY_BOX)
-        ray_error_m = ((pred.rays.float() - ray_true) * scale).norm(dim=-1)  # (B, V, 3)
-        rays = ((ray_error_m / POSE_POSITION_UNIT) ** 2 * weight[:, None]).sum(-1).mean(-1) / count
-    refined = torch.zeros_like(position)
-    if pred.refined_rays is not None:  # the same as the ray term, for the refined points
-        refined_error_m = ((pred.refined_rays.float() - ray_true) * scale).norm(dim=-1)
-        refined = ((refined_error_m / POSE_POSITION_UNIT) ** 2 * weight[:, None]).sum(-1).mean(-1) / count
+
+        def ray_term(points):  # mean over views of the present cubes' squared error, in cube edges
+            error_m = ((points.float() - ray_true) * scale).norm(dim=-1)  # (B, V, 3)
+            return ((error_m / POSE_POSITION_UNIT) ** 2 * weight[:, None]).sum(-1).mean(-1) / count
+
+        rays = ray_term(pred.rays)
+        if pred.refined_rays is not None:  # the same for the refined points
+            refined = ray_term(pred.refined_rays)
     yaw = (((pred.yaw_code.float() - code_true) ** 2).sum(-1) * weight).sum(-1) / count
     presence = nn.functional.binary_cross_entropy_with_logits(
         pred.logit.float(), weight, reduction="none"
