@@ -325,14 +325,14 @@ def test_the_refined_keypoint_moves_with_a_sub_pixel_shift_of_the_image(gen):
         geometry=GraspGeometry.from_sim(DATASET.sim),
         refine=True,
     )
-    opt = torch.optim.Adam(model.locator.parameters(), lr=3e-3)
+    opt = torch.optim.Adam(model.locator.parameters(), lr=1e-2)
     half = GLIMPSE_PIXELS / 2
 
     def locate(patches):  # the red cube's patch in one view -> its centre, pixels from the patch centre
         return model.locate(patches[:, None, None].expand(-1, 1, 3, -1, -1, -1))[:, 0, 0] * half
 
-    for _ in range(300):  # the locator alone learns where a square is in its patch
-        centre = (torch.rand(32, 2, generator=gen, dtype=torch.float64) * 2 - 1) * 3
+    for _ in range(120):  # the locator alone learns where a square is in its patch
+        centre = (torch.rand(16, 2, generator=gen, dtype=torch.float64) * 2 - 1) * 3
         loss = ((locate(square_patch(centre, gen=gen)) - centre.float()) ** 2).sum(-1).mean()
         opt.zero_grad()
         loss.backward()
@@ -343,7 +343,7 @@ def test_the_refined_keypoint_moves_with_a_sub_pixel_shift_of_the_image(gen):
             moved = locate(square_patch(base + torch.tensor(shift), gen=gen)) - locate(
                 square_patch(base, gen=gen)
             )
-            np.testing.assert_allclose(moved.mean(0).numpy(), shift, atol=0.12)
+            np.testing.assert_allclose(moved.mean(0).numpy(), shift, atol=0.1)
 
 
 def test_refined_points_place_the_position_and_start_where_the_keypoints_are(gen):
