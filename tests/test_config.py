@@ -158,3 +158,22 @@ def test_python_dash_m_clfnet_is_the_same_one_line_in_a_process_of_its_own(tmp_p
     assert proc.returncode == 2 and proc.stdout == "", proc.stderr
     (line,) = proc.stderr.strip().splitlines()
     assert line.startswith("clfnet fit: error:") and "trainer.max_epochs" in line
+
+
+def test_a_key_added_at_its_default_leaves_the_run_names_as_they_were():
+    """A run trained before ``model.refine`` existed is found again by its config: the hash of a
+    config with every added key at its default is the hash of the config without them."""
+    import hashlib
+    import json
+
+    from clfnet.lit.config import ADDED_KEYS
+
+    config = load_config(ROOT / "configs/learn-grasp.yaml")
+    d = config.to_dict()
+    d["run"] = {"experiment": d["run"]["experiment"]}
+    del d["trainer"]["progress_bar"]
+    for section, key, _ in ADDED_KEYS:
+        del d[section][key]
+    assert config.fingerprint() == hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()
+    refined = load_config(ROOT / "configs/learn-grasp.yaml", {"model": {"refine": True}})
+    assert refined.run_name() != config.run_name()  # set, it is part of what the run is

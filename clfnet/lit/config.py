@@ -106,6 +106,10 @@ class OverfitConfig:
     factor: float = 100.0  # the training loss must fall this much from its first-epoch value
 
 
+#: (section, key, default) of the keys added after run names were first hashed (issue 22).
+ADDED_KEYS = (("model", "refine", False),)
+
+
 @dataclass
 class TrainConfig:
     data: DataConfig = field(default_factory=DataConfig)
@@ -125,6 +129,11 @@ class TrainConfig:
             k: v for k, v in d["run"].items() if k in ("experiment",)
         }  # where it goes is not what it is
         del d["trainer"]["progress_bar"]  # nor how it is shown
+        # Keys added since runs were first named, at their default, leave the hash as it was: a
+        # run trained before them is found (and resumed, reported or evaluated) again.
+        for section, key, default in ADDED_KEYS:
+            if d[section][key] == default:
+                del d[section][key]
         return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()
 
     def run_name(self, dataset_hash: str = "") -> str:
