@@ -332,7 +332,7 @@ def cmd_evaluate(args) -> int:
     from clfnet.config import build
     from clfnet.control.controllers import FusionConfig, LearnedController, OracleController, TeacherForced
     from clfnet.control.episode import EpisodeConfig
-    from clfnet.control.evaluate import evaluate, evaluate_table, log_to_mlflow
+    from clfnet.control.evaluate import evaluate, evaluate_table, log_to_mlflow, paired_lines
     from clfnet.data.config import DatasetConfig
     from clfnet.data.store import config_of, open_store
     from clfnet.lit.checkpoints import resolve_checkpoint
@@ -369,7 +369,7 @@ def cmd_evaluate(args) -> int:
     episode = build(EpisodeConfig, parse_overrides(args.set), where="episode")
     root = Path(args.out or f"runs/evaluate/{args.scenes}-seed{args.seed}")
     uri = None if args.no_mlflow else resolve_tracking_uri(args.tracking_uri)
-    summaries = []
+    summaries, folders = [], []
     oracle = OracleController(**dataset.clf_scales)
     controllers = []
     for name in names:
@@ -402,7 +402,11 @@ def cmd_evaluate(args) -> int:
             + (f", MLflow run {summary.get('mlflow_run_id')}" if uri else "")
         )
         summaries.append(summary)
+        folders.append(out)
     print(evaluate_table(summaries))
+    if len(folders) > 1:  # the same scenes for every controller: compare them episode by episode
+        for line in paired_lines([s["controller"] for s in summaries], folders):
+            print(line)
     return 0
 
 

@@ -1,6 +1,7 @@
 """The levers of the learned controller's precision (issue 22): the fusion of cube estimates over
 an episode, why an unreached episode failed, and bf16 training on the CPU."""
 
+import json
 import math
 
 import numpy as np
@@ -14,7 +15,7 @@ from test_grasp import one_error_line
 
 from clfnet.control.controllers import CubeFusion, FusionConfig, LearnedController, OracleController
 from clfnet.control.episode import EpisodeConfig, Observation, Prediction, run_episode
-from clfnet.control.evaluate import summarise
+from clfnet.control.evaluate import paired, summarise
 from clfnet.lit.config import TrainerConfig, cpu_bf16
 from clfnet.lit.module import ClfLitModule
 from clfnet.lyapunov import cube_clf
@@ -280,6 +281,26 @@ def test_a_bf16_fit_of_the_refined_grasp_head_trains_where_the_cpu_has_bf16(tiny
     metrics = run_.data.metrics
     assert all(math.isfinite(metrics[k]) for k in ("train/loss", "val/loss", "val/refined_error_px"))
     assert metrics["val/keypoint_error_px"] > 0 and metrics["val/refined_error_px"] > 0
+    # In the loop, with and without fusion on the same scenes: both evaluated, compared episode by episode.
+    (checkpoint,) = (tmp_path / "runs" / "checkpoints").glob("*/last.ckpt")
+    out = tmp_path / "eval"
+    result = run(
+        "evaluate", "--controller", "learned", "--checkpoint", str(checkpoint), "--fusion", "none",
+        "--fusion", "mean", "--episodes", "2", "--record", "0", "--set", "time_limit=0.3", "--out", str(out),
+        "--no-mlflow", "--quiet",
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr[-2000:]
+    folders = sorted(p.name for p in out.iterdir() if p.is_dir())
+    assert len(folders) == 2 and "fused" in folders[0] + folders[1]
+    summaries = [json.loads((out / f / "summary.json").read_text()) for f in folders]
+    for summary in summaries:
+        assert (
+            sum(summary["failure_classes"].values())
+            == len(summary["unreached"])
+            == 2 - round(2 * summary["reach_rate"])
+        )
+    assert "paired, reached: learned-grasp-stereo only" in result.stdout
+    assert "why not reached: approach / wrong cube / estimate / stopped short" in result.stdout
 
 
 def test_a_precision_lightning_does_not_name_is_refused_before_anything_is_written(tiny_store, tmp_path):
@@ -361,3 +382,14 @@ def test_refined_points_place_the_position_and_start_where_the_keypoints_are(gen
     torch.testing.assert_close(pred.xy.double(), pred.refined_rays.mean(1), atol=1e-6, rtol=0)
     with pytest.raises(ValueError, match="model.refine moves keypoints"):
         GraspRegressor("stereo", init="none", pool="avg", refine=True)
+
+
+def test_paired_counts_and_the_exact_mcnemar_test():
+    a = [{"index": i, "reached": i < 12, "grasped": True} for i in range(20)]  # 0-11
+    b = [{"index": i, "reached": 8 <= i < 13, "grasped": True} for i in range(20)]  # 8-12
+    c = paired(a, b, "reached")
+    assert (c["both"], c["only_a"], c["only_b"], c["neither"]) == (4, 8, 1, 7)
+    assert c["p"] == pytest.approx(2 * (9 + 1) / 2**9)  # P(8 or more of 9 fair coins) both ways
+    assert paired(a, b, "grasped") == {"both": 20, "only_a": 0, "only_b": 0, "neither": 0, "p": 1.0}
+    with pytest.raises(ValueError, match="the same episodes"):
+        paired(a, b[:-1], "reached")

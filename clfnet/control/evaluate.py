@@ -190,6 +190,47 @@ EVALUATE_ROWS = (
 )
 
 
+def episode_rows(out_dir: str | Path) -> list[dict]:
+    """The episode rows of an evaluation's ``episodes.jsonl`` (after its header), in index order."""
+    lines = (Path(out_dir) / "episodes.jsonl").read_text().splitlines()[1:]
+    return sorted((json.loads(line) for line in lines), key=lambda r: r["index"])
+
+
+def paired(a: list[dict], b: list[dict], key: str) -> dict:
+    """Two controllers on the same scenes, episode by episode: how often ``key`` (reached,
+    grasped) held for both, for one only, for neither, and the exact McNemar test's two-sided
+    p-value on the discordant pairs (a binomial test of ``only_a`` against ``only_b``)."""
+    from scipy.stats import binomtest
+
+    if [r["index"] for r in a] != [r["index"] for r in b]:
+        raise ValueError("paired evaluations must hold the same episodes")
+    x, y = np.array([r[key] for r in a], bool), np.array([r[key] for r in b], bool)
+    only_a, only_b = int((x & ~y).sum()), int((~x & y).sum())
+    p = binomtest(only_a, only_a + only_b).pvalue if only_a + only_b else 1.0
+    return {
+        "both": int((x & y).sum()),
+        "only_a": only_a,
+        "only_b": only_b,
+        "neither": int((~x & ~y).sum()),
+        "p": p,
+    }
+
+
+def paired_lines(names: list[str], folders: list[Path]) -> list[str]:
+    """One line per pair of evaluations on the same scenes and per outcome: the paired counts."""
+    rows = [episode_rows(f) for f in folders]
+    lines = []
+    for i in range(len(folders)):
+        for j in range(i + 1, len(folders)):
+            for key in ("reached", "grasped"):
+                c = paired(rows[i], rows[j], key)
+                lines.append(
+                    f"paired, {key}: {names[i]} only {c['only_a']}, {names[j]} only {c['only_b']}, both "
+                    f"{c['both']}, neither {c['neither']} (exact McNemar p = {c['p']:.3g})"
+                )
+    return lines
+
+
 def evaluate_table(summaries: list[dict]) -> str:
     def cell(fmt, value):
         return "-" if value is None else fmt.format(value)
