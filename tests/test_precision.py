@@ -307,17 +307,28 @@ def test_a_precision_lightning_does_not_name_is_refused_before_anything_is_writt
     cfg = tiny_train_config(tiny_store, tmp_path / "runs", trainer={"precision": "fp8"})
     (tmp_path / "c.yaml").write_text(yaml.safe_dump(cfg))
     result = run("fit", "--config", str(tmp_path / "c.yaml"))
-    assert one_error_line(result) and "trainer.precision must be one of 32-true, bf16-mixed" in result.stderr
+    assert (
+        one_error_line(result)
+        and "trainer.precision must be auto or one of 32-true, bf16-mixed" in result.stderr
+    )
     assert not (tmp_path / "runs").exists()
 
 
-def test_bf16_where_the_cpu_has_none_is_refused(monkeypatch):
+def test_bf16_where_the_cpu_has_none_is_refused_and_auto_keeps_float32(monkeypatch, capsys):
     import clfnet.lit.config
 
     monkeypatch.setattr(clfnet.lit.config, "cpu_bf16", lambda: None)
     with pytest.raises(ValueError, match="this CPU has no bf16 support"):
         TrainerConfig(precision="bf16-mixed").resolved_precision(gpu=False)
     assert TrainerConfig(precision=None).resolved_precision(gpu=False) == "32-true"
+    # auto keeps float32 there, and says so once
+    assert TrainerConfig(precision="auto").resolved_precision(gpu=False, say=True) == "32-true"
+    assert (
+        capsys.readouterr().err
+        == "trainer.precision auto: this CPU has no bf16 support, training in 32-true\n"
+    )
+    assert TrainerConfig(precision="auto").resolved_precision(gpu=False) == "32-true"
+    assert capsys.readouterr().err == ""
     assert TrainerConfig(precision="bf16-mixed").resolved_precision(gpu=True) == "bf16-mixed"
 
 
@@ -393,3 +404,10 @@ def test_paired_counts_and_the_exact_mcnemar_test():
     assert paired(a, b, "grasped") == {"both": 20, "only_a": 0, "only_b": 0, "neither": 0, "p": 1.0}
     with pytest.raises(ValueError, match="the same episodes"):
         paired(a, b[:-1], "reached")
+
+
+def test_auto_precision_is_bf16_where_the_cpu_has_it(monkeypatch):
+    import clfnet.lit.config
+
+    monkeypatch.setattr(clfnet.lit.config, "cpu_bf16", lambda: "amx_bf16")
+    assert TrainerConfig(precision="auto").resolved_precision(gpu=False) == "bf16-mixed"

@@ -11,6 +11,7 @@ import dataclasses
 import hashlib
 import json
 import os
+import sys
 from dataclasses import dataclass, field
 
 from clfnet.config import build, load_yaml, merge
@@ -67,25 +68,36 @@ class TrainerConfig:
     devices: int | str = 1
     strategy: str = "auto"
     num_nodes: int = 1
-    precision: str | None = None  # one of PRECISIONS; None: bf16-mixed on a GPU, 32-true on the CPU
+    precision: str | None = None  # auto or one of PRECISIONS; None: bf16-mixed on a GPU, 32-true on the CPU
     seed: int = 0
     channels_last: bool = True
     limit_train_batches: float | int | None = None
     limit_val_batches: float | int | None = None
     progress_bar: bool = True
 
-    def resolved_precision(self, gpu: bool) -> str:
-        """``precision``, checked, or its default; bf16 on a CPU without bf16 support is refused."""
+    def resolved_precision(self, gpu: bool, say: bool = False) -> str:
+        """``precision``, checked, or its default; bf16 on a CPU without bf16 support is refused.
+        ``auto``: bf16-mixed where the device has bf16 (a GPU, a CPU with AMX or AVX512-BF16),
+        else 32-true, said on stderr when ``say``."""
         if self.precision is None:
             return "bf16-mixed" if gpu else "32-true"
+        if self.precision == "auto":
+            if gpu or cpu_bf16() is not None:
+                return "bf16-mixed"
+            if say:
+                print(
+                    "trainer.precision auto: this CPU has no bf16 support, training in 32-true",
+                    file=sys.stderr,
+                )
+            return "32-true"
         if self.precision not in PRECISIONS:
             raise ValueError(
-                f"trainer.precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}"
+                f"trainer.precision must be auto or one of {', '.join(PRECISIONS)}, got {self.precision!r}"
             )
         if self.precision.startswith("bf16") and not gpu and cpu_bf16() is None:
             raise ValueError(
                 f"trainer.precision {self.precision}: this CPU has no bf16 support (neither AMX nor "
-                "AVX512-BF16 in /proc/cpuinfo), where bf16 runs slower than float32: use 32-true"
+                "AVX512-BF16 in /proc/cpuinfo), where bf16 runs slower than float32: use 32-true or auto"
             )
         return self.precision
 

@@ -278,7 +278,7 @@ def fit(config: TrainConfig, extra_callbacks: list | None = None) -> FitResult:
         return _finished_result(run_dir, record)
     pl.seed_everything(config.trainer.seed, workers=True, verbose=False)
     module = build_module(config, datamodule)  # checks the model config: nothing is written before
-    config.trainer.resolved_precision(uses_gpu(config))  # and the precision
+    config.trainer.resolved_precision(uses_gpu(config), say=first_process())  # and the precision
     check_tracking(tracking_uri(config))  # a server that does not answer: refused before anything is written
     with exclusive(run_dir / ".lock", f"run {run_dir.name}") if first_process() else contextlib.nullcontext():
         return _train(config, datamodule, module, run_dir, record, resume, extra_callbacks)
