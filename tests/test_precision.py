@@ -411,3 +411,12 @@ def test_auto_precision_is_bf16_where_the_cpu_has_it(monkeypatch):
 
     monkeypatch.setattr(clfnet.lit.config, "cpu_bf16", lambda: "amx_bf16")
     assert TrainerConfig(precision="auto").resolved_precision(gpu=False) == "bf16-mixed"
+    # and a run is what it trains: auto names the run that bf16-mixed names here, 32-true where no bf16
+    from clfnet.lit.config import load_config
+
+    def name(precision):
+        return load_config(overrides={"trainer": {"precision": precision, "accelerator": "cpu"}}).run_name()
+
+    assert name("auto") == name("bf16-mixed") != name("32-true")
+    monkeypatch.setattr(clfnet.lit.config, "cpu_bf16", lambda: None)
+    assert name("auto") == name("32-true")

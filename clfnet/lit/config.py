@@ -75,6 +75,11 @@ class TrainerConfig:
     limit_val_batches: float | int | None = None
     progress_bar: bool = True
 
+    def uses_gpu(self) -> bool:
+        import torch
+
+        return torch.cuda.is_available() and self.accelerator in ("auto", "gpu", "cuda")
+
     def resolved_precision(self, gpu: bool, say: bool = False) -> str:
         """``precision``, checked, or its default; bf16 on a CPU without bf16 support is refused.
         ``auto``: bf16-mixed where the device has bf16 (a GPU, a CPU with AMX or AVX512-BF16),
@@ -141,6 +146,9 @@ class TrainConfig:
             k: v for k, v in d["run"].items() if k in ("experiment",)
         }  # where it goes is not what it is
         del d["trainer"]["progress_bar"]  # nor how it is shown
+        # A run is what it trains: auto is hashed as the precision it resolves to on this machine.
+        if d["trainer"]["precision"] == "auto":
+            d["trainer"]["precision"] = self.trainer.resolved_precision(self.trainer.uses_gpu())
         # Keys added since runs were first named, at their default, leave the hash as it was: a
         # run trained before them is found (and resumed, reported or evaluated) again.
         for section, key, default in ADDED_KEYS:

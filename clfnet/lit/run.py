@@ -187,10 +187,6 @@ def build_module(config: TrainConfig, datamodule: ClfDataModule):
     )
 
 
-def uses_gpu(config: TrainConfig) -> bool:
-    return torch.cuda.is_available() and config.trainer.accelerator in ("auto", "gpu", "cuda")
-
-
 def build_trainer(config: TrainConfig, run_dir: Path, logger, callbacks: list) -> pl.Trainer:
     """Lightning's Trainer for ``config``: its precision, devices and batch limits."""
     limits = {
@@ -203,7 +199,7 @@ def build_trainer(config: TrainConfig, run_dir: Path, logger, callbacks: list) -
         devices=config.trainer.devices,
         num_nodes=config.trainer.num_nodes,
         strategy=config.trainer.strategy,
-        precision=config.trainer.resolved_precision(uses_gpu(config)),
+        precision=config.trainer.resolved_precision(config.trainer.uses_gpu()),
         logger=logger,
         callbacks=callbacks,
         default_root_dir=str(run_dir),
@@ -278,7 +274,7 @@ def fit(config: TrainConfig, extra_callbacks: list | None = None) -> FitResult:
         return _finished_result(run_dir, record)
     pl.seed_everything(config.trainer.seed, workers=True, verbose=False)
     module = build_module(config, datamodule)  # checks the model config: nothing is written before
-    config.trainer.resolved_precision(uses_gpu(config), say=first_process())  # and the precision
+    config.trainer.resolved_precision(config.trainer.uses_gpu(), say=first_process())  # and the precision
     check_tracking(tracking_uri(config))  # a server that does not answer: refused before anything is written
     with exclusive(run_dir / ".lock", f"run {run_dir.name}") if first_process() else contextlib.nullcontext():
         return _train(config, datamodule, module, run_dir, record, resume, extra_callbacks)
