@@ -74,8 +74,9 @@ evaluate: $(STAMP)
 	$(PY) -m clfnet evaluate --controller oracle --controller learned --checkpoint latest --episodes $(EPISODES) \
 		--workers $(WORKERS)
 
-# The learned controller on this CPU (issue 11): 10,000 samples, the grasp head, the thesis head with
-# images and with the true cube poses, then 100 held-out episodes of each beside the oracle.
+# The learned controller on this CPU (issue 11): 10,000 samples, the grasp head (refined keypoints,
+# bf16 where the CPU has it: issue 22), the thesis head with images and with the true cube poses,
+# then 100 held-out episodes of each beside the oracle, compared episode by episode.
 # Rerun: an interrupted step resumes, a finished one is reported. Figures in the README.
 LEARN_EPISODES ?= 100
 learn-cpu: data-learn
