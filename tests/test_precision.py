@@ -98,9 +98,10 @@ def test_a_fusion_gate_out_of_range_is_refused(gate):
         FusionConfig(gate_m=gate).check()
 
 
-def grasp_controller():
+def grasp_module():
+    """An untrained stereo grasp head with keypoints, 32x32 input, in the test scene."""
     torch.manual_seed(0)
-    module = ClfLitModule(
+    return ClfLitModule(
         mode="stereo",
         head="grasp",
         pool="spatial_softmax",
@@ -108,7 +109,10 @@ def grasp_controller():
         image_size=32,
         dataset=DATASET.to_dict(),
     )
-    return LearnedController(module, DATASET)
+
+
+def grasp_controller():
+    return LearnedController(grasp_module(), DATASET)
 
 
 def test_the_fused_controller_follows_the_exact_clf_of_its_cubes_and_forgets_them_each_episode():
@@ -229,14 +233,7 @@ def test_the_oracles_failures_are_classed_without_an_estimate():
 def test_bf16_autocast_keeps_the_clf_and_the_camera_geometry_in_float64(gen):
     from conftest import random_cubes
 
-    module = ClfLitModule(
-        mode="stereo",
-        head="grasp",
-        pool="spatial_softmax",
-        init="none",
-        image_size=32,
-        dataset=DATASET.to_dict(),
-    )
+    module = grasp_module()
     cubes = random_cubes(gen, 4)
     present = torch.ones(4, 3, dtype=torch.bool)
     joints = torch.rand(4, 6, generator=gen, dtype=torch.float64)
@@ -349,14 +346,18 @@ def square_patch(centre, size=24, side=8.0, colour=(1.0, -0.5, -0.5), gen=None):
     return patch.float()
 
 
-def test_the_refined_keypoint_moves_with_a_sub_pixel_shift_of_the_image(gen):
-    model = GraspRegressor(
+def refined_regressor():
+    return GraspRegressor(
         "stereo",
         init="none",
         pool="spatial_softmax",
         geometry=GraspGeometry.from_sim(DATASET.sim),
         refine=True,
     )
+
+
+def test_the_refined_keypoint_moves_with_a_sub_pixel_shift_of_the_image(gen):
+    model = refined_regressor()
     opt = torch.optim.Adam(model.locator.parameters(), lr=1e-2)
     half = GLIMPSE_PIXELS / 2
 
@@ -379,13 +380,7 @@ def test_the_refined_keypoint_moves_with_a_sub_pixel_shift_of_the_image(gen):
 
 
 def test_refined_points_place_the_position_and_start_where_the_keypoints_are(gen):
-    model = GraspRegressor(
-        "stereo",
-        init="none",
-        pool="spatial_softmax",
-        geometry=GraspGeometry.from_sim(DATASET.sim),
-        refine=True,
-    ).eval()
+    model = refined_regressor().eval()
     pred = model(torch.randn(2, 2, 3, 64, 64, generator=gen), torch.randn(2, 72, generator=gen))
     torch.testing.assert_close(pred.refined, pred.keypoints.detach())  # the locator starts at no move
     torch.testing.assert_close(pred.refined_rays, model.table_points(pred.refined))
