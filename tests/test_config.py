@@ -168,12 +168,12 @@ def test_a_key_added_at_its_default_leaves_the_run_names_as_they_were():
 
     from clfnet.lit.config import ADDED_KEYS
 
-    config = load_config(ROOT / "configs/learn-grasp.yaml")
+    config = load_config(overrides={"model": {"head": "grasp"}})
     d = config.to_dict()
     d["run"] = {"experiment": d["run"]["experiment"]}
     del d["trainer"]["progress_bar"]
     for section, key, _ in ADDED_KEYS:
         del d[section][key]
     assert config.fingerprint() == hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()
-    refined = load_config(ROOT / "configs/learn-grasp.yaml", {"model": {"refine": True}})
+    refined = load_config(overrides={"model": {"head": "grasp", "refine": True}})
     assert refined.run_name() != config.run_name()  # set, it is part of what the run is

@@ -146,9 +146,10 @@ def test_summary_resume_and_mlflow_run(tmp_path):
 def test_the_summary_counts_grasps_after_every_kind_of_stop():
     from clfnet.control.evaluate import summarise
 
-    def row(outcome, grasped):
+    def row(index, outcome, grasped):
         reached = outcome == "reached"
         return {
+            "index": index,
             "reached": reached,
             "grasped": grasped,
             "outcome": outcome,
@@ -163,12 +164,16 @@ def test_the_summary_counts_grasps_after_every_kind_of_stop():
             "grasp_attempted": True,
         }
 
-    rows = [row("reached", True), row("reached", False), row("converged", True), row("timeout", True)]
+    stops = [("reached", True), ("reached", False), ("converged", True), ("timeout", True)]
+    rows = [row(i, *stop) for i, stop in enumerate(stops)]
     summary = summarise(rows, EpisodeConfig())
     assert summary["grasp_rate"] == 0.75 and summary["reach_rate"] == 0.5
     assert summary["grasp_given_reach"] == 0.5  # of the reached episodes; not grasps / reaches (1.5)
     assert summary["stops"] == {"reached": 2, "converged": 1, "timeout": 1}
     assert summary["failures"] == {"timeout": 1}
+    # Rows without a model's estimate (logged before failure classes existed, or the oracle's)
+    assert summary["failure_classes"] == {"approach": 0, "wrong_cube": 0, "estimate": 0, "stopped_short": 2}
+    assert [u["index"] for u in summary["unreached"]] == [2, 3]
 
 
 def test_wilson_interval():
