@@ -232,6 +232,9 @@ def test_compare_reports_mean_and_spread_over_seeds(tmp_path):
             "inference_hz": 50.0,
             "loop_hz": 20.0,
             "reach_rate": reach,
+            # why the unreached episodes failed, counted (clfnet.control.episode.failure_class)
+            **{f"unreached_{c}": 0 for c in ("approach", "wrong_cube", "stopped_short")},
+            "unreached_estimate": 2 + 2 * seed,
         }
         rows.append(
             {
@@ -256,5 +259,6 @@ def test_compare_reports_mean_and_spread_over_seeds(tmp_path):
     lines = result["report"].splitlines()
     assert "| val/mse_dV | 2 ± 1.4 |" in lines  # mean 2, sample standard deviation sqrt(2)
     assert "| reach_rate | 0.5 ± 0.35 |" in lines and "| val/cosine | - |" in lines
+    assert "| unreached_estimate | 3 ± 1.4 |" in lines
     metrics = tracking.client.get_run(result["mlflow_parent_run_id"]).data.metrics
     assert metrics["grasp-stereo/val_mse_dV"] == 2.0 and metrics["grasp-stereo/reach_rate"] == 0.5
