@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+import re
 import sys
 import warnings
 from collections.abc import Callable
@@ -287,8 +288,14 @@ def evaluate_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--checkpoint",
         action="append",
-        help="a training checkpoint, 'latest' (under runs/checkpoints), or a training config "
-        "(its run's last checkpoint); repeat to evaluate several",
+        help="a training checkpoint, 'latest' (under runs/checkpoints), a training config "
+        "(its run's last checkpoint) or a registered model (models:/NAME/VERSION, models:/NAME@ALIAS); "
+        "repeat to evaluate several",
+    )
+    p.add_argument(
+        "--alias",
+        help="point this alias of the registered model at the evaluated version; 'champion' only if "
+        "its reach on these scenes beats the current champion's",
     )
     p.add_argument("--mode", choices=("stereo", "mono"), help="refuse a checkpoint of the other mode")
     p.add_argument(
@@ -332,10 +339,10 @@ def cmd_evaluate(args) -> int:
     from clfnet.config import build
     from clfnet.control.controllers import FusionConfig, LearnedController, OracleController, TeacherForced
     from clfnet.control.episode import EpisodeConfig
-    from clfnet.control.evaluate import evaluate, evaluate_table, log_to_mlflow, paired_lines
+    from clfnet.control.evaluate import episode_rows, evaluate, evaluate_table, log_to_mlflow, paired_lines
     from clfnet.data.config import DatasetConfig
     from clfnet.data.store import config_of, open_store
-    from clfnet.lit.checkpoints import resolve_checkpoint
+    from clfnet.lineage import scenes_dataset, set_alias
     from clfnet.tracking import resolve_tracking_uri
 
     names = args.controller or ["oracle"]
@@ -344,17 +351,23 @@ def cmd_evaluate(args) -> int:
     fusion = FusionConfig() if args.fusion_gate is None else FusionConfig(gate_m=args.fusion_gate)
     fusion.check()
     fusions = [fusion if f == "mean" else None for f in dict.fromkeys(args.fusion or ["none"])]
+    if args.alias is not None and (args.no_mlflow or not re.fullmatch(r"[\w-]+", args.alias)):
+        raise ValueError(f"--alias {args.alias!r} needs a name of letters, digits, - or _, and MLflow")
     learned = []
     if "learned" in names or "teacher" in names:
         if not args.checkpoint:
             raise ValueError(
-                "--controller learned/teacher needs --checkpoint PATH (or 'latest', or a training config)"
+                "--controller learned/teacher needs --checkpoint PATH (or 'latest', a training config or models:/...)"
             )
         learned = [
-            LearnedController.load(resolve_checkpoint(c), device=args.device, mode=args.mode)
+            LearnedController.from_spec(c, args.tracking_uri, device=args.device, mode=args.mode)
             for c in args.checkpoint
         ]
         learned = [model.fused(f) for model in learned for f in fusions]
+    elif args.alias is not None:
+        raise ValueError(
+            "--alias names a registered model's version: give --controller learned and --checkpoint"
+        )
     scenes = {repr((c.dataset.sim, c.dataset.sampling, c.dataset.clf_scales)) for c in learned if c.dataset}
     if len(scenes) > 1 and not args.dataset:
         raise ValueError(
@@ -369,7 +382,7 @@ def cmd_evaluate(args) -> int:
     episode = build(EpisodeConfig, parse_overrides(args.set), where="episode")
     root = Path(args.out or f"runs/evaluate/{args.scenes}-seed{args.seed}")
     uri = None if args.no_mlflow else resolve_tracking_uri(args.tracking_uri)
-    summaries, folders = [], []
+    summaries, rows = [], []
     oracle = OracleController(**dataset.clf_scales)
     controllers = []
     for name in names:
@@ -378,6 +391,11 @@ def cmd_evaluate(args) -> int:
         for model in learned if name != "oracle" else ():
             controller = model if name == "learned" else TeacherForced(model, oracle)
             controllers.append((controller, f"{controller.name}-{Path(model.checkpoint).parent.name}"))
+    versions = {  # --alias: the registered versions of the learned controllers, found before any episode
+        id(c): _registered_version(c, uri)
+        for c, _ in controllers
+        if args.alias is not None and isinstance(c, LearnedController) and c.fusion is None
+    }
     for controller, tag in controllers:
         weights = getattr(controller, "weights_sha256", None)  # a retrained last.ckpt: a new folder
         tag += f"-w{weights[:8]}" if weights else ""
@@ -394,20 +412,44 @@ def cmd_evaluate(args) -> int:
             progress=not args.quiet,
             workers=args.workers,
         )
+        rows.append(episode_rows(out))
+        where = ""
         if uri is not None:
             training = getattr(controller, "training_run_id", None)
-            summary["mlflow_run_id"] = log_to_mlflow(summary, out, uri, training)
-        print(
-            f"{controller.name}: {out}/summary.json"
-            + (f", MLflow run {summary.get('mlflow_run_id')}" if uri else "")
-        )
+            version = getattr(controller, "model_version", None)
+            summary["mlflow_run_id"], logged = log_to_mlflow(summary, out, uri, training, rows[-1], version)
+            where = f", MLflow run {summary['mlflow_run_id']}" + ("" if logged else " (logged before)")
+        print(f"{controller.name}: {out}/summary.json{where}")
+        if id(controller) in versions:
+            scene_set = scenes_dataset(
+                summary["dataset_config_hash"], summary["seed"], summary["scenes"], summary["episodes"]
+            )
+            print(
+                set_alias(uri, versions[id(controller)], args.alias, summary["reach_rate"], scene_set.digest)
+            )
         summaries.append(summary)
-        folders.append(out)
     print(evaluate_table(summaries))
-    if len(folders) > 1:  # the same scenes for every controller: compare them episode by episode
-        for line in paired_lines([s["controller"] for s in summaries], folders):
+    if len(rows) > 1:  # the same scenes for every controller: compare them episode by episode
+        for line in paired_lines([s["controller"] for s in summaries], rows):
             print(line)
     return 0
+
+
+def _registered_version(controller, uri: str):
+    """The registered model version a learned controller drives (for ``--alias``); refused now,
+    before any episode runs, when it is none."""
+    from clfnet.lineage import resolve_model, version_of
+
+    if controller.model_version is not None:
+        resolved = resolve_model(controller.model_version, uri)
+        return argparse.Namespace(name=resolved.name, version=resolved.version)
+    version = version_of(uri, controller.training_run_id, controller.weights_sha256)
+    if version is None:
+        raise ValueError(
+            f"{controller.checkpoint} is no registered model's version in {uri} (a fit registers its run's "
+            "last.ckpt when it finishes): --alias cannot be set"
+        )
+    return version
 
 
 def sweep_arguments(p: argparse.ArgumentParser) -> None:
@@ -457,17 +499,21 @@ def inspect_arguments(p: argparse.ArgumentParser) -> None:
 
 @command("inspect", "HTML report of a training run's per-sample validation losses", inspect_arguments)
 def cmd_inspect(args) -> int:
+    from mlflow import MlflowClient
+
+    from clfnet.lineage import run_datasets
     from clfnet.report import inspect_run
     from clfnet.tracking import resolve_tracking_uri
 
     out = args.out or f"runs/reports/{args.run_id}.html"
-    path = inspect_run(
-        args.run_id, resolve_tracking_uri(args.tracking_uri), out, args.top_k, log=not args.no_log
-    )
+    uri = resolve_tracking_uri(args.tracking_uri)
+    path = inspect_run(args.run_id, uri, out, args.top_k, log=not args.no_log)
     print(
         f"wrote {path}"
         + ("" if args.no_log else f" (and report/per_sample_report.html in run {args.run_id})")
     )
+    for context, name, digest, source in run_datasets(MlflowClient(uri), args.run_id):
+        print(f"{context} data: {name}, digest {digest}, {source}")
     return 0
 
 

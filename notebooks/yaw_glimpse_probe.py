@@ -32,7 +32,11 @@ def main() -> None:
     p.add_argument("--samples", type=int, default=2500)
     p.add_argument("--epochs", type=int, default=3)
     p.add_argument("--jitter", type=float, default=1.5, help="px, per axis, of the training glimpses")
-    p.add_argument("--checkpoint", help="validate at this grasp model's keypoints (else the true positions)")
+    p.add_argument(
+        "--checkpoint",
+        help="validate at this grasp model's keypoints (else the true positions): a path, a training "
+        "config or models:/NAME/VERSION (or @ALIAS) in $MLFLOW_TRACKING_URI's registry (default runs/mlflow.db)",
+    )
     p.add_argument("--size", type=int, default=256, help="network input side")
     p.add_argument("--batch-size", type=int, default=32)
     args = p.parse_args()
@@ -55,9 +59,9 @@ def main() -> None:
     augment = AugmentConfig(size=args.size, rotation_deg=0.0, scale=(1.0, 1.0))
     centres_val = true[:VALIDATION]
     if args.checkpoint:
-        from clfnet.lit.checkpoints import load_module
+        from clfnet.control.controllers import LearnedController
 
-        trained = load_module(args.checkpoint).eval().model
+        trained = LearnedController.from_spec(args.checkpoint).module.eval().model
         with torch.no_grad():
             x = prepare_images(images[:VALIDATION], augment, train=False)
             centres_val = trained.encoder.keypoints_of(trained.features(x), 3)

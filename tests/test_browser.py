@@ -1,6 +1,6 @@
 """Both UIs in a real browser (issue 15): the MLflow UI (as ``make ui`` runs it) shows a training
 run's per-sample report, its worst-samples picture and its per-sample tables without any other
-command; optuna-dashboard (as ``make sweep-ui`` runs it) shows a sweep's study and trials. Servers on
+command, and (issue 26) the run's datasets, its registered model and an evaluation's episodes; optuna-dashboard (as ``make sweep-ui`` runs it) shows a sweep's study and trials. Servers on
 127.0.0.1 started and stopped here, headless Chromium over the DevTools protocol, waits bounded."""
 
 import pytest
@@ -56,8 +56,48 @@ def test_the_mlflow_ui_shows_a_fit_s_report_and_tables(browser, tiny_store, tmp_
             "document.body.innerText.includes('target_visibility')"
         )
         browser.screenshot(tmp_path / "mlflow-ui-table.png")
+        # Lineage (issue 26): the run's dataset inputs with their digest, its registered model's
+        # version, and an evaluation's per-episode table.
+        client = MlflowClient(f"sqlite:///{db}")
+        digest = client.get_run(run_id).inputs.dataset_inputs[0].dataset.digest
+        browser.goto(f"{server.url}/#/experiments/{experiment}/runs/{run_id}")
+        browser.wait_for(
+            f"document.body.innerText.includes('tiny.zarr[') && document.body.innerText.includes('{digest}')"
+        )
+        browser.screenshot(tmp_path / "mlflow-ui-datasets.png")
+        browser.goto(f"{server.url}/#/models/clfnet-thesis-stereo")
+        browser.wait_for("document.body.innerText.includes('Version 1')")
+        browser.screenshot(tmp_path / "mlflow-ui-model.png")
+        evaluation, experiment = evaluation_run(db, tmp_path / "evaluate")
+        browser.goto(
+            f"{server.url}/#/experiments/{experiment}/runs/{evaluation}/artifacts/episodes_table.json"
+        )
+        browser.wait_for(
+            "['episodes_table.json', 'outcome', 'failure', 'position_error_m']"
+            ".every(t => document.body.innerText.includes(t))"
+        )
+        browser.screenshot(tmp_path / "mlflow-ui-episodes.png")
     finally:
         server.stop()
+
+
+def evaluation_run(db, out):
+    """Two oracle episodes evaluated and logged into the store ``db``: the run and its experiment."""
+    from mlflow import MlflowClient
+
+    from clfnet.control.controllers import OracleController
+    from clfnet.control.episode import EpisodeConfig
+    from clfnet.control.evaluate import episode_rows, evaluate, log_to_mlflow
+    from clfnet.data.config import DatasetConfig
+    from clfnet.sim.scene import CameraConfig, SimConfig
+
+    dataset = DatasetConfig(samples=1, sim=SimConfig(camera=CameraConfig(width=64, height=48)))
+    config = EpisodeConfig(time_limit=0.5)
+    summary = evaluate(
+        OracleController(), dataset, episodes=2, out_dir=out, config=config, record=1, progress=False
+    )
+    run_id, _ = log_to_mlflow(summary, out, f"sqlite:///{db}", None, episode_rows(out))
+    return run_id, MlflowClient(f"sqlite:///{db}").get_run(run_id).info.experiment_id
 
 
 def test_optuna_dashboard_shows_the_sweep_and_its_trials(browser, tiny_store, tmp_path):

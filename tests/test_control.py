@@ -1,5 +1,6 @@
 import json
 import math
+import shutil
 import subprocess
 import sys
 
@@ -9,7 +10,7 @@ from cli import clfnet
 
 from clfnet.control.controllers import LearnedController, OracleController
 from clfnet.control.episode import EpisodeConfig, Scenario, draw_scenario, run_episode
-from clfnet.control.evaluate import evaluate, log_to_mlflow, wilson
+from clfnet.control.evaluate import EPISODES_TABLE, episode_rows, evaluate, log_to_mlflow, wilson
 from clfnet.data.config import DatasetConfig
 from clfnet.kinematics import UR5_HOME, euler_to_matrix, nearest_ik
 from clfnet.sim.scene import PARKED_POSE, CameraConfig, Scene, SceneConfig, SimConfig
@@ -132,15 +133,37 @@ def test_summary_resume_and_mlflow_run(tmp_path):
     with pytest.raises(ValueError, match="other settings"):
         evaluate(OracleController(), DATASET, episodes=2, out_dir=out, seed=4, config=config, progress=False)
     uri = f"sqlite:///{tmp_path}/mlflow.db"
-    run_id = log_to_mlflow(summary, out, uri, training_run_id="abc123")
+    rows = episode_rows(out)
+    run_id, logged = log_to_mlflow(summary, out, uri, "abc123", rows, model_version="models:/m/1")
     import mlflow
 
-    run = mlflow.MlflowClient(uri).get_run(run_id)
-    assert run.data.tags["clfnet.training_run_id"] == "abc123"
+    client = mlflow.MlflowClient(uri)
+    run = client.get_run(run_id)
+    assert logged and run.data.tags["clfnet.training_run_id"] == "abc123"
+    assert run.data.tags["clfnet.model_version"] == "models:/m/1"
     assert run.data.metrics["reach_rate"] == summary["reach_rate"]
     assert run.data.params["controller"] == "oracle" and run.data.params["episode.time_limit"] == "1.0"
-    names = {a.path for a in mlflow.MlflowClient(uri).list_artifacts(run_id)}
-    assert {"summary.json", "episodes.jsonl", "V_t.png", "episode_000.gif"} <= names
+    names = {a.path for a in client.list_artifacts(run_id)}
+    assert {"summary.json", "episodes.jsonl", "V_t.png", "episode_000.gif", EPISODES_TABLE} <= names
+    # The per-episode table: one row per logged episode, as episodes.jsonl has it.
+    table = client.load_table(run.info.experiment_id, EPISODES_TABLE, run_ids=[run_id])
+    assert list(table["index"]) == [r["index"] for r in rows] == [0, 1]
+    assert list(table["outcome"]) == [r["outcome"] for r in rows]
+    assert list(table["reached"]) == [r["reached"] for r in rows]
+    # MLflow writes a table's floats with 10 significant digits
+    assert list(table["position_error_m"]) == pytest.approx([r["position_error"] for r in rows], rel=1e-9)
+    assert list(table["steps"]) == [r["steps"] for r in rows] and set(table["seed"]) == {3}
+    assert table["gif"][0] == "episode_000.gif" and table["gif"].isna()[1]  # recorded: the first only
+    # The scene set is the run's dataset input; a rerun of the same evaluation logs nothing new.
+    (scenes,) = run.inputs.dataset_inputs
+    assert scenes.dataset.name == "heldout-seed3-n2" and scenes.tags[0].value == "evaluation"
+    assert log_to_mlflow(summary, out, uri, "abc123", rows) == (run_id, False)
+    assert len(client.search_runs([run.info.experiment_id])) == 1
+    other = tmp_path / "other"  # the same scenes evaluated into another folder: a new run, the same input
+    shutil.copytree(out, other)
+    other_id, logged = log_to_mlflow(summary, other, uri, None, rows)
+    assert logged and other_id != run_id
+    assert client.get_run(other_id).inputs.dataset_inputs[0].dataset.digest == scenes.dataset.digest
 
 
 def test_the_summary_counts_grasps_after_every_kind_of_stop():

@@ -131,6 +131,7 @@ class LearnedController:
         self.dataset = dataset
         self.checkpoint = checkpoint
         self.training_run_id = None
+        self.model_version: str | None = None  # models:/NAME/VERSION when loaded by that name
         self.weights_sha256 = weights_sha256(module.state_dict())  # what it is, wherever it was saved
         self.prediction: Prediction | None = None
         self.fusion: CubeFusion | None = None
@@ -166,6 +167,27 @@ class LearnedController:
             dataset = {**dataset, "approach_scale": dataset["position_scale"]}
         self = cls(module, DatasetConfig.from_dict(dataset) if dataset else None, device, checkpoint)
         self.training_run_id = training_run_id(checkpoint)
+        return self
+
+    @classmethod
+    def from_spec(
+        cls, spec: str, tracking_uri: str | None = None, device: str = "cpu", mode: str | None = None
+    ) -> LearnedController:
+        """From a checkpoint path, ``latest``, a training config (its run's last checkpoint) or a
+        registered model, ``models:/NAME/VERSION`` or ``models:/NAME@ALIAS``, in the registry of
+        ``tracking_uri`` (as :func:`clfnet.tracking.resolve_tracking_uri` chooses it)."""
+        from clfnet.lit.checkpoints import resolve_checkpoint
+
+        if not spec.startswith("models:/"):
+            return cls.load(resolve_checkpoint(spec), device=device, mode=mode)
+        from clfnet.lineage import resolve_model
+        from clfnet.tracking import resolve_tracking_uri
+
+        model = resolve_model(spec, resolve_tracking_uri(tracking_uri))
+        self = cls.load(model.checkpoint, device=device, mode=mode)
+        model.check(self.head, self.mode, self.weights_sha256)
+        self.training_run_id = self.training_run_id or model.run_id
+        self.model_version = model.uri
         return self
 
     @torch.inference_mode()

@@ -12,12 +12,14 @@ each row with its ``index``; the summary reads them in index order.
 Outputs in the evaluation's folder: ``episodes.jsonl``, ``summary.json``, ``V_t.png`` (true V
 against time for every episode) and ``episode_NNN.gif`` (left camera, V(t) beside it) for the
 first few episodes. The summary and the files go to MLflow as a run of their own, tagged with
-the training run of the checkpoint.
+the training run (and model version) of the checkpoint, with its scene set as a dataset input and
+``episodes_table.json``, a table with a row per episode.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import math
 import multiprocessing
@@ -39,6 +41,9 @@ from clfnet.data.config import DatasetConfig
 from clfnet.data.sampling import check_reachable
 from clfnet.locks import exclusive
 from clfnet.sim.scene import Scene
+
+EVALUATE_EXPERIMENT = "clfnet-evaluate"
+EPISODES_TABLE = "episodes_table.json"  # the evaluation run's MLflow table, a row per episode
 
 
 def wilson(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
@@ -216,12 +221,12 @@ def paired(a: list[dict], b: list[dict], key: str) -> dict:
     }
 
 
-def paired_lines(names: list[str], folders: list[Path]) -> list[str]:
-    """One line per pair of evaluations on the same scenes and per outcome: the paired counts."""
-    rows = [episode_rows(f) for f in folders]
+def paired_lines(names: list[str], rows: list[list[dict]]) -> list[str]:
+    """One line per pair of evaluations on the same scenes (their ``episode_rows``) and per
+    outcome: the paired counts."""
     lines = []
-    for i in range(len(folders)):
-        for j in range(i + 1, len(folders)):
+    for i in range(len(rows)):
+        for j in range(i + 1, len(rows)):
             for key in ("reached", "grasped"):
                 c = paired(rows[i], rows[j], key)
                 lines.append(
@@ -446,12 +451,77 @@ def evaluate(
     return summary
 
 
-def log_to_mlflow(summary: dict, out_dir: str | Path, uri: str, training_run_id: str | None) -> str:
-    """One MLflow run for one evaluation, tagged with (and so linked to) the training run."""
-    from clfnet.tracking import Tracking, flatten
+def _finite(value):
+    return value if value is None or not isinstance(value, float) or math.isfinite(value) else None
+
+
+def episode_table(rows: list[dict], summary: dict, out_dir: str | Path) -> dict[str, list]:
+    """One row per episode, as columns, for the evaluation run's MLflow table: the scene, how it
+    ended and why, the errors, the time to reach, the model's shadow figures and the GIF."""
+    out = Path(out_dir)
+
+    def last(r, key):
+        return _finite((r.get(key) or [None])[-1])
+
+    def mean(r, key):
+        values = r.get(key) or []
+        return float(np.mean(values)) if values else None
+
+    return {
+        "index": [r["index"] for r in rows],
+        "seed": [summary["seed"]] * len(rows),
+        "scenes": [summary["scenes"]] * len(rows),
+        "outcome": [r["outcome"] for r in rows],
+        "failure": [r.get("failure") for r in rows],
+        "reached": [r["reached"] for r in rows],
+        "grasped": [r["grasped"] for r in rows],
+        "position_error_m": [r["position_error"] for r in rows],
+        "angle_error_deg": [r["angle_error_deg"] for r in rows],
+        "time_to_reach_s": [r["time_to_reach"] for r in rows],
+        "steps": [r["steps"] for r in rows],
+        "final_V": [_finite(r["V"][-1]) if r["V"] else None for r in rows],
+        "shadow_cosine_mean": [mean(r, "shadow_cosine") for r in rows],
+        "shadow_descent_fraction": [mean(r, "shadow_descent") for r in rows],
+        "final_estimate_error_m": [last(r, "shadow_target_error_m") for r in rows],
+        "final_estimate_error_deg": [last(r, "shadow_target_error_deg") for r in rows],
+        "gif": [
+            f"episode_{r['index']:03d}.gif" if (out / f"episode_{r['index']:03d}.gif").is_file() else None
+            for r in rows
+        ],
+    }
+
+
+def log_to_mlflow(
+    summary: dict,
+    out_dir: str | Path,
+    uri: str,
+    training_run_id: str | None,
+    rows: list[dict],
+    model_version: str | None = None,
+) -> tuple[str, bool]:
+    """One MLflow run for one evaluation: its metrics and files, its scene set as a dataset input,
+    a table with a row per episode (``episodes_table.json``), tagged with (and so linked to) the
+    training run and the model version. The run's id, and whether it was logged now: an
+    evaluation already logged whole (the same folder and summary) is not logged again."""
+    from clfnet.lineage import log_inputs, scenes_dataset
+    from clfnet.tracking import Tracking, flatten, log_table
 
     tracking = Tracking(uri)
-    tags = {"clfnet.training_run_id": training_run_id} if training_run_id else {}
+    key = hashlib.sha256(
+        (str(Path(out_dir).resolve()) + json.dumps(summary, sort_keys=True)).encode()
+    ).hexdigest()[:16]
+    found = tracking.client.search_runs(
+        [tracking.experiment(EVALUATE_EXPERIMENT)],
+        f"tags.`clfnet.evaluation` = '{key}' and attributes.status = 'FINISHED'",
+        max_results=1,
+    )
+    if found:
+        return found[0].info.run_id, False
+    tags = {"clfnet.evaluation": key}
+    if training_run_id:
+        tags["clfnet.training_run_id"] = training_run_id
+    if model_version:
+        tags["clfnet.model_version"] = model_version
     flat = flatten(summary)
     params = {k: v for k, v in flat.items() if isinstance(v, str) or k.startswith("episode.")}
     params.update(episodes=summary["episodes"], seed=summary["seed"])
@@ -462,8 +532,13 @@ def log_to_mlflow(summary: dict, out_dir: str | Path, uri: str, training_run_id:
     }
     for rate in ("reach", "grasp"):
         metrics[f"{rate}_ci95_low"], metrics[f"{rate}_ci95_high"] = summary[f"{rate}_ci95"]
+    scenes = scenes_dataset(
+        summary["dataset_config_hash"], summary["seed"], summary["scenes"], summary["episodes"]
+    )
     name = f"evaluate-{summary['controller']}-{summary['scenes']}"
-    with tracking.run("clfnet-evaluate", name, tags=tags) as run_id:
+    with tracking.run(EVALUATE_EXPERIMENT, name, tags=tags) as run_id:
         tracking.log(run_id, metrics=metrics, params=params)
+        log_inputs(tracking.client, run_id, [(scenes, "evaluation")])
+        log_table(tracking.client, run_id, episode_table(rows, summary, out_dir), EPISODES_TABLE)
         tracking.client.log_artifacts(run_id, str(out_dir))
-    return run_id
+    return run_id, True

@@ -115,6 +115,7 @@ class ClfDataModule(pl.LightningDataModule):
         group = store_mod.open_store(config.path)  # checks schema now, in the main process
         self.dataset_config = store_mod.config_of(group)
         self.fingerprint = store_mod.fingerprint(group)
+        self.digest = store_mod.digest(group)  # the training store's version (its MLflow dataset digest)
         done = group["done"][:]
         if config.val_path is not None:
             val_group = store_mod.open_store(config.val_path)

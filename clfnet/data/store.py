@@ -10,6 +10,8 @@ inner chunk per image, so a random read decodes a single image). Chunk keys are 
 from __future__ import annotations
 
 import datetime as dt
+import hashlib
+import json
 import os
 import shutil
 from dataclasses import dataclass
@@ -287,6 +289,14 @@ def fingerprint(group: zarr.Group) -> dict:
         "samples": int(group["done"].shape[0]),
         "done": int(np.count_nonzero(group["done"][:])),
     }
+
+
+def digest(group: zarr.Group) -> str:
+    """The store's version in 10 hex digits: a hash of its fingerprint and of which samples are
+    done, so it changes whenever the data does (a resumed generation, a repaired block)."""
+    done = np.packbits(group["done"][:].astype(bool)).tobytes()
+    key = json.dumps(fingerprint(group), sort_keys=True).encode()
+    return hashlib.sha256(key + done).hexdigest()[:10]
 
 
 def _diff(a: dict, b: dict, prefix: str = "") -> str:

@@ -116,6 +116,7 @@ class RunConfig:
     top_k: int = 20  # worst validation samples recorded per epoch
     fresh: bool = False  # a new run (MLflow run and checkpoint folder) even if this config's exists
     run_id: str | None = None  # log into this existing MLflow run (a sweep's child run)
+    register: bool = True  # a finished fit registers its last.ckpt as a model version (not a sweep's trials)
 
 
 @dataclass

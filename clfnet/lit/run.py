@@ -222,6 +222,7 @@ def run_params(config: TrainConfig, datamodule: ClfDataModule, module, trainer: 
     record.update(
         {
             "dataset.path": str(Path(config.data.path).resolve()),
+            "dataset.digest": datamodule.digest,
             **{f"dataset.{k}": v for k, v in datamodule.fingerprint.items()},
             **{f"dataset.{k}": v for k, v in datamodule.dataset_config.clf_scales.items()},
             "dataset.train_samples": len(datamodule.train_indices),
@@ -251,6 +252,44 @@ def log_report(run_id: str, uri: str, run_dir: Path, k: int) -> None:
             f"the per-sample report of run {run_id} was not built ({type(err).__name__}: {err}); "
             f"`clfnet inspect {run_id}` builds it later",
             stacklevel=2,
+        )
+
+
+def log_datasets(client, run_id: str, config: TrainConfig, datamodule: ClfDataModule) -> None:
+    """The samples a run trains on and, unless it is an overfit check, validates on, as its MLflow
+    dataset inputs (the UI's Datasets column; ``clfnet inspect`` names them)."""
+    from clfnet.lineage import log_inputs, store_dataset
+
+    inputs = [(store_dataset(config.data.path, datamodule.train_indices), "training")]
+    if not config.overfit:
+        val = store_dataset(config.data.val_path or config.data.path, datamodule.val_indices)
+        inputs.append((val, "validation"))
+    log_inputs(client, run_id, inputs)
+
+
+def register_model(
+    config: TrainConfig, client, run_id: str, run_dir: Path, module, digest: str, metrics: dict
+) -> None:
+    """A finished run's ``last.ckpt`` (the weights ``module`` holds at the end) as a version of its
+    registered model (:func:`clfnet.lineage.register`). A failure only warns: the training is done."""
+    from clfnet.lineage import register
+    from clfnet.lit.checkpoints import weights_sha256
+
+    try:
+        version = register(
+            client,
+            run_id,
+            run_dir / LAST,
+            head=config.model.head,
+            mode=config.data.mode,
+            weights=weights_sha256(module.state_dict()),
+            dataset_digest=digest,
+            metrics=metrics,
+        )
+        print(f"registered as models:/{version.name}/{version.version}")
+    except Exception as err:
+        warnings.warn(
+            f"run {run_id} was not registered as a model ({type(err).__name__}: {err})", stacklevel=2
         )
 
 
@@ -312,6 +351,7 @@ def _train(
     if trainer.is_global_zero:
         if not resume:
             logger.log_hyperparams(run_params(config, datamodule, module, trainer))
+            log_datasets(logger.experiment, logger.run_id, config, datamodule)
         write_record(run_dir, logger.run_id, uri)
         logger.experiment.set_tag(logger.run_id, "checkpoint_dir", str(run_dir.resolve()))
     try:
@@ -348,6 +388,10 @@ def _train(
     result.metrics = {k: float(v) for k, v in trainer.callback_metrics.items() if v.numel() == 1}
     if trainer.is_global_zero and trainer.state.status == TrainerStatus.FINISHED and not config.overfit:
         log_report(logger.run_id, uri, run_dir, config.run.top_k)
+        if config.run.register:
+            register_model(
+                config, logger.experiment, logger.run_id, run_dir, module, datamodule.digest, result.metrics
+            )
     if trainer.is_global_zero and trainer.state.status == TrainerStatus.FINISHED:
         finished = {
             "epochs": result.epochs,

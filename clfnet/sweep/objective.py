@@ -25,6 +25,7 @@ def trial_config(config: SweepConfig, params: dict, number: int, run_id: str, ur
                 "experiment": config.study,
                 "fresh": True,
                 "run_id": run_id,
+                "register": False,  # a trial is a candidate, not a model to use
                 "tracking_uri": uri,
                 "root": config.root,
             },
