@@ -19,6 +19,7 @@ import sys
 import tempfile
 
 HEAVY = [
+    "mlflow_template",  # new MLflow stores copied from the session's migrated one
     "clfnet.cli",
     "clfnet.lit.run",
     "clfnet.control.evaluate",

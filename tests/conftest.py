@@ -1,5 +1,10 @@
+import atexit
+import os
+import shutil
 import signal
+import tempfile
 
+import mlflow_template
 import numpy as np
 import pytest
 import torch
@@ -8,6 +13,14 @@ import torch
 # would every process it starts (an ignored signal stays ignored across exec): the tests that stop
 # a real process with Ctrl-C need it delivered.
 signal.signal(signal.SIGINT, signal.default_int_handler)
+
+# New MLflow stores copied from one migrated store (tests/mlflow_template.py); set before the
+# forkserver of tests/cli.py starts, so that the commands it forks copy it too.
+if mlflow_template.ENV not in os.environ:
+    _template_dir = tempfile.mkdtemp(prefix="clfnet-mlflow-template-")
+    atexit.register(shutil.rmtree, _template_dir, ignore_errors=True)
+    os.environ[mlflow_template.ENV] = os.path.join(_template_dir, "mlflow.db")
+mlflow_template.install()
 
 
 @pytest.fixture
