@@ -81,6 +81,7 @@ def test_sweep_logs_parent_and_child_runs_reports_to_the_pruner_and_resumes(tiny
     names = {a.path for a in client.list_artifacts(parent)}
     assert {"best_params.json", "importance.md", "trials.csv", "history.png", "report.md"} <= names
     assert ("importance.png" in names) == bool(summary["importance"])
+    assert client.search_registered_models() == []  # a trial is a candidate, not a registered model
     report = (Path(client.download_artifacts(parent, "report.md", str(tmp_path)))).read_text()
     assert f"Best: {summary['best_value']:.4g} (trial {summary['best_trial']}" in report
     # The same command again: the study is complete, nothing runs; a larger budget resumes it.
