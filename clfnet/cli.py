@@ -421,9 +421,7 @@ def cmd_evaluate(args) -> int:
             where = f", MLflow run {summary['mlflow_run_id']}" + ("" if logged else " (logged before)")
         print(f"{controller.name}: {out}/summary.json{where}")
         if id(controller) in versions:
-            scene_set = scenes_dataset(
-                summary["dataset_config_hash"], summary["seed"], summary["scenes"], summary["episodes"]
-            )
+            scene_set = scenes_dataset(summary)
             print(
                 set_alias(uri, versions[id(controller)], args.alias, summary["reach_rate"], scene_set.digest)
             )

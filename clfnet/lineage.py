@@ -31,18 +31,10 @@ import numpy as np
 from mlflow.data.dataset import Dataset
 from mlflow.data.dataset_source import DatasetSource
 
+from clfnet.tracking import HEADLINE_VAL_METRICS
+
 DATASET_CONTEXT_TAG = "mlflow.data.context"  # MLflow's tag of an input's role (training, validation, ...)
 CHAMPION = "champion"
-#: The final validation metrics a registered version carries as tags (those the grasp head has too).
-VERSION_METRICS = (
-    "val/loss",
-    "val/mse_V",
-    "val/mse_dV",
-    "val/cosine",
-    "val/position_error_m",
-    "val/yaw_error_deg",
-    "val/presence_accuracy",
-)
 MODEL_URI = re.compile(r"models:/(?P<name>[^/@]+)(?:/(?P<version>\d+)|@(?P<alias>[\w-]+))")
 
 
@@ -189,12 +181,18 @@ def store_dataset(path: str | os.PathLike, indices: np.ndarray) -> DescribedData
     return DescribedDataset(ZarrStoreSource.of(path), name, store.digest(group), schema, profile)
 
 
-def scenes_dataset(scene_config_hash: str, seed: int, scenes: str, episodes: int) -> DescribedDataset:
-    """The scene set of an evaluation: the first ``episodes`` ``scenes`` layouts of ``seed``.
-    Two evaluations on the same scenes log the same name and digest."""
-    key = {"scene_config_hash": scene_config_hash, "seed": seed, "scenes": scenes, "episodes": episodes}
+def scenes_dataset(summary: dict) -> DescribedDataset:
+    """The scene set of an evaluation (its ``summary``): the first ``episodes`` ``scenes`` layouts
+    of ``seed``. Two evaluations on the same scenes log the same name and digest."""
+    seed, scenes, episodes = summary["seed"], summary["scenes"], summary["episodes"]
+    key = {
+        "scene_config_hash": summary["dataset_config_hash"],
+        "seed": seed,
+        "scenes": scenes,
+        "episodes": episodes,
+    }
     digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:10]
-    source = SceneSetSource(scene_config_hash, seed, scenes)
+    source = SceneSetSource(key["scene_config_hash"], seed, scenes)
     return DescribedDataset(source, f"{scenes}-seed{seed}-n{episodes}", digest, {}, key)
 
 
@@ -254,7 +252,7 @@ def register(
         "clfnet.dataset_digest": dataset_digest,
         "head": head,
         "mode": mode,
-        **{k: f"{metrics[k]:.6g}" for k in VERSION_METRICS if k in metrics},
+        **{k: f"{metrics[k]:.6g}" for k in HEADLINE_VAL_METRICS if k in metrics},
     }
     source = f"runs:/{run_id}/{Path(checkpoint).stem}/{Path(checkpoint).name}"
     return client.create_model_version(name, source, run_id=run_id, tags=tags)

@@ -16,6 +16,16 @@ from contextlib import contextmanager
 from pathlib import Path
 
 DEFAULT_ROOT = "runs"
+#: The validation metrics a fit reports per epoch and a registered model version carries as tags.
+HEADLINE_VAL_METRICS = (
+    "val/loss",
+    "val/mse_V",
+    "val/mse_dV",
+    "val/cosine",
+    "val/position_error_m",
+    "val/yaw_error_deg",
+    "val/presence_accuracy",
+)
 PARENT_TAG = "mlflow.parentRunId"
 
 

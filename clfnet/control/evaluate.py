@@ -532,9 +532,7 @@ def log_to_mlflow(
     }
     for rate in ("reach", "grasp"):
         metrics[f"{rate}_ci95_low"], metrics[f"{rate}_ci95_high"] = summary[f"{rate}_ci95"]
-    scenes = scenes_dataset(
-        summary["dataset_config_hash"], summary["seed"], summary["scenes"], summary["episodes"]
-    )
+    scenes = scenes_dataset(summary)
     name = f"evaluate-{summary['controller']}-{summary['scenes']}"
     with tracking.run(EVALUATE_EXPERIMENT, name, tags=tags) as run_id:
         tracking.log(run_id, metrics=metrics, params=params)

@@ -46,6 +46,7 @@ from clfnet.lit.checkpoints import (
 from clfnet.lit.config import TrainConfig
 from clfnet.locks import exclusive
 from clfnet.tracking import (
+    HEADLINE_VAL_METRICS,
     Tracking,
     check_tracking,
     flatten,
@@ -78,16 +79,7 @@ class EpochReport(pl.Callback):
     """What a terminal or a job's log shows of a fit: one line at the start and, when there is no
     progress bar, one per epoch with its metrics (the command line silences Lightning's notices)."""
 
-    METRICS = (
-        "train/loss",
-        "val/loss",
-        "val/mse_V",
-        "val/mse_dV",
-        "val/cosine",
-        "val/position_error_m",
-        "val/yaw_error_deg",
-        "val/presence_accuracy",
-    )
+    METRICS = ("train/loss", *HEADLINE_VAL_METRICS)
 
     def __init__(self, start: str, per_epoch: bool):
         self.start, self.per_epoch, self.started = start, per_epoch, 0.0
