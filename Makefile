@@ -49,22 +49,25 @@ data: $(STAMP)
 	mkdir -p $(dir $(DATA))
 	$(PY) -m clfnet generate --out $(DATA) --samples $(SAMPLES) --seed 0 --workers $(WORKERS)
 
-# A CPU-sized dataset for configs/cpu.yaml and the sweep (a finished one is left as it is).
+# A CPU-sized dataset for configs/cpu.yaml and the sweep: 4,000 samples at 256x192, the grasp
+# head's resolution (about 1.5 min on 2 cores; a finished one is left as it is).
 data-cpu: $(STAMP)
 	mkdir -p data
-	$(PY) -m clfnet generate --out data/cpu.zarr --samples 2000 --seed 0 --width 160 --height 120 --workers $(WORKERS)
+	$(PY) -m clfnet generate --out data/cpu.zarr --samples 4000 --seed 0 --width 256 --height 192 --workers $(WORKERS)
 
 # The dataset of make learn-cpu and make compare: 10,000 samples at 256x192 (about 6 min on 2 cores).
 data-learn: $(STAMP)
 	mkdir -p data
 	$(PY) -m clfnet generate --out data/learn.zarr --samples 10000 --seed 0 --width 256 --height 192 --workers $(WORKERS) --quiet
 
-# Train configs/default.yaml on the default dataset (rerun to resume); MODE=mono for one camera.
-MODE ?= stereo
+# Train configs/default.yaml (the grasp head, for a GPU) on the default dataset (rerun to resume);
+# MODE=mono for one camera; CONFIG=configs/thesis.yaml for the thesis's head (the reproduction).
+MODE   ?= stereo
+CONFIG ?= configs/default.yaml
 train: $(STAMP)
-	$(PY) -m clfnet fit --config configs/default.yaml --set data.mode=$(MODE)
+	$(PY) -m clfnet fit --config $(CONFIG) --set data.mode=$(MODE)
 
-# The CPU-sized run of configs/cpu.yaml on data/cpu.zarr (make data-cpu), 10 epochs; MODE=mono for one camera.
+# The CPU-sized grasp head of configs/cpu.yaml on data/cpu.zarr (make data-cpu), 5 epochs; MODE=mono for one camera.
 train-cpu: $(STAMP)
 	$(PY) -m clfnet fit --config configs/cpu.yaml --set data.mode=$(MODE)
 

@@ -8,7 +8,7 @@ data:
   val_fraction: 0.05
   batch_size: 64
   num_workers: 0
-model: {head: thesis}
+model: {head: thesis, pool: avg, refine: false}
 trainer:
   max_epochs: 30
   accelerator: cpu

@@ -9,7 +9,7 @@ data:
   num_workers: 2
   augment: true
   augment_config: {size: 112}
-model: {head: thesis, pool: avg, init: auto}
+model: {head: thesis, pool: avg, refine: false, init: auto}
 trainer:
   max_epochs: 2
   accelerator: cpu

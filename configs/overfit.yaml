@@ -16,7 +16,7 @@ data:
   in_memory: true
   augment: false
   augment_config: {size: 32}
-model: {init: none}
+model: {head: thesis, pool: avg, refine: false, init: none}  # the regressor of SPEC §6
 optim: {lr: 1.0e-3, plateau_patience: 10}
 trainer:
   max_epochs: 200

@@ -61,7 +61,8 @@ def tiny_config():
 
 
 def tiny_train_config(store, root, **sections):
-    """A training config (as overrides) for the tiny store: CPU, 32x32 input, random weights."""
+    """A training config (as overrides) for the tiny store: CPU, 32x32 input, random weights, the
+    thesis's head (the plumbing's tests; those of the grasp head give ``model`` themselves)."""
     data = {
         "path": str(store),
         "val_fraction": 5 / 12,
@@ -71,7 +72,7 @@ def tiny_train_config(store, root, **sections):
     }
     cfg = {
         "data": {**data, **sections.pop("data", {})},
-        "model": {"init": "none"},
+        "model": {"init": "none", "head": "thesis", "pool": "avg", "refine": False},
         "trainer": {
             "max_epochs": 2,
             "accelerator": "cpu",

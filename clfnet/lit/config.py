@@ -21,10 +21,12 @@ from clfnet.tracking import DEFAULT_ROOT
 
 @dataclass
 class ModelConfig:
-    head: str = "thesis"  # thesis (SPEC §6's FC head, the reproduction) | grasp (cube poses -> exact cLf)
-    pool: str = "avg"  # avg (the thesis's) | spatial_softmax (keypoints, for locating small cubes)
+    # The defaults are the head that servos (issue 25); the thesis's head is the reproduction, in the
+    # configs that say head: thesis, pool: avg, refine: false (configs/thesis.yaml, learn-thesis*.yaml).
+    head: str = "grasp"  # grasp (cube poses -> exact cLf) | thesis (SPEC §6's FC head, the reproduction)
+    pool: str = "spatial_softmax"  # spatial_softmax (keypoints, for locating small cubes) | avg (the thesis's)
     trunk_size: int | None = None  # grasp head: the ResNet sees the input downsampled to this side
-    refine: bool = False  # grasp head with keypoints: each glimpse's soft-argmax moves its keypoint
+    refine: bool = True  # grasp head with keypoints: each glimpse's soft-argmax moves its keypoint
     init: str = "auto"  # imagenet | none | auto
     weights_path: str | None = None
 
@@ -124,7 +126,8 @@ class OverfitConfig:
     factor: float = 100.0  # the training loss must fall this much from its first-epoch value
 
 
-#: (section, key, default) of the keys added after run names were first hashed (issue 22).
+#: (section, key, value) of the keys added after run names were first hashed (issue 22), with the
+#: value every run had before: a config at that value hashes as it did then (whatever the default now).
 ADDED_KEYS = (("model", "refine", False),)
 
 

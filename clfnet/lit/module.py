@@ -102,7 +102,8 @@ class ClfLitModule(pl.LightningModule):
         if head == "thesis":
             if trunk_size is not None or refine:
                 raise ValueError(
-                    "model.trunk_size and model.refine are for the grasp head's glimpses; the thesis head has none"
+                    "model.trunk_size and model.refine are for the grasp head's glimpses; the thesis head has "
+                    "none (set model.refine=false: the default is the grasp head's)"
                 )
             self.model = ClfRegressor(mode, init, weights_path, channels_last, pool, perception)
         else:

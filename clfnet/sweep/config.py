@@ -15,6 +15,8 @@ OBJECTIVES = {
     "val/mse_V": "minimize",
     "val/cosine": "maximize",
     "val/descent_fraction": "maximize",
+    "val/position_error_m": "minimize",  # the grasp head's target cube, metres
+    "val/yaw_error_deg": "minimize",
     "closed_loop_reach": "maximize",
 }
 
