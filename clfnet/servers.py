@@ -45,8 +45,11 @@ def database_error(url: str, err: BaseException, what: str) -> ValueError:
 
 
 def engine_options(url: str) -> dict:
-    """A PostgreSQL host that drops packets fails in 10 s, not after the kernel's minutes of retries."""
-    return {"connect_args": {"connect_timeout": 10}} if url.startswith("postgresql") else {}
+    """A PostgreSQL host that drops packets fails in 10 s, not after the kernel's minutes of retries;
+    a pooled connection that a server restart closed is tested and replaced before it is used."""
+    if url.startswith("postgresql"):
+        return {"connect_args": {"connect_timeout": 10}, "pool_pre_ping": True}
+    return {}
 
 
 def check_database(url: str, what: str = "the database") -> None:

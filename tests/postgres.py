@@ -13,6 +13,7 @@ import os
 import shutil
 import subprocess
 import tempfile
+import time
 from pathlib import Path
 
 from browser import free_port
@@ -36,6 +37,7 @@ class Cluster:
         self.data = self.folder / "data"
         self.port = free_port()
         self.as_user = ["runuser", "-u", "postgres", "--"] if os.geteuid() == 0 else []
+        self.options = f"-p {self.port} -k {self.folder} -c listen_addresses=127.0.0.1 -c fsync=off -c max_connections=200"
         if self.as_user:
             shutil.chown(self.folder, "postgres")
 
@@ -52,7 +54,6 @@ class Cluster:
         if self.as_user:
             shutil.chown(pwfile, "postgres")
         self._run("initdb", "-D", str(self.data), "-U", USER, f"--pwfile={pwfile}", "--auth=scram-sha-256")
-        options = f"-p {self.port} -k {self.folder} -c listen_addresses=127.0.0.1 -c fsync=off -c max_connections=200"
         self._run(
             "pg_ctl",
             "-D",
@@ -60,11 +61,22 @@ class Cluster:
             "-l",
             str(self.folder / "server.log"),
             "-o",
-            options,
+            self.options,
             "-w",
             "start",
         )
         return self
+
+    def restart(self, down: float = 0.0) -> None:
+        """``pg_ctl restart -m fast``: every connection is closed and the server comes back on its
+        port, after ``down`` seconds of being away (a restart that takes its time)."""
+        log = str(self.folder / "server.log")
+        if not down:
+            self._run("pg_ctl", "-D", str(self.data), "-l", log, "-m", "fast", "-w", "restart")
+            return
+        self._run("pg_ctl", "-D", str(self.data), "-m", "fast", "-w", "stop")
+        time.sleep(down)
+        self._run("pg_ctl", "-D", str(self.data), "-l", log, "-o", self.options, "-w", "start")
 
     def stop(self) -> None:
         if (self.data / "postmaster.pid").exists():

@@ -115,6 +115,7 @@ def test_two_workers_share_one_journal(tiny_store, tmp_path):
     trials = study_of(tmp_path).trials
     assert sorted(t.number for t in trials) == [0, 1, 2, 3] and summary["trials"]["COMPLETE"] == 4
     assert len({t.user_attrs["worker"] for t in trials}) == 2  # both processes took trials
+    assert len({tuple(t.params.values()) for t in trials}) == 4  # each worker's sampler draws its own
 
 
 def test_a_dead_workers_trial_is_failed_and_retried(tmp_path):

@@ -175,8 +175,10 @@ class GraspRegressor(Perceiving):
     ):
         super().__init__()
         if refine and not (perception == "images" and pool == "spatial_softmax"):
-            raise ValueError("model.refine moves keypoints: it needs model.pool spatial_softmax and images "
-                "(set model.refine=false for another pool or the true state)")
+            raise ValueError(
+                "model.refine moves keypoints: it needs model.pool spatial_softmax and images "
+                "(set model.refine=false for another pool or the true state)"
+            )
         width = self._perceive(mode, perception, pool, init, weights_path, channels_last, trunk_size)
         if geometry is None:
             from clfnet.sim.scene import SimConfig

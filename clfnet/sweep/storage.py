@@ -3,14 +3,125 @@ workers' trials, and the search space a study keeps."""
 
 from __future__ import annotations
 
+import functools
 import os
 import socket
+import sys
+import threading
+import time
 from pathlib import Path
 
-from clfnet.servers import database_error, engine_options
+from clfnet.servers import database_error, engine_options, shown
 from clfnet.sweep.config import SweepConfig
 
 RETRY_KEY = "retry_of"  # user attribute of a trial that runs a dead worker's parameters again
+
+#: How long a study's call waits for its database to answer again (a restarted or failed-over
+#: server) before its error stands: within the heartbeat's grace period, so that no live trial is
+#: taken for a dead worker's while the database was away.
+RECONNECT_SECONDS = 60.0
+
+
+def lost_connection(err: BaseException) -> bool:
+    """Whether ``err`` (Optuna's StorageInternalError or SQLAlchemy's own) is the database not
+    answering (a restart, a dropped connection), which a later call may not meet, rather than a
+    refused statement, which every retry would meet again."""
+    import sqlalchemy.exc
+
+    seen = 0
+    while err is not None and seen < 8:
+        if isinstance(err, sqlalchemy.exc.OperationalError | sqlalchemy.exc.InterfaceError) or (
+            isinstance(err, sqlalchemy.exc.DBAPIError) and err.connection_invalidated
+        ):
+            return True
+        err, seen = err.__cause__ or err.__context__, seen + 1
+    return False
+
+
+_calls = threading.local()  # the outermost storage call of a thread retries, the calls it makes do not
+
+
+def _reconnecting(method):
+    @functools.wraps(method)
+    def call(self, *args, **kwargs):
+        if getattr(_calls, "depth", 0):
+            return method(self, *args, **kwargs)
+        lost, delay = None, 0.25
+        _calls.depth = 1
+        try:
+            while True:
+                try:
+                    result = method(self, *args, **kwargs)
+                except Exception as err:
+                    now = time.monotonic()
+                    if not lost_connection(err) or (
+                        lost is not None and now - lost + delay > self.reconnect_seconds
+                    ):
+                        raise
+                    if lost is None:
+                        lost = now
+                        reason = str(getattr(err.__cause__, "orig", None) or err).strip().splitlines()[0]
+                        print(
+                            f"clfnet sweep: the study's database {shown(self.url)} does not answer ({reason}); "
+                            f"retrying for up to {self.reconnect_seconds:.0f} s",
+                            file=sys.stderr,
+                            flush=True,
+                        )
+                    time.sleep(delay)
+                    delay = min(2 * delay, 4.0)
+                    continue
+                if lost is not None:
+                    print(
+                        f"clfnet sweep: the study's database answers again after {time.monotonic() - lost:.1f} s "
+                        f"({method.__name__})",
+                        file=sys.stderr,
+                        flush=True,
+                    )
+                return result
+        finally:
+            _calls.depth = 0
+
+    return call
+
+
+@functools.cache
+def _reconnecting_storage():
+    """Optuna's RDBStorage whose every call, when the database stops answering, waits for it (up to
+    ``reconnect_seconds``) and runs again on a new connection (the pool's pre-ping drops the dead
+    ones). A call that failed in a transaction was rolled back, so running it again adds nothing twice
+    (but for a commit whose answer the restart cut off: then a trial may be made twice, and the
+    extra one, with no heartbeat, is failed after the grace period)."""
+    from optuna.storages import BaseStorage, RDBStorage
+
+    names = {
+        name
+        for name in dir(BaseStorage)
+        if not name.startswith("__") and callable(getattr(BaseStorage, name))
+    } | {  # the heartbeat's, and those Optuna's cache in front of every RDB storage calls
+        "record_heartbeat",
+        "_get_stale_trial_ids",
+        "get_heartbeat_interval",
+        "get_heartbeat_stale_trial_callback",
+        "_create_new_trial",
+        "_set_trial_param",
+        "_get_best_trial_id",
+        "_get_trials",
+    }
+
+    def __init__(
+        self, *args, **kwargs
+    ):  # opening does not wait: a database that is not there is an error now
+        _calls.depth = getattr(_calls, "depth", 0) + 1
+        try:
+            RDBStorage.__init__(self, *args, **kwargs)
+        finally:
+            _calls.depth -= 1
+
+    namespace = {"reconnect_seconds": RECONNECT_SECONDS, "__init__": __init__, "__module__": __name__}
+    namespace |= {
+        name: _reconnecting(getattr(RDBStorage, name)) for name in names if hasattr(RDBStorage, name)
+    }
+    return type("ReconnectingRDBStorage", (RDBStorage,), namespace)
 
 
 def default_storage(config: SweepConfig) -> str:
@@ -20,11 +131,12 @@ def default_storage(config: SweepConfig) -> str:
 def open_storage(url: str, heartbeat: tuple[int, int] = (30, 120), on_fail=None):
     """A journal file path (the default) or an RDB URL with heartbeats: ``heartbeat`` is (interval,
     grace period) in seconds. A trial without a heartbeat for the grace period is failed and retried
-    once; ``on_fail(study, trial)`` is then called too."""
+    once; ``on_fail(study, trial)`` is then called too. An RDB that stops answering is waited for
+    (:data:`RECONNECT_SECONDS`) by every call."""
     import warnings
 
     import optuna
-    from optuna.storages import JournalStorage, RDBStorage, RetryHeartbeatStaleTrialCallback
+    from optuna.storages import JournalStorage, RetryHeartbeatStaleTrialCallback
     from optuna.storages.journal import JournalFileBackend, JournalFileOpenLock
 
     if "://" in url:
@@ -39,7 +151,7 @@ def open_storage(url: str, heartbeat: tuple[int, int] = (30, 120), on_fail=None)
                 on_fail(study, trial)
 
         try:
-            return RDBStorage(
+            return _reconnecting_storage()(
                 url,
                 engine_kwargs=engine_options(url),
                 heartbeat_interval=heartbeat[0],

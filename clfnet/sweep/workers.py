@@ -4,6 +4,7 @@ and with heartbeats stay until every other worker's trial has ended."""
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import multiprocessing
 import os
 import time
@@ -13,17 +14,35 @@ from clfnet.config import relative_to_cwd
 from clfnet.sweep.config import SweepConfig
 from clfnet.sweep.objective import objective
 from clfnet.sweep.report import parent_run, report
-from clfnet.sweep.storage import RETRY_KEY, check_space, default_storage, fail_dead_trials, open_storage
+from clfnet.sweep.storage import (
+    RETRY_KEY,
+    check_space,
+    default_storage,
+    fail_dead_trials,
+    open_storage,
+    worker_id,
+)
 from clfnet.tracking import Tracking, resolve_tracking_uri
 
 
-def make_study(config: SweepConfig, storage, study_name: str):
+def sampler_seed(config: SweepConfig, shared: bool) -> int:
+    """The sweep's seed for a study's only worker (a rerun draws the same trials); a worker of a
+    study that others share (several processes, or an RDB that other machines may join) mixes in
+    its own id: with one seed, every worker's sampler draws the same parameters (issue 25's first
+    2-worker sweep ran each of its first trials twice)."""
+    if not shared:
+        return config.seed
+    return int(hashlib.sha256(f"{config.seed}:{worker_id()}".encode()).hexdigest()[:8], 16)
+
+
+def make_study(config: SweepConfig, storage, study_name: str, shared: bool = False):
     import optuna
 
+    seed = sampler_seed(config, shared)
     sampler = (
-        optuna.samplers.TPESampler(seed=config.seed, n_startup_trials=min(5, config.trials))
+        optuna.samplers.TPESampler(seed=seed, n_startup_trials=min(5, config.trials))
         if config.sampler == "tpe"
-        else optuna.samplers.RandomSampler(seed=config.seed)
+        else optuna.samplers.RandomSampler(seed=seed)
     )
     if config.pruner == "median":
         pruner = optuna.pruners.MedianPruner(config.pruner_startup_trials, config.pruner_warmup_epochs)
@@ -65,10 +84,13 @@ def _end_lost_trial(tracking: Tracking, trial) -> None:
         tracking.end(run_id, "FAILED")
 
 
-def run_worker(config: SweepConfig, storage_url: str, study_name: str, uri: str, threads: int = 0) -> None:
+def run_worker(
+    config: SweepConfig, storage_url: str, study_name: str, uri: str, threads: int = 0, shared: bool = False
+) -> None:
     """One worker process: trials until the study has ``config.trials`` of them. With heartbeats
     (RDB storage) it then stays until the other workers' trials end, so that the trial of a worker
-    that died is failed after the grace period and retried here."""
+    that died is failed after the grace period and retried here. ``shared``: other workers draw
+    from the study too (see :func:`sampler_seed`)."""
     import optuna
     import torch
     from optuna.trial import TrialState
@@ -78,7 +100,7 @@ def run_worker(config: SweepConfig, storage_url: str, study_name: str, uri: str,
     tracking = Tracking(uri)
     heartbeat = (config.heartbeat_interval, config.grace_period)
     storage = open_storage(storage_url, heartbeat, on_fail=lambda _, trial: _end_lost_trial(tracking, trial))
-    study = make_study(config, storage, study_name)
+    study = make_study(config, storage, study_name, shared=shared or "://" in storage_url)
     for number in fail_dead_trials(study, storage):
         _end_lost_trial(tracking, study.trials[number])
     parent = parent_run(study, config, tracking)
@@ -132,7 +154,7 @@ def sweep(
         threads = max(1, (os.cpu_count() or 1) // workers)
         ctx = multiprocessing.get_context("spawn")
         procs = [
-            ctx.Process(target=run_worker, args=(config, storage_url, name, uri, threads))
+            ctx.Process(target=run_worker, args=(config, storage_url, name, uri, threads, True))
             for _ in range(workers)
         ]
         for p in procs:
