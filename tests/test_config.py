@@ -96,6 +96,51 @@ def test_every_recipe_in_configs_builds():
     assert load_config(ROOT / "configs/cpu.yaml", {"data": {"mode": "mono"}}).data.mode == "mono"
 
 
+def test_the_configs_a_user_trains_by_name_build_the_grasp_head_and_the_thesis_configs_its_own():
+    from types import SimpleNamespace
+
+    from clfnet.data.config import DatasetConfig
+    from clfnet.lit.run import build_module
+
+    data = SimpleNamespace(dataset_config=DatasetConfig(samples=1))  # the network needs no store
+    grasp = ["default", "cpu", "learn-grasp", "demo"]
+    for name in grasp + ["thesis", "learn-thesis", "learn-thesis-state", "overfit"]:
+        config = load_config(ROOT / f"configs/{name}.yaml", {"model": {"init": "none"}})
+        module = build_module(config, data)
+        expected = "grasp" if name in grasp else "thesis"
+        assert config.model.head == expected and module.hparams.head == expected, name
+        assert type(module.model).__name__ == ("GraspRegressor" if name in grasp else "ClfRegressor"), name
+    assert load_config().model.head == "grasp" and load_config().model.refine  # the key's own default
+    sweep = load_sweep(ROOT / "sweeps/default.yaml")
+    assert load_config(ROOT / sweep.base_config).model.head == "grasp"  # the sweep tunes the head that servos
+    assert set(sweep.space) >= {"loss.alpha", "loss.beta", "loss.gamma", "loss.dtheta", "optim.lr"}
+
+
+SWEEP_BAD_INPUTS = [
+    ({"space": {"loss.alpah": {"low": 0.5, "high": 2.0}}}, "unknown key(s): loss.alpah"),
+    ({"space": {"loss.alpha": {"low": 2.0, "high": 0.5}}}, "space.loss.alpha: low 2 is not below high 0.5"),
+    ({"space": {"loss.alpha": {"low": 0.0, "high": 2.0}}}, "a log-uniform range needs low above 0"),
+    ({"objective": "closed_loop_reach"}, "closed_loop_reach needs episodes: N"),
+]
+
+
+@pytest.mark.parametrize("extra, message", SWEEP_BAD_INPUTS, ids=["key", "low>high", "log0", "episodes"])
+def test_bad_sweep_files_are_one_line_exit_2_and_make_no_study(extra, message, tmp_path):
+    spec = {
+        "study": "bad",
+        "base_config": str(ROOT / "configs/cpu.yaml"),
+        "root": str(tmp_path / "runs"),
+        "space": {"loss.alpha": {"low": 0.5, "high": 2.0}},
+        **extra,
+    }
+    (tmp_path / "s.yaml").write_text(yaml.safe_dump(spec))
+    env = {**os.environ, "MLFLOW_TRACKING_URI": f"sqlite:///{tmp_path}/mlflow.db"}
+    proc = clfnet("sweep", "--config", tmp_path / "s.yaml", cwd=ROOT, env=env, timeout=120)
+    (line,) = proc.stderr.strip().splitlines()
+    assert proc.returncode == 2 and line.startswith("clfnet sweep: error:") and message in line, proc.stderr
+    assert not (tmp_path / "runs").exists() and not (tmp_path / "mlflow.db").exists()  # no study, no run
+
+
 BAD_INPUTS = [
     (["sweep", "--config", "sweeps/default.yaml", "--set", "trials=abc"], "trials must be an integer"),
     (["fit", "--config", "configs/cpu.yaml", "--set", "trainer.max_epochs=abc"], "trainer.max_epochs"),
@@ -168,12 +213,12 @@ def test_a_key_added_at_its_default_leaves_the_run_names_as_they_were():
 
     from clfnet.lit.config import ADDED_KEYS
 
-    config = load_config(overrides={"model": {"head": "grasp"}})
+    config = load_config(overrides={"model": {"head": "grasp", "refine": False}})  # as before refine
     d = config.to_dict()
     d["run"] = {"experiment": d["run"]["experiment"]}
     del d["trainer"]["progress_bar"]
     for section, key, _ in ADDED_KEYS:
         del d[section][key]
     assert config.fingerprint() == hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()
-    refined = load_config(overrides={"model": {"head": "grasp", "refine": True}})
-    assert refined.run_name() != config.run_name()  # set, it is part of what the run is
+    refined = load_config()  # refine is on by default since issue 25
+    assert refined.model.refine and refined.run_name() != config.run_name()  # part of what the run is

@@ -42,7 +42,7 @@ class SweepConfig:
     pruner_startup_trials: int = 3
     pruner_warmup_epochs: int = 1
     pruner_upper: float | None = None  # threshold pruner: prune when the objective is above this
-    episodes: int = 20  # closed-loop objective: held-out episodes on the best checkpoint
+    episodes: int | None = None  # closed-loop objective: held-out episodes on the best checkpoint
     heartbeat_interval: int = 30  # RDB storage: seconds between a running trial's heartbeats ...
     grace_period: int = 120  # ... and without one before the trial is failed and retried
     space: dict[str, Param] = field(default_factory=dict)  # dotted training-config key -> range
@@ -63,11 +63,23 @@ class SweepConfig:
             raise ValueError(f"unknown sampler {self.sampler!r} or pruner {self.pruner!r}")
         if self.pruner == "threshold" and self.pruner_upper is None:
             raise ValueError("the threshold pruner needs pruner_upper")
+        if self.objective == "closed_loop_reach" and self.episodes is None:
+            raise ValueError(
+                "objective closed_loop_reach needs episodes: N, the held-out episodes each trial's model "
+                "drives (at 20, one episode is 5 points of reach)"
+            )
+        if self.episodes is not None and self.episodes < 1:
+            raise ValueError(f"episodes must be at least 1, got {self.episodes}")
         if not self.space:
             raise ValueError("the sweep's space is empty: give at least one parameter range")
         for name, p in self.space.items():
-            if not (p.low < p.high) or (p.log and p.low <= 0):
-                raise ValueError(f"space.{name}: need 0 < low < high for a log range, low < high otherwise")
+            if not p.low < p.high:
+                raise ValueError(f"space.{name}: low {p.low:g} is not below high {p.high:g}")
+            if p.log and p.low <= 0:
+                raise ValueError(
+                    f"space.{name}: a log-uniform range needs low above 0, got {p.low:g} (log: false for a "
+                    "range through 0)"
+                )
 
     @property
     def direction(self) -> str:

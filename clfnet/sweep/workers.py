@@ -12,7 +12,7 @@ from pathlib import Path
 
 from clfnet.config import relative_to_cwd
 from clfnet.sweep.config import SweepConfig
-from clfnet.sweep.objective import objective
+from clfnet.sweep.objective import objective, trial_config
 from clfnet.sweep.report import parent_run, report
 from clfnet.sweep.storage import (
     RETRY_KEY,
@@ -127,6 +127,19 @@ def run_worker(
         optuna.storages.fail_stale_trials(study)
 
 
+def check_base_config(config: SweepConfig) -> None:
+    """Every searched key is one of the base config's, of a type that takes the range's values: a
+    trial at each range's low end builds (before anything is made in the study's storage)."""
+    from clfnet.config import ConfigError
+
+    try:
+        trial_config(config, {k: p.low for k, p in config.space.items()}, 0, "", "")
+    except ConfigError as err:
+        raise ValueError(
+            f"the sweep's space does not fit its base_config {relative_to_cwd(config.base_config)}: {err}"
+        ) from None
+
+
 def sweep(
     config: SweepConfig,
     workers: int = 1,
@@ -139,6 +152,7 @@ def sweep(
         raise ValueError(f"workers must be at least 1, got {workers}")
     if not Path(config.base_config).is_file():
         raise ValueError(f"the sweep's base_config does not exist: {relative_to_cwd(config.base_config)}")
+    check_base_config(config)
     tracking = Tracking(resolve_tracking_uri(tracking_uri, config.root))
     uri = tracking.uri
     storage_url = storage or default_storage(config)
