@@ -458,6 +458,19 @@ def sweep_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--study", help="study name (default: the sweep file's)")
     _tracking_uri_option(p)
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a sweep-file key")
+    p.add_argument(
+        "--closed-loop",
+        type=int,
+        metavar="EPISODES",
+        help="then drive every finished trial's model in EPISODES held-out scenes and rank each "
+        "validation metric against its reach and grasp (Spearman), in the report",
+    )
+    p.add_argument(
+        "--closed-loop-seed",
+        type=int,
+        default=2,
+        help="the held-out scenes' seed for --closed-loop (default 2: not the reports' seeds 0 and 1)",
+    )
 
 
 @command("sweep", "Optuna search over loss weights, dtheta and learning rate", sweep_arguments)
@@ -467,9 +480,30 @@ def cmd_sweep(args) -> int:
     overrides = parse_overrides(args.set)
     if args.trials is not None:
         overrides["trials"] = args.trials
-    summary = sweep(
-        load_sweep(args.config, overrides), args.workers, args.storage, args.study, args.tracking_uri
-    )
+    config = load_sweep(args.config, overrides)
+    if args.closed_loop is not None and args.closed_loop < 1:
+        raise ValueError(f"--closed-loop takes the episodes per trial, at least 1, got {args.closed_loop}")
+    summary = sweep(config, args.workers, args.storage, args.study, args.tracking_uri)
+    if args.closed_loop:
+        from clfnet.sweep import closed_loop
+        from clfnet.sweep.closed_loop import best_predictor
+
+        summary = closed_loop(
+            config,
+            args.closed_loop,
+            args.closed_loop_seed,
+            args.workers,
+            args.storage,
+            args.study,
+            args.tracking_uri,
+        )
+        for row in summary["closed_loop"]:
+            print(
+                f"  {row['metric']:<22} rho with reach {row['reach_rate_rho']:+.2f} (p {row['reach_rate_p']:.2g}), "
+                f"with grasp {row['grasp_rate_rho']:+.2f} (p {row['grasp_rate_p']:.2g}), {row['n']} trials"
+            )
+        best = best_predictor(summary["closed_loop"])
+        print(f"best predictor of reach: {best['metric'] if best else 'none'}")
     print(f"study {summary['study']} ({summary['storage']}): trials {summary['trials']}")
     if "best_value" not in summary:
         print("no trial completed: see the failed trials' runs in MLflow", file=sys.stderr)

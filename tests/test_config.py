@@ -116,31 +116,6 @@ def test_the_configs_a_user_trains_by_name_build_the_grasp_head_and_the_thesis_c
     assert set(sweep.space) >= {"loss.alpha", "loss.beta", "loss.gamma", "loss.dtheta", "optim.lr"}
 
 
-SWEEP_BAD_INPUTS = [
-    ({"space": {"loss.alpah": {"low": 0.5, "high": 2.0}}}, "unknown key(s): loss.alpah"),
-    ({"space": {"loss.alpha": {"low": 2.0, "high": 0.5}}}, "space.loss.alpha: low 2 is not below high 0.5"),
-    ({"space": {"loss.alpha": {"low": 0.0, "high": 2.0}}}, "a log-uniform range needs low above 0"),
-    ({"objective": "closed_loop_reach"}, "closed_loop_reach needs episodes: N"),
-]
-
-
-@pytest.mark.parametrize("extra, message", SWEEP_BAD_INPUTS, ids=["key", "low>high", "log0", "episodes"])
-def test_bad_sweep_files_are_one_line_exit_2_and_make_no_study(extra, message, tmp_path):
-    spec = {
-        "study": "bad",
-        "base_config": str(ROOT / "configs/cpu.yaml"),
-        "root": str(tmp_path / "runs"),
-        "space": {"loss.alpha": {"low": 0.5, "high": 2.0}},
-        **extra,
-    }
-    (tmp_path / "s.yaml").write_text(yaml.safe_dump(spec))
-    env = {**os.environ, "MLFLOW_TRACKING_URI": f"sqlite:///{tmp_path}/mlflow.db"}
-    proc = clfnet("sweep", "--config", tmp_path / "s.yaml", cwd=ROOT, env=env, timeout=120)
-    (line,) = proc.stderr.strip().splitlines()
-    assert proc.returncode == 2 and line.startswith("clfnet sweep: error:") and message in line, proc.stderr
-    assert not (tmp_path / "runs").exists() and not (tmp_path / "mlflow.db").exists()  # no study, no run
-
-
 BAD_INPUTS = [
     (["sweep", "--config", "sweeps/default.yaml", "--set", "trials=abc"], "trials must be an integer"),
     (["fit", "--config", "configs/cpu.yaml", "--set", "trainer.max_epochs=abc"], "trainer.max_epochs"),

@@ -1,4 +1,10 @@
+import json
+import os
 import re
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -11,6 +17,7 @@ from mlflow import MlflowClient
 from optuna.trial import TrialState
 
 from clfnet.sweep import load_sweep, sweep
+from clfnet.sweep.closed_loop import METRICS
 from clfnet.sweep.storage import fail_dead_trials, open_storage
 
 pytestmark = pytest.mark.slow
@@ -89,6 +96,26 @@ def test_sweep_logs_parent_and_child_runs_reports_to_the_pruner_and_resumes(tiny
     more = load_sweep(write_sweep(tmp_path, tiny_store), {"trials": 4})
     assert sum(sweep(more)["trials"].values()) == 4 and len(study_of(tmp_path).trials) == 4
 
+    # Every finished trial's model in the loop, the metrics ranked against it, in the report.
+    from clfnet.control.episode import EpisodeConfig
+    from clfnet.sweep import closed_loop
+
+    looped = closed_loop(more, episodes=2, episode=EpisodeConfig(time_limit=0.2))
+    finished = [t for t in study_of(tmp_path).trials if t.state == TrialState.COMPLETE]
+    assert [r["metric"] for r in looped["closed_loop"]] == list(METRICS)
+    assert {r["n"] for r in looped["closed_loop"]} == {len(finished), 0}  # the thesis head has no pose error
+    names = {a.path for a in client.list_artifacts(parent)}
+    assert {"closed_loop.csv", "closed_loop.json", "closed_loop.png"} <= names
+    report = (Path(client.download_artifacts(parent, "report.md", str(tmp_path / "again")))).read_text()
+    assert "## The closed loop" in report and "| val/mse_dV |" in report
+    for t in finished:  # each trial's rates on its own run, from its evaluation on held-out seed 2
+        summary = json.loads(
+            (tmp_path / f"runs/sweeps/tiny/trial{t.number:04d}-heldout-seed2/summary.json").read_text()
+        )
+        assert summary["episodes"] == 2 and summary["seed"] == 2 and summary["scenes"] == "heldout"
+        metrics = client.get_run(t.user_attrs["mlflow_run_id"]).data.metrics
+        assert metrics["closed_loop/reach_rate"] == summary["reach_rate"]
+
 
 def test_pruned_and_failing_trials_do_not_stop_the_study(tiny_store, tmp_path):
     # A threshold no trial can meet prunes every trial at its first epoch.
@@ -118,6 +145,35 @@ def test_two_workers_share_one_journal(tiny_store, tmp_path):
     assert len({tuple(t.params.values()) for t in trials}) == 4  # each worker's sampler draws its own
 
 
+def test_a_kill_of_the_sweep_stops_its_workers_too(tiny_store, tmp_path):
+    path = write_sweep(tmp_path, tiny_store, trials=4, max_epochs=50, pruner="none")
+    command = [sys.executable, "-m", "clfnet", "sweep", "--config", str(path), "--workers", "2"]
+    parent = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline, workers = time.time() + 180, set()
+    while len(workers) < 2 and time.time() < deadline:
+        time.sleep(0.5)
+        if (tmp_path / "runs/optuna/journal.log").exists():
+            trials = study_of(tmp_path).trials
+            workers = {
+                int(t.user_attrs["worker"].rpartition(":")[2]) for t in trials if "worker" in t.user_attrs
+            }
+    assert len(workers) == 2, parent.stderr.read() if parent.poll() is not None else "no two workers"
+    parent.send_signal(signal.SIGTERM)  # the parent alone, as `kill PID` does
+    parent.communicate(timeout=60)
+
+    def alive(pid):
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return False
+        return True
+
+    deadline = time.time() + 30
+    while any(alive(pid) for pid in workers) and time.time() < deadline:
+        time.sleep(0.2)
+    assert not any(alive(pid) for pid in workers)  # no orphan goes on with the study
+
+
 def test_a_dead_workers_trial_is_failed_and_retried(tmp_path):
     storage = open_storage(str(tmp_path / "journal.log"))
     study = optuna.create_study(study_name="x", storage=storage)
@@ -135,18 +191,26 @@ def test_a_dead_workers_trial_is_failed_and_retried(tmp_path):
     assert fail_dead_trials(study, storage) == []  # once
 
 
-def test_bad_sweep_files_fail_clearly(tmp_path, tiny_store):
+def test_bad_sweep_files_are_one_line_exit_2_and_make_no_study(tmp_path, tiny_store):
     cases = [
         ({"objective": "val/loss"}, "never the weighted loss"),
         ({"space": {}}, "space is empty"),
-        ({"space": {"loss.beta": {"low": 0, "high": 1}}}, "0 < low < high"),
+        ({"space": {"loss.alpah": {"low": 0.5, "high": 2.0}}}, "unknown key(s): loss.alpah"),
+        (
+            {"space": {"loss.alpha": {"low": 2.0, "high": 0.5}}},
+            "space.loss.alpha: low 2 is not below high 0.5",
+        ),
+        ({"space": {"loss.beta": {"low": 0, "high": 1}}}, "a log-uniform range needs low above 0"),
+        ({"objective": "closed_loop_reach"}, "closed_loop_reach needs episodes: N"),
         ({"samplr": "tpe"}, "unknown key"),
         ({"base_config": str(tmp_path / "missing.yaml")}, "does not exist"),
     ]
     for extra, message in cases:
         path = write_sweep(tmp_path, tiny_store, name="bad.yaml", **extra)
         result = clfnet("sweep", "--config", path, timeout=120)
-        assert result.returncode == 2 and message in result.stderr, (extra, result.stderr)
+        (line,) = result.stderr.strip().splitlines()
+        assert result.returncode == 2 and line.startswith("clfnet sweep: error:") and message in line, extra
+        assert not (tmp_path / "runs").exists(), extra  # nothing in the study's storage, no MLflow run
 
 
 def test_compare_trains_and_evaluates_both_modes_of_both_heads(tiny_store, tmp_path):

@@ -24,7 +24,9 @@ class ModelConfig:
     # The defaults are the head that servos (issue 25); the thesis's head is the reproduction, in the
     # configs that say head: thesis, pool: avg, refine: false (configs/thesis.yaml, learn-thesis*.yaml).
     head: str = "grasp"  # grasp (cube poses -> exact cLf) | thesis (SPEC §6's FC head, the reproduction)
-    pool: str = "spatial_softmax"  # spatial_softmax (keypoints, for locating small cubes) | avg (the thesis's)
+    pool: str = (
+        "spatial_softmax"  # spatial_softmax (keypoints, for locating small cubes) | avg (the thesis's)
+    )
     trunk_size: int | None = None  # grasp head: the ResNet sees the input downsampled to this side
     refine: bool = True  # grasp head with keypoints: each glimpse's soft-argmax moves its keypoint
     init: str = "auto"  # imagenet | none | auto

@@ -67,8 +67,12 @@ def sweep_markdown(summary: dict, importance_rows: list[str]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def report(config: SweepConfig, storage_url: str, name: str, uri: str) -> dict:
-    """Best params, parameter importances and the optimisation history, logged to the parent run."""
+def report(
+    config: SweepConfig, storage_url: str, name: str, uri: str, closed_loop: dict | None = None
+) -> dict:
+    """Best params, parameter importances and the optimisation history, logged to the parent run;
+    with ``closed_loop`` (rows, table, episodes, seed of :mod:`clfnet.sweep.closed_loop`) also the
+    trials' closed-loop rates and each validation metric's correlation with them."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -108,7 +112,11 @@ def report(config: SweepConfig, storage_url: str, name: str, uri: str) -> dict:
             f"| {k} | {v:.3f} |" for k, v in importance.items()
         ]
         (out / "importance.md").write_text("\n".join(rows) + "\n")
-        (out / "report.md").write_text(sweep_markdown(summary, rows))  # what the MLflow UI shows first
+        markdown = sweep_markdown(summary, rows)
+        if closed_loop is not None:
+            markdown += "\n" + write_closed_loop(out, config.objective, **closed_loop)
+            summary["closed_loop"] = closed_loop["table"]
+        (out / "report.md").write_text(markdown)  # what the MLflow UI shows first
         study.trials_dataframe().to_csv(out / "trials.csv", index=False)
         plots = {"history.png": optuna.visualization.matplotlib.plot_optimization_history}
         if importance:
@@ -125,3 +133,38 @@ def report(config: SweepConfig, storage_url: str, name: str, uri: str) -> dict:
             tracking.log(parent, metrics=metrics)
     summary["mlflow_parent_run_id"] = parent
     return summary
+
+
+def write_closed_loop(out: Path, objective: str, rows: list, table: list, episodes: int, seed: int) -> str:
+    """``closed_loop.csv`` (a row per trial), ``closed_loop.json`` (the correlations) and
+    ``closed_loop.png`` (the objective against reach, per trial) in ``out``; the report's section."""
+    import csv
+
+    import matplotlib.pyplot as plt
+
+    from clfnet.sweep.closed_loop import correlation_markdown
+
+    with open(out / "closed_loop.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]) if rows else ["trial"])
+        writer.writeheader()
+        writer.writerows(rows)
+    (out / "closed_loop.json").write_text(json.dumps(table, indent=2))
+    metric = objective if objective.startswith("val/") else "val/mse_dV"
+    fig, ax = plt.subplots(figsize=(5, 3.6))
+    ax.scatter([r[metric] for r in rows], [100 * r["reach_rate"] for r in rows], label="reach")
+    ax.scatter([r[metric] for r in rows], [100 * r["grasp_rate"] for r in rows], marker="x", label="grasp")
+    for r in rows:
+        ax.annotate(
+            str(r["trial"]),
+            (r[metric], 100 * r["reach_rate"]),
+            fontsize=7,
+            xytext=(3, 3),
+            textcoords="offset points",
+        )
+    ax.set_xlabel(f"{metric} (last epoch)")
+    ax.set_ylabel(f"% of {episodes} held-out scenes (seed {seed})")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(out / "closed_loop.png", dpi=110)
+    plt.close(fig)
+    return correlation_markdown(rows, table, episodes, seed)

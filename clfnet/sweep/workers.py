@@ -7,6 +7,7 @@ import dataclasses
 import hashlib
 import multiprocessing
 import os
+import signal
 import time
 from pathlib import Path
 
@@ -173,11 +174,18 @@ def sweep(
         ]
         for p in procs:
             p.start()
+        # A `kill` of this process alone stops its workers too: they would otherwise go on, orphaned,
+        # writing to a study nobody watches (seen when a sweep was restarted over its runs folder).
+        previous = signal.signal(signal.SIGTERM, signal.default_int_handler)
         try:
             for p in procs:
                 p.join()
         except KeyboardInterrupt:
             for p in procs:
                 p.terminate()
+            for p in procs:
+                p.join(30)
             raise
+        finally:
+            signal.signal(signal.SIGTERM, previous)
     return report(config, storage_url, name, uri)
