@@ -42,15 +42,59 @@ def trials_of(url, name="tiny"):
     return optuna.load_study(study_name=name, storage=storage_of(url)).get_trials()
 
 
-def test_two_workers_share_one_postgresql_study_and_a_rerun_resumes_it(pg_database, tiny_store, tmp_path):
-    path = write_sweep(tmp_path, tiny_store, trials=4, pruner="none")
+def test_two_workers_share_one_postgresql_study_through_a_server_restart_and_a_rerun_resumes_it(
+    postgres, pg_database, tiny_store, tmp_path
+):
+    # Every epoch writes its value (a pruner that never prunes: it waits for 100 trials first), and
+    # the heartbeat every second: the restart meets both the trials' and the heartbeats' calls.
+    path = write_sweep(
+        tmp_path,
+        tiny_store,
+        trials=4,
+        max_epochs=8,
+        pruner="median",
+        pruner_startup_trials=100,
+        heartbeat_interval=1,
+        grace_period=30,
+    )
     sweep = ["sweep", "--config", str(path), "--storage", pg_database]
-    result = clfnet(*sweep, "--workers", "2")
-    assert result.returncode == 0, result.stderr[-3000:]
-    assert "clfnet-test-password" not in result.stdout  # the storage is shown without its password
+    storage_of(pg_database)  # Optuna's tables, made once here
+    workers = subprocess.Popen(
+        [sys.executable, "-m", "clfnet", *sweep, "--workers", "2"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+
+    def running():
+        try:
+            return [t for t in trials_of(pg_database) if t.state == TrialState.RUNNING]
+        except KeyError:  # the study is not made yet
+            return []
+
+    deadline = time.time() + 240
+    while len(running()) < 2 and time.time() < deadline and workers.poll() is None:
+        time.sleep(0.2)
+    during = running()
+    assert len(during) == 2, "both workers never had a trial running at once"
+    postgres.restart(down=5)  # pg_ctl -m fast: both workers' connections are cut mid-trial, for 5 s
+    stdout, stderr = workers.communicate(timeout=600)
+    assert workers.returncode == 0, stderr[-3000:]
+    assert "clfnet-test-password" not in stdout + stderr  # the storage is shown without its password
+    assert "Traceback" not in stderr, stderr[-3000:]  # no thread died (the heartbeat's, say)
+    assert "does not answer" in stderr and "answers again after" in stderr  # noticed, and waited out
+    stalls = [
+        float(s.split("answers again after ")[1].split(" s")[0])
+        for s in stderr.splitlines()
+        if "again after" in s
+    ]
+    print(f"\nrestarted server: the workers' calls waited {min(stalls):.1f}-{max(stalls):.1f} s")
+    assert max(stalls) < 30  # well inside the retry budget and the grace period
+
     trials = trials_of(pg_database)
-    assert sorted(t.number for t in trials) == [0, 1, 2, 3]
-    assert {t.state for t in trials} == {TrialState.COMPLETE}  # the budget, no more
+    assert sorted(t.number for t in trials) == [0, 1, 2, 3]  # the budget: none made twice, none lost
+    assert {t.state for t in trials} == {TrialState.COMPLETE}  # the cut trials finished where they were
+    assert {t.number for t in during} <= {t.number for t in trials}
     assert len({t.user_attrs["worker"] for t in trials}) == 2  # both processes took trials
     assert len({tuple(t.params.values()) for t in trials}) == 4  # each worker's sampler draws its own
     client = MlflowClient(f"sqlite:///{tmp_path}/runs/mlflow.db")
@@ -128,59 +172,6 @@ def test_a_killed_worker_s_trial_is_failed_after_the_grace_period_and_run_again(
     assert to_fail >= 4 - 1
     client = MlflowClient(f"sqlite:///{tmp_path}/runs/mlflow.db")
     assert client.get_run(lost.user_attrs["mlflow_run_id"]).info.status == "FAILED"
-
-
-def test_a_restarted_server_stalls_both_workers_and_loses_or_repeats_no_trial(
-    postgres, pg_database, tiny_store, tmp_path
-):
-    # Every epoch writes its value (a pruner that never prunes: it waits for 100 trials first), and
-    # the heartbeat every second: the outage meets both the trials' and the heartbeats' calls.
-    path = write_sweep(
-        tmp_path,
-        tiny_store,
-        trials=4,
-        max_epochs=8,
-        pruner="median",
-        pruner_startup_trials=100,
-        heartbeat_interval=1,
-        grace_period=30,
-    )
-    command = [sys.executable, "-m", "clfnet", "sweep", "--config", str(path), "--storage", pg_database]
-    storage_of(pg_database)  # Optuna's tables, made once here
-    sweep = subprocess.Popen(
-        [*command, "--workers", "2"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
-    )
-
-    def running():
-        try:
-            return [t for t in trials_of(pg_database) if t.state == TrialState.RUNNING]
-        except KeyError:  # the study is not made yet
-            return []
-
-    deadline = time.time() + 240
-    while len(running()) < 2 and time.time() < deadline and sweep.poll() is None:
-        time.sleep(0.2)
-    during = running()
-    assert len(during) == 2, "both workers never had a trial running at once"
-    postgres.restart(down=5)  # pg_ctl -m fast: both workers' connections are cut mid-trial, for 5 s
-    _, stderr = sweep.communicate(timeout=600)
-    assert sweep.returncode == 0, stderr[-3000:]
-    assert "Traceback" not in stderr, stderr[-3000:]  # no thread died (the heartbeat's, say)
-    assert "does not answer" in stderr and "answers again after" in stderr  # it was noticed, and waited out
-    stalls = [
-        float(s.split("answers again after ")[1].split(" s")[0])
-        for s in stderr.splitlines()
-        if "again after" in s
-    ]
-    print(f"\nrestarted server: the workers' calls waited {min(stalls):.1f}-{max(stalls):.1f} s")
-    assert max(stalls) < 30  # well inside the retry budget and the grace period
-
-    trials = trials_of(pg_database)
-    assert sorted(t.number for t in trials) == [0, 1, 2, 3]  # the budget: none made twice, none lost
-    assert {t.state for t in trials} == {TrialState.COMPLETE}  # the cut trials finished where they were
-    assert {t.number for t in during} <= {t.number for t in trials if t.state == TrialState.COMPLETE}
-    client = MlflowClient(f"sqlite:///{tmp_path}/runs/mlflow.db")
-    assert {client.get_run(t.user_attrs["mlflow_run_id"]).info.status for t in trials} == {"FINISHED"}
 
 
 def test_bad_storage_inputs_fail_in_one_line_within_seconds(postgres, pg_database, tiny_store, tmp_path):
