@@ -98,11 +98,14 @@ overfit: $(STAMP)
 	$(PY) -m clfnet overfit --config configs/overfit.yaml --set data.mode=stereo
 	$(PY) -m clfnet overfit --config configs/overfit.yaml --set data.mode=mono
 
-# Optuna search (sweeps/default.yaml) on data/cpu.zarr, made first if missing; rerun to resume.
-# SWEEP_WORKERS processes share the journal.
+# Optuna search (sweeps/default.yaml: the grasp head) on data/cpu.zarr, made first if missing;
+# rerun to resume. SWEEP_WORKERS processes share the journal. CLOSED_LOOP=20: then every finished
+# trial's model drives 20 held-out scenes and the report ranks the validation metrics against them.
 SWEEP_WORKERS ?= 1
+CLOSED_LOOP   ?=
 sweep: data-cpu
-	$(PY) -m clfnet sweep --config sweeps/default.yaml --workers $(SWEEP_WORKERS)
+	$(PY) -m clfnet sweep --config sweeps/default.yaml --workers $(SWEEP_WORKERS) \
+		$(if $(CLOSED_LOOP),--closed-loop $(CLOSED_LOOP))
 
 # Stereo versus mono for both heads on data/learn.zarr (made first if missing): same data, budget, seeds.
 # The stereo runs of seed 0 are make learn-cpu's (reported, not retrained); rerun to resume.
