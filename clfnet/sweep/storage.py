@@ -24,8 +24,8 @@ RECONNECT_SECONDS = 60.0
 
 def lost_connection(err: BaseException) -> bool:
     """Whether ``err`` (Optuna's StorageInternalError or SQLAlchemy's own) is the database not
-    answering (a restart, a dropped connection), which a later call may not meet, rather than a
-    refused statement, which every retry would meet again."""
+    answering (a restart, a dropped connection), which a later call may not meet again, rather
+    than a refused statement, which every retry would meet."""
     import sqlalchemy.exc
 
     seen = 0
@@ -108,9 +108,8 @@ def _reconnecting_storage():
         "_get_trials",
     }
 
-    def __init__(
-        self, *args, **kwargs
-    ):  # opening does not wait: a database that is not there is an error now
+    def __init__(self, *args, **kwargs):
+        """Opening does not wait: a database that is not there is an error now."""
         _calls.depth = getattr(_calls, "depth", 0) + 1
         try:
             RDBStorage.__init__(self, *args, **kwargs)
