@@ -20,8 +20,9 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q -e '.[dev]'
 	touch $(STAMP)
 
+# --durations: the 25 slowest tests at the end of every run (CI's log too), where the time goes.
 test: $(STAMP)
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q --durations=25
 
 # The loop while editing: every test but those marked slow (real processes stopped and resumed,
 # servers, sweeps, the browser). `make test`, which CI runs, is the whole suite.
