@@ -14,6 +14,7 @@ model ``make learn-cpu`` trained is reported, not trained again, and an interrup
 from __future__ import annotations
 
 import json
+import math
 import time
 from pathlib import Path
 
@@ -103,6 +104,141 @@ def compare(
     return write_report(rows, out, tracking, base.run.experiment, config_paths, episodes)
 
 
+def detectable_difference(pairs: int, discordant: float, alpha: float = 0.05, power: float = 0.8) -> float:
+    """The smallest difference of two rates that the two-sided McNemar test on ``pairs`` paired
+    outcomes detects with ``power`` at level ``alpha``, when a fraction ``discordant`` of the pairs
+    disagree (Connor's normal approximation, n = (z_a sqrt(psi) + z_b sqrt(psi - d^2))^2 / d^2,
+    solved for d with scipy); NaN where no pair disagreed or too few pairs for any."""
+    from scipy import optimize, stats
+
+    z_a, z_b = stats.norm.ppf(1 - alpha / 2), stats.norm.ppf(power)
+    psi = discordant
+    if psi <= 0 or pairs <= z_a**2:
+        return math.nan
+
+    def gap(d):
+        return pairs * d**2 - (z_a * math.sqrt(psi) + z_b * math.sqrt(max(psi - d**2, 0.0))) ** 2
+
+    return float(optimize.brentq(gap, 1e-9, math.sqrt(psi)))
+
+
+def paired_difference(a, b, confidence: float = 0.95, power: float = 0.8, seed: int = 0) -> dict:
+    """Two variants' outcomes (True where the episode reached, say) in the same scenes with the same
+    training seeds, as ``(seeds, scenes)`` arrays: each one's rate and its spread over seeds; the
+    paired difference a - b with a bootstrap interval over scenes (``scipy.stats.bootstrap``,
+    BCa, of each scene's difference averaged over the seeds); the exact McNemar test on the
+    discordant scene x seed pairs (``scipy.stats.binomtest``); and the smallest difference this
+    many pairs could detect at the discordance seen (:func:`detectable_difference`)."""
+    from scipy import stats
+
+    a, b = np.asarray(a, dtype=bool), np.asarray(b, dtype=bool)
+    if a.ndim != 2 or a.shape != b.shape:
+        raise ValueError(
+            f"paired outcomes must be two (seeds, scenes) arrays of one shape, got {a.shape}, {b.shape}"
+        )
+    per_scene = (a.astype(float) - b.astype(float)).mean(axis=0)
+    difference = float(per_scene.mean())
+    if np.ptp(per_scene) == 0:  # every scene differs alike (by 0, say): nothing to resample
+        low = high = difference
+    else:
+        found = stats.bootstrap(
+            (per_scene,), np.mean, confidence_level=confidence, method="BCa", rng=np.random.default_rng(seed)
+        )
+        low, high = float(found.confidence_interval.low), float(found.confidence_interval.high)
+    only_a, only_b = int((a & ~b).sum()), int((~a & b).sum())
+    p = float(stats.binomtest(only_a, only_a + only_b).pvalue) if only_a + only_b else 1.0
+    rates_a, rates_b = a.mean(axis=1), b.mean(axis=1)
+    return {
+        "a": float(rates_a.mean()),
+        "a_sd": float(rates_a.std(ddof=1)) if len(rates_a) > 1 else math.nan,
+        "b": float(rates_b.mean()),
+        "b_sd": float(rates_b.std(ddof=1)) if len(rates_b) > 1 else math.nan,
+        "difference": difference,
+        "low": low,
+        "high": high,
+        "only_a": only_a,
+        "only_b": only_b,
+        "pairs": int(a.size),
+        "p": p,
+        "detectable": detectable_difference(a.size, (only_a + only_b) / a.size, 1 - confidence, power),
+    }
+
+
+def paired_modes(rows: list[dict], out: Path) -> dict:
+    """Per head with both modes: stereo against mono, episode by episode, for reach and grasp
+    (:func:`paired_difference` over the seeds both modes trained and the scenes both drove)."""
+    from clfnet.control.evaluate import episode_rows
+
+    found = {}
+    for head in dict.fromkeys(r["head"] for r in rows):
+        seeds = sorted({r["seed"] for r in rows if r["head"] == head})
+        trained = {(r["mode"], r["seed"]) for r in rows if r["head"] == head}
+        if not all((mode, seed) in trained for mode in MODES for seed in seeds):
+            continue  # a mode (or a seed of one) is missing: nothing to pair
+        episodes = {
+            mode: [episode_rows(out / f"{head}-{mode}-seed{seed}") for seed in seeds] for mode in MODES
+        }
+        for stereo, mono in zip(*episodes.values(), strict=True):
+            if [e["index"] for e in stereo] != [e["index"] for e in mono]:
+                raise ValueError(
+                    f"{head}: the modes' evaluations hold different episodes: they cannot be paired"
+                )
+        found[head] = {
+            key: paired_difference(
+                [[e[key] for e in seed] for seed in episodes["stereo"]],
+                [[e[key] for e in seed] for seed in episodes["mono"]],
+            )
+            for key in ("reached", "grasped")
+        }
+    return found
+
+
+def paired_markdown(found: dict) -> list[str]:
+    """The paired section of the report: per head and outcome, the rates, the difference with its
+    interval and McNemar's p, what the budget could detect; and a one-line answer."""
+    if not found:
+        return []
+
+    def pts(x):
+        return "-" if not math.isfinite(x) else f"{100 * x:.0f}"
+
+    lines = [
+        "## Stereo minus mono, scene by scene",
+        "",
+        "| head | outcome | stereo | mono | stereo - mono (95% CI) | discordant (stereo / mono), exact McNemar p | smallest detectable |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    answers = []
+    for head, outcomes in found.items():
+        for key, d in outcomes.items():
+            lines.append(
+                f"| {head} | {key} | {pts(d['a'])}% ± {pts(d['a_sd'])} | {pts(d['b'])}% ± {pts(d['b_sd'])} | "
+                f"{100 * d['difference']:+.1f} ({100 * d['low']:+.1f} to {100 * d['high']:+.1f}) | "
+                f"{d['only_a']} / {d['only_b']}, p = {d['p']:.3g} | {pts(d['detectable'])} points |"
+            )
+        d = outcomes["reached"]
+        if d["low"] > 0 or d["high"] < 0:
+            answers.append(
+                f"{head} head: stereo {'helps' if d['difference'] > 0 else 'hurts'} reach by "
+                f"{100 * abs(d['difference']):.0f} points ({100 * d['low']:+.0f} to {100 * d['high']:+.0f})."
+            )
+        else:
+            answers.append(
+                f"{head} head: no difference in reach larger than {pts(d['detectable'])} points could be "
+                f"found at this budget ({d['pairs']} scene x seed pairs)."
+            )
+    return [
+        *lines,
+        "",
+        "Rates: mean ± standard deviation over seeds, in points. Interval: bootstrap over scenes (BCa) "
+        "of each scene's difference averaged over seeds. Smallest detectable: at 80% power, two-sided 5%, "
+        "for the discordance seen.",
+        "",
+        *answers,
+        "",
+    ]
+
+
 def _mean_std(values) -> str:
     v = np.array([x for x in values if x is not None], dtype=float)
     if len(v) == 0:
@@ -127,7 +263,10 @@ def write_report(rows, out: Path, tracking: Tracking, experiment: str, config_pa
     for col in columns:
         cells = [_mean_std(r[col] for r in rows if r["variant"] == v) for v in variants]
         lines.append(f"| {col} | " + " | ".join(cells) + " |")
-    lines += ["", "Mean ± standard deviation over seeds; the runs:", ""]
+    lines += ["", "Mean ± standard deviation over seeds.", ""]
+    found = paired_modes(rows, out)
+    lines += paired_markdown(found)
+    lines += ["The runs:", ""]
     lines += [f"- {r['variant']} seed {r['seed']}: MLflow run {r['run_id']}" for r in rows]
     report = "\n".join(lines) + "\n"
     (out / "report.md").write_text(report)
@@ -143,4 +282,10 @@ def write_report(rows, out: Path, tracking: Tracking, experiment: str, config_pa
         for r in rows:
             tracking.client.set_tag(r["run_id"], PARENT_TAG, pid)
         tracking.client.log_artifacts(pid, str(out))
-    return {"report": report, "rows": rows, "mlflow_parent_run_id": pid, "path": str(out / "report.md")}
+    return {
+        "report": report,
+        "rows": rows,
+        "paired": found,
+        "mlflow_parent_run_id": pid,
+        "path": str(out / "report.md"),
+    }

@@ -255,6 +255,9 @@ def test_compare_trains_and_evaluates_both_modes_of_both_heads(tiny_store, tmp_p
     report = (out / "report.md").read_text()
     for row in ("| val/mse_dV |", "| reach_rate |", "| train_s |", "| inference_hz |"):
         assert row in report
+    assert "## Stereo minus mono, scene by scene" in report  # paired over the same scenes and seeds
+    assert "| thesis | reached |" in report and "| grasp | grasped |" in report
+    assert "thesis head: " in report and "grasp head: " in report  # the answer lines
     rows = __import__("json").loads((out / "rows.json").read_text())
     variants = ["thesis-stereo", "thesis-mono", "grasp-stereo", "grasp-mono"]
     assert [r["variant"] for r in rows] == variants
