@@ -145,6 +145,17 @@ def test_two_workers_share_one_journal(tiny_store, tmp_path):
     assert len({tuple(t.params.values()) for t in trials}) == 4  # each worker's sampler draws its own
 
 
+def test_the_closed_loop_objective_drives_the_scenes_of_the_closed_loop_report(tiny_store, tmp_path):
+    config = load_sweep(
+        write_sweep(tmp_path, tiny_store, trials=1, max_epochs=1, objective="closed_loop_reach", episodes=1)
+    )
+    sweep(config)
+    (trial,) = study_of(tmp_path).trials
+    summary = json.loads((tmp_path / "runs/sweeps/tiny/trial0000-heldout-seed2/summary.json").read_text())
+    assert trial.value == summary["reach_rate"] and (summary["seed"], summary["episodes"]) == (2, 1)
+    assert Path(trial.user_attrs["checkpoint"]).is_file()
+
+
 def test_a_kill_of_the_sweep_stops_its_workers_too(tiny_store, tmp_path):
     path = write_sweep(tmp_path, tiny_store, trials=4, max_epochs=50, pruner="none")
     command = [sys.executable, "-m", "clfnet", "sweep", "--config", str(path), "--workers", "2"]

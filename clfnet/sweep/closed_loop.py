@@ -27,8 +27,42 @@ SELECTION_SEED = 2  # the held-out scenes the trials are driven in (seed 0 and 1
 
 
 def trial_checkpoint(root: str | Path, study: str, number: int) -> Path:
-    """Where a trial's fit left its ``last.ckpt`` (its run is named by :func:`trial_config`)."""
+    """Where a trial's fit left its ``last.ckpt`` (its run is named by :func:`trial_config`), for a
+    trial that did not record it (its user attribute ``checkpoint``)."""
     return Path(root) / "checkpoints" / f"{study}-trial{number:04d}" / "last.ckpt"
+
+
+def drive_trial(
+    checkpoint: str | Path,
+    root: str | Path,
+    study: str,
+    number: int,
+    episodes: int,
+    seed: int = SELECTION_SEED,
+    workers: int = 1,
+    episode=None,
+) -> dict:
+    """Trial ``number``'s last checkpoint in ``episodes`` held-out scenes of ``seed``; the evaluation's
+    summary. It is kept in ``root/sweeps/<study>/trialNNNN-heldout-seedS`` and resumes there, so the
+    ``closed_loop_reach`` objective and ``--closed-loop`` drive a trial once."""
+    from clfnet.control.controllers import LearnedController
+    from clfnet.control.evaluate import evaluate
+
+    checkpoint = Path(checkpoint)
+    if not checkpoint.is_file():
+        raise ValueError(f"trial {number} finished but its checkpoint is not at {checkpoint}")
+    controller = LearnedController.load(checkpoint)
+    return evaluate(
+        controller,
+        controller.dataset,
+        episodes=episodes,
+        out_dir=Path(root) / "sweeps" / study / f"trial{number:04d}-heldout-seed{seed}",
+        seed=seed,
+        config=episode,
+        record=0,
+        progress=False,
+        workers=workers,
+    )
 
 
 def drive_trials(
@@ -48,29 +82,16 @@ def drive_trials(
     from mlflow import MlflowClient
     from optuna.trial import TrialState
 
-    from clfnet.control.controllers import LearnedController
-    from clfnet.control.evaluate import evaluate
-
     client = MlflowClient(uri)
     rows = []
     complete = [t for t in study.get_trials(deepcopy=False) if t.state == TrialState.COMPLETE]
     for k, trial in enumerate(complete, 1):
-        checkpoint = trial_checkpoint(root, study.study_name, trial.number)
-        if not checkpoint.is_file():
-            raise ValueError(f"trial {trial.number} finished but its checkpoint is not at {checkpoint}")
         print(f"closed loop {k}/{len(complete)}: trial {trial.number}, {episodes} episodes", flush=True)
-        controller = LearnedController.load(checkpoint)
-        out = Path(root) / "sweeps" / study.study_name / f"trial{trial.number:04d}-heldout-seed{seed}"
-        summary = evaluate(
-            controller,
-            controller.dataset,
-            episodes=episodes,
-            out_dir=out,
-            seed=seed,
-            config=episode,
-            record=0,
-            progress=False,
-            workers=workers,
+        checkpoint = trial.user_attrs.get("checkpoint") or trial_checkpoint(
+            root, study.study_name, trial.number
+        )
+        summary = drive_trial(
+            checkpoint, root, study.study_name, trial.number, episodes, seed, workers, episode
         )
         run_id = trial.user_attrs.get("mlflow_run_id")
         metrics = client.get_run(run_id).data.metrics if run_id else {}

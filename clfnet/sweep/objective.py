@@ -4,10 +4,9 @@ value, and its MLflow child run."""
 from __future__ import annotations
 
 import math
-import tempfile
-from pathlib import Path
 
 from clfnet.config import merge, parse_overrides
+from clfnet.sweep.closed_loop import drive_trial
 from clfnet.sweep.config import SweepConfig
 from clfnet.sweep.storage import worker_id
 from clfnet.tracking import Tracking
@@ -37,17 +36,6 @@ def trial_config(config: SweepConfig, params: dict, number: int, run_id: str, ur
     return load_config(config.base_config, overrides)
 
 
-def closed_loop_reach(checkpoint: str, episodes: int, out_dir: Path) -> float:
-    from clfnet.control.controllers import LearnedController
-    from clfnet.control.evaluate import evaluate
-
-    controller = LearnedController.load(checkpoint)
-    summary = evaluate(
-        controller, controller.dataset, episodes=episodes, out_dir=out_dir, record=0, progress=False
-    )
-    return summary["reach_rate"]
-
-
 def objective(trial, config: SweepConfig, tracking: Tracking, parent: str) -> float:
     import optuna
     from optuna_integration import PyTorchLightningPruningCallback
@@ -66,10 +54,12 @@ def objective(trial, config: SweepConfig, tracking: Tracking, parent: str) -> fl
         prunable = config.pruner != "none" and config.objective.startswith("val/")
         pruning = [PyTorchLightningPruningCallback(trial, monitor=config.objective)] if prunable else []
         result = fit(train, extra_callbacks=pruning)
-        if config.objective == "closed_loop_reach":
-            checkpoint = result.best_checkpoint or result.last_checkpoint
-            with tempfile.TemporaryDirectory() as tmp:
-                value = closed_loop_reach(checkpoint, config.episodes, Path(tmp))
+        trial.set_user_attr("checkpoint", str(result.last_checkpoint))
+        if config.objective == "closed_loop_reach":  # the scenes of --closed-loop, driven once
+            summary = drive_trial(
+                result.last_checkpoint, config.root, config.study, trial.number, config.episodes
+            )
+            value = summary["reach_rate"]
         else:
             value = result.metrics.get(config.objective)
         if value is None or not math.isfinite(value):
