@@ -1,12 +1,18 @@
 # `make sweep`: the grasp head of configs/cpu.yaml (the head that servos) on data/cpu.zarr
 # (`make data-cpu`). Searched: the loss weights, dtheta and the learning rate (log-uniform around
 # SPEC's alpha 1, beta 6, gamma 0.5, dtheta 0.05 and the recipe's lr 1e-3) and the pose term's
-# weight. Budget: 12 trials of 2 epochs on 3,000 of the training samples, about an hour on 2 cores with
-# `SWEEP_WORKERS=2` (docs/results.md, "The sweep of the grasp head"). No pruner: with 2 epochs the
-# median pruner could only stop a trial at its last epoch.
-study: clfnet-grasp
+# weight. Budget: 12 trials of 2 epochs on 3,000 of the training samples (42.5 min for the 12 with
+# `SWEEP_WORKERS=2`), then 20 episodes each (about 2.2 min of both cores a trial): about 70 min on
+# 2 cores (docs/results.md, "The sweep of the grasp head"). No pruner: the closed loop has no
+# per-epoch value.
+study: clfnet-grasp-reach
 base_config: configs/cpu.yaml
-objective: val/mse_dV   # val/loss | val/mse_dV | val/mse_V | val/cosine | val/descent_fraction | val/position_error_m | val/yaw_error_deg | closed_loop_reach
+# The closed loop itself: over this sweep's 12 trials no validation metric ranked reach (Spearman
+# rho with reach in 20 held-out scenes: mse_dV +0.05, cosine -0.06, position error +0.52 at p 0.08;
+# only the weighted val/loss, +0.75, which follows beta: docs/results.md). Each trial's last
+# checkpoint drives 20 held-out scenes of seed 2 (about 2 min), the scenes of --closed-loop.
+objective: closed_loop_reach  # or val/mse_dV | val/mse_V | val/cosine | val/descent_fraction | val/position_error_m | val/yaw_error_deg
+episodes: 20
 trials: 12
 max_epochs: 2           # per-trial budget ...
 limit_train: 3000       # ... in epochs and training samples
