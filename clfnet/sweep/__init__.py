@@ -2,8 +2,8 @@
 
 A sweep file (``sweeps/default.yaml``) names the training config every trial starts from, the
 search space, the sampler, the pruner, the per-trial budget and the objective. The objective is
-a metric that means the same in every trial (validation gradient MSE by default, the gradient
-cosine, or closed-loop reach), never the weighted loss L that alpha, beta and gamma change.
+a metric that means the same in every trial (closed-loop reach by default, or a validation
+metric), never the weighted loss L that alpha, beta and gamma change.
 
 Storage: Optuna's journal file by default (``runs/optuna/journal.log``; safe for several worker
 processes on one machine or on a shared file system), or any RDB URL for workers on many
