@@ -127,9 +127,11 @@ def paired_difference(a, b, confidence: float = 0.95, power: float = 0.8, seed: 
     training seeds, as ``(seeds, scenes)`` arrays: each one's rate and its spread over seeds; the
     paired difference a - b with a bootstrap interval over scenes (``scipy.stats.bootstrap``,
     BCa, of each scene's difference averaged over the seeds); the exact McNemar test on the
-    discordant scene x seed pairs (``scipy.stats.binomtest``); and the smallest difference this
+    discordant scene x seed pairs (:func:`~clfnet.control.evaluate.mcnemar_p`); and the smallest difference this
     many pairs could detect at the discordance seen (:func:`detectable_difference`)."""
     from scipy import stats
+
+    from clfnet.control.evaluate import mcnemar_p
 
     a, b = np.asarray(a, dtype=bool), np.asarray(b, dtype=bool)
     if a.ndim != 2 or a.shape != b.shape:
@@ -146,7 +148,7 @@ def paired_difference(a, b, confidence: float = 0.95, power: float = 0.8, seed: 
         )
         low, high = float(found.confidence_interval.low), float(found.confidence_interval.high)
     only_a, only_b = int((a & ~b).sum()), int((~a & b).sum())
-    p = float(stats.binomtest(only_a, only_a + only_b).pvalue) if only_a + only_b else 1.0
+    p = mcnemar_p(only_a, only_b)
     rates_a, rates_b = a.mean(axis=1), b.mean(axis=1)
     return {
         "a": float(rates_a.mean()),

@@ -201,17 +201,23 @@ def episode_rows(out_dir: str | Path) -> list[dict]:
     return sorted((json.loads(line) for line in lines), key=lambda r: r["index"])
 
 
+def mcnemar_p(only_a: int, only_b: int) -> float:
+    """The exact McNemar test's two-sided p-value on the discordant pairs: a binomial test of
+    ``only_a`` against ``only_b`` (1 where no pair disagrees)."""
+    from scipy.stats import binomtest
+
+    return float(binomtest(only_a, only_a + only_b).pvalue) if only_a + only_b else 1.0
+
+
 def paired(a: list[dict], b: list[dict], key: str) -> dict:
     """Two controllers on the same scenes, episode by episode: how often ``key`` (reached,
     grasped) held for both, for one only, for neither, and the exact McNemar test's two-sided
     p-value on the discordant pairs (a binomial test of ``only_a`` against ``only_b``)."""
-    from scipy.stats import binomtest
-
     if [r["index"] for r in a] != [r["index"] for r in b]:
         raise ValueError("paired evaluations must hold the same episodes")
     x, y = np.array([r[key] for r in a], bool), np.array([r[key] for r in b], bool)
     only_a, only_b = int((x & ~y).sum()), int((~x & y).sum())
-    p = binomtest(only_a, only_a + only_b).pvalue if only_a + only_b else 1.0
+    p = mcnemar_p(only_a, only_b)
     return {
         "both": int((x & y).sum()),
         "only_a": only_a,

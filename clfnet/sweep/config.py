@@ -42,7 +42,7 @@ class SweepConfig:
     pruner_startup_trials: int = 3
     pruner_warmup_epochs: int = 1
     pruner_upper: float | None = None  # threshold pruner: prune when the objective is above this
-    episodes: int | None = None  # closed-loop objective: held-out episodes on the best checkpoint
+    episodes: int | None = None  # closed_loop_reach: held-out episodes (seed 2) on the last checkpoint
     heartbeat_interval: int = 30  # RDB storage: seconds between a running trial's heartbeats ...
     grace_period: int = 120  # ... and without one before the trial is failed and retried
     space: dict[str, Param] = field(default_factory=dict)  # dotted training-config key -> range
