@@ -108,12 +108,14 @@ sweep: data-cpu
 	$(PY) -m clfnet sweep --config sweeps/default.yaml --workers $(SWEEP_WORKERS) \
 		$(if $(CLOSED_LOOP),--closed-loop $(CLOSED_LOOP))
 
-# Stereo versus mono for both heads on data/learn.zarr (made first if missing): same data, budget, seeds.
-# The stereo runs of seed 0 are make learn-cpu's (reported, not retrained); rerun to resume.
-SEEDS ?= 2
+# Stereo against mono for the grasp head on data/learn.zarr (made first if missing): the same data,
+# budget and seeds, the same 100 held-out scenes, compared scene by scene (about 2.5 h on 2 cores; it
+# says before it starts). The stereo run of seed 0 is make learn-cpu's; rerun to resume.
+# COMPARE_CONFIG=configs/learn-thesis.yaml compares the thesis head's modes.
+SEEDS ?= 3
+COMPARE_CONFIG ?= configs/learn-grasp.yaml
 compare: data-learn
-	$(PY) -m clfnet compare --config configs/learn-grasp.yaml --config configs/learn-thesis.yaml \
-		--seeds $(SEEDS) --episodes 20 --workers $(WORKERS)
+	$(PY) -m clfnet compare --config $(COMPARE_CONFIG) --seeds $(SEEDS) --episodes 100 --workers $(WORKERS)
 
 # An MLflow tracking server for several machines: runs in runs/server/mlflow.db (PostgreSQL when
 # CLFNET_DB_URL=postgresql://... is set), artifacts proxied into runs/server/artifacts. It prints

@@ -554,12 +554,18 @@ def compare_arguments(p: argparse.ArgumentParser) -> None:
         "--config",
         required=True,
         action="append",
-        help="training config of one head (its data.mode is set to each mode); repeat for "
-        "several heads, on the same data",
+        help="one training config (its stereo against its mono model), or two (A against B, "
+        "differing only in the --vary keys), on the same scenes",
     )
-    p.add_argument("--seeds", type=int, default=2)
-    p.add_argument("--episodes", type=int, default=20, help="held-out closed-loop episodes per model")
-    p.add_argument("--out", default="runs/compare", help="report folder")
+    p.add_argument(
+        "--vary",
+        type=lambda text: [k for k in text.split(",") if k],
+        metavar="KEY[,KEY]",
+        help="with two configs: the keys (dotted, or a section such as model) they may differ in",
+    )
+    p.add_argument("--seeds", type=int, default=3, help="training seeds per variant")
+    p.add_argument("--episodes", type=int, default=100, help="held-out closed-loop episodes per model")
+    p.add_argument("--out", default="runs/compare", help="report folder (rerun to resume)")
     p.add_argument("--workers", type=int, default=1, help="processes running the episodes side by side")
     _tracking_uri_option(p)
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help="training config override")
@@ -567,10 +573,12 @@ def compare_arguments(p: argparse.ArgumentParser) -> None:
 
 
 @command(
-    "compare", "train and evaluate stereo and mono, per head, on the same data and seeds", compare_arguments
+    "compare",
+    "train two variants (stereo and mono, or two configs) alike, drive the same scenes, compare them pairwise",
+    compare_arguments,
 )
 def cmd_compare(args) -> int:
-    from clfnet.compare import compare
+    from clfnet.compare import compare, paired_markdown
 
     result = compare(
         args.config,
@@ -581,9 +589,12 @@ def cmd_compare(args) -> int:
         args.out,
         args.tracking_uri,
         args.workers,
+        vary=args.vary,
     )
     print(result["report"])
     print(f"wrote {result['path']}; MLflow parent run {result['mlflow_parent_run_id']}")
+    if result["paired"]:  # the table and the answer last, where a reader looks
+        print("\n".join(paired_markdown(result["paired"])))
     return 0
 
 

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from clfnet.compare import detectable_difference, paired_difference, paired_markdown
+from clfnet.compare import answer, detectable_difference, paired_difference, paired_markdown
+from clfnet.viewbins import label_bins
 
 
 def outcomes(seeds=3, scenes=100, rate=0.8, seed=0):
@@ -46,20 +47,59 @@ def test_the_detectable_difference_solves_connors_equation_and_shrinks_with_pair
     assert math.isnan(detectable_difference(300, 0.0)) and math.isnan(detectable_difference(3, 0.5))
 
 
+def found(a, b):
+    return {
+        "reached": paired_difference(a, b),
+        "grasped": paired_difference(a, a),
+        "labels": ("stereo", "mono"),
+        "names": ("grasp-stereo", "grasp-mono"),
+    }
+
+
 def test_the_answer_line_says_what_was_found_or_what_could_not_be():
     a = outcomes()
     b = a.copy()
     b[:, :40] = False  # mono misses 40 scenes in every seed
-    helped = paired_markdown(
-        {"grasp": {"reached": paired_difference(a, b), "grasped": paired_difference(a, a)}}
-    )
-    assert any(line.startswith("grasp head: stereo helps reach by ") for line in helped)
+    helped = paired_markdown(found(a, b))
+    assert helped[0] == "## stereo minus mono, scene by scene"
+    assert any(line.startswith("stereo helps reach against mono by ") for line in helped)
+    assert answer(found(b, a)).startswith("stereo hurts reach against mono by ")
     c = a.copy()
     c[0, np.flatnonzero(a[0])[:3]] = False  # three scenes each way: no difference, some discordance
     c[1, np.flatnonzero(~a[1])[:3]] = True
-    same = paired_markdown(
-        {"grasp": {"reached": paired_difference(a, c), "grasped": paired_difference(a, a)}}
-    )
-    assert any("no difference in reach larger than" in line for line in same)
+    same = paired_markdown(found(a, c))
+    assert any(line.startswith("stereo against mono: no difference in reach larger than") for line in same)
     with pytest.raises(ValueError, match="two \\(seeds, scenes\\) arrays of one shape"):
         paired_difference(a, a[:, :50])
+
+
+def test_view_bins_of_constructed_observations():
+    left = [1.0, 0.95, 0.2, 1.0, 0.7, 0.0]
+    right = [1.0, 0.3, 1.0, 0.6, 0.7, 0.0]
+    bins = label_bins(left, right, [1.0, 2.0, 3.0, 1.5, 2.5, 3.5], edges=[1.8, 2.8])
+    assert bins["views"].tolist() == [
+        "both views clear",
+        "right occluded",
+        "left occluded",
+        "partly hidden",  # whole in one view, 60% in the other: neither clear nor occluded
+        "partly hidden",
+        "partly hidden",
+    ]
+    assert bins["seen"].tolist() == [
+        "seen >= 90%",
+        "seen < 50%",
+        "seen < 50%",
+        "seen 50-90%",
+        "seen 50-90%",
+        "seen < 50%",
+    ]
+    assert bins["distance"].tolist() == [
+        "near third",
+        "middle third",
+        "far third",
+        "near third",
+        "middle third",
+        "far third",
+    ]
+    default = label_bins(left, right, [1.0, 2.0, 3.0, 1.5, 2.5, 3.5])  # thirds of what was seen
+    assert sorted(default["distance"].tolist()).count("near third") == 2

@@ -412,6 +412,16 @@ def siamese_clf(
         return torch.cat([r.V[..., None], r.dV], -1)
 
 
+def cube_position_errors(pred: GraspPrediction, cubes: torch.Tensor, geometry: GraspGeometry) -> torch.Tensor:
+    """Each cube's predicted table position's distance (m) to its true one: ``(B, 3)``."""
+    g = geometry
+    xy_true = torch.stack(
+        [(cubes[..., 0] - g.centre_x) / g.half_x, (cubes[..., 1] - g.centre_y) / g.half_y], -1
+    )
+    scale = torch.tensor([g.half_x, g.half_y], device=cubes.device, dtype=torch.float32)
+    return ((pred.xy.float() - xy_true.float()) * scale).norm(dim=-1)
+
+
 def pose_loss(pred: GraspPrediction, cubes: torch.Tensor, present: torch.Tensor, geometry: GraspGeometry):
     """Per-sample direct pose term ``(B,)`` and its parts, against the store's ``cubes`` and ``present``.
 
@@ -429,7 +439,7 @@ def pose_loss(pred: GraspPrediction, cubes: torch.Tensor, present: torch.Tensor,
         [(cubes[..., 0] - g.centre_x) / g.half_x, (cubes[..., 1] - g.centre_y) / g.half_y], -1
     )
     scale = torch.tensor([g.half_x, g.half_y], device=cubes.device, dtype=torch.float32)
-    error_m = ((pred.xy.float() - xy_true.float()) * scale).norm(dim=-1)  # (B, 3)
+    error_m = cube_position_errors(pred, cubes, geometry)  # (B, 3)
     yaw_true = yaw_of(cubes[..., 3:]).float()
     code_true = yaw_code(yaw_true)
     weight = present.float()

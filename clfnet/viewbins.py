@@ -1,0 +1,145 @@
+"""Where a second camera should help (``clfnet compare``): errors and outcomes binned by view.
+
+A second view adds most where one view sees little of the cube: a cube the arm hides in one
+camera, a cube seen partly, a far cube (fewer pixels, a flatter ray). So the target cube's
+position error on validation, and the closed loop's outcomes, are binned three ways:
+
+- ``seen``: the fraction of the cube's silhouette the worse view sees (the store's
+  ``visibility``, from the segmentation masks): under 50%, 50-90%, 90% or more;
+- ``views``: both views see 90% or more; one view sees 90% or more and the other under 50%
+  ("left occluded", "right occluded": by the arm or the frame's edge; a mono model has the
+  left view alone); the rest;
+- ``distance``: the cube's distance from the middle of the rig, in thirds of what was seen.
+
+On validation every present cube of every validation sample is one observation (the grasp head
+places all three); in the loop every held-out scene is one, described by its start: the cube
+the true cLf is smallest for, as the cameras see it before the arm moves.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+CLEAR, HIDDEN = 0.9, 0.5  # seen fractions: whole enough, mostly hidden
+SEEN_BINS = ("seen < 50%", "seen 50-90%", "seen >= 90%")
+VIEW_BINS = ("both views clear", "left occluded", "right occluded", "partly hidden")
+DISTANCE_BINS = ("near third", "middle third", "far third")
+BINS = {"seen": SEEN_BINS, "views": VIEW_BINS, "distance": DISTANCE_BINS}
+
+
+def rig_centre(dataset) -> np.ndarray:
+    """The middle of the stereo rig (world, m) of a ``DatasetConfig``."""
+    from clfnet.sim.scene import camera_poses
+
+    poses = camera_poses(dataset.sim.scene, dataset.sim.camera)
+    return np.mean([T[:3, 3] for T in poses.values()], axis=0)
+
+
+def label_bins(left, right, distance, edges=None) -> dict[str, np.ndarray]:
+    """The three bin labels of each observation (seen fractions per view, distance in m).
+    ``edges``: the distance thirds' two cuts (default: those of ``distance`` itself)."""
+    left, right, distance = (np.asarray(x, dtype=float) for x in (left, right, distance))
+    worse, better = np.minimum(left, right), np.maximum(left, right)
+    seen = np.where(worse < HIDDEN, 0, np.where(worse < CLEAR, 1, 2))
+    one = (better >= CLEAR) & (worse < HIDDEN)  # whole in one view, mostly hidden in the other
+    views = np.where(worse >= CLEAR, 0, np.where(one & (left < right), 1, np.where(one, 2, 3)))
+    if edges is None:
+        edges = np.quantile(distance, [1 / 3, 2 / 3])
+    far = np.searchsorted(edges, distance, side="right")
+    return {
+        "seen": np.array(SEEN_BINS)[seen],
+        "views": np.array(VIEW_BINS)[views],
+        "distance": np.array(DISTANCE_BINS)[far],
+    }
+
+
+@torch.no_grad()
+def validation_errors(config, checkpoint: str, batches: int | None = None):
+    """Every present cube of the validation split of ``config`` (a ``TrainConfig``) as one row: its
+    sample, cube, position error (m) of the grasp head at ``checkpoint``, seen fraction per view and
+    distance from the rig. A ``pandas.DataFrame``; ``batches`` limits the batches read."""
+    import pandas as pd
+
+    from clfnet.data.datamodule import ClfDataModule
+    from clfnet.lit.module import ClfLitModule
+    from clfnet.models.grasp import cube_position_errors
+
+    module = ClfLitModule.load_from_checkpoint(checkpoint, map_location="cpu").eval()
+    if module.hparams.head != "grasp":
+        raise ValueError(f"{checkpoint}: the {module.hparams.head} head places no cubes to bin")
+    data = config.data
+    datamodule = ClfDataModule(data)
+    centre = torch.as_tensor(rig_centre(datamodule.dataset_config), dtype=torch.float64)
+    rows = []
+    for k, batch in enumerate(datamodule.val_dataloader()):
+        if batches is not None and k >= batches:
+            break
+        batch = datamodule.on_after_batch_transfer(batch, 0)
+        _, pred = module(
+            batch["images"], batch["joints"], batch["cubes"], batch["present"], mask=batch["present"]
+        )
+        error = cube_position_errors(pred, batch["cubes"], module.geometry).numpy()  # (B, 3)
+        vis = batch["visibility"].reshape(-1, 3, 2).numpy()
+        distance = (batch["cubes"][..., :3].double() - centre).norm(dim=-1).numpy()
+        present = batch["present"].numpy()
+        for b, c in zip(*np.nonzero(present), strict=True):
+            rows.append(
+                {
+                    "sample": int(batch["index"][b]),
+                    "cube": int(c),
+                    "error_m": float(error[b, c]),
+                    "seen_left": float(vis[b, c, 0]),
+                    "seen_right": float(vis[b, c, 1]),
+                    "distance_m": float(distance[b, c]),
+                }
+            )
+    return pd.DataFrame(rows)
+
+
+def scene_views(dataset, seed: int, scenes: str, episodes: int, episode_config):
+    """The start of each of ``episodes`` closed-loop scenes (``clfnet.control.episode.draw_scenario``):
+    the cube the true cLf is smallest for, its seen fraction in each view and its distance from the
+    rig. A ``pandas.DataFrame`` indexed like the episodes."""
+    import pandas as pd
+
+    from clfnet.control.episode import draw_scenario
+    from clfnet.lyapunov import cube_clf
+    from clfnet.sim.scene import Scene
+
+    centre = rig_centre(dataset)
+    rows = []
+    with Scene(dataset.sim) as scene:
+        for index in range(episodes):
+            scenario = draw_scenario(seed, index, scenes, scene, dataset, episode_config)
+            segmentation = {name: scene.render(name)[1] for name in ("left", "right")}
+            seen = scene.visibility(segmentation, scenario.cubes, scenario.present)
+            true = cube_clf(
+                torch.as_tensor(scenario.start),
+                torch.as_tensor(scenario.cubes),
+                torch.as_tensor(scenario.present),
+                **dataset.clf_scales,
+            )
+            target = int(true.target)
+            rows.append(
+                {
+                    "index": index,
+                    "target": target,
+                    "seen_left": float(seen[target, 0]),
+                    "seen_right": float(seen[target, 1]),
+                    "distance_m": float(np.linalg.norm(scenario.cubes[target, :3] - centre)),
+                }
+            )
+    return pd.DataFrame(rows).set_index("index")
+
+
+__all__ = [
+    "BINS",
+    "DISTANCE_BINS",
+    "SEEN_BINS",
+    "VIEW_BINS",
+    "label_bins",
+    "rig_centre",
+    "scene_views",
+    "validation_errors",
+]
