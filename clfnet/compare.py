@@ -667,7 +667,8 @@ def plot(found: dict, rows: list[dict], path: Path) -> None:
                 label=name if i == 0 else None,
             )
     left.set_xticks([0.5, 3.5], list(OUTCOMES))
-    left.set_ylabel("% of held-out scenes (dots: seeds; bar: ± sd)")
+    left.set_ylabel("% of held-out scenes")
+    left.set_title("mean ± sd over seeds (dots: each seed)", fontsize=9)
     left.set_ylim(0, 105)
     left.legend(loc="lower right", fontsize=8)
     for i, key in enumerate(OUTCOMES):
@@ -692,7 +693,8 @@ def plot(found: dict, rows: list[dict], path: Path) -> None:
     right.axvline(0, color="0.5", lw=0.8)
     right.set_yticks([0, 1], list(OUTCOMES))
     right.set_ylim(-0.5, 1.5)
-    right.set_xlabel(f"{names[0]} - {names[1]}, points (95% CI; grey: undetectable)")
+    right.set_xlabel(f"{names[0]} - {names[1]} (points)")
+    right.set_title("paired difference, 95% CI (grey: not detectable)", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -86,13 +86,20 @@ def test_compare_pairs_the_modes_resumes_after_an_interruption_and_reuses_finish
     assert {"seen_left", "seen_right", "distance_m", "views", "reached"} <= set(paired.columns)
 
     report = (out / "report.md").read_text()
+    for metric in (
+        "| val/mse_dV |",
+        "| reach_rate |",
+        "| train_s |",
+        "| inference_hz |",
+        "| unreached_estimate |",
+    ):
+        assert metric in report
+    assert all(r["val/mse_dV"] is not None and r["inference_hz"] > 0 for r in rows)
+    assert all(r["shadow_cosine_mean"] is not None for r in rows)  # the learned models' shadow diagnostics
     assert "## stereo minus mono, scene by scene" in report and "| reached |" in report
     assert "## Where a second view should help" in report and "| views | both views clear |" in report
     answer = result.stdout.strip().splitlines()[-1]
-    assert (
-        answer.startswith("stereo against mono: no difference in reach larger than")
-        or " reach against mono by " in answer
-    )
+    assert answer.startswith("stereo against mono: no") or " reach against mono by " in answer
     assert (out / "compare.png").stat().st_size > 0
 
     client = MlflowClient(f"sqlite:///{tmp_path}/runs/mlflow.db")
@@ -105,7 +112,11 @@ def test_compare_pairs_the_modes_resumes_after_an_interruption_and_reuses_finish
     assert len(set(children)) == 4  # two trainings, two evaluations
     table = client.load_table(parent.info.experiment_id, PAIRED_TABLE, run_ids=[parent.info.run_id])
     assert len(table) == 12 and set(table.variant) == {"grasp-stereo", "grasp-mono"}
-    assert "paired/reached_difference" in parent.data.metrics and parent.data.tags["clfnet.answer"] == answer
+    assert (
+        "grasp-stereo/val_mse_dV" in parent.data.metrics
+        and "paired/reached_difference" in parent.data.metrics
+        and parent.data.tags["clfnet.answer"] == answer
+    )
     for r in rows:  # the two modes differ in data.mode alone
         assert len(client.get_metric_history(r["run_id"], "val/mse_dV")) == 1
     stereo, mono = (client.get_run(r["run_id"]).data.params for r in rows)
@@ -114,7 +125,8 @@ def test_compare_pairs_the_modes_resumes_after_an_interruption_and_reuses_finish
     again = clfnet(*command, timeout=600)  # everything done: reported, nothing trained or driven
     assert again.returncode == 0, again.stderr
     assert "every training and episode is done" in again.stderr
-    assert [r["run_id"] for r in json.loads((out / "rows.json").read_text())] == [r["run_id"] for r in rows]
+    rerun = json.loads((out / "rows.json").read_text())
+    assert [(r["run_id"], r["reach_rate"]) for r in rerun] == [(r["run_id"], r["reach_rate"]) for r in rows]
     assert all(len(client.get_metric_history(r["run_id"], "val/mse_dV")) == 1 for r in rows)
 
 
@@ -176,3 +188,60 @@ def test_evaluations_of_other_scenes_are_not_paired():
     episodes["b", 0] = [{"index": 1}]
     with pytest.raises(ValueError, match="different episodes"):
         check_pairing(rows, episodes)
+
+
+def test_compare_reports_mean_and_spread_over_seeds(tmp_path):
+    from clfnet.compare import write_report
+    from clfnet.tracking import Tracking
+
+    tracking = Tracking(f"sqlite:///{tmp_path}/mlflow.db")
+    rows = []
+    for seed, (mse, reach) in enumerate([(1.0, 0.25), (3.0, 0.75)]):
+        run = tracking.start("test-compare", f"seed{seed}")
+        row = {
+            "variant": "grasp-stereo",
+            "label": "stereo",
+            "scene_seed": 0,
+            "scenes": "heldout",
+            "head": "grasp",
+            "mode": "stereo",
+            "seed": seed,
+            "run_id": run,
+            "train_s": 10.0 + seed,
+            "inference_hz": 50.0,
+            "loop_hz": 20.0,
+            "reach_rate": reach,
+            # why the unreached episodes failed, counted (clfnet.control.episode.failure_class)
+            **{f"unreached_{c}": 0 for c in ("approach", "wrong_cube", "stopped_short")},
+            "unreached_estimate": 2 + 2 * seed,
+        }
+        rows.append(
+            {
+                **{
+                    k: None
+                    for k in (
+                        "val/mse_V",
+                        "val/cosine",
+                        "val/descent_fraction",
+                        "val/position_error_m",
+                        "grasp_rate",
+                        "V_decrease_fraction",
+                        "shadow_cosine_mean",
+                        "shadow_target_error_median_m",
+                    )
+                },
+                **row,
+                "val/mse_dV": mse,
+            }
+        )
+    (tmp_path / "report").mkdir()
+    episodes = {("grasp-stereo", seed): [] for seed in (0, 1)}
+    out = tmp_path / "report"
+    result = write_report(rows, episodes, None, out, tracking, "test-compare", ["a.yaml"], ["data.mode"], 5)
+    lines = result["report"].splitlines()
+    assert "| val/mse_dV | 2 ± 1.4 |" in lines  # mean 2, sample standard deviation sqrt(2)
+    assert "| reach_rate | 0.5 ± 0.35 |" in lines and "| val/cosine | - |" in lines
+    assert "| unreached_estimate | 3 ± 1.4 |" in lines
+    metrics = tracking.client.get_run(result["mlflow_parent_run_id"]).data.metrics
+    assert metrics["grasp-stereo/val_mse_dV"] == 2.0 and metrics["grasp-stereo/reach_rate"] == 0.5
+    assert result["paired"] == {} and result["answer"] is None  # one variant: nothing to pair
