@@ -155,6 +155,7 @@ def seconds_per_batch(cfg, batches: int = 3):
     import tempfile
 
     import lightning.pytorch as pl
+    import torch
 
     from clfnet.data.datamodule import ClfDataModule
     from clfnet.lit.run import build_module
@@ -168,8 +169,6 @@ def seconds_per_batch(cfg, batches: int = 3):
 
         def on_train_batch_end(self, *args):
             self.seconds.append(time.perf_counter() - self.start)
-
-    import torch
 
     datamodule = ClfDataModule(cfg.data)
     module = build_module(cfg, datamodule)
@@ -221,14 +220,14 @@ def _duration(seconds: float) -> str:
     return f"{minutes // 60} h {minutes % 60:02d} min" if minutes >= 60 else f"{max(minutes, 1)} min"
 
 
-def estimate(jobs, episodes: int, episode, dataset, out: Path, workers: int) -> tuple[float, str]:
+def estimate(jobs, episodes: int, episode, dataset, out: Path, workers: int) -> str:
     """How long the trainings and episodes still to do will take, from the configs' epoch counts
     and step rates timed now (``seconds_per_batch``, ``seconds_per_episode``); finished trainings
     and logged episodes cost nothing. ``jobs``: ``(variant, seed, cfg)``."""
     from clfnet.data import store as store_mod
     from clfnet.lit.checkpoints import choose_run_dir, read_record
 
-    total, parts, measured = 0.0, [], {}
+    total, parts, measured = 0.0, [], {}  # measured: variant name -> (epoch s, episode s)
     trainings = driven = 0
     for variant, seed, cfg in jobs:
         log = out / f"{variant.name}-seed{seed}" / "episodes.jsonl"
@@ -247,9 +246,8 @@ def estimate(jobs, episodes: int, episode, dataset, out: Path, workers: int) -> 
                 if cfg.trainer.limit_train_batches is not None:
                     train_batches = min(train_batches, int(cfg.trainer.limit_train_batches))
                 val_batches = math.ceil(len(datamodule.val_indices) / cfg.data.batch_size)
-                epoch = batch * (
-                    train_batches + val_batches / 3
-                )  # a validation batch: a forward pass, a third
+                # A validation batch is a forward pass: about a third of a training step.
+                epoch = batch * (train_batches + val_batches / 3)
             total += epoch * cfg.trainer.max_epochs
             trainings += 1
         if per_episode is None:
@@ -260,13 +258,12 @@ def estimate(jobs, episodes: int, episode, dataset, out: Path, workers: int) -> 
     for name, (epoch, per_episode) in measured.items():
         epoch = "" if epoch is None else f"an epoch {_duration(epoch)}, "
         parts.append(f"{name}: {epoch}an episode at most {per_episode:.1f} s")
-    text = (
+    if not (trainings or driven):
+        return "compare: every training and episode is done: reporting"
+    return (
         f"compare: {trainings} training(s) and {driven} episode(s) to run, about {_duration(total)} at most"
-        + (f" ({'; '.join(parts)})" if parts else "")
-        if trainings or driven
-        else "compare: every training and episode is done: reporting"
+        f" ({'; '.join(parts)})"
     )
-    return total, text
 
 
 def compare(
@@ -304,8 +301,7 @@ def compare(
     tracking = Tracking(resolve_tracking_uri(tracking_uri or base.run.tracking_uri, base.run.root))
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    _, text = estimate(jobs, episodes, episode, dataset, out, workers)
-    say(text)
+    say(estimate(jobs, episodes, episode, dataset, out, workers))
     rows, episodes_of = [], {}
     for n, (variant, seed, cfg) in enumerate(jobs, 1):
         if resolve_tracking_uri(cfg.run.tracking_uri, cfg.run.root) != tracking.uri:
