@@ -376,6 +376,21 @@ def detectable_difference(pairs: int, discordant: float, alpha: float = 0.05, po
     return float(optimize.brentq(gap, 1e-9, math.sqrt(psi)))
 
 
+def mean_interval(values, confidence: float = 0.95, seed: int = 0) -> tuple[float, float, float]:
+    """The mean of ``values`` and its BCa bootstrap interval (``scipy.stats.bootstrap``); where
+    every value is alike (all 0, say) there is nothing to resample and the interval is the mean."""
+    from scipy import stats
+
+    values = np.asarray(values, dtype=float)
+    mean = float(values.mean())
+    if np.ptp(values) == 0:
+        return mean, mean, mean
+    found = stats.bootstrap(
+        (values,), np.mean, confidence_level=confidence, method="BCa", rng=np.random.default_rng(seed)
+    )
+    return mean, float(found.confidence_interval.low), float(found.confidence_interval.high)
+
+
 def paired_difference(a, b, confidence: float = 0.95, power: float = 0.8, seed: int = 0) -> dict:
     """Two variants' outcomes (True where the episode reached, say) in the same scenes with the same
     training seeds, as ``(seeds, scenes)`` arrays: each one's rate and its spread over seeds; the
@@ -383,7 +398,6 @@ def paired_difference(a, b, confidence: float = 0.95, power: float = 0.8, seed: 
     BCa, of each scene's difference averaged over the seeds); the exact McNemar test on the
     discordant scene x seed pairs (:func:`~clfnet.control.evaluate.mcnemar_p`); and the smallest difference this
     many pairs could detect at the discordance seen (:func:`detectable_difference`)."""
-    from scipy import stats
 
     from clfnet.control.evaluate import mcnemar_p
 
@@ -393,14 +407,7 @@ def paired_difference(a, b, confidence: float = 0.95, power: float = 0.8, seed: 
             f"paired outcomes must be two (seeds, scenes) arrays of one shape, got {a.shape}, {b.shape}"
         )
     per_scene = (a.astype(float) - b.astype(float)).mean(axis=0)
-    difference = float(per_scene.mean())
-    if np.ptp(per_scene) == 0:  # every scene differs alike (by 0, say): nothing to resample
-        low = high = difference
-    else:
-        found = stats.bootstrap(
-            (per_scene,), np.mean, confidence_level=confidence, method="BCa", rng=np.random.default_rng(seed)
-        )
-        low, high = float(found.confidence_interval.low), float(found.confidence_interval.high)
+    difference, low, high = mean_interval(per_scene, confidence, seed)
     only_a, only_b = int((a & ~b).sum()), int((~a & b).sum())
     p = mcnemar_p(only_a, only_b)
     rates_a, rates_b = a.mean(axis=1), b.mean(axis=1)
@@ -454,18 +461,6 @@ def paired_variants(rows: list[dict], episodes_of: dict) -> dict:
     }
 
 
-def _mean_interval(values, seed: int = 0) -> tuple[float, float, float]:
-    """Mean and BCa bootstrap 95% interval (``scipy.stats.bootstrap``) of paired differences."""
-    from scipy import stats
-
-    values = np.asarray(values, dtype=float)
-    mean = float(values.mean())
-    if len(values) < 3 or np.ptp(values) == 0:
-        return mean, mean, mean
-    found = stats.bootstrap((values,), np.mean, method="BCa", rng=np.random.default_rng(seed))
-    return mean, float(found.confidence_interval.low), float(found.confidence_interval.high)
-
-
 def _in_order(kind: str, labels) -> list[str]:
     from clfnet.viewbins import BINS
 
@@ -496,9 +491,12 @@ def where(jobs, rows: list[dict], episodes_of: dict, out: Path, dataset, episode
     for kind, labels in bins.items():
         for label in _in_order(kind, labels):
             part = per_cube[labels == label]
-            mean, low, high = (
-                _mean_interval(part[names[0]] - part[names[1]]) if len(names) == 2 else (math.nan,) * 3
-            )
+            if len(names) != 2:
+                mean = low = high = math.nan
+            elif len(part) < 3:  # too few cubes to resample: the interval is the mean
+                mean = low = high = float((part[names[0]] - part[names[1]]).mean())
+            else:
+                mean, low, high = mean_interval(part[names[0]] - part[names[1]])
             validation.append(
                 {"bins": kind, "bin": label, "cubes": len(part), **{n: float(part[n].mean()) for n in names}}
                 | {"difference": mean, "low": low, "high": high}
