@@ -6,8 +6,10 @@ a forkserver imports them once and forks a child per command: the child changes 
 ``env`` as its whole environment, writes its stdout and stderr to files (at the descriptor level,
 so a library's warning lands there too) and exits with what ``clfnet.cli.main`` returned, as
 ``python -m clfnet`` does. A traceback is printed on its stderr with exit code 1, as in a real
-process. The tests that stop a command with a signal, or time a real start, keep their own
-``subprocess`` calls.
+process. ``start`` gives the running child, to stop with a signal: its handlers are Python's
+defaults, as in a fresh process. The tests that time a real start, and one signal test per
+command (tests/test_concurrency.py, tests/test_dataset.py), keep real ``python -m clfnet`` processes;
+so do the commands that start copies of themselves by their command line (Lightning's DDP).
 """
 
 from __future__ import annotations
@@ -46,7 +48,9 @@ def warm() -> None:
     child.join()
 
 
-def _main(argv: list[str], cwd: str, env: dict[str, str], out: str, err: str) -> None:
+def _main(argv: list[str], cwd: str, env: dict[str, str], out: str, err: str, session: bool) -> None:
+    if session:
+        os.setsid()
     os.chdir(cwd)
     os.environ.clear()
     os.environ.update(env)
@@ -64,20 +68,63 @@ def _main(argv: list[str], cwd: str, env: dict[str, str], out: str, err: str) ->
     sys.exit(code)
 
 
+class Forked:
+    """A forked ``clfnet`` command while it runs, with the part of ``subprocess.Popen`` the tests use:
+    ``pid``, ``poll``, ``send_signal``, ``wait``, ``communicate`` (stdout and stderr, text) and
+    ``returncode``."""
+
+    def __init__(self, argv: list[str], cwd, env, session: bool):
+        self.args = ["clfnet", *argv]
+        self._folder = tempfile.TemporaryDirectory(prefix="clfnet-cli-")
+        self._out = os.path.join(self._folder.name, "stdout")
+        self._err = os.path.join(self._folder.name, "stderr")
+        self._child = _forkserver().Process(
+            target=_main, args=(argv, str(cwd or os.getcwd()), env, self._out, self._err, session)
+        )
+        self._child.start()
+        self.pid = self._child.pid
+
+    @property
+    def returncode(self) -> int | None:
+        return self._child.exitcode
+
+    def poll(self) -> int | None:
+        return self._child.exitcode
+
+    def send_signal(self, sig: int) -> None:
+        if self._child.exitcode is None:
+            os.kill(self.pid, sig)
+
+    def wait(self, timeout: float | None = None) -> int:
+        self._child.join(timeout)
+        if self._child.exitcode is None:
+            raise subprocess.TimeoutExpired(self.args, timeout)
+        return self._child.exitcode
+
+    def kill(self) -> None:
+        self._child.kill()
+        self._child.join()
+
+    def communicate(self, timeout: float | None = None) -> tuple[str, str]:
+        try:
+            self.wait(timeout)
+        except subprocess.TimeoutExpired:
+            self.kill()
+            raise
+        with open(self._out) as stdout, open(self._err) as stderr:
+            streams = stdout.read(), stderr.read()
+        self._folder.cleanup()
+        return streams
+
+
+def start(*args: str, cwd=None, env=None, new_session: bool = False) -> Forked:
+    """Starts ``clfnet *args`` in a forked child and returns at once (``new_session``: in a process
+    group of its own, as ``subprocess.Popen(start_new_session=True)``)."""
+    return Forked([str(a) for a in args], cwd, dict(os.environ if env is None else env), new_session)
+
+
 def clfnet(*args: str, cwd=None, env=None, timeout: float = 300) -> subprocess.CompletedProcess:
     """Runs ``clfnet *args`` in a forked child; its exit code, stdout and stderr (text)."""
-    argv = [str(a) for a in args]
-    env = dict(os.environ if env is None else env)
-    with tempfile.TemporaryDirectory(prefix="clfnet-cli-") as folder:
-        out, err = os.path.join(folder, "stdout"), os.path.join(folder, "stderr")
-        child = _forkserver().Process(target=_main, args=(argv, str(cwd or os.getcwd()), env, out, err))
-        child.start()
-        child.join(timeout)
-        if child.exitcode is None:
-            child.kill()
-            child.join()
-            raise subprocess.TimeoutExpired(["clfnet", *argv], timeout)
-        with open(out) as stdout, open(err) as stderr:
-            return subprocess.CompletedProcess(
-                ["clfnet", *argv], child.exitcode, stdout.read(), stderr.read()
-            )
+    child = start(*args, cwd=cwd, env=env)
+    stdout, stderr = child.communicate(timeout)
+    return subprocess.CompletedProcess(child.args, child.returncode, stdout, stderr)

@@ -8,14 +8,12 @@ import dataclasses
 import json
 import re
 import signal
-import subprocess
-import sys
 import time
 
 import pandas as pd
 import pytest
 import yaml
-from cli import clfnet
+from cli import clfnet, start
 from conftest import tiny_train_config
 from mlflow import MlflowClient
 
@@ -46,12 +44,7 @@ def test_compare_pairs_the_modes_resumes_after_an_interruption_and_reuses_finish
     fit_run = re.search(r"MLflow run id (\w+)", fitted.stdout + fitted.stderr).group(1)
 
     # Interrupted between the two trainings: while the stereo model drives its scenes.
-    first = subprocess.Popen(
-        [sys.executable, "-m", "clfnet", *map(str, command)],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
+    first = start(*command)  # forked (tests/cli.py)
     log = out / "grasp-stereo-seed0" / "episodes.jsonl"
     deadline = time.time() + 300
     while not (log.is_file() and len(log.read_text().splitlines()) >= 2) and first.poll() is None:

@@ -1,12 +1,10 @@
 import json
 import math
 import shutil
-import subprocess
-import sys
 
 import numpy as np
 import pytest
-from cli import clfnet
+from cli import clfnet, start
 
 from clfnet.control.controllers import LearnedController, OracleController
 from clfnet.control.episode import EpisodeConfig, Scenario, draw_scenario, run_episode
@@ -360,14 +358,12 @@ def test_an_evaluation_killed_mid_run_resumes_to_the_same_episodes(tmp_path):
     import signal
     import time
 
-    def command(out):
+    def command(out):  # forked (tests/cli.py)
         args = "evaluate --controller oracle --episodes 4 --record 0 --no-mlflow --quiet --set time_limit=1.0"
-        return [sys.executable, "-m", "clfnet", *args.split(), "--out", str(out)]
+        return [*args.split(), "--out", out]
 
-    subprocess.run(command(tmp_path / "whole"), check=True, capture_output=True, timeout=300)
-    proc = subprocess.Popen(
-        command(tmp_path / "killed"), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
-    )
+    assert clfnet(*command(tmp_path / "whole")).returncode == 0
+    proc = start(*command(tmp_path / "killed"))
 
     def log(out):  # --out holds one folder per controller
         return next(out.glob("*/episodes.jsonl"), None)
@@ -383,7 +379,7 @@ def test_an_evaluation_killed_mid_run_resumes_to_the_same_episodes(tmp_path):
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait(timeout=30)
     assert 3 <= len(lines(tmp_path / "killed")) < 5, "the kill should land part-way"
-    subprocess.run(command(tmp_path / "killed"), check=True, capture_output=True, timeout=300)
+    assert clfnet(*command(tmp_path / "killed")).returncode == 0
     assert _rows(log(tmp_path / "killed").parent) == _rows(log(tmp_path / "whole").parent)
 
 

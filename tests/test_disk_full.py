@@ -4,9 +4,9 @@ line, keep what they finished, and resume to the result of a run that had room."
 import json
 import shutil
 import subprocess
-import sys
 
 import pytest
+from cli import clfnet
 from test_dataset import assert_same_store, generate_command
 
 from clfnet.data import store as store_mod
@@ -40,7 +40,7 @@ def test_generation_on_a_full_disk_keeps_its_blocks_and_resumes(small_disk, tiny
     config.write_text("block_size: 4\n")
     cmd = generate_command(small_disk / "data.zarr", tiny_config, "--config", str(config), "--workers", "2")
     cmd[cmd.index("--samples") + 1] = "64"  # about 1.2 MB: twice the disk
-    full = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    full = clfnet(*cmd[3:])  # forked (tests/cli.py)
     line = one_error_line(full, "generate")
     assert "No space left on device" in line and "rerun the same command" in line
     group = store_mod.open_store(small_disk / "data.zarr", check_chunks=False)
@@ -50,10 +50,10 @@ def test_generation_on_a_full_disk_keeps_its_blocks_and_resumes(small_disk, tiny
     moved = tmp_path / "data.zarr"
     shutil.copytree(small_disk / "data.zarr", moved)
     cmd[cmd.index("--out") + 1] = str(moved)
-    assert subprocess.run(cmd, capture_output=True, timeout=300).returncode == 0
+    assert clfnet(*cmd[3:]).returncode == 0
     reference = tmp_path / "reference.zarr"
     cmd[cmd.index("--out") + 1] = str(reference)
-    assert subprocess.run(cmd, capture_output=True, timeout=300).returncode == 0
+    assert clfnet(*cmd[3:]).returncode == 0
     assert_same_store(moved, reference)
 
 
@@ -61,9 +61,8 @@ def test_generation_on_a_full_disk_keeps_its_blocks_and_resumes(small_disk, tiny
 def test_an_evaluation_on_a_full_disk_keeps_its_episodes_and_resumes(small_disk, tmp_path):
     args = "evaluate --controller oracle --episodes 12 --record 0 --no-mlflow --quiet --set time_limit=1.0"
 
-    def evaluate(out):
-        command = [sys.executable, "-m", "clfnet", *args.split(), "--out", str(out)]
-        return subprocess.run(command, capture_output=True, text=True, timeout=600)
+    def evaluate(out):  # forked (tests/cli.py)
+        return clfnet(*args.split(), "--out", out, timeout=600)
 
     assert "No space left on device" in one_error_line(evaluate(small_disk), "evaluate")
     (log,) = small_disk.glob("*/episodes.jsonl")

@@ -15,6 +15,7 @@ import optuna
 import pytest
 from browser import free_port
 from cli import clfnet as forked
+from cli import start
 from mlflow import MlflowClient
 from optuna.trial import TrialState
 from test_sweep import write_sweep
@@ -51,7 +52,7 @@ def test_two_workers_share_one_postgresql_study_through_a_server_restart_and_a_r
         tmp_path,
         tiny_store,
         trials=4,
-        max_epochs=8,
+        max_epochs=4,
         pruner="median",
         pruner_startup_trials=100,
         heartbeat_interval=1,
@@ -59,12 +60,7 @@ def test_two_workers_share_one_postgresql_study_through_a_server_restart_and_a_r
     )
     sweep = ["sweep", "--config", str(path), "--storage", pg_database]
     storage_of(pg_database)  # Optuna's tables, made once here
-    workers = subprocess.Popen(
-        [sys.executable, "-m", "clfnet", *sweep, "--workers", "2"],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
+    workers = start(*sweep, "--workers", "2")  # forked (tests/cli.py); its workers are spawned
 
     def running():
         try:
@@ -114,10 +110,9 @@ def test_a_killed_worker_s_trial_is_failed_after_the_grace_period_and_run_again(
     path = write_sweep(
         tmp_path, tiny_store, trials=4, max_epochs=3, pruner="none", heartbeat_interval=1, grace_period=4
     )
-    command = [sys.executable, "-m", "clfnet", "sweep", "--config", str(path), "--storage", pg_database]
 
-    def start():
-        return subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    def worker():  # forked (tests/cli.py)
+        return start("sweep", "--config", path, "--storage", pg_database)
 
     def running(pid):
         try:
@@ -140,9 +135,9 @@ def test_a_killed_worker_s_trial_is_failed_after_the_grace_period_and_run_again(
         raise AssertionError(f"no {what} within {seconds} s")
 
     storage_of(pg_database)  # Optuna's tables, made once here: no one races to make them
-    survivor = start()
+    survivor = worker()
     wait_for(lambda: running(survivor.pid), 180, "trial of the first worker")  # the study exists
-    victim = start()
+    victim = worker()
     lost = wait_for(lambda: running(victim.pid), 180, "trial of the second worker")[0]
     victim.send_signal(signal.SIGKILL)
     killed = time.time()

@@ -6,13 +6,13 @@ import json
 import os
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import pytest
 import yaml
 from cli import clfnet as forked
+from cli import start
 from conftest import tiny_train_config
 
 from clfnet.lit.checkpoints import run_checkpoint_dir
@@ -76,7 +76,7 @@ def test_an_interrupted_fit_resumes_where_it_stopped(tiny_store, tmp_path):
     from mlflow.tracking import MlflowClient
 
     root = tmp_path / "runs"
-    epochs, steps_per_epoch = 20, 7  # batch 1 over the 7 training samples: most of the time is training
+    epochs, steps_per_epoch = 10, 7  # batch 1 over the 7 training samples
     config = write_config(
         tiny_train_config(
             tiny_store, root, data={"batch_size": 1}, trainer={"max_epochs": epochs, "limit_val_batches": 1}
@@ -89,13 +89,7 @@ def test_an_interrupted_fit_resumes_where_it_stopped(tiny_store, tmp_path):
     steps = []
     for how in (signal.SIGINT, signal.SIGTERM):
         for attempt in range(5):  # a stop can land between two epochs (more often on a loaded machine)
-            proc = subprocess.Popen(
-                [sys.executable, "-m", "clfnet", "fit", "--config", config],
-                env=env,
-                stdout=subprocess.PIPE,
-                stderr=subprocess.PIPE,
-                text=True,
-            )
+            proc = start("fit", "--config", config, env=env)  # forked (tests/cli.py)
             before = (run_dir / "last.ckpt").stat().st_mtime if (run_dir / "last.ckpt").is_file() else 0
             deadline = time.time() + 240
             while proc.poll() is None and time.time() < deadline:

@@ -1,8 +1,6 @@
 import json
 import os
 import signal
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -10,7 +8,7 @@ import numpy as np
 import optuna
 import pytest
 import yaml
-from cli import clfnet
+from cli import clfnet, start
 from conftest import tiny_train_config
 from mlflow import MlflowClient
 from optuna.trial import TrialState
@@ -157,8 +155,7 @@ def test_the_closed_loop_objective_drives_the_scenes_of_the_closed_loop_report(t
 
 def test_a_kill_of_the_sweep_stops_its_workers_too(tiny_store, tmp_path):
     path = write_sweep(tmp_path, tiny_store, trials=4, max_epochs=50, pruner="none")
-    command = [sys.executable, "-m", "clfnet", "sweep", "--config", str(path), "--workers", "2"]
-    parent = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    parent = start("sweep", "--config", path, "--workers", "2")  # forked (tests/cli.py)
     deadline, workers = time.time() + 180, set()
     while len(workers) < 2 and time.time() < deadline:
         time.sleep(0.5)
@@ -167,7 +164,7 @@ def test_a_kill_of_the_sweep_stops_its_workers_too(tiny_store, tmp_path):
             workers = {
                 int(t.user_attrs["worker"].rpartition(":")[2]) for t in trials if "worker" in t.user_attrs
             }
-    assert len(workers) == 2, parent.stderr.read() if parent.poll() is not None else "no two workers"
+    assert len(workers) == 2, parent.communicate()[1] if parent.poll() is not None else "no two workers"
     parent.send_signal(signal.SIGTERM)  # the parent alone, as `kill PID` does
     parent.communicate(timeout=60)
 

@@ -16,6 +16,7 @@ import yaml
 from browser import Server as UIServer
 from browser import free_port
 from cli import clfnet as forked
+from cli import start
 from conftest import tiny_train_config
 from mlflow.tracking import MlflowClient
 from test_sweep import write_sweep
@@ -139,15 +140,14 @@ def test_training_survives_the_tracking_server_dying_and_resumes_in_the_same_run
 ):
     from mlflow.tracking import MlflowClient
 
-    epochs = 10  # the lost server is noticed at the next epoch's metrics (2 quick retries)
+    epochs = 5  # the lost server is noticed at the next epoch's metrics (2 quick retries)
     config = tmp_path / "fit.yaml"
     config.write_text(
         yaml.safe_dump(tiny_train_config(tiny_store, tmp_path / "runs", trainer={"max_epochs": epochs}))
     )
     run_dir = run_checkpoint_dir(load_config(config))
     env = {**os.environ, "MLFLOW_TRACKING_URI": server.uri}
-    command = [sys.executable, "-m", "clfnet", "fit", "--config", str(config)]
-    fit = subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    fit = start("fit", "--config", config, env=env)  # forked (tests/cli.py)
     deadline = time.time() + 240
     while not (run_dir / "last.ckpt").is_file() and fit.poll() is None and time.time() < deadline:
         time.sleep(0.05)
@@ -167,7 +167,7 @@ def test_training_survives_the_tracking_server_dying_and_resumes_in_the_same_run
     )
 
     server.start()
-    resumed = subprocess.run(command, env=env, capture_output=True, text=True, timeout=600)
+    resumed = forked("fit", "--config", config, env=env, timeout=600)
     assert resumed.returncode == 0, resumed.stderr[-3000:]
     record = json.loads((run_dir / "run.json").read_text())
     assert record["mlflow_run_id"] == run_id and record["finished"]["epochs"] == epochs

@@ -210,37 +210,34 @@ def test_fit_tracks_metrics_params_per_sample_tables_and_resumes(tiny_store, tmp
 
 @pytest.mark.slow
 def test_ddp_two_processes_log_each_validation_sample_once(tiny_store, tmp_path):
+    """A fresh run under DDP beside a finished one-process run of the same name: both ranks write
+    the one new folder that rank 0 chose, and each validation sample is logged once."""
     import yaml
 
-    cfg = tiny_train_config(tiny_store, tmp_path, trainer={"max_epochs": 1, "devices": 2, "strategy": "ddp"})
+    cfg = tiny_train_config(tiny_store, tmp_path, trainer={"max_epochs": 1}, run={"name": "ddp"})
     path = tmp_path / "ddp.yaml"
     path.write_text(yaml.safe_dump(cfg))
     env = {**os.environ, "MLFLOW_TRACKING_URI": ""}
+    assert clfnet("fit", "--config", path, env=env).returncode == 0  # forked: the run to start beside
+    # A real process: Lightning starts the second rank by this process's command line.
+    ddp = ["--set", "trainer.devices=2", "--set", "trainer.strategy=ddp", "--fresh"]
     result = subprocess.run(
-        [sys.executable, "-m", "clfnet", "fit", "--config", str(path)],
+        [sys.executable, "-m", "clfnet", "fit", "--config", str(path), *ddp],
         capture_output=True,
         text=True,
         timeout=600,
         env=env,
     )
     assert result.returncode == 0, result.stderr[-3000:]
+    first, second = sorted((tmp_path / "checkpoints").iterdir())  # and no third
+    assert second.name == f"{first.name}-r2" and (second / "last.ckpt").is_file()
+    assert "finished" in json.loads((second / "run.json").read_text())
     run_id = next(line.split()[-1] for line in result.stdout.splitlines() if "MLflow run id" in line)
+    assert json.loads((second / "run.json").read_text())["mlflow_run_id"] == run_id
     client = mlflow_client(tmp_path)
     assert client.get_run(run_id).data.params["world_size"] == "2"
     table = per_sample_table(client, run_id, 0)
     assert sorted(table["index"]) == list(range(7, 12))  # 5 samples over 2 ranks: one was repeated
-    # A fresh run under DDP: both ranks write the one new folder that rank 0 chose.
-    fresh = subprocess.run(
-        [sys.executable, "-m", "clfnet", "fit", "--config", str(path), "--fresh"],
-        capture_output=True,
-        text=True,
-        timeout=600,
-        env=env,
-    )
-    assert fresh.returncode == 0, fresh.stderr[-3000:]
-    first, second = sorted((tmp_path / "checkpoints").iterdir())  # and no third
-    assert second.name == f"{first.name}-r2" and (second / "last.ckpt").is_file()
-    assert "finished" in json.loads((second / "run.json").read_text())
 
 
 def run_fit(cfg, tmp_path, env=None, timeout=120):
