@@ -9,6 +9,18 @@ import numpy as np
 import pytest
 import torch
 
+# Temporary files in memory where there is room (a tmpfs such as /dev/shm with 8 GiB free): every
+# fit writes 187 MB checkpoints (0.48 s each to this machine's disk, 0.07 s to its tmpfs) and every
+# MLflow SQLite commit waits for its fsync (0.84 ms against 0.02). TMPDIR, when set, is the user's.
+RAM_DISK, RAM_DISK_FREE = "/dev/shm", 8 << 30
+if (
+    "TMPDIR" not in os.environ
+    and os.access(RAM_DISK, os.W_OK)
+    and shutil.disk_usage(RAM_DISK).free >= RAM_DISK_FREE
+):
+    os.environ["TMPDIR"] = RAM_DISK  # pytest's tmp_path, and the temporary files of every command started
+    tempfile.tempdir = None  # gettempdir() was already called (pytest's capture) and cached /tmp
+
 # A test run started in the background of a non-interactive shell inherits SIGINT ignored, and so
 # would every process it starts (an ignored signal stays ignored across exec): the tests that stop
 # a real process with Ctrl-C need it delivered.
