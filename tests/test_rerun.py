@@ -156,8 +156,9 @@ def test_overfit_trains_anew_every_time(tiny_store, tmp_path):
 
 
 def test_make_demo_trains_every_time(tmp_path):
-    """The whole demo once; then a second ``make demo`` starts a new training run in a fresh
-    folder (instead of reporting the first as finished) and is stopped there."""
+    """The whole demo once; then a second ``make demo`` starts afresh: it removes the first demo's
+    folder (its finished run, MLflow store and evaluation) before anything else, so its fit cannot
+    find the first run finished. It is stopped once the folder is gone and its new data begun."""
     demo = tmp_path / "demo"
     make = [
         "make",
@@ -174,23 +175,18 @@ def test_make_demo_trains_every_time(tmp_path):
     assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-2000:]
     assert "has finished" not in result.stdout
     (state,) = (demo / "checkpoints").glob("*/run.json")
-    first = json.loads(state.read_text())
-    assert first["finished"]["epochs"] == 3
+    assert json.loads(state.read_text())["finished"]["epochs"] == 3
     assert (demo / "mlflow.db").is_file() and (demo / "evaluate").is_dir()
+    (demo / "data.zarr" / "zarr.json").unlink()  # the first demo's data: a new one has it again
 
     again = subprocess.Popen(
         make, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env, start_new_session=True
     )
-    deadline, second = time.time() + 300, None
-    while second is None and again.poll() is None and time.time() < deadline:
-        found = list((demo / "checkpoints").glob("*/run.json")) if (demo / "checkpoints").is_dir() else []
-        records = [json.loads(p.read_text()) for p in found if p.stat().st_size]
-        second = next(
-            (r for r in records if r.get("mlflow_run_id") not in (None, first["mlflow_run_id"])), None
-        )
-        time.sleep(0.2)
+    deadline = time.time() + 300
+    while not (demo / "data.zarr" / "zarr.json").is_file() and again.poll() is None:
+        assert time.time() < deadline, "the second demo made no new data in 5 minutes"
+        time.sleep(0.1)
     os.killpg(again.pid, signal.SIGTERM)
     output = again.communicate(timeout=60)[0].decode()
-    assert second is not None, output[-2000:]
-    assert "finished" not in second and "has finished" not in output
-    assert not (demo / "evaluate").exists()  # the first demo's results went with its folder
+    assert not state.exists() and not (demo / "checkpoints").exists(), output[-2000:]
+    assert not (demo / "mlflow.db").exists() and not (demo / "evaluate").exists()
