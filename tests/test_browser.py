@@ -5,7 +5,6 @@ command, and (issue 26) the run's datasets, its registered model and an evaluati
 
 import pytest
 from browser import BIN, CHROMIUM, Browser, Server, mlflow_ui
-from conftest import tiny_train_config
 
 pytestmark = [
     pytest.mark.slow,
@@ -20,17 +19,16 @@ def browser():
     b.close()
 
 
-def test_the_mlflow_ui_shows_a_fit_s_report_and_tables(browser, tiny_store, tmp_path):
+def test_the_mlflow_ui_shows_a_fit_s_report_and_tables(browser, tiny_checkpoint, tmp_path):
+    import shutil
+
     from mlflow import MlflowClient
 
-    from clfnet.lit.config import load_config
-    from clfnet.lit.run import fit
-
+    # The session's tiny fit, and nothing else: fit logs the report itself. A copy of its store
+    # (its artifacts stay where they are, read only), as the evaluation below logs into it.
     db = tmp_path / "mlflow.db"
-    cfg = tiny_train_config(
-        tiny_store, tmp_path / "runs", trainer={"max_epochs": 3}, run={"tracking_uri": f"sqlite:///{db}"}
-    )
-    run_id = fit(load_config(overrides=cfg)).run_id  # and nothing else: fit logs the report itself
+    shutil.copy(tiny_checkpoint.tracking_uri.removeprefix("sqlite:///"), db)
+    run_id = tiny_checkpoint.run_id
     experiment = MlflowClient(f"sqlite:///{db}").get_run(run_id).info.experiment_id
     server = mlflow_ui(db, tmp_path / "ui.log").start()
     try:
@@ -49,10 +47,10 @@ def test_the_mlflow_ui_shows_a_fit_s_report_and_tables(browser, tiny_store, tmp_
         )
         shot = browser.screenshot(tmp_path / "mlflow-ui-report.png")
         assert shot.stat().st_size > 20_000  # a rendered page, not a blank one
-        # The per-sample table of the last epoch, in MLflow's table format, shown by the UI.
-        browser.goto(f"{run_page}/per_sample/epoch_002.json")
+        # The per-sample table of the epoch, in MLflow's table format, shown by the UI.
+        browser.goto(f"{run_page}/per_sample/epoch_000.json")
         browser.wait_for(
-            "document.body.innerText.includes('epoch_002.json') && "
+            "document.body.innerText.includes('epoch_000.json') && "
             "document.body.innerText.includes('target_visibility')"
         )
         browser.screenshot(tmp_path / "mlflow-ui-table.png")

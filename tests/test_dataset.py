@@ -170,7 +170,7 @@ def test_resume_after_a_stopped_run_gives_the_identical_store(how, group, tiny_s
                 break
             time.sleep(0.1)
         assert not left.stdout.strip(), f"processes of the stopped command still run: {left.stdout}"
-    result = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    result = run_cli(*cmd[3:], timeout=300)  # the resume: forked (tests/cli.py)
     assert result.returncode == 0, result.stderr
     assert_same_store(path, tiny_store)
 
