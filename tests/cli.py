@@ -28,6 +28,13 @@ HEAVY = [
     "clfnet.data.generate",
     "clfnet.sweep",
     "clfnet.report",
+    # what the commands import on first use: MLflow's client and SQL stores (1.7 s), fANOVA's
+    # importances (a sweep's report), MLflow's model flavour (a fit's registered model)
+    "mlflow.tracking",
+    "mlflow.store.tracking.sqlalchemy_store",
+    "mlflow.store.model_registry.sqlalchemy_store",
+    "mlflow.pytorch",
+    "optuna.importance",
 ]
 _context = None
 
