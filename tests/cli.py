@@ -55,9 +55,7 @@ def warm() -> None:
     child.join()
 
 
-def _main(argv: list[str], cwd: str, env: dict[str, str], out: str, err: str, session: bool) -> None:
-    if session:
-        os.setsid()
+def _main(argv: list[str], cwd: str, env: dict[str, str], out: str, err: str) -> None:
     os.chdir(cwd)
     os.environ.clear()
     os.environ.update(env)
@@ -80,13 +78,13 @@ class Forked:
     ``pid``, ``poll``, ``send_signal``, ``wait``, ``communicate`` (stdout and stderr, text) and
     ``returncode``."""
 
-    def __init__(self, argv: list[str], cwd, env, session: bool):
+    def __init__(self, argv: list[str], cwd, env):
         self.args = ["clfnet", *argv]
         self._folder = tempfile.TemporaryDirectory(prefix="clfnet-cli-")
         self._out = os.path.join(self._folder.name, "stdout")
         self._err = os.path.join(self._folder.name, "stderr")
         self._child = _forkserver().Process(
-            target=_main, args=(argv, str(cwd or os.getcwd()), env, self._out, self._err, session)
+            target=_main, args=(argv, str(cwd or os.getcwd()), env, self._out, self._err)
         )
         self._child.start()
         self.pid = self._child.pid
@@ -124,10 +122,9 @@ class Forked:
         return streams
 
 
-def start(*args: str, cwd=None, env=None, new_session: bool = False) -> Forked:
-    """Starts ``clfnet *args`` in a forked child and returns at once (``new_session``: in a process
-    group of its own, as ``subprocess.Popen(start_new_session=True)``)."""
-    return Forked([str(a) for a in args], cwd, dict(os.environ if env is None else env), new_session)
+def start(*args: str, cwd=None, env=None) -> Forked:
+    """Starts ``clfnet *args`` in a forked child and returns at once."""
+    return Forked([str(a) for a in args], cwd, dict(os.environ if env is None else env))
 
 
 def clfnet(*args: str, cwd=None, env=None, timeout: float = 300) -> subprocess.CompletedProcess:
