@@ -7,9 +7,10 @@ a forkserver imports them once and forks a child per command: the child changes 
 so a library's warning lands there too) and exits with what ``clfnet.cli.main`` returned, as
 ``python -m clfnet`` does. A traceback is printed on its stderr with exit code 1, as in a real
 process. ``start`` gives the running child, to stop with a signal: its handlers are Python's
-defaults, as in a fresh process. The tests that time a real start, and one signal test per
-command (tests/test_concurrency.py, tests/test_dataset.py), keep real ``python -m clfnet`` processes;
-so do the commands that start copies of themselves by their command line (Lightning's DDP).
+defaults, as in a fresh process. The tests that time a real start, the signal tests of
+``generate``, ``fit`` and ``evaluate`` in tests/test_dataset.py and tests/test_concurrency.py, and
+Lightning's DDP (it starts its second rank by the command line) keep real ``python -m clfnet``
+processes.
 """
 
 from __future__ import annotations

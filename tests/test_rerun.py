@@ -1,4 +1,4 @@
-"""Running a command again (issue 16), through the CLI in real processes: an interrupted fit
+"""Running a command again (issue 16), through the CLI in processes of their own: an interrupted fit
 resumes, a finished one is reported and not retrained, ``--fresh`` starts a new run beside it,
 ``clfnet overfit`` trains anew every time, and ``make demo`` retrains every time."""
 
