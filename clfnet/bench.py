@@ -184,6 +184,7 @@ def bench_train(steps: int, batch: int, out_dir: str | None) -> None:
         path = root / "loader.zarr"
         generate(path, DatasetConfig(samples=256, seed=0), workers=2, show_progress=False)
         dm = ClfDataModule(DataConfig(path=str(path), val_fraction=0.1, batch_size=batch * 4, num_workers=2))
+        dm.setup()
         cfg = AugmentConfig()
 
         def load_all():
@@ -214,7 +215,7 @@ def bench_precision(steps: int, batch: int) -> None:
 
     from clfnet.data.config import DatasetConfig
     from clfnet.data.sampling import draw_cubes
-    from clfnet.lit.config import cpu_bf16
+    from clfnet.lit.config import cpu_bf16, load_config
     from clfnet.lit.module import ClfLitModule
     from clfnet.lyapunov import cube_clf
     from clfnet.sim.scene import CameraConfig, SimConfig
@@ -244,15 +245,8 @@ def bench_precision(steps: int, batch: int) -> None:
     rates = {}
     for name, bf16 in (("32-true", False), ("bf16-mixed", True)):
         torch.manual_seed(0)
-        module = ClfLitModule(
-            mode="stereo",
-            head="grasp",
-            pool="spatial_softmax",
-            trunk_size=128,
-            init="none",
-            image_size=256,
-            dataset=dataset.to_dict(),
-        ).to(device)
+        recipe = load_config("configs/learn-grasp.yaml", {"model": {"init": "none"}})
+        module = ClfLitModule.from_config(recipe, dataset).to(device)
         module.train()
         opt = torch.optim.Adam(module.parameters(), lr=1e-3)
         losses = []
@@ -289,6 +283,7 @@ def bench_control(episodes: int, seconds: float, out_dir: str | None) -> None:
     from clfnet.control.episode import EpisodeConfig
     from clfnet.control.evaluate import evaluate
     from clfnet.data.config import DatasetConfig
+    from clfnet.lit.config import load_config
     from clfnet.lit.module import ClfLitModule
 
     dataset = DatasetConfig(samples=1)
@@ -308,14 +303,10 @@ def bench_control(episodes: int, seconds: float, out_dir: str | None) -> None:
         for pool in ("avg", "spatial_softmax"):
             for mode in ("stereo", "mono"):
                 for head in ("thesis", "grasp"):
-                    module = ClfLitModule(
-                        mode=mode,
-                        head=head,
-                        pool=pool,
-                        init="none",
-                        image_size=224,
-                        dataset=dataset.to_dict(),
-                    )
+                    model = {"head": head, "pool": pool, "refine": False, "init": "none"}
+                    data = {"mode": mode, "augment_config": {"size": 224}}
+                    config = load_config(overrides={"model": model, "data": data})
+                    module = ClfLitModule.from_config(config, dataset)
                     for device in devices:
                         controller = LearnedController(module, dataset, device)
                         s = evaluate(

@@ -62,14 +62,15 @@ def validation_errors(config, checkpoint: str, batches: int | None = None):
     import pandas as pd
 
     from clfnet.data.datamodule import ClfDataModule
-    from clfnet.lit.module import ClfLitModule
+    from clfnet.lit.checkpoints import load_module
     from clfnet.models.grasp import cube_position_errors
 
-    module = ClfLitModule.load_from_checkpoint(checkpoint, map_location="cpu").eval()
+    module = load_module(checkpoint).eval()
     if module.hparams.head != "grasp":
         raise ValueError(f"{checkpoint}: the {module.hparams.head} head places no cubes to bin")
     data = config.data
     datamodule = ClfDataModule(data)
+    datamodule.setup()
     centre = torch.as_tensor(rig_centre(datamodule.dataset_config), dtype=torch.float64)
     rows = []
     for k, batch in enumerate(datamodule.val_dataloader()):

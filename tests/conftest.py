@@ -8,6 +8,7 @@ import mlflow_template
 import numpy as np
 import pytest
 import torch
+from helpers import tiny_train_config
 
 # Temporary files in memory where there is room (a tmpfs such as /dev/shm with 8 GiB free): every
 # fit writes 187 MB checkpoints (0.48 s each to this machine's disk, 0.07 s to its tmpfs) and every
@@ -45,22 +46,6 @@ def gen():
     return torch.Generator().manual_seed(1234)
 
 
-def random_cubes(gen, batch, n=3, dtype=torch.float64):
-    """Cube poses (batch, n, 7) in front of the arm, random yaw, quaternions xyzw."""
-    pos = torch.stack(
-        [
-            -0.35 - 0.4 * torch.rand(batch, n, generator=gen, dtype=dtype),
-            -0.5 + torch.rand(batch, n, generator=gen, dtype=dtype),
-            torch.full((batch, n), -0.05, dtype=dtype),
-        ],
-        -1,
-    )
-    yaw = (torch.rand(batch, n, generator=gen, dtype=dtype) * 2 - 1) * torch.pi
-    zero = torch.zeros_like(yaw)
-    quat = torch.stack([zero, zero, torch.sin(yaw / 2), torch.cos(yaw / 2)], -1)
-    return torch.cat([pos, quat], -1)
-
-
 @pytest.fixture(scope="session")
 def tiny_config():
     """12 samples in 3 blocks of 4 at 64x48: small enough to generate in seconds."""
@@ -70,31 +55,6 @@ def tiny_config():
     return DatasetConfig(
         samples=12, seed=5, block_size=4, sim=SimConfig(camera=CameraConfig(width=64, height=48))
     )
-
-
-def tiny_train_config(store, root, **sections):
-    """A training config (as overrides) for the tiny store: CPU, 32x32 input, random weights, the
-    thesis's head (the plumbing's tests; those of the grasp head give ``model`` themselves)."""
-    data = {
-        "path": str(store),
-        "val_fraction": 5 / 12,
-        "batch_size": 4,
-        "num_workers": 0,
-        "augment_config": {"size": 32},
-    }
-    cfg = {
-        "data": {**data, **sections.pop("data", {})},
-        "model": {"init": "none", "head": "thesis", "pool": "avg", "refine": False},
-        "trainer": {
-            "max_epochs": 2,
-            "accelerator": "cpu",
-            "progress_bar": False,
-            **sections.pop("trainer", {}),
-        },
-        "run": {"root": str(root), "experiment": "test", **sections.pop("run", {})},
-        **sections,
-    }
-    return cfg
 
 
 @pytest.fixture(scope="session")
@@ -122,13 +82,6 @@ def tiny_checkpoint(tiny_store, tmp_path_factory):
         run={"tracking_uri": f"sqlite:///{root}/mlflow.db"},
     )
     return fit(load_config(overrides=cfg))
-
-
-def store_arrays(path):
-    import zarr
-
-    group = zarr.open_group(path, mode="r")
-    return {name: arr[:] for name, arr in group.arrays()}
 
 
 @pytest.fixture(autouse=True)

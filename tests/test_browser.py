@@ -92,14 +92,20 @@ def evaluation_run(db, out):
     dataset = DatasetConfig(samples=1, sim=SimConfig(camera=CameraConfig(width=64, height=48)))
     config = EpisodeConfig(time_limit=0.5)
     summary = evaluate(
-        OracleController(), dataset, episodes=2, out_dir=out, config=config, record=1, progress=False
+        OracleController(**dataset.clf_scales),
+        dataset,
+        episodes=2,
+        out_dir=out,
+        config=config,
+        record=1,
+        progress=False,
     )
     run_id, _ = log_to_mlflow(summary, out, f"sqlite:///{db}", None, episode_rows(out))
     return run_id, MlflowClient(f"sqlite:///{db}").get_run(run_id).info.experiment_id
 
 
 def test_optuna_dashboard_shows_the_sweep_and_its_trials(browser, tiny_store, tmp_path):
-    from test_sweep import write_sweep
+    from helpers import write_sweep
 
     from clfnet.sweep import load_sweep, sweep
 

@@ -14,7 +14,7 @@ import pandas as pd
 import pytest
 import yaml
 from cli import clfnet, start
-from conftest import tiny_train_config
+from helpers import tiny_train_config
 from mlflow import MlflowClient
 
 from clfnet.compare import PAIRED_TABLE, check_pairing, min_pairs, plan

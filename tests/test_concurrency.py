@@ -12,8 +12,7 @@ import time
 import pytest
 import yaml
 from cli import clfnet, warm
-from conftest import tiny_train_config
-from test_dataset import assert_same_store, generate_command
+from helpers import assert_same_store, generate_command, tiny_train_config
 
 from clfnet.lit.checkpoints import run_checkpoint_dir
 from clfnet.lit.config import load_config

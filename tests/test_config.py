@@ -186,13 +186,13 @@ def test_a_key_added_at_its_default_leaves_the_run_names_as_they_were():
     import hashlib
     import json
 
-    from clfnet.lit.config import ADDED_KEYS
+    from clfnet.migrations import RUN_NAME_KEYS_ADDED
 
     config = load_config(overrides={"model": {"head": "grasp", "refine": False}})  # as before refine
     d = config.to_dict()
     d["run"] = {"experiment": d["run"]["experiment"]}
     del d["trainer"]["progress_bar"]
-    for section, key, _ in ADDED_KEYS:
+    for section, key, _ in RUN_NAME_KEYS_ADDED:
         del d[section][key]
     assert config.fingerprint() == hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()
     refined = load_config()  # refine is on by default since issue 25

@@ -5,33 +5,19 @@ import shutil
 import numpy as np
 import pytest
 from cli import clfnet, start
+from helpers import DATASET, above_cube, data_config, oracle
 
-from clfnet.control.controllers import LearnedController, OracleController
-from clfnet.control.episode import EpisodeConfig, Scenario, draw_scenario, run_episode
+from clfnet.control.controllers import LearnedController
+from clfnet.control.episode import EpisodeConfig, draw_scenario, run_episode
 from clfnet.control.evaluate import EPISODES_TABLE, episode_rows, evaluate, log_to_mlflow, wilson
 from clfnet.data.config import DatasetConfig
-from clfnet.kinematics import UR5_HOME, euler_to_matrix, nearest_ik
-from clfnet.sim.scene import PARKED_POSE, CameraConfig, Scene, SceneConfig, SimConfig
-
-DATASET = DatasetConfig(samples=1, sim=SimConfig(camera=CameraConfig(width=64, height=48)))
-
-
-def above_cube(height=0.15, tilt=0.2, yaw_offset=0.4):
-    """One red cube on the table; the tool ``height`` m above it, tilted and turned."""
-    cubes = np.tile(np.array(PARKED_POSE), (3, 1))
-    yaw = 0.3
-    cubes[0] = [-0.45, -0.1, SceneConfig().table_top_z + 0.025, 0, 0, math.sin(yaw / 2), math.cos(yaw / 2)]
-    H = np.eye(4)
-    H[:3, :3] = euler_to_matrix(math.pi + tilt, 0.0, yaw + yaw_offset)
-    H[:3, 3] = cubes[0, :3] + [0.05, 0.03, height]
-    start = nearest_ik(H[None], UR5_HOME)[0]
-    return Scenario(0, cubes, np.array([True, False, False]), start)
+from clfnet.sim.scene import Scene, SceneConfig, SimConfig
 
 
 def test_oracle_reaches_grasps_and_v_falls_at_every_step():
     config = EpisodeConfig()
     with Scene(DATASET.sim) as scene:
-        r = run_episode(scene, above_cube(), OracleController(), config, DATASET)
+        r = run_episode(scene, above_cube(), oracle(), config, DATASET)
     assert r.outcome == "reached" and r.reached_cube == 0
     assert r.position_error <= config.reach_position and r.angle_error_deg <= config.reach_angle_deg
     assert r.time_to_reach < 3.0
@@ -45,7 +31,7 @@ def test_a_timeout_far_above_the_cube_grasps_air_and_the_cube_stays():
     config = EpisodeConfig(time_limit=0.2)
     scenario = above_cube(height=0.3)
     with Scene(DATASET.sim) as scene:
-        r = run_episode(scene, scenario, OracleController(), config, DATASET)
+        r = run_episode(scene, scenario, oracle(), config, DATASET)
         cube_after = scene.cube_poses()[0]
     assert r.outcome == "timeout" and not r.reached and r.grasp_attempted
     assert not r.grasped and r.lift == 0.0
@@ -62,7 +48,7 @@ def test_failures_are_recorded_by_kind():
     outcomes = []
     for scenario in (into_table, knocked):
         with Scene(DATASET.sim) as scene:
-            r = run_episode(scene, scenario, OracleController(), config, DATASET)
+            r = run_episode(scene, scenario, oracle(), config, DATASET)
         outcomes.append((r.outcome, r.steps, r.reached))
     assert outcomes == [("collision:table", 0, False), ("cube_knocked", 0, False)]
 
@@ -71,7 +57,7 @@ def test_same_seed_same_scenes_and_same_oracle_result(tmp_path):
     config = EpisodeConfig(time_limit=1.5)
     a, b = (
         evaluate(
-            OracleController(),
+            oracle(),
             DATASET,
             episodes=3,
             out_dir=tmp_path / d,
@@ -108,12 +94,10 @@ def test_train_scenes_use_the_dataset_layouts(tiny_store, tiny_config):
 def test_summary_resume_and_mlflow_run(tmp_path):
     config = EpisodeConfig(time_limit=1.0)
     out = tmp_path / "eval"
-    evaluate(
-        OracleController(), DATASET, episodes=1, out_dir=out, seed=3, config=config, record=1, progress=False
-    )
+    evaluate(oracle(), DATASET, episodes=1, out_dir=out, seed=3, config=config, record=1, progress=False)
     first = (out / "episodes.jsonl").read_text().splitlines()
     summary = evaluate(
-        OracleController(), DATASET, episodes=2, out_dir=out, seed=3, config=config, record=0, progress=False
+        oracle(), DATASET, episodes=2, out_dir=out, seed=3, config=config, record=0, progress=False
     )
     lines = (out / "episodes.jsonl").read_text().splitlines()
     assert lines[:2] == first and len(lines) == 3  # the first episode was kept, one was added
@@ -124,12 +108,12 @@ def test_summary_resume_and_mlflow_run(tmp_path):
     assert header.pop("weights_sha256") is None  # the oracle has no weights; logs before the key lack it
     (out / "episodes.jsonl").write_text("\n".join([json.dumps(header), *lines[1:]]) + "\n")
     again = evaluate(
-        OracleController(), DATASET, episodes=2, out_dir=out, seed=3, config=config, record=0, progress=False
+        oracle(), DATASET, episodes=2, out_dir=out, seed=3, config=config, record=0, progress=False
     )
     assert again["reach_rate"] == summary["reach_rate"] and len(_rows(out)) == 2  # resumed, not refused
     assert summary["control_steps"] == sum(r["steps"] for r in rows)
     with pytest.raises(ValueError, match="other settings"):
-        evaluate(OracleController(), DATASET, episodes=2, out_dir=out, seed=4, config=config, progress=False)
+        evaluate(oracle(), DATASET, episodes=2, out_dir=out, seed=4, config=config, progress=False)
     uri = f"sqlite:///{tmp_path}/mlflow.db"
     rows = episode_rows(out)
     run_id, logged = log_to_mlflow(summary, out, uri, "abc123", rows, model_version="models:/m/1")
@@ -264,7 +248,7 @@ def test_cubes_that_cannot_be_placed_fail_before_anything_is_written(tmp_path):
     )
     cramped = DatasetConfig.from_dict({**cramped.to_dict(), "sampling": {"p_present": 1.0}})
     with pytest.raises(ValueError, match="cannot place 3 cubes"):
-        evaluate(OracleController(), cramped, episodes=2, out_dir=tmp_path / "out", progress=False)
+        evaluate(oracle(), cramped, episodes=2, out_dir=tmp_path / "out", progress=False)
     assert not (tmp_path / "out").exists()
 
 
@@ -279,7 +263,7 @@ def test_a_line_cut_by_an_interruption_is_run_again_not_glued_on(tmp_path):
 
     def run(out, episodes):
         return evaluate(
-            OracleController(),
+            oracle(),
             DATASET,
             episodes=episodes,
             out_dir=out,
@@ -301,7 +285,7 @@ def test_a_line_cut_by_an_interruption_is_run_again_not_glued_on(tmp_path):
 
 def test_worker_processes_run_the_same_episodes_and_resume_the_missing_ones(tmp_path, tiny_checkpoint):
     def run(out, workers, controller=None, episodes=3, time_limit=1.0):
-        controller = controller or OracleController()
+        controller = controller or oracle()
         return evaluate(
             controller,
             getattr(controller, "dataset", None) or DATASET,
@@ -411,7 +395,6 @@ def test_evaluating_rewritten_weights_under_the_same_path_is_refused(tiny_checkp
 def test_the_loop_feeds_the_network_exactly_what_validation_does(tiny_checkpoint, tiny_store):
     import torch
     import zarr
-    from test_training import data_config
 
     from clfnet.control.episode import Observation
     from clfnet.data.datamodule import ClfDataModule

@@ -11,7 +11,7 @@ import pytest
 import torch
 import zarr
 from cli import clfnet as run_cli  # forked from preloaded modules (tests/cli.py)
-from conftest import store_arrays
+from helpers import assert_same_store, generate_command, one_error_line, store_arrays
 
 from clfnet.data import store as store_mod
 from clfnet.data.generate import generate
@@ -21,13 +21,6 @@ from clfnet.data.summary import show, summary
 from clfnet.kinematics import siamese_descriptors
 from clfnet.lyapunov import cube_clf
 from clfnet.sim.scene import Scene
-
-
-def assert_same_store(a, b):
-    arrays_a, arrays_b = store_arrays(a), store_arrays(b)
-    assert arrays_a.keys() == arrays_b.keys() == store_mod.SCHEMA.keys()
-    for name in arrays_a:
-        np.testing.assert_array_equal(arrays_a[name], arrays_b[name], err_msg=name)
 
 
 def test_store_follows_the_schema(tiny_store, tiny_config):
@@ -111,28 +104,6 @@ def test_different_seed_gives_different_data(tiny_store, tiny_config, tmp_path):
     path = tmp_path / "other.zarr"
     generate(path, other, show_progress=False)
     assert not np.array_equal(store_arrays(path)["joints"], store_arrays(tiny_store)["joints"][:4])
-
-
-def generate_command(path, tiny_config, *extra):
-    cam = tiny_config.sim.camera
-    return [
-        sys.executable,
-        "-m",
-        "clfnet",
-        "generate",
-        "--out",
-        str(path),
-        "--samples",
-        str(tiny_config.samples),
-        "--seed",
-        str(tiny_config.seed),
-        "--width",
-        str(cam.width),
-        "--height",
-        str(cam.height),
-        "--quiet",
-        *extra,
-    ]
 
 
 @pytest.mark.slow
@@ -315,12 +286,6 @@ def test_full_thesis_resolution_works(tmp_path):
     assert (data["visibility"][data["present"]] > 0).any()
 
 
-def one_error_line(proc):
-    lines = proc.stderr.strip().splitlines()
-    assert proc.returncode == 2 and len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr
-    return lines[0]
-
-
 def test_a_lost_chunk_is_found_named_and_regenerated(tiny_store, tiny_config, tmp_path):
     import shutil
 
@@ -332,7 +297,7 @@ def test_a_lost_chunk_is_found_named_and_regenerated(tiny_store, tiny_config, tm
     (path / "left" / "1.0.0.0").unlink()
     assert "block 1: clf/1 missing" in one_error_line(run_cli("info", str(path)))  # not V = 0
     with pytest.raises(store_mod.StoreError, match="lost 2 chunk file"):
-        ClfDataModule(DataConfig(path=str(path)))
+        ClfDataModule(DataConfig(path=str(path))).setup()
     proc = run_cli("verify", str(path))
     assert proc.returncode == 1
     assert proc.stdout.splitlines() == ["block 1: clf/1 missing", "block 1: left/1.0.0.0 missing"]

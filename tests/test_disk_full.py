@@ -7,7 +7,7 @@ import subprocess
 
 import pytest
 from cli import clfnet
-from test_dataset import assert_same_store, generate_command
+from helpers import assert_same_store, generate_command, one_error_line
 
 from clfnet.data import store as store_mod
 
@@ -25,13 +25,6 @@ def small_disk(tmp_path, request):
         pytest.skip(f"cannot mount a tmpfs here: {proc.stderr.decode().strip()}")
     yield mount
     subprocess.run(["umount", "-l", str(mount)], check=True)
-
-
-def one_error_line(proc, command):
-    lines = proc.stderr.strip().splitlines()
-    assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr[-3000:]
-    assert len(lines) == 1 and lines[0].startswith(f"clfnet {command}: error:"), proc.stderr[-3000:]
-    return lines[0]
 
 
 @pytest.mark.parametrize("small_disk", ["600k"], indirect=True)

@@ -7,23 +7,31 @@ import pytest
 import torch
 import yaml
 from cli import clfnet as run  # forked from preloaded modules (tests/cli.py)
-from conftest import random_cubes, store_arrays, tiny_train_config
-from test_control import DATASET, above_cube
+from helpers import (
+    DATASET,
+    above_cube,
+    grasp_regressor,
+    one_error_line,
+    oracle,
+    random_cubes,
+    store_arrays,
+    tiny_module,
+    tiny_train_config,
+)
 
 from clfnet.control.controllers import LearnedController, OracleController, TeacherForced
 from clfnet.control.episode import EpisodeConfig, run_episode
 from clfnet.lit.loss import clf_loss
-from clfnet.lit.module import ClfLitModule
 from clfnet.lyapunov import cube_clf
 from clfnet.models.encoder import SpatialSoftmax
-from clfnet.models.grasp import GraspGeometry, GraspRegressor, siamese_clf, yaw_code, yaw_from_code, yaw_of
+from clfnet.models.grasp import GraspGeometry, siamese_clf, yaw_code, yaw_from_code, yaw_of
 from clfnet.sim.scene import Scene
 
 
 def test_true_state_grasp_head_is_the_oracle_on_the_dataset(tiny_store):
     a = store_arrays(tiny_store)
     joints, cubes, present = (torch.from_numpy(a[k]) for k in ("joints", "cubes", "present"))
-    module = ClfLitModule(mode="stereo", head="grasp", perception="true_state", init="none")
+    module = tiny_module(model={"pool": "avg", "refine": False}, data={"perception": "true_state"})
     for mask in (present, None):  # the true mask (training) and the predicted one (the loop)
         out, pred = module(None, joints, cubes, present, mask=mask)
         exact = cube_clf(joints, cubes, present, **module.clf_scales)
@@ -39,14 +47,14 @@ def test_true_state_grasp_head_is_the_oracle_on_the_dataset(tiny_store):
 
 
 def test_gradients_flow_from_V_and_dV_to_the_predicted_poses(gen):
-    model = GraspRegressor("stereo", init="none", pool="spatial_softmax")
+    model = grasp_regressor(pool="spatial_softmax")
     images = torch.randn(3, 2, 3, 64, 64, generator=gen)
     pred = model(images, torch.randn(3, 72, generator=gen))
     pred.xy.retain_grad()
     pred.yaw_code.retain_grad()
     joints = torch.tensor([0.0, -1.2, 1.5, -1.9, -1.57, 0.0], dtype=torch.float64).repeat(3, 1)
     present = torch.tensor([[True, False, True]] * 3)
-    out = siamese_clf(joints, model.cube_poses(pred), present, 0.05)
+    out = siamese_clf(joints, model.cube_poses(pred), present, 0.05, **DATASET.clf_scales)
     cubes = random_cubes(gen, 3)
     exact = cube_clf(joints, cubes, present)
     terms = clf_loss(out.float(), exact.V.float(), exact.dV.float(), alpha=1, beta=6, gamma=0.5, dtheta=0.05)
@@ -70,7 +78,7 @@ def test_the_yaw_code_is_invariant_to_quarter_turns(gen):
     # So the decoded pose has the same cLf as the true one: the four grasp frames coincide.
     cubes = random_cubes(gen, 50)
     cubes[..., 2] = -0.075
-    model = GraspRegressor("stereo", perception="true_state")
+    model = grasp_regressor(perception="true_state", pool="avg", init="auto")
     present = torch.ones(50, 3, dtype=torch.bool)
     decoded = model.cube_poses(model(None, torch.zeros(50, 72), cubes, present))
     torch.testing.assert_close(yaw_code(yaw_of(decoded[..., 3:])), yaw_code(yaw_of(cubes[..., 3:])))
@@ -103,24 +111,22 @@ def test_spatial_softmax_keypoints_follow_a_shifted_blob():
 
 
 def true_state_controller():
-    module = ClfLitModule(
-        mode="stereo", head="grasp", perception="true_state", init="none", dataset=DATASET.to_dict()
-    )
+    module = tiny_module(model={"pool": "avg", "refine": False}, data={"perception": "true_state"})
     return LearnedController(module, DATASET)
 
 
 def test_true_state_grasp_head_servos_like_the_oracle():
     config = EpisodeConfig()
     results = []
-    for controller in (OracleController(), true_state_controller()):
+    for controller in (oracle(), true_state_controller()):
         with Scene(DATASET.sim) as scene:
             results.append(run_episode(scene, above_cube(), controller, config, DATASET))
-    oracle, learned = results
-    assert learned.outcome == oracle.outcome == "reached" and learned.grasped and oracle.grasped
+    exact, learned = results
+    assert learned.outcome == exact.outcome == "reached" and learned.grasped and exact.grasped
     # A resting cube sits a few 1e-5 m off the table prior the head uses for z: a step at most apart.
-    assert abs(learned.steps - oracle.steps) <= 1
-    n = min(learned.steps, oracle.steps)
-    np.testing.assert_allclose(learned.V[:n], oracle.V[:n], atol=1e-3)
+    assert abs(learned.steps - exact.steps) <= 1
+    n = min(learned.steps, exact.steps)
+    np.testing.assert_allclose(learned.V[:n], exact.V[:n], atol=1e-3)
     assert min(learned.shadow_cosine) > 0.999 and all(learned.shadow_descent)
     assert max(learned.shadow_target_error_m) < 1e-3
 
@@ -129,7 +135,7 @@ class OffsetOracle(OracleController):
     """Follows the exact cLf of the cubes displaced by ``offset`` (m): it settles beside the cube."""
 
     def __init__(self, offset):
-        super().__init__()
+        super().__init__(**DATASET.clf_scales)
         self.offset = np.asarray(offset)
 
     def __call__(self, obs):
@@ -192,24 +198,17 @@ def test_shadow_metrics_equal_the_values_recomputed_from_the_logged_states(tiny_
         assert r.shadow_target_error_m[k] == pytest.approx(expected, abs=1e-9)
     # Teacher-forced: the oracle's trajectory exactly, the model's predictions alongside.
     with Scene(learned.dataset.sim) as scene:
-        oracle = run_episode(
-            scene, above_cube(), OracleController(), EpisodeConfig(time_limit=0.3), learned.dataset
-        )
+        exact = run_episode(scene, above_cube(), oracle(), EpisodeConfig(time_limit=0.3), learned.dataset)
     with Scene(learned.dataset.sim) as scene:
         teacher = run_episode(
             scene,
             above_cube(),
-            TeacherForced(learned, OracleController()),
+            TeacherForced(learned, oracle()),
             EpisodeConfig(time_limit=0.3),
             learned.dataset,
         )
-    assert teacher.V == oracle.V and len(teacher.shadow_cosine) == teacher.steps
-    assert oracle.shadow_cosine == []
-
-
-def one_error_line(result):
-    lines = result.stderr.strip().splitlines()
-    return result.returncode == 2 and len(lines) >= 1 and "Traceback" not in result.stderr and lines[-1]
+    assert teacher.V == exact.V and len(teacher.shadow_cosine) == teacher.steps
+    assert exact.shadow_cosine == []
 
 
 @pytest.mark.parametrize(
@@ -271,9 +270,7 @@ def test_keypoint_rays_land_on_the_cube_they_see(gen):
     from clfnet.sim.scene import CameraConfig, SimConfig, camera_poses
 
     sim = SimConfig(camera=CameraConfig(width=160, height=120))
-    model = GraspRegressor(
-        "stereo", pool="spatial_softmax", init="none", geometry=GraspGeometry.from_sim(sim)
-    )
+    model = grasp_regressor(pool="spatial_softmax", sim=sim)
     g = model.geometry
     cubes = random_cubes(gen, 5)[..., :3].numpy()
     cubes[..., 2] = g.cube_z
@@ -306,7 +303,7 @@ def test_glimpses_are_cut_at_the_true_cubes_in_training_and_train_the_yaw_only(g
     gradient reaches the glimpse networks and neither the keypoints nor the MLP."""
     from clfnet.models.grasp import GLIMPSE_JITTER_PIXELS, pose_loss
 
-    model = GraspRegressor("stereo", init="none", pool="spatial_softmax")
+    model = grasp_regressor(pool="spatial_softmax")
     seen = []
     patches = model.patches
     model.patches = lambda images, centres: seen.append(centres) or patches(images, centres)

@@ -2,7 +2,7 @@ import math
 
 import pytest
 import torch
-from conftest import random_cubes
+from helpers import random_cubes
 
 from clfnet import kinematics as K
 from clfnet import lyapunov as L

@@ -16,9 +16,9 @@ import pytest
 from browser import free_port
 from cli import clfnet as forked
 from cli import start
+from helpers import write_sweep
 from mlflow import MlflowClient
 from optuna.trial import TrialState
-from test_sweep import write_sweep
 
 from clfnet.sweep import load_sweep
 from clfnet.sweep.storage import check_space, open_storage

@@ -9,17 +9,23 @@ import pytest
 import torch
 import yaml
 from cli import clfnet as run  # forked from preloaded modules (tests/cli.py)
-from conftest import tiny_train_config
-from test_control import DATASET, above_cube
-from test_grasp import one_error_line
+from helpers import (
+    DATASET,
+    above_cube,
+    grasp_regressor,
+    one_error_line,
+    oracle,
+    random_cubes,
+    tiny_module,
+    tiny_train_config,
+)
 
 from clfnet.control.controllers import CubeFusion, FusionConfig, LearnedController, OracleController
 from clfnet.control.episode import EpisodeConfig, Observation, Prediction, run_episode
 from clfnet.control.evaluate import paired, summarise
 from clfnet.lit.config import TrainerConfig, cpu_bf16
-from clfnet.lit.module import ClfLitModule
 from clfnet.lyapunov import cube_clf
-from clfnet.models.grasp import GLIMPSE_PIXELS, GraspGeometry, GraspRegressor, yaw_code, yaw_from_code
+from clfnet.models.grasp import GLIMPSE_PIXELS, yaw_code, yaw_from_code
 from clfnet.sim.scene import Scene
 
 SCALE = (0.25, 0.3)  # m per normalised unit, x and y
@@ -101,14 +107,7 @@ def test_a_fusion_gate_out_of_range_is_refused(gate):
 def grasp_module():
     """An untrained stereo grasp head with keypoints, 32x32 input, in the test scene."""
     torch.manual_seed(0)
-    return ClfLitModule(
-        mode="stereo",
-        head="grasp",
-        pool="spatial_softmax",
-        init="none",
-        image_size=32,
-        dataset=DATASET.to_dict(),
-    )
+    return tiny_module(model={"refine": False})
 
 
 def grasp_controller():
@@ -144,7 +143,7 @@ def test_the_fused_controller_follows_the_exact_clf_of_its_cubes_and_forgets_the
 
 
 def test_fusion_needs_a_head_with_cube_estimates():
-    module = ClfLitModule(mode="stereo", head="thesis", init="none", image_size=32, dataset=DATASET.to_dict())
+    module = tiny_module(model={"head": "thesis", "pool": "avg", "refine": False})
     with pytest.raises(ValueError, match="fusion needs a grasp head"):
         LearnedController(module, DATASET).fused(FusionConfig())
 
@@ -165,7 +164,7 @@ class EstimatingOracle(OracleController):
     (0: the arm stands still). Carries the estimate as a learned model's ``prediction``."""
 
     def __init__(self, offset=(0.0, 0.0, 0.0), present=None, gain=1.0):
-        super().__init__()
+        super().__init__(**DATASET.clf_scales)
         self.offset, self.present, self.gain = np.asarray(offset), present, gain
         self.prediction = None
 
@@ -226,12 +225,11 @@ def test_why_an_episode_failed_equals_what_its_logged_states_say():
 def test_the_oracles_failures_are_classed_without_an_estimate():
     config = EpisodeConfig(time_limit=0.2)
     with Scene(DATASET.sim) as scene:
-        r = run_episode(scene, above_cube(height=0.3), OracleController(), config, DATASET)
+        r = run_episode(scene, above_cube(height=0.3), oracle(), config, DATASET)
     assert r.outcome == "timeout" and r.failure == "stopped_short"
 
 
 def test_bf16_autocast_keeps_the_clf_and_the_camera_geometry_in_float64(gen):
-    from conftest import random_cubes
 
     module = grasp_module()
     cubes = random_cubes(gen, 4)
@@ -347,13 +345,7 @@ def square_patch(centre, size=24, side=8.0, colour=(1.0, -0.5, -0.5), gen=None):
 
 
 def refined_regressor():
-    return GraspRegressor(
-        "stereo",
-        init="none",
-        pool="spatial_softmax",
-        geometry=GraspGeometry.from_sim(DATASET.sim),
-        refine=True,
-    )
+    return grasp_regressor(pool="spatial_softmax", sim=DATASET.sim, refine=True)
 
 
 def test_the_refined_keypoint_moves_with_a_sub_pixel_shift_of_the_image(gen):
@@ -387,7 +379,7 @@ def test_refined_points_place_the_position_and_start_where_the_keypoints_are(gen
     # The MLP's position outputs start as a zero correction: the position is the refined rays' mean.
     torch.testing.assert_close(pred.xy.double(), pred.refined_rays.mean(1), atol=1e-6, rtol=0)
     with pytest.raises(ValueError, match="model.refine moves keypoints"):
-        GraspRegressor("stereo", init="none", pool="avg", refine=True)
+        grasp_regressor(pool="avg", refine=True)
 
 
 def test_paired_counts_and_the_exact_mcnemar_test():

@@ -10,7 +10,7 @@ import numpy as np
 import pandas as pd
 import pytest
 from cli import clfnet
-from conftest import tiny_train_config
+from helpers import tiny_train_config
 
 from clfnet.report import correlations, inspect_run, persistent_outliers
 

@@ -13,7 +13,7 @@ import pytest
 import yaml
 from cli import clfnet as forked
 from cli import start
-from conftest import tiny_train_config
+from helpers import tiny_train_config
 
 from clfnet.lit.checkpoints import run_checkpoint_dir
 from clfnet.lit.config import load_config

@@ -7,9 +7,8 @@ from pathlib import Path
 import numpy as np
 import optuna
 import pytest
-import yaml
 from cli import clfnet, start
-from conftest import tiny_train_config
+from helpers import write_sweep
 from mlflow import MlflowClient
 from optuna.trial import TrialState
 
@@ -18,25 +17,6 @@ from clfnet.sweep.closed_loop import METRICS
 from clfnet.sweep.storage import fail_dead_trials, open_storage
 
 pytestmark = pytest.mark.slow
-
-
-def write_sweep(tmp_path, tiny_store, name="s.yaml", **extra):
-    base = tiny_train_config(tiny_store, tmp_path / "runs", trainer={"limit_train_batches": 1})
-    (tmp_path / "base.yaml").write_text(yaml.safe_dump(base))
-    spec = {
-        "study": "tiny",
-        "base_config": str(tmp_path / "base.yaml"),
-        "trials": 3,
-        "max_epochs": 2,
-        "pruner_startup_trials": 1,
-        "pruner_warmup_epochs": 0,
-        "root": str(tmp_path / "runs"),
-        "space": {"loss.alpha": {"low": 0.5, "high": 2.0}, "optim.lr": {"low": 1e-4, "high": 1e-3}},
-        **extra,
-    }
-    path = tmp_path / name
-    path.write_text(yaml.safe_dump(spec))
-    return path
 
 
 def study_of(tmp_path, name="tiny"):

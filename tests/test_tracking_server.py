@@ -17,9 +17,8 @@ from browser import Server as UIServer
 from browser import free_port
 from cli import clfnet as forked
 from cli import start
-from conftest import tiny_train_config
+from helpers import tiny_train_config, write_sweep
 from mlflow.tracking import MlflowClient
-from test_sweep import write_sweep
 
 from clfnet.lit.checkpoints import run_checkpoint_dir
 from clfnet.lit.config import load_config

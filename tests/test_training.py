@@ -12,15 +12,14 @@ import pytest
 import torch
 import zarr
 from cli import clfnet
-from conftest import tiny_train_config
+from helpers import data_config, thesis_regressor, tiny_train_config
 
 from clfnet.data.augment import AugmentConfig, prepare_images
-from clfnet.data.datamodule import ClfDataModule, DataConfig
+from clfnet.data.datamodule import ClfDataModule
 from clfnet.lit.checkpoints import load_module
 from clfnet.lit.config import load_config
 from clfnet.lit.loss import clf_loss
 from clfnet.lit.run import fit
-from clfnet.models.regressor import ClfRegressor
 
 
 def test_loss_terms_against_a_hand_computed_example():
@@ -51,7 +50,7 @@ def test_loss_terms_against_a_hand_computed_example():
 
 @pytest.mark.parametrize("mode,views,width", [("stereo", 2, 1096), ("mono", 1, 584)])
 def test_backbone_runs_once_per_image_and_shapes(mode, views, width):
-    model = ClfRegressor(mode, init="none")
+    model = thesis_regressor(mode)
     assert model.head[0].in_features == width and model.head[-1].out_features == 7
     calls = []
     model.encoder.backbone.register_forward_hook(lambda m, inp, out: calls.append(inp[0].shape[0]))
@@ -64,7 +63,7 @@ def test_backbone_runs_once_per_image_and_shapes(mode, views, width):
 
 
 def test_image_features_are_shared_by_the_seven_rows():
-    model = ClfRegressor("stereo", init="none").eval()
+    model = thesis_regressor("stereo").eval()
     images, rows = torch.randn(2, 2, 3, 64, 64), torch.randn(2, 7, 72)
     out = model(images, rows)
     with torch.no_grad():
@@ -97,19 +96,9 @@ def test_augmentation_is_batched_and_shared_by_the_stereo_pair():
     assert not torch.allclose(val1[0, 0, :, 16, 16], black)
 
 
-def data_config(path, **kw):
-    base = dict(
-        path=str(path),
-        val_fraction=5 / 12,
-        batch_size=4,
-        num_workers=0,
-        augment_config=AugmentConfig(size=32),
-    )
-    return DataConfig(**{**base, **kw})
-
-
 def test_batches_trace_back_to_their_samples(tiny_store):
     dm = ClfDataModule(data_config(tiny_store))
+    dm.setup()
     assert list(dm.train_indices) == list(range(7)) and list(dm.val_indices) == list(range(7, 12))
     batch = next(iter(dm.val_dataloader()))
     group = zarr.open_group(tiny_store, mode="r")
@@ -120,6 +109,7 @@ def test_batches_trace_back_to_their_samples(tiny_store):
     for key in ("margin", "visibility", "joints", "dV"):
         assert key in batch
     mono = ClfDataModule(data_config(tiny_store, mode="mono"))
+    mono.setup()
     assert next(iter(mono.train_dataloader()))["images"].shape[1] == 1
 
 
@@ -277,7 +267,7 @@ def test_wrong_schema_and_nan_labels_fail_clearly(tiny_store, tmp_path):
     shutil.copytree(tiny_store, bad)
     zarr.open_group(bad, mode="r+").attrs["schema_version"] = 0
     with pytest.raises(ValueError, match="schema version 0"):
-        ClfDataModule(data_config(bad))
+        ClfDataModule(data_config(bad)).setup()
     nan = tmp_path / "nan.zarr"
     shutil.copytree(tiny_store, nan)
     group = zarr.open_group(nan, mode="r+")

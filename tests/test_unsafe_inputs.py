@@ -7,6 +7,7 @@ from pathlib import Path
 import pytest
 import torch
 from cli import clfnet as forked
+from helpers import one_error_line
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -24,13 +25,6 @@ class WritesAFile:
 
     def __reduce__(self):
         return (open, (self.path, "w"))
-
-
-def one_error_line(proc, command):
-    lines = proc.stderr.strip().splitlines()
-    assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
-    assert len(lines) == 1 and lines[0].startswith(f"clfnet {command}: error:"), proc.stderr
-    return lines[0]
 
 
 def test_a_checkpoint_that_would_run_code_is_refused_and_runs_nothing(tmp_path):

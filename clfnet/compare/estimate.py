@@ -32,6 +32,7 @@ def seconds_per_batch(cfg, batches: int = 3):
             self.seconds.append(time.perf_counter() - self.start)
 
     datamodule = ClfDataModule(cfg.data)
+    datamodule.setup()
     module = build_module(cfg, datamodule)
     # The same steps without the plateau schedule, which waits for a validation this fit skips.
     module.configure_optimizers = lambda: torch.optim.Adam(module.parameters(), lr=cfg.optim.lr)
@@ -61,7 +62,9 @@ def seconds_per_episode(cfg, dataset, episode, workers: int) -> float:
     from clfnet.lit.run import build_module
     from clfnet.sim.scene import Scene
 
-    module = build_module(cfg, ClfDataModule(cfg.data)).eval()
+    datamodule = ClfDataModule(cfg.data)
+    datamodule.setup()
+    module = build_module(cfg, datamodule).eval()
     views = 2 if cfg.data.mode == "stereo" else 1
     size = cfg.data.augment_config.size
     images, joints = torch.rand(1, views, 3, size, size), torch.zeros(1, 6)

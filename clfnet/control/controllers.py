@@ -27,7 +27,7 @@ from clfnet.control.episode import Observation, Prediction
 from clfnet.data.augment import AugmentConfig, prepare_images
 from clfnet.data.config import DatasetConfig
 from clfnet.lit.checkpoints import weights_sha256
-from clfnet.lyapunov import DEFAULT_APPROACH_SCALE, DEFAULT_POSITION_SCALE, cube_clf
+from clfnet.lyapunov import cube_clf
 
 
 class OracleController:
@@ -35,9 +35,8 @@ class OracleController:
     views: tuple[str, ...] = ()
     prediction = None
 
-    def __init__(
-        self, position_scale: float = DEFAULT_POSITION_SCALE, approach_scale: float = DEFAULT_APPROACH_SCALE
-    ):
+    def __init__(self, *, position_scale: float, approach_scale: float):
+        """The scales of the dataset whose scenes it drives (``DatasetConfig.clf_scales``)."""
         self.clf_scales = {"position_scale": position_scale, "approach_scale": approach_scale}
 
     def __call__(self, obs: Observation) -> tuple[float, np.ndarray]:
@@ -119,15 +118,14 @@ class LearnedController:
         self.module = module.eval().to(self.device)
         hp = module.hparams
         self.mode = hp["mode"]
-        self.head, self.pool = hp.get("head", "thesis"), hp.get("pool", "avg")
-        self.perception = hp.get("perception", "images")
+        self.head, self.pool, self.perception = hp["head"], hp["pool"], hp["perception"]
         self.name = f"learned-{self.head}-{self.mode}" + (
             "-true_state" if self.perception == "true_state" else ""
         )
         self.views = ("left", "right") if self.mode == "stereo" else ("left",)
         if self.perception == "true_state":
             self.views = ()
-        self.augment = AugmentConfig(size=int(hp.get("image_size", 224)))
+        self.augment = AugmentConfig(size=int(hp["image_size"]))
         self.dataset = dataset
         self.checkpoint = checkpoint
         self.training_run_id = None
@@ -162,9 +160,7 @@ class LearnedController:
 
         checkpoint = Path(checkpoint)
         module = load_module(checkpoint, mode)
-        dataset = module.hparams.get("dataset")
-        if dataset and "approach_scale" not in dataset:  # trained before it existed: isotropic labels
-            dataset = {**dataset, "approach_scale": dataset["position_scale"]}
+        dataset = module.hparams["dataset"]  # upgraded by load_module (clfnet.migrations)
         self = cls(module, DatasetConfig.from_dict(dataset) if dataset else None, device, checkpoint)
         self.training_run_id = training_run_id(checkpoint)
         return self

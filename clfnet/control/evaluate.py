@@ -29,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
+from clfnet import migrations
 from clfnet.control.episode import (
     FAILURE_CLASSES,
     EpisodeConfig,
@@ -321,8 +322,7 @@ def _read_done(path: Path, header: dict) -> list[dict]:
         end += len(line)
     if not lines:
         return []  # not even the header was written whole: start again
-    # A log older than the weights' hash lacks the key: right for a controller without weights.
-    stored = {"weights_sha256": None, **lines[0]}
+    stored = migrations.episodes_header(lines[0])
     if stored != header:
         if {**stored, "weights_sha256": None} == {**header, "weights_sha256": None}:
             raise ValueError(

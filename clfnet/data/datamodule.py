@@ -102,18 +102,29 @@ def split_indices(done: np.ndarray, val_fraction: float) -> tuple[np.ndarray, np
 
 
 class ClfDataModule(pl.LightningDataModule):
-    def __init__(self, config: DataConfig):
+    """The config's values are checked when it is made; the stores are opened, checked and
+    fingerprinted in :meth:`setup` (Lightning calls it; a fit calls it first, so that a bad store
+    is refused before anything is written). ``validation=False``: a run without validation (the
+    overfit check), whose validation split may be empty."""
+
+    def __init__(self, config: DataConfig, validation: bool = True):
         super().__init__()
         if config.mode not in ("stereo", "mono"):
             raise ValueError(f"mode must be 'stereo' or 'mono', got {config.mode!r}")
         if not 0 <= config.val_fraction < 1:
             raise ValueError(f"val_fraction must be in [0, 1), got {config.val_fraction}")
-        self.config = config
+        self.config, self.validation = config, validation
         self.views = ("left", "right") if config.mode == "stereo" else ("left",)
         if config.perception == "true_state":
             self.views = ()
+        self.dataset_config = None  # set by setup
+
+    def setup(self, stage: str | None = None) -> None:
+        """Open and check the stores (once): their dataset config, fingerprint and digest, and the splits."""
+        if self.dataset_config is not None:
+            return
+        config = self.config
         group = store_mod.open_store(config.path)  # checks schema now, in the main process
-        self.dataset_config = store_mod.config_of(group)
         self.fingerprint = store_mod.fingerprint(group)
         self.digest = store_mod.digest(group)  # the training store's version (its MLflow dataset digest)
         done = group["done"][:]
@@ -131,8 +142,9 @@ class ClfDataModule(pl.LightningDataModule):
             raise ValueError(
                 f"the training split of {config.path} is empty (done samples: {int(done.sum())})"
             )
-        if len(self.val_indices) == 0:
+        if self.validation and len(self.val_indices) == 0:
             raise ValueError("the validation split is empty: raise val_fraction or give val_path")
+        self.dataset_config = store_mod.config_of(group)
 
     def train_dataloader(self):
         ds = ClfDataset(self.config.path, self.train_indices, self.views, self.config.in_memory)

@@ -22,6 +22,7 @@ import zarr
 from zarr.codecs import ZstdCodec
 
 import clfnet
+from clfnet import migrations
 from clfnet.config import relative_to_cwd
 from clfnet.data.config import DatasetConfig
 from clfnet.sim.scene import camera_poses
@@ -201,12 +202,6 @@ def open_store(
     return group
 
 
-#: Arrays whose block can hold only the fill value (all zeros or False). Zarr does not write such a
-#: chunk unless told to (:func:`writing`); in a store made before clfnet did, their absence proves
-#: nothing, and verify skips them there.
-MAY_BE_FILL = ("anchor", "target", "rejected_ik", "rejected_collision", "visibility")
-
-
 def writing():
     """The context in which clfnet writes a store: every chunk is written, even one that holds only
     the fill value, so that a missing chunk file always means a lost one."""
@@ -242,7 +237,7 @@ def verify(group: zarr.Group, path: str | os.PathLike, full: bool = False, block
     damage = []
     every = group.attrs.get("every_chunk_written", False)
     for name in SCHEMA:
-        if name in MAY_BE_FILL and not every:
+        if name in migrations.MAY_BE_FILL and not every:  # a store from before every chunk was written
             continue
         array = group[name]
         for b in finished:

@@ -22,6 +22,7 @@ from pathlib import Path
 import lightning.pytorch as pl
 import torch
 
+from clfnet import migrations
 from clfnet.lit.config import TrainConfig, load_config
 
 RECORD = "run.json"
@@ -192,19 +193,17 @@ def read_checkpoint(path: str | os.PathLike) -> dict:
 
 
 def checkpoint_hparams(ckpt: dict, path, mode: str | None = None) -> dict:
-    """A checkpoint's ClfLitModule hyperparameters, refusing one of another mode than ``mode``."""
+    """A checkpoint's ClfLitModule hyperparameters, upgraded to today's (:mod:`clfnet.migrations`),
+    refusing one of another mode than ``mode`` or of a head, pool or perception this clfnet lacks."""
     hparams = ckpt.get("hyper_parameters")
     if not isinstance(hparams, dict) or "mode" not in hparams:
         raise ValueError(f"{path} has no clfnet hyperparameters: not a ClfLitModule checkpoint")
-    from clfnet.lit.module import HEADS
-    from clfnet.models.encoder import PERCEPTIONS, POOLS
+    from clfnet.models.config import HEADS, POOLS
+    from clfnet.models.encoder import PERCEPTIONS
 
-    for key, known, default in (
-        ("head", HEADS, "thesis"),
-        ("pool", POOLS, "avg"),
-        ("perception", PERCEPTIONS, "images"),
-    ):
-        if hparams.get(key, default) not in known:
+    hparams = migrations.checkpoint_hparams(hparams)
+    for key, known in (("head", HEADS), ("pool", POOLS), ("perception", PERCEPTIONS)):
+        if hparams[key] not in known:
             raise ValueError(
                 f"{path} is a checkpoint of {key} {hparams[key]!r}, which this clfnet does not know "
                 f"({', '.join(known)}): evaluate it with the clfnet version that trained it"
@@ -228,20 +227,12 @@ def weights_sha256(state_dict: dict) -> str:
 
 
 def load_module(path: str | os.PathLike, mode: str | None = None):
-    """The ``ClfLitModule`` of a checkpoint, refusing one of another mode than ``mode``."""
+    """The ``ClfLitModule`` of a checkpoint (upgraded by :mod:`clfnet.migrations`), refusing one of
+    another mode than ``mode``. Its backbone is not initialised: the checkpoint's weights replace it."""
     from clfnet.lit.module import ClfLitModule
 
     ckpt = read_checkpoint(path)
     hparams = checkpoint_hparams(ckpt, path, mode)
     module = ClfLitModule(**{**hparams, "init": "none", "weights_path": None})
-    # Checkpoints from before the pooling option kept the backbone and its norm on the model itself.
-    renamed = {
-        "model.backbone.": "model.encoder.backbone.",
-        "model.feature_norm.": "model.encoder.feature_norm.",
-    }
-    state = {}
-    for key, value in ckpt["state_dict"].items():
-        old = next((o for o in renamed if key.startswith(o)), None)
-        state[renamed[old] + key[len(old) :] if old else key] = value
-    module.load_state_dict(state)
+    module.load_state_dict(migrations.state_dict(ckpt["state_dict"]))
     return module

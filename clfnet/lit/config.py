@@ -14,23 +14,11 @@ import os
 import sys
 from dataclasses import dataclass, field
 
+from clfnet import migrations
 from clfnet.config import build, load_yaml, merge
 from clfnet.data.datamodule import DataConfig
+from clfnet.models.config import ModelConfig
 from clfnet.tracking import DEFAULT_ROOT
-
-
-@dataclass
-class ModelConfig:
-    # The defaults are the head that servos (issue 25); the thesis's head is the reproduction, in the
-    # configs that say head: thesis, pool: avg, refine: false (configs/thesis.yaml, learn-thesis*.yaml).
-    head: str = "grasp"  # grasp (cube poses -> exact cLf) | thesis (SPEC §6's FC head, the reproduction)
-    pool: str = (
-        "spatial_softmax"  # spatial_softmax (keypoints, for locating small cubes) | avg (the thesis's)
-    )
-    trunk_size: int | None = None  # grasp head: the ResNet sees the input downsampled to this side
-    refine: bool = True  # grasp head with keypoints: each glimpse's soft-argmax moves its keypoint
-    init: str = "auto"  # imagenet | none | auto
-    weights_path: str | None = None
 
 
 @dataclass
@@ -128,11 +116,6 @@ class OverfitConfig:
     factor: float = 100.0  # the training loss must fall this much from its first-epoch value
 
 
-#: (section, key, value) of the keys added after run names were first hashed (issue 22), with the
-#: value every run had before: a config at that value hashes as it did then (whatever the default now).
-ADDED_KEYS = (("model", "refine", False),)
-
-
 @dataclass
 class TrainConfig:
     data: DataConfig = field(default_factory=DataConfig)
@@ -155,11 +138,9 @@ class TrainConfig:
         # A run is what it trains: auto is hashed as the precision it resolves to on this machine.
         if d["trainer"]["precision"] == "auto":
             d["trainer"]["precision"] = self.trainer.resolved_precision(self.trainer.uses_gpu())
-        # Keys added since runs were first named, at their default, leave the hash as it was: a
+        # Keys added since runs were first named, at their old value, leave the hash as it was: a
         # run trained before them is found (and resumed, reported or evaluated) again.
-        for section, key, default in ADDED_KEYS:
-            if d[section][key] == default:
-                del d[section][key]
+        d = migrations.run_name_dict(d)
         return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()
 
     def run_name(self, dataset_hash: str = "") -> str:

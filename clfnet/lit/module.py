@@ -8,29 +8,24 @@ through a min over four grasp frames and the angle of an unnormalised code its g
 was 30-50x the pose term's and left the yaw at chance (issue 11); the pose term trains the yaw.
 
 Every epoch logs, for train and val: ``loss`` (L), ``l_d``, ``l_d_V``, ``l_d_grad``, ``l_c`` and
-the unweighted ``mse_V``, ``mse_dV``, ``cosine`` and ``descent_fraction``. Every validation
-epoch also writes one table of every validation sample (``per_sample/epoch_NNN.parquet``), its
-loss percentiles, and the indices of its worst samples (``per_sample/worst_epoch_NNN.json``).
-Under DDP the rows of all ranks are gathered and de-duplicated by sample index.
+the unweighted ``mse_V``, ``mse_dV``, ``cosine`` and ``descent_fraction``. ``validation_step``
+returns every validation sample's row; :class:`clfnet.lit.per_sample.PerSampleTables`, a
+callback, gathers and writes them (the module itself writes no file and knows no tracker).
 """
 
 from __future__ import annotations
 
-import json
-import tempfile
-from pathlib import Path
+import dataclasses
 
 import lightning.pytorch as pl
-import numpy as np
 import torch
 
 from clfnet.kinematics import joint_descriptor, siamese_descriptors, tcp_pose
 from clfnet.lit.loss import clf_loss
+from clfnet.models.config import ModelConfig
 from clfnet.models.grasp import GraspGeometry, GraspRegressor, pose_loss, siamese_clf
 from clfnet.models.regressor import ClfRegressor
-from clfnet.tracking import log_table
 
-HEADS = ("thesis", "grasp")
 #: The grasp head's extra metrics, per epoch and per validation sample.
 POSE_METRICS = ("pose", "position_error_m", "yaw_error_deg", "presence_accuracy")
 
@@ -55,39 +50,43 @@ class NonFiniteLoss(RuntimeError):
 
 
 class ClfLitModule(pl.LightningModule):
+    """Every argument is required: the defaults live in the config dataclasses, and a module is
+    built from a config by :meth:`from_config` or from a checkpoint's stored hyperparameters by
+    :func:`clfnet.lit.checkpoints.load_module` (through :mod:`clfnet.migrations`). The arguments
+    are the flat hyperparameters a checkpoint stores (plain values: it stays loadable with
+    ``weights_only=True``)."""
+
     def __init__(
         self,
         *,
-        mode: str = "stereo",
-        init: str = "auto",
-        weights_path: str | None = None,
-        alpha: float = 1.0,
-        beta: float = 6.0,
-        gamma: float = 0.5,
-        dtheta: float = 0.05,
-        lr: float = 5e-4,
-        plateau_factor: float = 0.5,
-        plateau_patience: int = 5,
-        plateau_monitor: str = "val/loss",
-        top_k: int = 20,
-        channels_last: bool = True,
-        image_size: int = 224,
-        dataset: dict | None = None,
-        head: str = "thesis",
-        pool: str = "avg",
-        perception: str = "images",
-        pose_weight: float = 1.0,
-        trunk_size: int | None = None,
-        yaw_clf_gradient: bool = False,
-        refine: bool = False,
+        mode: str,
+        perception: str,
+        head: str,
+        pool: str,
+        trunk_size: int | None,
+        refine: bool,
+        init: str,
+        weights_path: str | None,
+        alpha: float,
+        beta: float,
+        gamma: float,
+        dtheta: float,
+        pose_weight: float,
+        yaw_clf_gradient: bool,
+        lr: float,
+        plateau_factor: float,
+        plateau_patience: int,
+        plateau_monitor: str,
+        channels_last: bool,
+        image_size: int,
+        dataset: dict | None,
     ):
         """``image_size`` (the network's input side) and ``dataset`` (the training dataset's config,
         cameras and position scale included) are stored so that a checkpoint can be deployed in
-        the scene it was trained for (``clfnet.control``); so are ``head``, ``pool`` and
-        ``perception``, so that it is rebuilt as it was trained."""
+        the scene it was trained for (``clfnet.control``); so are the model's keys, so that it is
+        rebuilt as it was trained. ``dataset`` None: a checkpoint older than the key, whose scene
+        is the default one."""
         super().__init__()
-        if head not in HEADS:
-            raise ValueError(f"model.head must be one of {', '.join(HEADS)}, got {head!r}")
         if not (isinstance(pose_weight, int | float) and pose_weight >= 0):
             raise ValueError(f"loss.pose_weight must be >= 0, got {pose_weight!r}")
         if head == "grasp" and perception == "images" and pose_weight == 0 and not yaw_clf_gradient:
@@ -99,23 +98,33 @@ class ClfLitModule(pl.LightningModule):
 
         scene = DatasetConfig.from_dict(dataset) if dataset else DatasetConfig(samples=1)
         self.clf_scales = scene.clf_scales
+        config = ModelConfig(head, pool, trunk_size, refine, init, weights_path)
+        config.check(perception)
         if head == "thesis":
-            if trunk_size is not None or refine:
-                raise ValueError(
-                    "model.trunk_size and model.refine are for the grasp head's glimpses; the thesis head has "
-                    "none (set model.refine=false: the default is the grasp head's)"
-                )
-            self.model = ClfRegressor(mode, init, weights_path, channels_last, pool, perception)
+            self.model = ClfRegressor(config, mode, perception, channels_last)
         else:
             self.geometry = GraspGeometry.from_sim(scene.sim)
-            self.model = GraspRegressor(
-                mode, init, weights_path, channels_last, pool, perception, self.geometry, trunk_size, refine
-            )
-        self._val_rows: list[dict] = []
+            self.model = GraspRegressor(config, mode, perception, channels_last, self.geometry)
         self.pose_metrics = POSE_METRICS if head == "grasp" else ()
         if head == "grasp" and pool == "spatial_softmax" and perception == "images":
             self.pose_metrics += ("keypoint_error_px",) + (("refined_error_px",) if refine else ())
         self.metric_names = EPOCH_METRICS + self.pose_metrics
+
+    @classmethod
+    def from_config(cls, config, dataset) -> ClfLitModule:
+        """The module of a training config (``clfnet.lit.config.TrainConfig``) trained on the store
+        whose ``DatasetConfig`` is ``dataset``: the one place that turns a config into a module."""
+        return cls(
+            mode=config.data.mode,
+            perception=config.data.perception,
+            **dataclasses.asdict(config.model),
+            **dataclasses.asdict(config.loss),
+            **dataclasses.asdict(config.optim),
+            plateau_monitor="train/loss" if config.overfit else "val/loss",
+            channels_last=config.trainer.channels_last,
+            image_size=config.data.augment_config.size,
+            dataset=dataset.to_dict(),
+        )
 
     # --- forward and loss -----------------------------------------------------------------
     def forward(self, images, joints: torch.Tensor, cubes=None, present=None, mask=None):
@@ -194,6 +203,7 @@ class ClfLitModule(pl.LightningModule):
         return terms["loss"].mean()
 
     def validation_step(self, batch, batch_idx):
+        """The batch's per-sample rows (what :class:`clfnet.lit.per_sample.PerSampleTables` tables)."""
         terms = self._terms(batch)
         self._log_epoch("val", terms, len(batch["V"]))
         row = {k: terms[k].detach() for k in PER_SAMPLE + self.pose_metrics}
@@ -202,83 +212,7 @@ class ClfLitModule(pl.LightningModule):
         row["visibility"] = batch["visibility"].flatten(1)  # (B, 3 cubes x 2 cameras)
         target_xyz = batch["cubes"][torch.arange(len(batch["V"])), batch["target"].long(), :3]
         row["distance"] = (tcp_pose(batch["joints"].double())[:, :3, 3].float() - target_xyz).norm(dim=-1)
-        self._val_rows.append(row)
-
-    # --- per-sample tables ---------------------------------------------------------------
-    def _gather_rows(self) -> dict[str, np.ndarray]:
-        rows = {k: torch.cat([r[k] for r in self._val_rows]) for k in self._val_rows[0]}
-        self._val_rows.clear()
-        if self.trainer.world_size > 1:
-            n = torch.tensor([len(rows["index"])], device=self.device)
-            sizes = self.all_gather(n).flatten().tolist()
-            top = max(sizes)
-            gathered = {}
-            for k, v in rows.items():
-                pad = torch.zeros((top - len(v), *v.shape[1:]), dtype=v.dtype, device=v.device)
-                full = self.all_gather(torch.cat([v, pad]))  # (world, top, ...)
-                gathered[k] = torch.cat([full[r, : sizes[r]] for r in range(len(sizes))])
-            rows = gathered
-        rows = {
-            k: v.float().cpu().numpy() if v.is_floating_point() else v.cpu().numpy() for k, v in rows.items()
-        }
-        # The distributed sampler repeats samples to even out ranks: keep each index once.
-        _, first = np.unique(rows["index"], return_index=True)
-        return {k: v[first] for k, v in rows.items()}
-
-    def on_validation_epoch_end(self) -> None:
-        if not self._val_rows:
-            return
-        rows = self._gather_rows()
-        if self.trainer.sanity_checking:
-            return
-        loss = rows["loss"]
-        self.log_dict(
-            {
-                "val/loss_p50": float(np.percentile(loss, 50)),
-                "val/loss_p95": float(np.percentile(loss, 95)),
-                "val/loss_max": float(loss.max()),
-            },
-            rank_zero_only=True,
-        )
-        if self.trainer.is_global_zero:
-            self._write_table(rows)
-
-    def _write_table(self, rows: dict[str, np.ndarray]) -> None:
-        import pandas as pd
-
-        epoch = self.current_epoch
-        vis = rows.pop("visibility")
-        table = pd.DataFrame({k: v for k, v in rows.items()})
-        cameras = ("left", "right")
-        for j, cube in enumerate(("red", "green", "blue")):
-            for m, cam in enumerate(cameras):
-                table[f"vis_{cube}_{cam}"] = vis[:, 2 * j + m]
-        table["target_visibility"] = vis.reshape(-1, 3, 2)[np.arange(len(table)), table["target"]].min(1)
-        table.insert(0, "epoch", epoch)
-        worst = table.nlargest(self.hparams.top_k, "loss")[["index", "loss", "margin", "target_visibility"]]
-        worst_json = {"epoch": epoch, "worst": worst.to_dict(orient="records")}
-        logger = self.logger
-        with tempfile.TemporaryDirectory() as tmp:
-            table_path = Path(tmp) / f"epoch_{epoch:03d}.parquet"
-            worst_path = Path(tmp) / f"worst_epoch_{epoch:03d}.json"
-            table.to_parquet(table_path, index=False)
-            worst_path.write_text(json.dumps(worst_json, indent=1))
-            if (
-                logger is not None
-                and hasattr(logger, "run_id")
-                and hasattr(logger.experiment, "log_artifact")
-            ):
-                for path in (table_path, worst_path):
-                    logger.experiment.log_artifact(logger.run_id, str(path), artifact_path="per_sample")
-                # MLflow's own table format too: the UI sorts, filters and compares it across runs.
-                log_table(logger.experiment, logger.run_id, table, f"per_sample/epoch_{epoch:03d}.json")
-                worst_ids = ",".join(str(int(i)) for i in worst["index"])
-                logger.experiment.set_tag(logger.run_id, "worst_val_samples", worst_ids)
-            else:
-                out = Path(self.trainer.default_root_dir) / "per_sample"  # no MLflow logger
-                out.mkdir(parents=True, exist_ok=True)
-                for path in (table_path, worst_path):
-                    (out / path.name).write_bytes(path.read_bytes())
+        return row
 
     # --- optimisation ----------------------------------------------------------------------
     def configure_optimizers(self):

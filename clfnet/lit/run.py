@@ -20,7 +20,6 @@ A finished fit ends by logging its per-sample report into its MLflow run (:func:
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import os
 import time
 import warnings
@@ -44,6 +43,7 @@ from clfnet.lit.checkpoints import (
     write_record,
 )
 from clfnet.lit.config import TrainConfig
+from clfnet.lit.per_sample import PerSampleTables
 from clfnet.locks import exclusive
 from clfnet.tracking import (
     HEADLINE_VAL_METRICS,
@@ -160,23 +160,7 @@ def build_module(config: TrainConfig, datamodule: ClfDataModule):
     """The ``ClfLitModule`` of ``config``, trained on ``datamodule``'s dataset."""
     from clfnet.lit.module import ClfLitModule
 
-    return ClfLitModule(
-        mode=config.data.mode,
-        head=config.model.head,
-        pool=config.model.pool,
-        trunk_size=config.model.trunk_size,
-        refine=config.model.refine,
-        perception=config.data.perception,
-        init=config.model.init,
-        weights_path=config.model.weights_path,
-        **dataclasses.asdict(config.loss),
-        **dataclasses.asdict(config.optim),
-        plateau_monitor="train/loss" if config.overfit else "val/loss",
-        top_k=config.run.top_k,
-        channels_last=config.trainer.channels_last,
-        image_size=config.data.augment_config.size,
-        dataset=datamodule.dataset_config.to_dict(),
-    )
+    return ClfLitModule.from_config(config, datamodule.dataset_config)
 
 
 def build_trainer(config: TrainConfig, run_dir: Path, logger, callbacks: list) -> pl.Trainer:
@@ -295,7 +279,8 @@ def first_process() -> bool:
 def fit(config: TrainConfig, extra_callbacks: list | None = None) -> FitResult:
     """Train, resume or report the run of ``config`` (see the module's docstring);
     ``extra_callbacks`` join Lightning's. A second fit of the same run while one trains is refused."""
-    datamodule = ClfDataModule(config.data)  # checks the dataset before anything is logged
+    datamodule = ClfDataModule(config.data, validation=not config.overfit)
+    datamodule.setup()  # checks the dataset before anything is logged
     run_dir = choose_run_dir(config, datamodule.fingerprint["config_hash"])
     record, last = read_record(run_dir), run_dir / LAST
     resume = last.is_file()
@@ -334,6 +319,7 @@ def _train(
     callbacks = [
         *checkpoints,
         InterruptCheckpoint(run_dir),
+        PerSampleTables(config.run.top_k),
         LearningRateMonitor(logging_interval="epoch"),
         report,
         *(extra_callbacks or []),

@@ -21,9 +21,10 @@ import torch.nn as nn
 import torch.nn.functional as F
 import torchvision
 
+from clfnet.models.config import POOLS, ModelConfig
+
 AVG_FEATURES = 512
 KEYPOINTS = 32  # per view
-POOLS = ("avg", "spatial_softmax")
 VIEWS = {"stereo": 2, "mono": 1}
 
 
@@ -33,7 +34,7 @@ def imagenet_weights_file() -> Path:
     return Path(torch.hub.get_dir()) / "checkpoints" / os.path.basename(weights.url)
 
 
-def build_backbone(init: str = "auto", weights_path: str | None = None) -> tuple[nn.Module, str]:
+def build_backbone(init: str, weights_path: str | None) -> tuple[nn.Module, str]:
     """ResNet18 without its classifier, and a record of the initialisation actually used.
 
     ``init``: ``"imagenet"`` (``weights_path``, else torchvision's cache, else a download),
@@ -94,23 +95,17 @@ class ImageEncoder(nn.Module):
     before the pooling option existed, so they still load.
     """
 
-    def __init__(
-        self,
-        views: int,
-        pool: str = "avg",
-        init: str = "auto",
-        weights_path: str | None = None,
-        channels_last: bool = False,
-        trunk_size: int | None = None,
-    ):
-        """``trunk_size``: the side the ResNet sees; larger inputs are downsampled to it first
-        (the full-size input stays for whoever crops from it: the grasp head's glimpses)."""
+    def __init__(self, views: int, config: ModelConfig, channels_last: bool):
+        """``config.pool``, ``init`` and ``weights_path`` build the trunk; ``config.trunk_size``: the
+        side the ResNet sees; larger inputs are downsampled to it first (the full-size input stays
+        for whoever crops from it: the grasp head's glimpses)."""
         super().__init__()
-        self.trunk_size = trunk_size
-        if pool not in POOLS:
-            raise ValueError(f"model.pool must be one of {', '.join(POOLS)}, got {pool!r}")
-        self.views, self.pool = views, pool
-        self.backbone, self.init_used = build_backbone(init, weights_path)
+        self.trunk_size = config.trunk_size
+        if config.pool not in POOLS:
+            raise ValueError(f"model.pool must be one of {', '.join(POOLS)}, got {config.pool!r}")
+        self.views, self.pool = views, config.pool
+        pool = config.pool
+        self.backbone, self.init_used = build_backbone(config.init, config.weights_path)
         self.channels_last = channels_last  # NHWC convolutions: faster on CPUs and tensor cores
         if pool == "avg":
             self.feature_norm = nn.LayerNorm(AVG_FEATURES)

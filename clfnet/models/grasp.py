@@ -48,7 +48,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from clfnet.lyapunov import DEFAULT_APPROACH_SCALE, DEFAULT_POSITION_SCALE, cube_clf
+from clfnet.lyapunov import cube_clf
+from clfnet.models.config import ModelConfig
 from clfnet.models.encoder import SpatialSoftmax
 from clfnet.models.regressor import Perceiving
 
@@ -162,28 +163,12 @@ class GraspRegressor(Perceiving):
     """images ``(B, V, 3, H, W)`` + descriptor ``(B, 72)`` -> :class:`GraspPrediction`."""
 
     def __init__(
-        self,
-        mode: str = "stereo",
-        init: str = "auto",
-        weights_path: str | None = None,
-        channels_last: bool = False,
-        pool: str = "avg",
-        perception: str = "images",
-        geometry: GraspGeometry | None = None,
-        trunk_size: int | None = None,
-        refine: bool = False,
+        self, config: ModelConfig, mode: str, perception: str, channels_last: bool, geometry: GraspGeometry
     ):
+        """``geometry``: the scene the training data was drawn in (:meth:`GraspGeometry.from_sim`)."""
         super().__init__()
-        if refine and not (perception == "images" and pool == "spatial_softmax"):
-            raise ValueError(
-                "model.refine moves keypoints: it needs model.pool spatial_softmax and images "
-                "(set model.refine=false for another pool or the true state)"
-            )
-        width = self._perceive(mode, perception, pool, init, weights_path, channels_last, trunk_size)
-        if geometry is None:
-            from clfnet.sim.scene import SimConfig
-
-            geometry = GraspGeometry.from_sim(SimConfig())
+        width = self._perceive(config, mode, perception, channels_last)
+        pool, refine = config.pool, config.refine
         self.geometry = geometry
         self.rays = perception == "images" and pool == "spatial_softmax"
         self.refine = refine
@@ -200,50 +185,58 @@ class GraspRegressor(Perceiving):
             nn.init.zeros_(self.head[-1].weight)
             nn.init.zeros_(self.head[-1].bias)
         if self.rays:
-            # Per cube: its patch in every view and which cube it is -> presence and yaw code.
-            self.patch_net = nn.Sequential(
-                nn.Conv2d(3, 32, 3, padding=1),
-                nn.BatchNorm2d(32),
-                nn.ReLU(),
-                nn.Conv2d(32, 64, 3, stride=2, padding=1),
-                nn.BatchNorm2d(64),
-                nn.ReLU(),
-                nn.Conv2d(64, GLIMPSE_CHANNELS, 3, stride=2, padding=1),
-                nn.BatchNorm2d(GLIMPSE_CHANNELS),
-                nn.ReLU(),
-                nn.AdaptiveAvgPool2d(1),
-                nn.Flatten(),
-            )
-            self.glimpse = nn.Sequential(
-                nn.Linear(self.views * GLIMPSE_CHANNELS + NUM_CUBES, GLIMPSE_HIDDEN),
-                nn.ReLU(),
-                nn.Linear(GLIMPSE_HIDDEN, GLIMPSE_HIDDEN),
-                nn.ReLU(),
-                nn.Linear(GLIMPSE_HIDDEN, 3),
-            )
-            if refine:  # per cube, a score map of its patch at full resolution -> where its centre is
-                self.locator = nn.Sequential(
-                    nn.Conv2d(3, LOCATOR_CHANNELS, 3, padding=1),
-                    nn.ReLU(),
-                    nn.Conv2d(LOCATOR_CHANNELS, LOCATOR_CHANNELS, 3, padding=1),
-                    nn.ReLU(),
-                    SpatialSoftmax(LOCATOR_CHANNELS, NUM_CUBES),
-                )
-                # Uniform scores at the start: the expectation is the patch's centre, no move.
-                nn.init.zeros_(self.locator[-1].scores.weight)
-                nn.init.zeros_(self.locator[-1].scores.bias)
-            g = geometry
-            f64 = torch.float64  # exact camera geometry, kept out of any autocast or precision change
-            rotations = torch.tensor(g.camera_rotations[: self.views], dtype=f64).reshape(-1, 3, 3)
-            self.register_buffer("camera_rotations", rotations)
-            self.register_buffer("camera_centres", torch.tensor(g.camera_centres[: self.views], dtype=f64))
-            inverse = torch.tensor(g.intrinsics_inverse, dtype=f64).reshape(3, 3)
-            self.register_buffer("intrinsics_inverse", inverse)
-            self.register_buffer("intrinsics", torch.linalg.inv(inverse), persistent=False)  # derived
+            self._build_glimpses(refine)
+            self._register_cameras(geometry)
             with torch.no_grad():  # the MLP's position outputs start as a zero correction of the rays
                 rows = self.head[-1].weight.view(NUM_CUBES, self.outputs, -1)
                 rows[:, 1:3].zero_()
                 self.head[-1].bias.view(NUM_CUBES, self.outputs)[:, 1:3].zero_()
+
+    def _build_glimpses(self, refine: bool) -> None:
+        """Per cube: its patch in every view and which cube it is -> presence and yaw code; with
+        ``refine``, a score map of the patch at full resolution -> where the cube's centre is."""
+        self.patch_net = nn.Sequential(
+            nn.Conv2d(3, 32, 3, padding=1),
+            nn.BatchNorm2d(32),
+            nn.ReLU(),
+            nn.Conv2d(32, 64, 3, stride=2, padding=1),
+            nn.BatchNorm2d(64),
+            nn.ReLU(),
+            nn.Conv2d(64, GLIMPSE_CHANNELS, 3, stride=2, padding=1),
+            nn.BatchNorm2d(GLIMPSE_CHANNELS),
+            nn.ReLU(),
+            nn.AdaptiveAvgPool2d(1),
+            nn.Flatten(),
+        )
+        self.glimpse = nn.Sequential(
+            nn.Linear(self.views * GLIMPSE_CHANNELS + NUM_CUBES, GLIMPSE_HIDDEN),
+            nn.ReLU(),
+            nn.Linear(GLIMPSE_HIDDEN, GLIMPSE_HIDDEN),
+            nn.ReLU(),
+            nn.Linear(GLIMPSE_HIDDEN, 3),
+        )
+        if refine:
+            self.locator = nn.Sequential(
+                nn.Conv2d(3, LOCATOR_CHANNELS, 3, padding=1),
+                nn.ReLU(),
+                nn.Conv2d(LOCATOR_CHANNELS, LOCATOR_CHANNELS, 3, padding=1),
+                nn.ReLU(),
+                SpatialSoftmax(LOCATOR_CHANNELS, NUM_CUBES),
+            )
+            # Uniform scores at the start: the expectation is the patch's centre, no move.
+            nn.init.zeros_(self.locator[-1].scores.weight)
+            nn.init.zeros_(self.locator[-1].scores.bias)
+
+    def _register_cameras(self, g: GraspGeometry) -> None:
+        """The views' cameras as buffers, in float64: exact geometry, kept out of any autocast or
+        precision change."""
+        f64 = torch.float64
+        rotations = torch.tensor(g.camera_rotations[: self.views], dtype=f64).reshape(-1, 3, 3)
+        self.register_buffer("camera_rotations", rotations)
+        self.register_buffer("camera_centres", torch.tensor(g.camera_centres[: self.views], dtype=f64))
+        inverse = torch.tensor(g.intrinsics_inverse, dtype=f64).reshape(3, 3)
+        self.register_buffer("intrinsics_inverse", inverse)
+        self.register_buffer("intrinsics", torch.linalg.inv(inverse), persistent=False)  # derived
 
     def table_points(self, keypoints: torch.Tensor) -> torch.Tensor:
         """Keypoints ``(B, V, n, 2)`` in [-1, 1] of the network input -> where their camera rays
@@ -386,12 +379,14 @@ def siamese_clf(
     cubes: torch.Tensor,
     present: torch.Tensor,
     dtheta: float,
-    position_scale: float = DEFAULT_POSITION_SCALE,
-    approach_scale: float = DEFAULT_APPROACH_SCALE,
+    *,
+    position_scale: float,
+    approach_scale: float,
 ) -> torch.Tensor:
     """The exact cLf of predicted cubes at the 7 Siamese rows: ``(B, 7, 7)`` as the thesis head's output.
 
-    joints ``(B, 6)`` rad, cubes ``(B, 3, 7)``, present ``(B, 3)`` bool. Row 0 at theta, row i at
+    joints ``(B, 6)`` rad, cubes ``(B, 3, 7)``, present ``(B, 3)`` bool; the scales are the dataset's
+    (``DatasetConfig.clf_scales``). Row 0 at theta, row i at
     ``theta + dtheta e_i``; column 0 is V, columns 1..6 dV/dtheta. Float64, outside autocast.
     """
     device_type = joints.device.type

@@ -1,6 +1,6 @@
 """The thesis's Siamese cLf regressor (SPEC §6, ``head: thesis``): features + joint descriptors -> (V, dV).
 
-``ClfRegressor(mode="stereo")`` runs one shared-weight ResNet18 over the left and right images
+``ClfRegressor(config, "stereo", ...)`` runs one shared-weight ResNet18 over the left and right images
 in a single batched call; ``mode="mono"`` over the left image only (``clfnet.models.encoder``,
 ``pool`` avg or spatial_softmax). The 72-number descriptor enters as it is (its entries are
 rotation matrix elements and positions in metres, already of order one). The head ``FC 2048 -
@@ -18,6 +18,7 @@ import torch
 import torch.nn as nn
 
 from clfnet.kinematics import DESCRIPTOR_SIZE
+from clfnet.models.config import ModelConfig
 from clfnet.models.encoder import PERCEPTIONS, STATE_FEATURES, VIEWS, ImageEncoder, state_features
 
 HEAD = (2048, 1024)
@@ -36,14 +37,15 @@ class Perceiving(nn.Module):
     ``perception="true_state"``, from the true cube poses. ``feature_width`` counts the
     descriptor that joins them."""
 
-    def _perceive(self, mode, perception, pool, init, weights_path, channels_last, trunk_size=None) -> int:
+    def _perceive(self, config: ModelConfig, mode: str, perception: str, channels_last: bool) -> int:
         check_perception(mode, perception)
+        config.check(perception)
         self.mode, self.views, self.perception = mode, VIEWS[mode], perception
         self.encoder = None
         self.init_used = "none (true state)"
         if perception == "true_state":
             return STATE_FEATURES + DESCRIPTOR_SIZE
-        self.encoder = ImageEncoder(self.views, pool, init, weights_path, channels_last, trunk_size)
+        self.encoder = ImageEncoder(self.views, config, channels_last)
         self.init_used = self.encoder.init_used
         return self.views * self.encoder.features_per_view + DESCRIPTOR_SIZE
 
@@ -62,17 +64,9 @@ class ClfRegressor(Perceiving):
     With ``perception="true_state"`` pass ``cubes (B, 3, 7)`` and ``present (B, 3)``; images are ignored.
     """
 
-    def __init__(
-        self,
-        mode: str = "stereo",
-        init: str = "auto",
-        weights_path: str | None = None,
-        channels_last: bool = False,
-        pool: str = "avg",
-        perception: str = "images",
-    ):
+    def __init__(self, config: ModelConfig, mode: str, perception: str, channels_last: bool):
         super().__init__()
-        width = self._perceive(mode, perception, pool, init, weights_path, channels_last)
+        width = self._perceive(config, mode, perception, channels_last)
         self.head = nn.Sequential(
             nn.Linear(width, HEAD[0]),
             nn.ReLU(),

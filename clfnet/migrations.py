@@ -1,0 +1,97 @@
+"""Every format shim in one place: what clfnet's own earlier versions wrote, upgraded to what it
+writes now. Each migration is named, and dated by the format it reads; every loader goes
+through these (checkpoints: :func:`clfnet.lit.checkpoints.load_module`, hence the controllers,
+``viewbins`` and ``compare``; episode logs: ``clfnet.control.outputs``; run names:
+``TrainConfig.fingerprint``). Nothing here imports the rest of clfnet: it works on plain data.
+
+A new key, a renamed weight or a changed meaning gets its entry here, with the value that every
+file written before it means, and a test in ``tests/test_migrations.py``.
+"""
+
+from __future__ import annotations
+
+# --- checkpoints: the ClfLitModule's hyperparameters -------------------------------------------
+#: Hyperparameters a checkpoint may lack, with what every checkpoint written before them was
+#: trained with (not today's default): (key, value, the format that lacks it).
+CHECKPOINT_KEYS_ADDED = (
+    ("plateau_monitor", "val/loss", "before 2026-12-13 (6e665b6)"),
+    ("channels_last", True, "before 2026-12-13 (6e665b6)"),
+    ("image_size", 224, "before 2026-12-13 (a78c0a4): the thesis's input"),
+    ("dataset", None, "before 2026-12-13 (a78c0a4): the default scene"),
+    ("head", "thesis", "before the grasp head, 2026-12-14 (dc07d96)"),
+    ("pool", "avg", "before the pooling option, 2026-12-14 (dc07d96)"),
+    ("perception", "images", "before the true-state ablation, 2026-12-14 (dc07d96)"),
+    ("pose_weight", 1.0, "before 2026-12-14 (dc07d96)"),
+    ("trunk_size", None, "before 2026-12-14 (8540792)"),
+    ("yaw_clf_gradient", False, "before 2026-12-14 (d488490)"),
+    ("refine", False, "before refined keypoints, 2026-12-16 (60815bb)"),
+)
+#: Hyperparameters checkpoints stored that the module no longer takes: (key, why).
+CHECKPOINT_KEYS_REMOVED = (
+    ("top_k", "the per-sample tables moved to a callback (2026-12-17); it is run.top_k"),
+)
+#: State-dict prefixes renamed: checkpoints from before the pooling option (2026-12-14, dc07d96)
+#: kept the backbone and its norm on the model itself.
+STATE_DICT_RENAMED = {
+    "model.backbone.": "model.encoder.backbone.",
+    "model.feature_norm.": "model.encoder.feature_norm.",
+}
+
+
+def isotropic_dataset(dataset: dict | None) -> dict | None:
+    """A dataset config from before the approach axis's own scale (schema 1, before 2026-12-13,
+    0a71943): its labels are the isotropic cLf, so ``approach_scale`` is its ``position_scale``."""
+    if dataset and "approach_scale" not in dataset:
+        return {**dataset, "approach_scale": dataset["position_scale"]}
+    return dataset
+
+
+def checkpoint_hparams(hparams: dict) -> dict:
+    """A checkpoint's stored hyperparameters as today's ``ClfLitModule`` takes them."""
+    out = {key: value for key, value, _ in CHECKPOINT_KEYS_ADDED}
+    out.update(hparams)
+    for key, _ in CHECKPOINT_KEYS_REMOVED:
+        out.pop(key, None)
+    out["dataset"] = isotropic_dataset(out["dataset"])
+    return out
+
+
+def state_dict(state: dict) -> dict:
+    """A checkpoint's weights under today's names."""
+    out = {}
+    for key, value in state.items():
+        old = next((o for o in STATE_DICT_RENAMED if key.startswith(o)), None)
+        out[STATE_DICT_RENAMED[old] + key[len(old) :] if old else key] = value
+    return out
+
+
+# --- run names ---------------------------------------------------------------------------------
+#: (section, key, value) of the training-config keys added after run names were first hashed, with
+#: the value every run had before (2026-12-16, 17133bf: model.refine): a config at that value hashes
+#: as it did then, whatever the default is now, so that a run trained before is found again.
+RUN_NAME_KEYS_ADDED = (("model", "refine", False),)
+
+
+def run_name_dict(config: dict) -> dict:
+    """A training config's dict as run names hash it (the added keys at their old value left out)."""
+    out = {
+        section: dict(values) if isinstance(values, dict) else values for section, values in config.items()
+    }
+    for section, key, value in RUN_NAME_KEYS_ADDED:
+        if out[section][key] == value:
+            del out[section][key]
+    return out
+
+
+# --- evaluation logs ---------------------------------------------------------------------------
+def episodes_header(header: dict) -> dict:
+    """An ``episodes.jsonl`` header from before the weights' hash (2026-12-14, 7d184de) lacks the
+    key: right for a controller without weights (the oracle), so it reads as None."""
+    return {"weights_sha256": None, **header}
+
+
+# --- dataset stores ----------------------------------------------------------------------------
+#: Arrays whose block can hold only the fill value (all zeros or False). Zarr does not write such a
+#: chunk unless told to; clfnet has told it since 2026-12-14 (af4b907), so in a store made before,
+#: their absence proves nothing, and ``verify`` skips them there.
+MAY_BE_FILL = ("anchor", "target", "rejected_ik", "rejected_collision", "visibility")

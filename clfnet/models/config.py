@@ -1,0 +1,42 @@
+"""The network's config: the one place for the defaults of ``model.*`` (a ``clfnet fit`` config's
+``model:`` section), and the checks that need only it.
+
+The defaults are the head that servos (issue 25); the thesis's head is the reproduction, in the
+recipes that start from ``configs/thesis.yaml``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+HEADS = ("thesis", "grasp")
+POOLS = ("avg", "spatial_softmax")
+
+
+@dataclass
+class ModelConfig:
+    head: str = "grasp"  # grasp (cube poses -> exact cLf) | thesis (SPEC §6's FC head, the reproduction)
+    pool: str = (
+        "spatial_softmax"  # spatial_softmax (keypoints, for locating small cubes) | avg (the thesis's)
+    )
+    trunk_size: int | None = None  # grasp head: the ResNet sees the input downsampled to this side
+    refine: bool = True  # grasp head with keypoints: each glimpse's soft-argmax moves its keypoint
+    init: str = "auto"  # imagenet | none | auto (ImageNet weights where they are on disk, else random)
+    weights_path: str | None = None
+
+    def check(self, perception: str = "images") -> None:
+        """Refuse a combination no network is built for (one line, naming the keys)."""
+        if self.head not in HEADS:
+            raise ValueError(f"model.head must be one of {', '.join(HEADS)}, got {self.head!r}")
+        if self.pool not in POOLS:
+            raise ValueError(f"model.pool must be one of {', '.join(POOLS)}, got {self.pool!r}")
+        if self.head == "thesis" and (self.trunk_size is not None or self.refine):
+            raise ValueError(
+                "model.trunk_size and model.refine are for the grasp head's glimpses; the thesis head has "
+                "none (set model.refine=false: the default is the grasp head's)"
+            )
+        if self.refine and not (perception == "images" and self.pool == "spatial_softmax"):
+            raise ValueError(
+                "model.refine moves keypoints: it needs model.pool spatial_softmax and images "
+                "(set model.refine=false for another pool or the true state)"
+            )
