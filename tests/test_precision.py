@@ -254,19 +254,30 @@ def test_bf16_autocast_keeps_the_clf_and_the_camera_geometry_in_float64(gen):
     assert pred.logit.dtype == torch.bfloat16
 
 
-def test_a_bf16_fit_of_the_refined_grasp_head_trains_where_the_cpu_has_bf16(tiny_store, tmp_path):
+def refined_fit(tiny_store, tmp_path, precision):
+    """``clfnet fit`` of the refined grasp head, one epoch of two batches, at ``precision``."""
     cfg = tiny_train_config(
         tiny_store,
         tmp_path / "runs",
-        trainer={"max_epochs": 1, "limit_train_batches": 2, "precision": "bf16-mixed"},
+        trainer={"max_epochs": 1, "limit_train_batches": 2, "precision": precision},
         model={"init": "none", "head": "grasp", "pool": "spatial_softmax", "refine": True},
     )
     (tmp_path / "c.yaml").write_text(yaml.safe_dump(cfg))
-    result = run("fit", "--config", str(tmp_path / "c.yaml"))
-    if cpu_bf16() is None:  # refused, before anything is written
-        assert one_error_line(result) and "no bf16 support" in result.stderr
-        assert not (tmp_path / "runs").exists()
-        return
+    return run("fit", "--config", str(tmp_path / "c.yaml"))
+
+
+def test_bf16_is_refused_before_anything_is_written_on_a_cpu_without_it(tiny_store, tmp_path):
+    if cpu_bf16() is not None:
+        pytest.skip(f"this CPU has bf16 ({cpu_bf16()}): there is no refusal to test")
+    result = refined_fit(tiny_store, tmp_path, "bf16-mixed")
+    assert "no bf16 support" in one_error_line(result, "fit")
+    assert not (tmp_path / "runs").exists()
+
+
+def test_a_bf16_fit_of_the_refined_grasp_head_trains_where_the_cpu_has_bf16(tiny_store, tmp_path):
+    if cpu_bf16() is None:
+        pytest.skip("this CPU has no bf16 (neither AMX nor AVX512-BF16): bf16 training is refused here")
+    result = refined_fit(tiny_store, tmp_path, "bf16-mixed")
     assert result.returncode == 0, result.stderr[-2000:]
     from mlflow.tracking import MlflowClient
 
@@ -276,7 +287,12 @@ def test_a_bf16_fit_of_the_refined_grasp_head_trains_where_the_cpu_has_bf16(tiny
     metrics = run_.data.metrics
     assert all(math.isfinite(metrics[k]) for k in ("train/loss", "val/loss", "val/refined_error_px"))
     assert metrics["val/keypoint_error_px"] > 0 and metrics["val/refined_error_px"] > 0
-    # In the loop, with and without fusion on the same scenes: both evaluated, compared episode by episode.
+
+
+def test_the_refined_grasp_head_is_evaluated_with_and_without_fusion_on_the_same_scenes(tiny_store, tmp_path):
+    """On every CPU (float32): ``--fusion none --fusion mean`` evaluates both and pairs them."""
+    result = refined_fit(tiny_store, tmp_path, "32-true")
+    assert result.returncode == 0, result.stderr[-2000:]
     (checkpoint,) = (tmp_path / "runs" / "checkpoints").glob("*/last.ckpt")
     out = tmp_path / "eval"
     result = run(
