@@ -233,6 +233,26 @@ def cmd_fit(args) -> int:
     return 0
 
 
+def config_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "action", choices=["show"], help="show: the resolved config and where each value came from"
+    )
+    p.add_argument("recipe", help="a training recipe (configs/*.yaml), with the base: chain it starts from")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config key (repeatable)")
+
+
+@command(
+    "config",
+    "print a recipe's resolved config, each value with the file (or default) it came from",
+    config_arguments,
+)
+def cmd_config(args) -> int:
+    from clfnet.lit.config import show_config
+
+    print(show_config(args.recipe, parse_overrides(args.set)))
+    return 0
+
+
 def loss_curve(curve: list[float], points: int = 10) -> str:
     """The epoch training losses at about ``points`` evenly spaced epochs (the first and the last
     included), as three aligned rows: the epoch, its loss, and the fall from epoch 0's loss."""

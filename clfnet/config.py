@@ -1,8 +1,9 @@
 """Configs from YAML files and ``--set key=value`` overrides, for every layer.
 
 A config is a (nested) dataclass; :func:`build` makes one from plain data and refuses, with the
-dotted key in the message, an unknown key or a value of the wrong type. :func:`load_yaml`,
-:func:`merge` and :func:`parse_overrides` make that plain data from files and the command line.
+dotted key in the message, an unknown key or a value of the wrong type. :func:`load_recipe`
+(a YAML file and the chain of ``base:`` recipes it starts from), :func:`merge` and
+:func:`parse_overrides` make that plain data from files and the command line.
 """
 
 from __future__ import annotations
@@ -121,6 +122,41 @@ def load_yaml(path: str | os.PathLike) -> dict:
     if not isinstance(data, dict):
         raise ConfigError(f"{path} must hold a mapping of config keys")
     return data
+
+
+#: The key by which a recipe names the recipe it starts from (a path relative to the recipe's own
+#: folder); a recipe without it starts from the config dataclasses' defaults.
+BASE = "base"
+
+
+def flatten(d: dict, prefix: str = "") -> dict:
+    """``{"a": {"b": 1}}`` -> ``{"a.b": 1}``: a nested config by its dotted keys (and as MLflow params)."""
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def load_recipe(path: str | os.PathLike, _chain: tuple = ()) -> tuple[dict, dict[str, str]]:
+    """A recipe with its ``base:`` chain resolved: the merged mapping (the recipe's own keys over
+    its base's, and so on) and, per dotted key, the file that set it."""
+    path = Path(path)
+    data = load_yaml(path)
+    base = data.pop(BASE, None)
+    here = path.resolve()
+    if here in _chain:
+        loop = " -> ".join(str(p) for p in (*_chain, here))
+        raise ConfigError(f"{path}: its base chain comes back to itself ({loop})")
+    own = {key: str(path) for key in flatten(data)}
+    if base is None:
+        return data, own
+    if not isinstance(base, str) or not base:
+        raise ConfigError(f"{path}: base must name a recipe file, got {base!r}")
+    inherited, sources = load_recipe(path.parent / base, (*_chain, here))
+    return merge(inherited, data), {**sources, **own}
 
 
 def merge(base: dict, override: dict) -> dict:

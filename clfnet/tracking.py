@@ -15,6 +15,8 @@ import time
 from contextlib import contextmanager
 from pathlib import Path
 
+from clfnet.config import flatten  # noqa: F401  (re-exported: MLflow params are the flat config)
+
 DEFAULT_ROOT = "runs"
 #: The validation metrics a fit reports per epoch and a registered model version carries as tags.
 HEADLINE_VAL_METRICS = (
@@ -61,17 +63,6 @@ def check_tracking(uri: str, timeout: float = 5.0) -> None:
         raise ValueError(
             f"the MLflow tracking server {uri} does not answer ({err}); start it or unset MLFLOW_TRACKING_URI"
         ) from None
-
-
-def flatten(d: dict, prefix: str = "") -> dict:
-    """``{"a": {"b": 1}}`` -> ``{"a.b": 1}``: nested config as MLflow params."""
-    out = {}
-    for k, v in d.items():
-        if isinstance(v, dict):
-            out.update(flatten(v, f"{prefix}{k}."))
-        else:
-            out[f"{prefix}{k}"] = v
-    return out
 
 
 def git_commit() -> str:

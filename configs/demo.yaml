@@ -1,15 +1,10 @@
-# `make demo`: a few CPU epochs of the grasp-target head on the small demo dataset
-# (runs/demo/data.zarr, 160x120); `make learn-cpu` is the run that servos.
+# `make demo`: a few CPU epochs of the grasp-target head (the config's defaults) on the small demo
+# dataset (runs/demo/data.zarr, 160x120); `make learn-cpu` is the run that servos.
 data:
   path: runs/demo/data.zarr
-  mode: stereo
   val_fraction: 0.25
   batch_size: 16
-  num_workers: 2
-  augment: true
   augment_config: {size: 96, rotation_deg: 0.0, scale: [1.0, 1.0]}
-model: {head: grasp, pool: spatial_softmax, init: auto}
-loss: {pose_weight: 1.0}
 trainer:
   max_epochs: 3
   accelerator: cpu

@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 import yaml
 from cli import clfnet
+from helpers import one_error_line
 
 from clfnet.config import ConfigError, build, parse_overrides
 from clfnet.lit.config import TrainConfig, load_config
@@ -197,3 +198,76 @@ def test_a_key_added_at_its_default_leaves_the_run_names_as_they_were():
     assert config.fingerprint() == hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()
     refined = load_config()  # refine is on by default since issue 25
     assert refined.model.refine and refined.run_name() != config.run_name()  # part of what the run is
+
+
+def test_every_recipe_states_only_what_it_changes_from_what_it_inherits():
+    from clfnet.config import flatten, load_yaml
+
+    for path in sorted((ROOT / "configs").glob("*.yaml")):
+        own = load_yaml(path)
+        base = own.pop("base", None)
+        inherited = flatten(dataclasses.asdict(load_config(path.parent / base) if base else TrainConfig()))
+        resolved = flatten(dataclasses.asdict(load_config(path)))
+        for key in flatten(own):
+            assert resolved[key] != inherited.get(key), f"{path.name}: {key} repeats what it inherits"
+    overfit = load_yaml(ROOT / "configs/overfit.yaml")
+    assert "val_path" not in overfit["data"]  # an overfit run has no validation, and needs no store for it
+
+
+#: make learn-cpu's run names are hashes of these (with the dataset's): the recipes composed by
+#: base: must resolve to exactly the configs they were before (db5cdb7), on a CPU with bf16 and without.
+LEARN_CPU_FINGERPRINTS = {
+    ("learn-grasp", None): "4a70e61ce7ab",
+    ("learn-grasp", "amx_bf16"): "2bcc0dff9ad7",
+    ("learn-thesis", None): "f89782821cb5",
+    ("learn-thesis-state", None): "429f6a8b27e1",
+    ("cpu", None): "bf53ae2961c4",
+    ("default", None): "e2aac29676f1",
+}
+
+
+def test_the_composed_recipes_keep_the_run_names_of_make_learn_cpu(monkeypatch):
+    import clfnet.lit.config as lit_config
+
+    for (name, bf16), fingerprint in LEARN_CPU_FINGERPRINTS.items():
+        monkeypatch.setattr(lit_config, "cpu_bf16", lambda bf16=bf16: bf16)
+        assert load_config(ROOT / f"configs/{name}.yaml").fingerprint()[:12] == fingerprint, (name, bf16)
+
+
+def test_config_show_prints_the_resolved_recipe_and_where_each_value_came_from():
+    result = clfnet("config", "show", "configs/cpu.yaml", "--set", "data.mode=mono", cwd=ROOT)
+    assert result.returncode == 0, result.stderr
+    lines = result.stdout.splitlines()
+    for line in (
+        "  path: data/cpu.zarr  # configs/cpu.yaml",
+        "  batch_size: 32  # configs/learn-grasp.yaml",
+        "  trunk_size: 128  # configs/default.yaml",
+        "  mode: mono  # --set",
+        "  alpha: 1.0  # default",
+    ):
+        assert line in lines, result.stdout
+    # What it prints is the config itself: read back, it builds the same TrainConfig.
+    data: dict = {}
+    for line in lines[1:]:
+        text = line.split("  # ")[0]
+        if not line.startswith(" "):
+            section, _, value = text.partition(":")
+            data[section] = yaml.safe_load(value) if value.strip() else {}
+            continue
+        key, _, value = text.strip().partition(": ")
+        node = data[section]
+        *parents, leaf = key.split(".")
+        for part in parents:
+            node = node.setdefault(part, {})
+        node[leaf] = yaml.safe_load(value)
+    assert build(TrainConfig, data) == load_config(ROOT / "configs/cpu.yaml", {"data": {"mode": "mono"}})
+
+
+def test_a_base_that_loops_or_is_missing_is_one_line_and_exit_2(tmp_path):
+    (tmp_path / "a.yaml").write_text("base: b.yaml\n")
+    (tmp_path / "b.yaml").write_text("base: a.yaml\n")
+    (tmp_path / "c.yaml").write_text("base: missing.yaml\ntrainer: {max_epochs: 2}\n")
+    for name, message in (("a.yaml", "its base chain comes back to itself"), ("c.yaml", "no config file at")):
+        result = clfnet("fit", "--config", str(tmp_path / name), cwd=tmp_path)
+        assert message in one_error_line(result, "fit")
+    assert not (tmp_path / "runs").exists()

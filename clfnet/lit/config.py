@@ -15,7 +15,7 @@ import sys
 from dataclasses import dataclass, field
 
 from clfnet import migrations
-from clfnet.config import build, load_yaml, merge
+from clfnet.config import build, flatten, load_recipe, merge
 from clfnet.data.datamodule import DataConfig
 from clfnet.models.config import ModelConfig
 from clfnet.tracking import DEFAULT_ROOT
@@ -152,5 +152,25 @@ class TrainConfig:
 
 def load_config(path: str | os.PathLike | None = None, overrides: dict | None = None) -> TrainConfig:
     """A TrainConfig from a YAML file (optional) with nested ``overrides`` applied on top."""
-    data = load_yaml(path) if path is not None else {}
+    data = load_recipe(path)[0] if path is not None else {}
     return build(TrainConfig, merge(data, overrides or {}))
+
+
+def show_config(path: str | os.PathLike, overrides: dict | None = None) -> str:
+    """The resolved config of a recipe as YAML, each value with where it came from: the recipe
+    file that set it (its own or one of its ``base:`` chain), ``--set``, or the default."""
+    import yaml
+
+    data, sources = load_recipe(path)
+    sources.update({key: "--set" for key in flatten(overrides or {})})
+    config = build(TrainConfig, merge(data, overrides or {}))
+    lines, current = [f"# {path}: the resolved config, each value with where it came from"], None
+    for key, value in flatten(config.to_dict()).items():
+        section, _, rest = key.partition(".")
+        if rest and section != current:
+            lines.append(f"{section}:")
+        current = section
+        shown = yaml.safe_dump(list(value) if isinstance(value, tuple) else value, default_flow_style=True)
+        shown = shown.strip().removesuffix("...").strip()
+        lines.append(f"{'  ' + rest if rest else section}: {shown}  # {sources.get(key, 'default')}")
+    return "\n".join(lines)
