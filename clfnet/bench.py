@@ -281,7 +281,7 @@ def bench_control(episodes: int, seconds: float, out_dir: str | None) -> None:
 
     from clfnet.control.controllers import LearnedController
     from clfnet.control.episode import EpisodeConfig
-    from clfnet.control.evaluate import evaluate
+    from clfnet.control.runner import Evaluation
     from clfnet.data.config import DatasetConfig
     from clfnet.lit.config import load_config
     from clfnet.lit.module import ClfLitModule
@@ -309,15 +309,15 @@ def bench_control(episodes: int, seconds: float, out_dir: str | None) -> None:
                     module = ClfLitModule.from_config(config, dataset)
                     for device in devices:
                         controller = LearnedController(module, dataset, device)
-                        s = evaluate(
-                            controller,
+                        evaluation = Evaluation(
                             dataset,
-                            episodes=episodes,
-                            out_dir=f"{root}/{head}-{pool}-{mode}-{device}",
+                            episodes,
+                            f"{root}/{head}-{pool}-{mode}-{device}",
                             config=EpisodeConfig(time_limit=seconds, converge_dwell=0),
                             record=0,
                             progress=False,
                         )
+                        s = evaluation.run(controller).summary
                         ms = s["step_ms"]
                         inference[head, pool, mode, device] = ms["inference"]
                         print(

@@ -357,12 +357,11 @@ def cmd_evaluate(args) -> int:
     from pathlib import Path
 
     from clfnet.config import build
-    from clfnet.control.controllers import FusionConfig, LearnedController, OracleController, TeacherForced
+    from clfnet.control import plan
+    from clfnet.control.controllers import FusionConfig, LearnedController
     from clfnet.control.episode import EpisodeConfig
-    from clfnet.control.evaluate import episode_rows, evaluate, evaluate_table, log_to_mlflow, paired_lines
-    from clfnet.data.config import DatasetConfig
-    from clfnet.data.store import config_of, open_store
-    from clfnet.lineage import scenes_dataset, set_alias
+    from clfnet.control.report import evaluate_table, paired_lines
+    from clfnet.control.runner import Evaluation
     from clfnet.tracking import resolve_tracking_uri
 
     names = args.controller or ["oracle"]
@@ -379,52 +378,29 @@ def cmd_evaluate(args) -> int:
             raise ValueError(
                 "--controller learned/teacher needs --checkpoint PATH (or 'latest', a training config or models:/...)"
             )
-        learned = [
-            LearnedController.from_spec(c, args.tracking_uri, device=args.device, mode=args.mode)
-            for c in args.checkpoint
-        ]
-        learned = [model.fused(f) for model in learned for f in fusions]
+        learned = plan.learned_controllers(
+            args.checkpoint, fusions, args.tracking_uri, args.device, args.mode
+        )
     elif args.alias is not None:
         raise ValueError(
             "--alias names a registered model's version: give --controller learned and --checkpoint"
         )
-    scenes = {repr((c.dataset.sim, c.dataset.sampling, c.dataset.clf_scales)) for c in learned if c.dataset}
-    if len(scenes) > 1 and not args.dataset:
-        raise ValueError(
-            "the checkpoints were trained in different scenes: evaluate them apart, or give --dataset"
-        )
-    if args.dataset:
-        dataset = config_of(open_store(args.dataset))
-    elif learned and learned[0].dataset is not None:
-        dataset = learned[0].dataset  # the cameras and the gripper opening the network was trained with
-    else:
-        dataset = DatasetConfig(samples=1)
+    dataset = plan.evaluation_scene(learned, args.dataset)
     episode = build(EpisodeConfig, parse_overrides(args.set), where="episode")
     root = Path(args.out or f"runs/evaluate/{args.scenes}-seed{args.seed}")
     uri = None if args.no_mlflow else resolve_tracking_uri(args.tracking_uri)
-    summaries, rows = [], []
-    oracle = OracleController(**dataset.clf_scales)
-    controllers = []
-    for name in names:
-        if name == "oracle":
-            controllers.append((oracle, oracle.name))
-        for model in learned if name != "oracle" else ():
-            controller = model if name == "learned" else TeacherForced(model, oracle)
-            controllers.append((controller, f"{controller.name}-{Path(model.checkpoint).parent.name}"))
+    controllers = plan.drives(names, learned, dataset)
     versions = {  # --alias: the registered versions of the learned controllers, found before any episode
-        id(c): _registered_version(c, uri)
+        id(c): plan.registered_version(c, uri)
         for c, _ in controllers
         if args.alias is not None and isinstance(c, LearnedController) and c.fusion is None
     }
+    results = []
     for controller, tag in controllers:
-        weights = getattr(controller, "weights_sha256", None)  # a retrained last.ckpt: a new folder
-        tag += f"-w{weights[:8]}" if weights else ""
-        out = root / f"{tag}-scene{dataset.fingerprint()[:8]}-n{args.episodes}"  # one folder per setting
-        summary = evaluate(
-            controller,
+        evaluation = Evaluation(
             dataset,
-            episodes=args.episodes,
-            out_dir=out,
+            args.episodes,
+            plan.output_folder(root, controller, tag, dataset, args.episodes),
             seed=args.seed,
             scenes=args.scenes,
             config=episode,
@@ -432,42 +408,30 @@ def cmd_evaluate(args) -> int:
             progress=not args.quiet,
             workers=args.workers,
         )
-        rows.append(episode_rows(out))
-        where = ""
-        if uri is not None:
-            training = getattr(controller, "training_run_id", None)
-            version = getattr(controller, "model_version", None)
-            summary["mlflow_run_id"], logged = log_to_mlflow(summary, out, uri, training, rows[-1], version)
-            where = f", MLflow run {summary['mlflow_run_id']}" + ("" if logged else " (logged before)")
-        print(f"{controller.name}: {out}/summary.json{where}")
-        if id(controller) in versions:
-            scene_set = scenes_dataset(summary)
-            print(
-                set_alias(uri, versions[id(controller)], args.alias, summary["reach_rate"], scene_set.digest)
-            )
-        summaries.append(summary)
-    print(evaluate_table(summaries))
-    if len(rows) > 1:  # the same scenes for every controller: compare them episode by episode
-        for line in paired_lines([s["controller"] for s in summaries], rows):
+        result = evaluation.run(controller)
+        results.append(result)
+        _report_evaluation(controller, result, uri, args.alias, versions.get(id(controller)))
+    print(evaluate_table([r.summary for r in results]))
+    if len(results) > 1:  # the same scenes for every controller: compare them episode by episode
+        for line in paired_lines([r.summary["controller"] for r in results], [r.rows for r in results]):
             print(line)
     return 0
 
 
-def _registered_version(controller, uri: str):
-    """The registered model version a learned controller drives (for ``--alias``); refused now,
-    before any episode runs, when it is none."""
-    from clfnet.lineage import resolve_model, version_of
+def _report_evaluation(controller, result, uri: str | None, alias: str | None, version) -> None:
+    """An evaluation's MLflow run (where MLflow is on), its folder, and the alias it moves."""
+    from clfnet.control.tracking import log_to_mlflow
+    from clfnet.lineage import scenes_dataset, set_alias
 
-    if controller.model_version is not None:
-        resolved = resolve_model(controller.model_version, uri)
-        return argparse.Namespace(name=resolved.name, version=resolved.version)
-    version = version_of(uri, controller.training_run_id, controller.weights_sha256)
-    if version is None:
-        raise ValueError(
-            f"{controller.checkpoint} is no registered model's version in {uri} (a fit registers its run's "
-            "last.ckpt when it finishes): --alias cannot be set"
+    summary, where = result.summary, ""
+    if uri is not None:
+        summary["mlflow_run_id"], logged = log_to_mlflow(
+            summary, result.out_dir, uri, controller.training_run_id, result.rows, controller.model_version
         )
-    return version
+        where = f", MLflow run {summary['mlflow_run_id']}" + ("" if logged else " (logged before)")
+    print(f"{controller.name}: {result.out_dir}/summary.json{where}")
+    if version is not None:
+        print(set_alias(uri, version, alias, summary["reach_rate"], scenes_dataset(summary).digest))
 
 
 def sweep_arguments(p: argparse.ArgumentParser) -> None:

@@ -84,6 +84,26 @@ def run_name_dict(config: dict) -> dict:
 
 
 # --- evaluation logs ---------------------------------------------------------------------------
+#: Keys of an ``episodes.jsonl`` row added since the first logs (2026-12-14, dc07d96: the grasp
+#: after a convergence or a time-out, and the shadow diagnostics), with what an older row means.
+EPISODE_KEYS_ADDED = {
+    "shadow_cosine": [],
+    "shadow_descent": [],
+    "shadow_target_error_m": [],
+    "shadow_target_error_deg": [],
+}
+
+
+def episode_row(row: dict, classify) -> dict:
+    """An ``episodes.jsonl`` row as today's: one from before the grasp followed every stop
+    (2026-12-14, dc07d96) attempted a grasp only where it reached; one from before the failure
+    classes (2026-12-16, 03f98c4) gets its class from ``classify(row)``, which judges the row."""
+    out = {**{k: list(v) for k, v in EPISODE_KEYS_ADDED.items()}, "grasp_attempted": row["reached"], **row}
+    if "failure" not in out:
+        out["failure"] = classify(out)
+    return out
+
+
 def episodes_header(header: dict) -> dict:
     """An ``episodes.jsonl`` header from before the weights' hash (2026-12-14, 7d184de) lacks the
     key: right for a controller without weights (the oracle), so it reads as None."""

@@ -104,7 +104,7 @@ def scene_views(dataset, seed: int, scenes: str, episodes: int, episode_config):
     rig. A ``pandas.DataFrame`` indexed like the episodes."""
     import pandas as pd
 
-    from clfnet.control.episode import draw_scenario
+    from clfnet.control.scenes import draw_scenario
     from clfnet.lyapunov import cube_clf
     from clfnet.sim.scene import Scene
 

@@ -25,7 +25,8 @@ HEAVY = [
     "mlflow_template",  # new MLflow stores copied from the session's migrated one
     "clfnet.cli",
     "clfnet.lit.run",
-    "clfnet.control.evaluate",
+    "clfnet.control.runner",
+    "clfnet.control.plan",
     "clfnet.data.generate",
     "clfnet.sweep",
     "clfnet.report",

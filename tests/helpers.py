@@ -195,3 +195,13 @@ def thesis_regressor(mode="stereo", **model):
 
     config = ModelConfig(**{"head": "thesis", "pool": "avg", "refine": False, "init": "none", **model})
     return ClfRegressor(config, mode, "images", False)
+
+
+def evaluate(controller, dataset: DatasetConfig, **settings) -> dict:
+    """The summary of ``Evaluation(dataset, **settings).run(controller)`` (settings by name:
+    ``episodes``, ``out_dir``, ``seed``, ``config``, ``record``, ``progress``, ``workers``)."""
+    from clfnet.control.runner import Evaluation
+
+    if settings.get("config") is None:
+        settings.pop("config", None)
+    return Evaluation(dataset, **settings).run(controller).summary

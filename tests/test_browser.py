@@ -81,11 +81,13 @@ def test_the_mlflow_ui_shows_a_fit_s_report_and_tables(browser, tiny_checkpoint,
 
 def evaluation_run(db, out):
     """Two oracle episodes evaluated and logged into the store ``db``: the run and its experiment."""
+    from helpers import evaluate
     from mlflow import MlflowClient
 
     from clfnet.control.controllers import OracleController
     from clfnet.control.episode import EpisodeConfig
-    from clfnet.control.evaluate import episode_rows, evaluate, log_to_mlflow
+    from clfnet.control.runner import episode_rows
+    from clfnet.control.tracking import log_to_mlflow
     from clfnet.data.config import DatasetConfig
     from clfnet.sim.scene import CameraConfig, SimConfig
 

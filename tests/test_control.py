@@ -5,11 +5,14 @@ import shutil
 import numpy as np
 import pytest
 from cli import clfnet, start
-from helpers import DATASET, above_cube, data_config, oracle
+from helpers import DATASET, above_cube, data_config, evaluate, oracle
 
 from clfnet.control.controllers import LearnedController
-from clfnet.control.episode import EpisodeConfig, draw_scenario, run_episode
-from clfnet.control.evaluate import EPISODES_TABLE, episode_rows, evaluate, log_to_mlflow, wilson
+from clfnet.control.episode import EpisodeConfig, run_episode
+from clfnet.control.runner import episode_rows
+from clfnet.control.scenes import draw_scenario
+from clfnet.control.stats import wilson
+from clfnet.control.tracking import EPISODES_TABLE, log_to_mlflow
 from clfnet.data.config import DatasetConfig
 from clfnet.sim.scene import Scene, SceneConfig, SimConfig
 
@@ -149,9 +152,10 @@ def test_summary_resume_and_mlflow_run(tmp_path):
 
 
 def test_the_summary_counts_grasps_after_every_kind_of_stop():
-    from clfnet.control.evaluate import summarise
+    from clfnet.control.stats import classify, summarise
+    from clfnet.migrations import episode_row
 
-    def row(index, outcome, grasped):
+    def row(index, outcome, grasped):  # a row as logged before the shadow and failure fields
         reached = outcome == "reached"
         return {
             "index": index,
@@ -170,7 +174,7 @@ def test_the_summary_counts_grasps_after_every_kind_of_stop():
         }
 
     stops = [("reached", True), ("reached", False), ("converged", True), ("timeout", True)]
-    rows = [row(i, *stop) for i, stop in enumerate(stops)]
+    rows = [episode_row(row(i, *stop), classify(EpisodeConfig())) for i, stop in enumerate(stops)]
     summary = summarise(rows, EpisodeConfig())
     assert summary["grasp_rate"] == 0.75 and summary["reach_rate"] == 0.5
     assert summary["grasp_given_reach"] == 0.5  # of the reached episodes; not grasps / reaches (1.5)

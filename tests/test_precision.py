@@ -22,7 +22,7 @@ from helpers import (
 
 from clfnet.control.controllers import CubeFusion, FusionConfig, LearnedController, OracleController
 from clfnet.control.episode import EpisodeConfig, Observation, Prediction, run_episode
-from clfnet.control.evaluate import paired, summarise
+from clfnet.control.stats import paired, summarise
 from clfnet.lit.config import TrainerConfig, cpu_bf16
 from clfnet.lyapunov import cube_clf
 from clfnet.models.grasp import GLIMPSE_PIXELS, yaw_code, yaw_from_code

@@ -128,7 +128,8 @@ def compare(
     ``say`` gets the time estimate and the progress (default: stderr)."""
     from clfnet.control.controllers import LearnedController
     from clfnet.control.episode import EpisodeConfig
-    from clfnet.control.evaluate import episode_rows, evaluate, log_to_mlflow
+    from clfnet.control.runner import Evaluation
+    from clfnet.control.tracking import log_to_mlflow
     from clfnet.lit.config import load_config
     from clfnet.lit.run import fit
 
@@ -172,17 +173,12 @@ def compare(
         }
         controller = LearnedController.load(checkpoint)
         folder = out / f"{variant.name}-seed{seed}"
-        summary = evaluate(
-            controller,
-            controller.dataset,
-            episodes=episodes,
-            out_dir=folder,
-            config=episode,
-            record=1,
-            progress=False,
-            workers=workers,
+        evaluation = Evaluation(
+            controller.dataset, episodes, folder, config=episode, record=1, progress=False, workers=workers
         )
-        episodes_of[variant.name, seed] = [e for e in episode_rows(folder) if e["index"] < episodes]
+        result = evaluation.run(controller)
+        summary = result.summary
+        episodes_of[variant.name, seed] = result.rows
         row["evaluation_run_id"], _ = log_to_mlflow(
             summary, folder, tracking.uri, result.run_id, episodes_of[variant.name, seed]
         )

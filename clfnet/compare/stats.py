@@ -16,7 +16,7 @@ ALPHA = 0.05  # the tests' level, two-sided
 def min_pairs(alpha: float = ALPHA) -> int:
     """The fewest scene x seed pairs with which the exact McNemar test can reach ``p < alpha`` at
     all (every pair discordant, all one way): 6 at 5%."""
-    from clfnet.control.evaluate import mcnemar_p
+    from clfnet.control.stats import mcnemar_p
 
     n = 1
     while mcnemar_p(n, 0) >= alpha:
@@ -62,10 +62,9 @@ def paired_difference(a, b, confidence: float = 0.95, power: float = 0.8, seed: 
     training seeds, as ``(seeds, scenes)`` arrays: each one's rate and its spread over seeds; the
     paired difference a - b with a bootstrap interval over scenes (``scipy.stats.bootstrap``,
     BCa, of each scene's difference averaged over the seeds); the exact McNemar test on the
-    discordant scene x seed pairs (:func:`~clfnet.control.evaluate.mcnemar_p`); and the smallest difference this
+    discordant scene x seed pairs (:func:`~clfnet.control.stats.paired_counts`); and the smallest difference this
     many pairs could detect at the discordance seen (:func:`detectable_difference`)."""
-
-    from clfnet.control.evaluate import mcnemar_p
+    from clfnet.control.stats import paired_counts
 
     a, b = np.asarray(a, dtype=bool), np.asarray(b, dtype=bool)
     if a.ndim != 2 or a.shape != b.shape:
@@ -74,8 +73,8 @@ def paired_difference(a, b, confidence: float = 0.95, power: float = 0.8, seed: 
         )
     per_scene = (a.astype(float) - b.astype(float)).mean(axis=0)
     difference, low, high = mean_interval(per_scene, confidence, seed)
-    only_a, only_b = int((a & ~b).sum()), int((~a & b).sum())
-    p = mcnemar_p(only_a, only_b)
+    counts = paired_counts(a, b)
+    only_a, only_b, p = counts["only_a"], counts["only_b"], counts["p"]
     rates_a, rates_b = a.mean(axis=1), b.mean(axis=1)
     return {
         "a": float(rates_a.mean()),

@@ -31,9 +31,15 @@ from clfnet.lyapunov import cube_clf
 
 
 class OracleController:
+    """The exact cLf of the true state (a :class:`~clfnet.control.episode.Controller`)."""
+
     name = "oracle"
     views: tuple[str, ...] = ()
     prediction = None
+    checkpoint = weights_sha256 = training_run_id = model_version = None
+
+    def reset(self) -> None:
+        """Nothing to forget: it keeps no state."""
 
     def __init__(self, *, position_scale: float, approach_scale: float):
         """The scales of the dataset whose scenes it drives (``DatasetConfig.clf_scales``)."""
@@ -228,6 +234,7 @@ class TeacherForced:
         self.checkpoint = learned.checkpoint
         self.training_run_id = learned.training_run_id
         self.weights_sha256 = learned.weights_sha256
+        self.model_version = learned.model_version
 
     def reset(self) -> None:
         self.learned.reset()

@@ -25,10 +25,7 @@ and, for the grasp head, the predicted cubes) is compared at every step with the
 simulator knows: the cosine of predicted and true dV, whether following it makes the true V
 fall (descent), and the error of the predicted target cube (m, degrees modulo 90).
 
-Scenes come in two kinds: ``train`` uses the cube layout of dataset sample ``index`` of a
-dataset with this seed (layouts the network saw), ``heldout`` layouts from a random stream no
-dataset uses. Both draw the start from their own stream, so the same seed gives the same
-scenes for every controller.
+The scenes (step 1) are drawn by :mod:`clfnet.control.scenes`.
 """
 
 from __future__ import annotations
@@ -42,13 +39,10 @@ import numpy as np
 import torch
 
 from clfnet.data.config import DatasetConfig
-from clfnet.data.sampling import draw_cubes, sample_rng
-from clfnet.kinematics import UR5_HOME, euler_to_matrix, nearest_ik
+from clfnet.kinematics import nearest_ik
 from clfnet.lyapunov import ClfResult, cube_clf, grasp_frames, velocity_command
 from clfnet.sim.scene import Scene
 
-SCENE_KINDS = ("train", "heldout")
-_HELDOUT_STREAM, _START_STREAM = 1, 2  # dataset samples use default_rng([seed, index]): 2 entries
 #: Joint limits of the UR5 (and of the URDF): +-2 pi on every joint.
 JOINT_LIMIT = 2 * math.pi
 #: What the robot must not hit; touching cubes is allowed (knocking one over is not).
@@ -95,10 +89,6 @@ class EpisodeConfig:
         if not 0 < lo <= hi:
             raise ValueError(f"start_height {self.start_height} must be a positive range")
 
-    @property
-    def physics_dt(self) -> float:
-        return self.control_period / self.physics_substeps
-
 
 @dataclass
 class Scenario:
@@ -130,15 +120,22 @@ class Prediction:
 
 
 class Controller(Protocol):
+    """What the episode, the evaluation and its outputs read of a controller: every member."""
+
     name: str
     views: tuple[str, ...]  # cameras rendered for it every step; () renders nothing
     prediction: Prediction | None  # a learned model's prediction at the last call; None for the oracle
+    checkpoint: str | None  # the weights it runs (None: the oracle)
+    weights_sha256: str | None  # what those weights are, wherever they were saved
+    training_run_id: str | None  # the MLflow run that trained them, where known
+    model_version: str | None  # models:/NAME/VERSION when loaded as a registered model
+
+    def reset(self) -> None:
+        """Called as every episode starts: a controller that keeps state across steps (the fusion
+        of cube estimates) forgets the last episode's there."""
 
     def __call__(self, obs: Observation) -> tuple[float, np.ndarray]:
         """V and dV/dtheta (6,) at the observed state: what the arm follows."""
-
-    # Optional: ``reset()``, called as every episode starts (a controller that keeps state across
-    # steps, such as the fusion of cube estimates, forgets the last episode's there).
 
 
 @dataclass
@@ -237,57 +234,6 @@ def shadow_metrics(theta, true: ClfResult, prediction: Prediction, cubes, presen
     return out
 
 
-def draw_scenario(
-    seed: int, index: int, kind: str, scene: Scene, dataset: DatasetConfig, config: EpisodeConfig
-):
-    """Scenario ``index`` of kind ``train`` or ``heldout``; leaves ``scene`` in its start state."""
-    if kind not in SCENE_KINDS:
-        raise ValueError(f"scenes must be one of {SCENE_KINDS}, got {kind!r}")
-    layout = (
-        sample_rng(seed, index) if kind == "train" else np.random.default_rng([seed, _HELDOUT_STREAM, index])
-    )
-    s, sampling = scene.config.scene, dataset.sampling
-    cubes, present = draw_cubes(layout, s, sampling)
-    scene.set_cubes(cubes, present)
-    rng = np.random.default_rng([seed, _START_STREAM, index])
-    cam = scene.config.camera
-    border = config.start_border * np.array([cam.width, cam.height])
-    for _ in range(config.start_attempts):
-        H = np.eye(4)
-        H[:3, :3] = euler_to_matrix(
-            rng.uniform(*sampling.roll), rng.uniform(*sampling.pitch), rng.uniform(*sampling.yaw)
-        )
-        H[:3, 3] = (
-            rng.uniform(*s.workspace_x),
-            rng.uniform(*s.workspace_y),
-            s.table_top_z + rng.uniform(*config.start_height),
-        )
-        theta = nearest_ik(H[None], UR5_HOME)[0]
-        if theta is None or not _upright(theta, config):
-            continue
-        scene.set_joints(theta, sampling.half_opening)
-        if scene.collisions():
-            continue
-        uv = np.concatenate([scene.project(name, H[None, :3, 3]) for name in ("left", "right")])
-        if (
-            np.isnan(uv).any()
-            or (uv < border).any()
-            or (uv > np.array([cam.width, cam.height]) - border).any()
-        ):
-            continue
-        return Scenario(index, cubes, present, theta)
-    raise ValueError(
-        f"no collision-free start in view found for scenario {index} in {config.start_attempts} tries: "
-        f"check episode.start_height {config.start_height} and the workspace"
-    )
-
-
-def _upright(theta: np.ndarray, config: EpisodeConfig) -> bool:
-    """The posture of the home pose: upper arm above the horizontal, elbow bent up (not nearly straight)."""
-    shoulder = (theta[1] + math.pi) % (2 * math.pi) - math.pi
-    return -math.pi < shoulder < 0 and config.start_elbow[0] <= theta[2] <= config.start_elbow[1]
-
-
 def grasp_errors(H: np.ndarray, cubes: np.ndarray, present: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per cube, the tool's distance (m) to its centroid and the angle (deg) to its nearest grasp frame."""
     G = grasp_frames(torch.from_numpy(cubes)).numpy()  # (3, 4, 4, 4)
@@ -371,9 +317,7 @@ def _start(
 ) -> None:
     """The scene as the scenario says: cubes, the arm's start, the fingers open; the controller
     forgets what it saw in the last episode."""
-    reset = getattr(controller, "reset", None)
-    if reset is not None:
-        reset()
+    controller.reset()
     half_opening = dataset.sampling.half_opening
     scene.set_cubes(scenario.cubes, scenario.present)
     scene.set_joints(scenario.start, half_opening)
@@ -434,7 +378,7 @@ def _control_step(
         trace.frames.append(images["left"] if "left" in images else scene.render("left")[0])
     trace.V_pred.append(float(V))
     velocity = velocity_command(torch.tensor(max(float(V), 0.0)), torch.as_tensor(dV), config.max_speed)
-    prediction = getattr(controller, "prediction", None)
+    prediction = controller.prediction
     if prediction is not None:
         for key, value in shadow_metrics(theta, true, prediction, cubes, present, dataset.clf_scales).items():
             trace.shadow[key].append(value)

@@ -46,23 +46,24 @@ def drive_trial(
     summary. It is kept in ``root/sweeps/<study>/trialNNNN-heldout-seedS`` and resumes there, so the
     ``closed_loop_reach`` objective and ``--closed-loop`` drive a trial once."""
     from clfnet.control.controllers import LearnedController
-    from clfnet.control.evaluate import evaluate
+    from clfnet.control.episode import EpisodeConfig
+    from clfnet.control.runner import Evaluation
 
     checkpoint = Path(checkpoint)
     if not checkpoint.is_file():
         raise ValueError(f"trial {number} finished but its checkpoint is not at {checkpoint}")
     controller = LearnedController.load(checkpoint)
-    return evaluate(
-        controller,
+    evaluation = Evaluation(
         controller.dataset,
-        episodes=episodes,
-        out_dir=Path(root) / "sweeps" / study / f"trial{number:04d}-heldout-seed{seed}",
+        episodes,
+        Path(root) / "sweeps" / study / f"trial{number:04d}-heldout-seed{seed}",
         seed=seed,
-        config=episode,
+        config=episode or EpisodeConfig(),
         record=0,
         progress=False,
         workers=workers,
     )
+    return evaluation.run(controller).summary
 
 
 def drive_trials(

@@ -1,0 +1,84 @@
+"""What ``clfnet evaluate`` decides before any episode runs: which controllers drive, in which
+scene, where each one's outputs go, and which registered version an alias would move. Each is
+refused here, with one line, before anything is written."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from clfnet.control.controllers import FusionConfig, LearnedController, OracleController, TeacherForced
+from clfnet.control.episode import Controller
+from clfnet.data.config import DatasetConfig
+
+
+def learned_controllers(
+    specs: list[str],
+    fusions: list[FusionConfig | None],
+    tracking_uri: str | None,
+    device: str,
+    mode: str | None,
+) -> list[LearnedController]:
+    """Each checkpoint (a path, ``latest``, a training config or ``models:/...``) once per fusion."""
+    models = [LearnedController.from_spec(s, tracking_uri, device=device, mode=mode) for s in specs]
+    return [model.fused(f) for model in models for f in fusions]
+
+
+def evaluation_scene(learned: list[LearnedController], dataset_store: str | None) -> DatasetConfig:
+    """The scene the episodes are drawn in: the store ``dataset_store``'s when given; else the one
+    the checkpoints were trained in (their cameras and gripper opening), which must then be one;
+    else the default scene."""
+    from clfnet.data.store import config_of, open_store
+
+    scenes = {repr((c.dataset.sim, c.dataset.sampling, c.dataset.clf_scales)) for c in learned if c.dataset}
+    if dataset_store:
+        return config_of(open_store(dataset_store))
+    if len(scenes) > 1:
+        raise ValueError(
+            "the checkpoints were trained in different scenes: evaluate them apart, or give --dataset"
+        )
+    if learned and learned[0].dataset is not None:
+        return learned[0].dataset
+    return DatasetConfig(samples=1)
+
+
+def drives(names: list[str], learned: list[LearnedController], dataset: DatasetConfig) -> list[tuple]:
+    """``(controller, tag)`` for every controller named, in order: the oracle of ``dataset``'s cLf;
+    each learned model, itself (``learned``) or predicting while the oracle drives (``teacher``)."""
+    oracle = OracleController(**dataset.clf_scales)
+    out = []
+    for name in names:
+        if name == "oracle":
+            out.append((oracle, oracle.name))
+            continue
+        for model in learned:
+            controller = model if name == "learned" else TeacherForced(model, oracle)
+            out.append((controller, f"{controller.name}-{Path(model.checkpoint).parent.name}"))
+    return out
+
+
+def output_folder(
+    root: Path, controller: Controller, tag: str, dataset: DatasetConfig, episodes: int
+) -> Path:
+    """One folder per setting: the controller (and its weights' hash: a retrained ``last.ckpt`` at
+    the same path gets a new folder), the scene and the number of episodes."""
+    weights = controller.weights_sha256
+    tag += f"-w{weights[:8]}" if weights else ""
+    return root / f"{tag}-scene{dataset.fingerprint()[:8]}-n{episodes}"
+
+
+def registered_version(controller: LearnedController, uri: str):
+    """The registered model version a learned controller drives (for ``--alias``); refused now,
+    before any episode runs, when it is none."""
+    from clfnet.lineage import resolve_model, version_of
+
+    if controller.model_version is not None:
+        resolved = resolve_model(controller.model_version, uri)
+        return argparse.Namespace(name=resolved.name, version=resolved.version)
+    version = version_of(uri, controller.training_run_id, controller.weights_sha256)
+    if version is None:
+        raise ValueError(
+            f"{controller.checkpoint} is no registered model's version in {uri} (a fit registers its run's "
+            "last.ckpt when it finishes): --alias cannot be set"
+        )
+    return version

@@ -1,0 +1,73 @@
+"""The scenes of closed-loop episodes: scenario ``index`` of a seed, its cube layout and a start
+configuration of the arm, collision-free and with the tool point in view of both cameras.
+
+``train`` uses the cube layout of dataset sample ``index`` of a dataset with this seed (layouts
+the network saw), ``heldout`` layouts from a random stream no dataset uses. Both draw the start
+from their own stream, so the same seed gives the same scenes for every controller.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from clfnet.control.episode import EpisodeConfig, Scenario
+from clfnet.data.config import DatasetConfig
+from clfnet.data.sampling import draw_cubes, sample_rng
+from clfnet.kinematics import UR5_HOME, euler_to_matrix, nearest_ik
+from clfnet.sim.scene import Scene
+
+SCENE_KINDS = ("train", "heldout")
+_HELDOUT_STREAM, _START_STREAM = 1, 2  # dataset samples use default_rng([seed, index]): 2 entries
+
+
+def draw_scenario(
+    seed: int, index: int, kind: str, scene: Scene, dataset: DatasetConfig, config: EpisodeConfig
+):
+    """Scenario ``index`` of kind ``train`` or ``heldout``; leaves ``scene`` in its start state."""
+    if kind not in SCENE_KINDS:
+        raise ValueError(f"scenes must be one of {SCENE_KINDS}, got {kind!r}")
+    layout = (
+        sample_rng(seed, index) if kind == "train" else np.random.default_rng([seed, _HELDOUT_STREAM, index])
+    )
+    s, sampling = scene.config.scene, dataset.sampling
+    cubes, present = draw_cubes(layout, s, sampling)
+    scene.set_cubes(cubes, present)
+    rng = np.random.default_rng([seed, _START_STREAM, index])
+    cam = scene.config.camera
+    border = config.start_border * np.array([cam.width, cam.height])
+    for _ in range(config.start_attempts):
+        H = np.eye(4)
+        H[:3, :3] = euler_to_matrix(
+            rng.uniform(*sampling.roll), rng.uniform(*sampling.pitch), rng.uniform(*sampling.yaw)
+        )
+        H[:3, 3] = (
+            rng.uniform(*s.workspace_x),
+            rng.uniform(*s.workspace_y),
+            s.table_top_z + rng.uniform(*config.start_height),
+        )
+        theta = nearest_ik(H[None], UR5_HOME)[0]
+        if theta is None or not _upright(theta, config):
+            continue
+        scene.set_joints(theta, sampling.half_opening)
+        if scene.collisions():
+            continue
+        uv = np.concatenate([scene.project(name, H[None, :3, 3]) for name in ("left", "right")])
+        if (
+            np.isnan(uv).any()
+            or (uv < border).any()
+            or (uv > np.array([cam.width, cam.height]) - border).any()
+        ):
+            continue
+        return Scenario(index, cubes, present, theta)
+    raise ValueError(
+        f"no collision-free start in view found for scenario {index} in {config.start_attempts} tries: "
+        f"check episode.start_height {config.start_height} and the workspace"
+    )
+
+
+def _upright(theta: np.ndarray, config: EpisodeConfig) -> bool:
+    """The posture of the home pose: upper arm above the horizontal, elbow bent up (not nearly straight)."""
+    shoulder = (theta[1] + math.pi) % (2 * math.pi) - math.pi
+    return -math.pi < shoulder < 0 and config.start_elbow[0] <= theta[2] <= config.start_elbow[1]
