@@ -213,5 +213,6 @@ def closed_loop(
     study = optuna.load_study(study_name=name, storage=open_storage(storage_url))
     rows = drive_trials(study, config.root, uri, episodes, seed, workers, episode)
     table = correlations(rows)
-    found = {"rows": rows, "table": table, "episodes": episodes, "seed": seed}
+    markdown = correlation_markdown(rows, table, episodes, seed)
+    found = {"rows": rows, "table": table, "episodes": episodes, "seed": seed, "markdown": markdown}
     return report(dataclasses.replace(config, study=name), storage_url, name, uri, closed_loop=found)

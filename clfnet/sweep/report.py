@@ -71,7 +71,7 @@ def report(
     config: SweepConfig, storage_url: str, name: str, uri: str, closed_loop: dict | None = None
 ) -> dict:
     """Best params, parameter importances and the optimisation history, logged to the parent run;
-    with ``closed_loop`` (rows, table, episodes, seed of :mod:`clfnet.sweep.closed_loop`) also the
+    with ``closed_loop`` (rows, table, episodes, seed and the section's markdown, of :mod:`clfnet.sweep.closed_loop`) also the
     trials' closed-loop rates and each validation metric's correlation with them."""
     import matplotlib
 
@@ -135,14 +135,16 @@ def report(
     return summary
 
 
-def write_closed_loop(out: Path, objective: str, rows: list, table: list, episodes: int, seed: int) -> str:
+def write_closed_loop(
+    out: Path, objective: str, rows: list, table: list, episodes: int, seed: int, markdown: str
+) -> str:
     """``closed_loop.csv`` (a row per trial), ``closed_loop.json`` (the correlations) and
-    ``closed_loop.png`` (the objective against reach, per trial) in ``out``; the report's section."""
+    ``closed_loop.png`` (the objective against reach, per trial) in ``out``; returns the report's
+    section, ``markdown`` (:func:`clfnet.sweep.closed_loop.correlation_markdown`)."""
     import csv
 
     import matplotlib.pyplot as plt
 
-    from clfnet.sweep.closed_loop import correlation_markdown
 
     with open(out / "closed_loop.csv", "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=list(rows[0]) if rows else ["trial"])
@@ -167,4 +169,4 @@ def write_closed_loop(out: Path, objective: str, rows: list, table: list, episod
     fig.tight_layout()
     fig.savefig(out / "closed_loop.png", dpi=110)
     plt.close(fig)
-    return correlation_markdown(rows, table, episodes, seed)
+    return markdown
