@@ -99,7 +99,7 @@ def test_fit_ends_with_the_report_tables_and_worst_samples_in_its_run(tiny_run, 
 
 
 def test_a_report_that_cannot_be_built_only_warns(tmp_path):
-    from clfnet.lit.run import log_report
+    from clfnet.lit.lifecycle import log_report
     from clfnet.tracking import Tracking
 
     uri = f"sqlite:///{tmp_path}/mlflow.db"

@@ -14,7 +14,9 @@ unless given, and what running the same command again does depends on how the ru
   (``<name>-r2``, ``-r3``, ...); the earlier runs are left as they are. A rerun then concerns the
   newest folder.
 
-A finished fit ends by logging its per-sample report into its MLflow run (:func:`log_report`).
+What a fit writes besides its checkpoints (MLflow params and datasets, the run record, the
+per-sample report, the registered model) is the :class:`~clfnet.lit.lifecycle.RunLifecycle`
+callback's; the per-sample tables are :class:`~clfnet.lit.per_sample.PerSampleTables`'.
 """
 
 from __future__ import annotations
@@ -22,14 +24,11 @@ from __future__ import annotations
 import contextlib
 import os
 import time
-import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import lightning.pytorch as pl
-import torch
 
-import clfnet
 from clfnet.data.datamodule import ClfDataModule
 from clfnet.data.store import StoreError
 from clfnet.lit.checkpoints import (
@@ -40,38 +39,12 @@ from clfnet.lit.checkpoints import (
     choose_run_dir,
     read_checkpoint,
     read_record,
-    write_record,
 )
 from clfnet.lit.config import TrainConfig
+from clfnet.lit.lifecycle import RunLifecycle, final_metrics, make_logger, tracking_uri
 from clfnet.lit.per_sample import PerSampleTables
 from clfnet.locks import exclusive
-from clfnet.tracking import (
-    HEADLINE_VAL_METRICS,
-    Tracking,
-    check_tracking,
-    flatten,
-    git_commit,
-    resolve_tracking_uri,
-    unreachable,
-)
-
-
-# --- tracking ----------------------------------------------------------------------------------
-def tracking_uri(config: TrainConfig) -> str:
-    return resolve_tracking_uri(config.run.tracking_uri, config.run.root)
-
-
-def make_logger(config: TrainConfig, uri: str, run_id: str | None, run_name: str):
-    from lightning.pytorch.loggers import MLFlowLogger
-
-    Tracking(uri).experiment(config.run.experiment)  # checks the store; its artifacts beside an SQLite one
-    return MLFlowLogger(
-        experiment_name=config.run.experiment,
-        run_name=run_name,
-        tracking_uri=uri,
-        run_id=run_id,
-        log_model=True,
-    )
+from clfnet.tracking import HEADLINE_VAL_METRICS, check_tracking, unreachable
 
 
 # --- fit ----------------------------------------------------------------------------------
@@ -189,86 +162,6 @@ def build_trainer(config: TrainConfig, run_dir: Path, logger, callbacks: list) -
     )
 
 
-def run_params(config: TrainConfig, datamodule: ClfDataModule, module, trainer: pl.Trainer) -> dict:
-    """What produced a run, as MLflow params: the config, the dataset's fingerprint, the commit."""
-    from lightning.pytorch.accelerators import CUDAAccelerator
-
-    gpu = isinstance(trainer.accelerator, CUDAAccelerator)
-    record = flatten(config.to_dict())
-    record.update(
-        {
-            "dataset.path": str(Path(config.data.path).resolve()),
-            "dataset.digest": datamodule.digest,
-            **{f"dataset.{k}": v for k, v in datamodule.fingerprint.items()},
-            **{f"dataset.{k}": v for k, v in datamodule.dataset_config.clf_scales.items()},
-            "dataset.train_samples": len(datamodule.train_indices),
-            "dataset.val_samples": len(datamodule.val_indices),
-            "backbone_init": module.model.init_used,
-            "device": torch.cuda.get_device_name() if gpu else "cpu",
-            "precision": trainer.precision,
-            "git_commit": git_commit(),
-            "clfnet_version": clfnet.__version__,
-            "torch_version": torch.__version__,
-            "world_size": trainer.world_size,
-        }
-    )
-    return {k: ("None" if v is None else v) for k, v in record.items()}
-
-
-def log_report(run_id: str, uri: str, run_dir: Path, k: int) -> None:
-    """The per-sample report of a finished run into the run, where the MLflow UI shows it
-    (``report/per_sample_report.html``, ``report/worst_samples.png``). A failure only warns: the
-    training is done, and ``clfnet inspect RUN_ID`` builds the report later."""
-    from clfnet.report import inspect_run
-
-    try:
-        inspect_run(run_id, uri, run_dir / "per_sample_report.html", k)
-    except Exception as err:
-        warnings.warn(
-            f"the per-sample report of run {run_id} was not built ({type(err).__name__}: {err}); "
-            f"`clfnet inspect {run_id}` builds it later",
-            stacklevel=2,
-        )
-
-
-def log_datasets(client, run_id: str, config: TrainConfig, datamodule: ClfDataModule) -> None:
-    """The samples a run trains on and, unless it is an overfit check, validates on, as its MLflow
-    dataset inputs (the UI's Datasets column; ``clfnet inspect`` names them)."""
-    from clfnet.lineage import log_inputs, store_dataset
-
-    inputs = [(store_dataset(config.data.path, datamodule.train_indices), "training")]
-    if not config.overfit:
-        val = store_dataset(config.data.val_path or config.data.path, datamodule.val_indices)
-        inputs.append((val, "validation"))
-    log_inputs(client, run_id, inputs)
-
-
-def register_model(
-    config: TrainConfig, client, run_id: str, run_dir: Path, module, digest: str, metrics: dict
-) -> None:
-    """A finished run's ``last.ckpt`` (the weights ``module`` holds at the end) as a version of its
-    registered model (:func:`clfnet.lineage.register`). A failure only warns: the training is done."""
-    from clfnet.lineage import register
-    from clfnet.lit.checkpoints import weights_sha256
-
-    try:
-        version = register(
-            client,
-            run_id,
-            run_dir / LAST,
-            head=config.model.head,
-            mode=config.data.mode,
-            weights=weights_sha256(module.state_dict()),
-            dataset_digest=digest,
-            metrics=metrics,
-        )
-        print(f"registered as models:/{version.name}/{version.version}")
-    except Exception as err:
-        warnings.warn(
-            f"run {run_id} was not registered as a model ({type(err).__name__}: {err})", stacklevel=2
-        )
-
-
 def first_process() -> bool:
     """Whether this is DDP's rank 0 (or the only process): the one that holds the run's lock. The
     ranks come from Lightning's own launcher (LOCAL_RANK, NODE_RANK) or from SLURM's srun
@@ -299,9 +192,8 @@ def fit(config: TrainConfig, extra_callbacks: list | None = None) -> FitResult:
 def _train(
     config: TrainConfig, datamodule, module, run_dir: Path, record: dict, resume: bool, extra_callbacks
 ):
-    """The part of :func:`fit` that writes: the run record, the MLflow run, the checkpoints."""
+    """The part of :func:`fit` that writes: the MLflow run, the checkpoints, the run record."""
     from lightning.pytorch.callbacks import LearningRateMonitor
-    from lightning.pytorch.trainer.states import TrainerStatus
     from lightning.pytorch.utilities import rank_zero_only
 
     last = run_dir / LAST
@@ -309,77 +201,74 @@ def _train(
     run_id = record.get("mlflow_run_id", config.run.run_id) if resume else config.run.run_id
     logger = make_logger(config, uri, run_id, run_dir.name)
     checkpoints = checkpoint_callbacks(run_dir, bool(config.overfit))
+    best = None if config.overfit else checkpoints[0]
     overfit = [OverfitCheck(config.overfit.factor)] if config.overfit else []
-    start = (
-        f"{'resuming' if resume else 'training'} run {run_dir.name}: {config.model.head} head, {config.data.mode}, "
-        f"backbone {module.model.init_used}; {len(datamodule.train_indices)} training and "
-        f"{len(datamodule.val_indices)} validation samples"
-    )
-    report = EpochReport(start, per_epoch=not config.trainer.progress_bar)
+    lifecycle = RunLifecycle(config, datamodule, run_dir, uri, resume, best)
     callbacks = [
         *checkpoints,
         InterruptCheckpoint(run_dir),
         PerSampleTables(config.run.top_k),
         LearningRateMonitor(logging_interval="epoch"),
-        report,
+        EpochReport(
+            start_line(config, datamodule, module, run_dir, resume), per_epoch=not config.trainer.progress_bar
+        ),
+        lifecycle,
         *(extra_callbacks or []),
         *overfit,
     ]
     trainer = build_trainer(config, run_dir, logger, callbacks)
-    if trainer.is_global_zero:
-        if not resume:
-            logger.log_hyperparams(run_params(config, datamodule, module, trainer))
-            log_datasets(logger.experiment, logger.run_id, config, datamodule)
-        write_record(run_dir, logger.run_id, uri)
-        logger.experiment.set_tag(logger.run_id, "checkpoint_dir", str(run_dir.resolve()))
     try:
         trainer.fit(module, datamodule=datamodule, ckpt_path=str(last) if resume else None)
     except BaseException as err:
-        lost = unreachable(err)
-        if (
-            trainer.is_global_zero and not lost
-        ):  # Lightning turns Ctrl-C into SystemExit(1) after a clean shutdown
-            killed = isinstance(err, KeyboardInterrupt | SystemExit)
-            logger.experiment.set_terminated(logger.run_id, status="KILLED" if killed else "FAILED")
-        if lost:  # the MLflow run stays RUNNING: the rerun logs into it again
-            raise RuntimeError(
-                f"the MLflow tracking server {uri} stopped answering during training; the checkpoint of "
-                f"the last epoch it logged is {run_dir / LAST}: run the same command once the server is "
-                f"back to resume in the same MLflow run {logger.run_id}"
-            ) from None
-        if isinstance(err, StoreError):  # from a DataLoader worker: its traceback is in the message
-            raise StoreError(
-                str(err).strip().splitlines()[-1].removeprefix(f"{StoreError.__module__}.StoreError: ")
-            ) from None
-        raise
-    best = None if config.overfit else (checkpoints[0].best_model_path or None)
+        stopped = _stopped(err, trainer, logger, uri, run_dir)
+        if stopped is err:
+            raise
+        raise stopped from None
     result = FitResult(
         logger.run_id,
         run_dir.name,
         run_dir,
-        best,
+        lifecycle.best_checkpoint,
         str(last.resolve()) if last.is_file() else None,
         uri,
         rank_zero_only.rank,  # this process's global rank (set by Lightning's launcher)
+        metrics=final_metrics(trainer),
         epochs=trainer.current_epoch,
     )
-    result.metrics = {k: float(v) for k, v in trainer.callback_metrics.items() if v.numel() == 1}
-    if trainer.is_global_zero and trainer.state.status == TrainerStatus.FINISHED and not config.overfit:
-        log_report(logger.run_id, uri, run_dir, config.run.top_k)
-        if config.run.register:
-            register_model(
-                config, logger.experiment, logger.run_id, run_dir, module, datamodule.digest, result.metrics
-            )
-    if trainer.is_global_zero and trainer.state.status == TrainerStatus.FINISHED:
-        finished = {
-            "epochs": result.epochs,
-            "max_epochs": config.trainer.max_epochs,
-            "metrics": result.metrics,
-            "best_checkpoint": best,
-        }
-        write_record(run_dir, logger.run_id, uri, finished)
     if overfit:
         result.curve = overfit[0].curve
         if trainer.is_global_zero and not overfit[0].passed:
             logger.experiment.set_tag(logger.run_id, "overfit", "failed")
     return result
+
+
+def start_line(config: TrainConfig, datamodule, module, run_dir: Path, resume: bool) -> str:
+    """What the first line of a fit says: the run, the head, the backbone, the samples."""
+    return (
+        f"{'resuming' if resume else 'training'} run {run_dir.name}: {config.model.head} head, {config.data.mode}, "
+        f"backbone {module.model.init_used}; {len(datamodule.train_indices)} training and "
+        f"{len(datamodule.val_indices)} validation samples"
+    )
+
+
+def _stopped(err: BaseException, trainer, logger, uri: str, run_dir: Path) -> BaseException:
+    """What a fit that did not finish raises: the MLflow run marked KILLED (Ctrl-C, SIGTERM) or
+    FAILED, except where the tracking server stopped answering (the run stays RUNNING, and the
+    rerun logs into it again); a DataLoader worker's StoreError as one line."""
+    lost = unreachable(err)
+    if (
+        trainer.is_global_zero and not lost
+    ):  # Lightning turns Ctrl-C into SystemExit(1) after a clean shutdown
+        killed = isinstance(err, KeyboardInterrupt | SystemExit)
+        logger.experiment.set_terminated(logger.run_id, status="KILLED" if killed else "FAILED")
+    if lost:
+        return RuntimeError(
+            f"the MLflow tracking server {uri} stopped answering during training; the checkpoint of "
+            f"the last epoch it logged is {run_dir / LAST}: run the same command once the server is "
+            f"back to resume in the same MLflow run {logger.run_id}"
+        )
+    if isinstance(err, StoreError):  # from a DataLoader worker: its traceback is in the message
+        return StoreError(
+            str(err).strip().splitlines()[-1].removeprefix(f"{StoreError.__module__}.StoreError: ")
+        )
+    return err

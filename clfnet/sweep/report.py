@@ -145,7 +145,6 @@ def write_closed_loop(
 
     import matplotlib.pyplot as plt
 
-
     with open(out / "closed_loop.csv", "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=list(rows[0]) if rows else ["trial"])
         writer.writeheader()

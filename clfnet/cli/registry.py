@@ -1,0 +1,42 @@
+"""The registry of ``clfnet`` commands, and the options several of them share."""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Callable
+
+from clfnet.config import parse_overrides
+
+#: ``clfnet NAME``: (help, the function that declares its arguments, the function that runs it).
+COMMANDS: dict[str, tuple[str, Callable, Callable]] = {}
+
+
+def command(name: str, text: str, arguments: Callable[[argparse.ArgumentParser], None]):
+    """Registers the decorated ``cmd_*`` function as ``clfnet NAME``; ``arguments`` declares its
+    options, beside it, so that adding an option touches one place."""
+
+    def register(run: Callable[[argparse.Namespace], int]):
+        COMMANDS[name] = (text, arguments, run)
+        return run
+
+    return register
+
+
+def _tracking_uri_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--tracking-uri", help="MLflow tracking URI (default $MLFLOW_TRACKING_URI or runs/mlflow.db)"
+    )
+
+
+def _train_config_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", help="YAML with data/model/loss/optim/trainer/run sections")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config key (repeatable)")
+
+
+def _train_config(args):
+    from clfnet.lit.config import load_config
+
+    config = load_config(args.config, parse_overrides(args.set))
+    if getattr(args, "fresh", False):
+        config.run.fresh = True
+    return config
