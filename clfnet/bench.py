@@ -71,15 +71,16 @@ def bench_data(samples: int, out_dir: str | None) -> None:
         )
         print(
             "| processes | samples/s (steady) | samples/s (with start-up) | render ms | sampling, IK, collision ms "
-            "| labels, visibility ms | write ms | non-render / render |"
+            "| visibility ms | labels ms | write ms | non-render / render |"
         )
-        print("|---|---|---|---|---|---|---|---|")
+        print("|---|---|---|---|---|---|---|---|---|")
         for workers, t, wall in rows:
             n = t.samples
-            other = t.sample + t.labels + t.write
+            other = t.sample + t.visibility + t.labels + t.write
             print(
                 f"| {workers} | {n / t.busy:.1f} | {n / wall:.1f} | {1000 * t.render / n:.1f} | {1000 * t.sample / n:.2f} "
-                f"| {1000 * t.labels / n:.2f} | {1000 * t.write / n:.2f} | {100 * other / t.render:.1f}% |"
+                f"| {1000 * t.visibility / n:.2f} | {1000 * t.labels / n:.2f} | {1000 * t.write / n:.2f} "
+                f"| {100 * other / t.render:.1f}% |"
             )
         speedup = (rows[1][1].samples / rows[1][1].busy) / (rows[0][1].samples / rows[0][1].busy)
         print(f"2-process speed-up (steady): {speedup:.2f}x")
@@ -102,8 +103,64 @@ def bench_data(samples: int, out_dir: str | None) -> None:
         shutil.rmtree(root, ignore_errors=True)
 
 
-def bench_train(steps: int, batch: int, out_dir: str | None) -> None:
-    """Training samples/s (stereo, mono, naive 7-pass Siamese), loader samples/s, batch-1 latency."""
+def _thesis_regressor(mode: str, naive: bool):
+    """The thesis regressor as trained (one backbone pass per sample, shared by its 7 Siamese rows)
+    or, with ``naive``, what SPEC §6 forbids, for comparison: the backbone once per descriptor row."""
+    from clfnet.models.config import ModelConfig
+    from clfnet.models.regressor import ClfRegressor
+
+    class NaiveSiamese(ClfRegressor):
+        def forward(self, images, descriptors):
+            outs = []
+            for r in range(descriptors.shape[1]):
+                feats = self.features(images)
+                outs.append(self.head(torch.cat([feats, descriptors[:, r]], -1)))
+            return torch.stack(outs, 1)
+
+    config = ModelConfig(head="thesis", pool="avg", refine=False, init="none")
+    return (NaiveSiamese if naive else ClfRegressor)(config, mode, "images", True)
+
+
+def _train_rate(model, views: int, steps: int, batch: int, device: str, gen) -> float:
+    """Training samples/s of ``model`` on random 224x224 images and descriptors."""
+    from clfnet.kinematics import siamese_descriptors
+    from clfnet.lit.loss import clf_loss
+
+    model.to(device).train()
+    opt = torch.optim.Adam(model.parameters(), lr=1e-4)
+    images = torch.randn(batch, views, 3, 224, 224, generator=gen).to(device)
+    rows = (
+        siamese_descriptors(torch.rand(batch, 6, generator=gen, dtype=torch.float64), 0.05).float().to(device)
+    )
+    V, dV = torch.rand(batch, device=device), torch.randn(batch, 6, device=device)
+
+    def step():
+        with torch.autocast(device, dtype=torch.bfloat16, enabled=device == "cuda"):
+            out = model(images, rows)
+        loss = clf_loss(out.float(), V, dV, alpha=1, beta=6, gamma=0.5, dtheta=0.05)["loss"].mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        if device == "cuda":
+            torch.cuda.synchronize()
+
+    seconds = best_of(lambda: [step() for _ in range(steps)], repeats=2) / steps
+    return batch / seconds
+
+
+def _latency(model, views: int, device: str) -> float:
+    """Seconds of one batch-1 forward pass."""
+    from clfnet.kinematics import siamese_descriptors
+
+    model.eval()
+    images = torch.randn(1, views, 3, 224, 224).to(device)
+    rows = siamese_descriptors(torch.zeros(1, 6, dtype=torch.float64), 0.05).float().to(device)
+    with torch.no_grad():
+        return best_of(lambda: model(images, rows), repeats=10)
+
+
+def _loader_rate(batch: int, device: str, out_dir: str | None) -> float:
+    """Samples/s the DataModule's loader (2 workers) delivers, batched augmentation included."""
     import shutil
     import tempfile
     from pathlib import Path
@@ -112,72 +169,6 @@ def bench_train(steps: int, batch: int, out_dir: str | None) -> None:
     from clfnet.data.config import DatasetConfig
     from clfnet.data.datamodule import ClfDataModule, DataConfig
     from clfnet.data.generate import generate
-    from clfnet.kinematics import siamese_descriptors
-    from clfnet.lit.loss import clf_loss
-    from clfnet.models.regressor import ClfRegressor
-
-    class NaiveSiamese(ClfRegressor):
-        """What SPEC §6 forbids, for comparison: the backbone runs once per descriptor row."""
-
-        def forward(self, images, descriptors):
-            outs = []
-            for r in range(descriptors.shape[1]):
-                feats = self.features(images)
-                outs.append(self.head(torch.cat([feats, descriptors[:, r]], -1)))
-            return torch.stack(outs, 1)
-
-    device = "cuda" if torch.cuda.is_available() else "cpu"
-    gen = torch.Generator().manual_seed(0)
-
-    def train_rate(model, views):
-        model.to(device).train()
-        opt = torch.optim.Adam(model.parameters(), lr=1e-4)
-        images = torch.randn(batch, views, 3, 224, 224, generator=gen).to(device)
-        rows = (
-            siamese_descriptors(torch.rand(batch, 6, generator=gen, dtype=torch.float64), 0.05)
-            .float()
-            .to(device)
-        )
-        V, dV = torch.rand(batch, device=device), torch.randn(batch, 6, device=device)
-
-        def step():
-            with torch.autocast(device, dtype=torch.bfloat16, enabled=device == "cuda"):
-                out = model(images, rows)
-            loss = clf_loss(out.float(), V, dV, alpha=1, beta=6, gamma=0.5, dtheta=0.05)["loss"].mean()
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-            if device == "cuda":
-                torch.cuda.synchronize()
-
-        seconds = best_of(lambda: [step() for _ in range(steps)], repeats=2) / steps
-        return batch / seconds
-
-    def latency(model, views):
-        model.eval()
-        images = torch.randn(1, views, 3, 224, 224).to(device)
-        rows = siamese_descriptors(torch.zeros(1, 6, dtype=torch.float64), 0.05).float().to(device)
-        with torch.no_grad():
-            return best_of(lambda: model(images, rows), repeats=10)
-
-    print(f"train: device {device}, batch {batch}, 224x224, channels-last, {torch.get_num_threads()} threads")
-    print("| model | training samples/s | batch-1 inference ms |")
-    print("|---|---|---|")
-    rates = {}
-    for name, cls, mode in (
-        ("stereo", ClfRegressor, "stereo"),
-        ("mono", ClfRegressor, "mono"),
-        ("stereo, naive 7-pass Siamese", NaiveSiamese, "stereo"),
-    ):
-        model = cls(mode, init="none", channels_last=True)
-        views = 2 if mode == "stereo" else 1
-        rates[name] = train_rate(model, views)
-        print(f"| {name} | {rates[name]:.2f} | {1000 * latency(model, views):.1f} |")
-    print(
-        f"shared-feature Siamese vs naive: {rates['stereo'] / rates['stereo, naive 7-pass Siamese']:.1f}x faster"
-    )
-
-    bench_precision(steps, batch=32)
 
     root = Path(tempfile.mkdtemp(prefix="clfnet-bench-", dir=out_dir))
     try:
@@ -197,9 +188,33 @@ def bench_train(steps: int, batch: int, out_dir: str | None) -> None:
         load_all()  # start the workers, open the store
         start = time.perf_counter()
         n = load_all() + load_all()
-        loader = n / (time.perf_counter() - start)
+        return n / (time.perf_counter() - start)
     finally:
         shutil.rmtree(root, ignore_errors=True)
+
+
+def bench_train(steps: int, batch: int, out_dir: str | None) -> None:
+    """Training samples/s (stereo, mono, naive 7-pass Siamese), loader samples/s, batch-1 latency."""
+    device = "cuda" if torch.cuda.is_available() else "cpu"
+    gen = torch.Generator().manual_seed(0)
+    print(f"train: device {device}, batch {batch}, 224x224, channels-last, {torch.get_num_threads()} threads")
+    print("| model | training samples/s | batch-1 inference ms |")
+    print("|---|---|---|")
+    rates = {}
+    for name, naive, mode in (
+        ("stereo", False, "stereo"),
+        ("mono", False, "mono"),
+        ("stereo, naive 7-pass Siamese", True, "stereo"),
+    ):
+        model = _thesis_regressor(mode, naive)
+        views = 2 if mode == "stereo" else 1
+        rates[name] = _train_rate(model, views, steps, batch, device, gen)
+        print(f"| {name} | {rates[name]:.2f} | {1000 * _latency(model, views, device):.1f} |")
+    print(
+        f"shared-feature Siamese vs naive: {rates['stereo'] / rates['stereo, naive 7-pass Siamese']:.1f}x faster"
+    )
+    bench_precision(steps, batch=32)
+    loader = _loader_rate(batch, device, out_dir)
     print(
         f"loader with augmentation (2 workers, batched augmentation on {device}): {loader:.0f} samples/s "
         f"= {loader / rates['stereo']:.1f}x what the stereo training step consumes"
@@ -268,6 +283,22 @@ def bench_precision(steps: int, batch: int) -> None:
     print(f"bf16-mixed vs 32-true: {rates['bf16-mixed'] / rates['32-true']:.2f}x the samples/s")
 
 
+def _control_rate(head, pool, mode, device, dataset, episodes: int, seconds: float, folder: str) -> dict:
+    """The evaluation summary of a random-initialised learned controller (its timing is the point)."""
+    from clfnet.control.controllers import LearnedController
+    from clfnet.control.episode import EpisodeConfig
+    from clfnet.control.runner import Evaluation
+    from clfnet.lit.config import load_config
+    from clfnet.lit.module import ClfLitModule
+
+    model = {"head": head, "pool": pool, "refine": False, "init": "none"}
+    config = load_config(overrides={"model": model, "data": {"mode": mode, "augment_config": {"size": 224}}})
+    controller = LearnedController(ClfLitModule.from_config(config, dataset), dataset, device)
+    episode = EpisodeConfig(time_limit=seconds, converge_dwell=0)
+    evaluation = Evaluation(dataset, episodes, folder, config=episode, record=0, progress=False)
+    return evaluation.run(controller).summary
+
+
 def bench_control(episodes: int, seconds: float, out_dir: str | None) -> None:
     """Closed-loop rate of the learned controllers at batch 1, split by stage: both heads, both
     poolings, stereo and mono, and the grasp head's cost relative to the thesis head's.
@@ -279,12 +310,7 @@ def bench_control(episodes: int, seconds: float, out_dir: str | None) -> None:
     import shutil
     import tempfile
 
-    from clfnet.control.controllers import LearnedController
-    from clfnet.control.episode import EpisodeConfig
-    from clfnet.control.runner import Evaluation
     from clfnet.data.config import DatasetConfig
-    from clfnet.lit.config import load_config
-    from clfnet.lit.module import ClfLitModule
 
     dataset = DatasetConfig(samples=1)
     devices = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
@@ -303,21 +329,9 @@ def bench_control(episodes: int, seconds: float, out_dir: str | None) -> None:
         for pool in ("avg", "spatial_softmax"):
             for mode in ("stereo", "mono"):
                 for head in ("thesis", "grasp"):
-                    model = {"head": head, "pool": pool, "refine": False, "init": "none"}
-                    data = {"mode": mode, "augment_config": {"size": 224}}
-                    config = load_config(overrides={"model": model, "data": data})
-                    module = ClfLitModule.from_config(config, dataset)
                     for device in devices:
-                        controller = LearnedController(module, dataset, device)
-                        evaluation = Evaluation(
-                            dataset,
-                            episodes,
-                            f"{root}/{head}-{pool}-{mode}-{device}",
-                            config=EpisodeConfig(time_limit=seconds, converge_dwell=0),
-                            record=0,
-                            progress=False,
-                        )
-                        s = evaluation.run(controller).summary
+                        folder = f"{root}/{head}-{pool}-{mode}-{device}"
+                        s = _control_rate(head, pool, mode, device, dataset, episodes, seconds, folder)
                         ms = s["step_ms"]
                         inference[head, pool, mode, device] = ms["inference"]
                         print(

@@ -70,7 +70,7 @@ def cmd_evaluate(args) -> int:
 
     from clfnet.config import build
     from clfnet.control import plan
-    from clfnet.control.controllers import FusionConfig, LearnedController
+    from clfnet.control.controllers import LearnedController
     from clfnet.control.episode import EpisodeConfig
     from clfnet.control.report import evaluate_table, paired_lines
     from clfnet.control.runner import Evaluation
@@ -79,24 +79,9 @@ def cmd_evaluate(args) -> int:
     names = args.controller or ["oracle"]
     if args.episodes < 1:
         raise ValueError(f"--episodes must be at least 1, got {args.episodes}")
-    fusion = FusionConfig() if args.fusion_gate is None else FusionConfig(gate_m=args.fusion_gate)
-    fusion.check()
-    fusions = [fusion if f == "mean" else None for f in dict.fromkeys(args.fusion or ["none"])]
     if args.alias is not None and (args.no_mlflow or not re.fullmatch(r"[\w-]+", args.alias)):
         raise ValueError(f"--alias {args.alias!r} needs a name of letters, digits, - or _, and MLflow")
-    learned = []
-    if "learned" in names or "teacher" in names:
-        if not args.checkpoint:
-            raise ValueError(
-                "--controller learned/teacher needs --checkpoint PATH (or 'latest', a training config or models:/...)"
-            )
-        learned = plan.learned_controllers(
-            args.checkpoint, fusions, args.tracking_uri, args.device, args.mode
-        )
-    elif args.alias is not None:
-        raise ValueError(
-            "--alias names a registered model's version: give --controller learned and --checkpoint"
-        )
+    learned = _learned(args, names)
     dataset = plan.evaluation_scene(learned, args.dataset)
     episode = build(EpisodeConfig, parse_overrides(args.set), where="episode")
     root = Path(args.out or f"runs/evaluate/{args.scenes}-seed{args.seed}")
@@ -128,6 +113,28 @@ def cmd_evaluate(args) -> int:
         for line in paired_lines([r.summary["controller"] for r in results], [r.rows for r in results]):
             print(line)
     return 0
+
+
+def _learned(args, names: list[str]) -> list:
+    """The learned controllers ``--checkpoint`` names, once per ``--fusion``; none without
+    ``--controller learned`` or ``teacher``."""
+    from clfnet.control import plan
+    from clfnet.control.controllers import FusionConfig
+
+    fusion = FusionConfig() if args.fusion_gate is None else FusionConfig(gate_m=args.fusion_gate)
+    fusion.check()
+    fusions = [fusion if f == "mean" else None for f in dict.fromkeys(args.fusion or ["none"])]
+    if "learned" not in names and "teacher" not in names:
+        if args.alias is not None:
+            raise ValueError(
+                "--alias names a registered model's version: give --controller learned and --checkpoint"
+            )
+        return []
+    if not args.checkpoint:
+        raise ValueError(
+            "--controller learned/teacher needs --checkpoint PATH (or 'latest', a training config or models:/...)"
+        )
+    return plan.learned_controllers(args.checkpoint, fusions, args.tracking_uri, args.device, args.mode)
 
 
 def _report_evaluation(controller, result, uri: str | None, alias: str | None, version) -> None:

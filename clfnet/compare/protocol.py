@@ -126,12 +126,8 @@ def compare(
 ) -> dict:
     """Train, evaluate and compare the variants of ``config_paths`` (see the module's docstring);
     ``say`` gets the time estimate and the progress (default: stderr)."""
-    from clfnet.control.controllers import LearnedController
     from clfnet.control.episode import EpisodeConfig
-    from clfnet.control.runner import Evaluation
-    from clfnet.control.tracking import log_to_mlflow
     from clfnet.lit.config import load_config
-    from clfnet.lit.run import fit
 
     say = say or (lambda line: print(line, file=sys.stderr, flush=True))
     check_budget(seeds, episodes, workers)
@@ -151,46 +147,13 @@ def compare(
     say(estimate(jobs, episodes, episode, dataset, out, workers))
     rows, episodes_of = [], {}
     for n, (variant, seed, cfg) in enumerate(jobs, 1):
-        if resolve_tracking_uri(cfg.run.tracking_uri, cfg.run.root) != tracking.uri:
-            cfg.run.tracking_uri = tracking.uri  # the children go where their parent run goes
-        start = time.perf_counter()
-        result = fit(cfg)  # a rerun: the finished runs are reported, not retrained
-        run = tracking.client.get_run(result.run_id)
-        seconds = time.perf_counter() - start
-        if result.already_finished:  # what training took when it ran
-            seconds = (run.info.end_time - run.info.start_time) / 1000
-        checkpoint = result.best_checkpoint or result.last_checkpoint
-        row = {
-            "variant": variant.name,
-            "label": variant.label,
-            "head": cfg.model.head,
-            "mode": cfg.data.mode,
-            "seed": seed,
-            "run_id": result.run_id,
-            "checkpoint": checkpoint,
-            "train_s": seconds,
-            **{k: run.data.metrics.get(k) for k in VAL_METRICS},
-        }
-        controller = LearnedController.load(checkpoint)
-        folder = out / f"{variant.name}-seed{seed}"
-        evaluation = Evaluation(
-            controller.dataset, episodes, folder, config=episode, record=1, progress=False, workers=workers
+        row, episodes_of[variant.name, seed] = train_and_drive(
+            variant, seed, cfg, tracking, out, episodes, episode, workers
         )
-        result = evaluation.run(controller)
-        summary = result.summary
-        episodes_of[variant.name, seed] = result.rows
-        row["evaluation_run_id"], _ = log_to_mlflow(
-            summary, folder, tracking.uri, result.run_id, episodes_of[variant.name, seed]
-        )
-        row.update({k: summary.get(k) for k in LOOP_METRICS})
-        row.update({f"unreached_{c}": k for c, k in summary["failure_classes"].items()})
-        row["inference_hz"] = 1000 / summary["step_ms"]["inference"]
-        row["loop_hz"] = summary["control_rate_hz"]
-        row["scene_seed"], row["scenes"] = summary["seed"], summary["scenes"]
         rows.append(row)
         say(
-            f"compare: {n}/{len(jobs)} {variant.name} seed {seed}: reach {summary['reach_rate']:.0%}, "
-            f"grasp {summary['grasp_rate']:.0%}"
+            f"compare: {n}/{len(jobs)} {variant.name} seed {seed}: reach {row['reach_rate']:.0%}, "
+            f"grasp {row['grasp_rate']:.0%}"
         )
     views = None
     if all(cfg.model.head == "grasp" for _, _, cfg in jobs):
@@ -198,3 +161,50 @@ def compare(
     return write_report(
         rows, episodes_of, views, out, tracking, base.run.experiment, config_paths, axis, episodes
     )
+
+
+def train_and_drive(
+    variant, seed: int, cfg, tracking: Tracking, out: Path, episodes: int, episode, workers: int
+):
+    """One variant at one training seed: its fit (a finished one is reported, not retrained), its
+    evaluation in the held-out scenes and that evaluation's MLflow run. The variant's row of the
+    report, and its episodes."""
+    from clfnet.control.controllers import LearnedController
+    from clfnet.control.runner import Evaluation
+    from clfnet.control.tracking import log_to_mlflow
+    from clfnet.lit.run import fit
+
+    if resolve_tracking_uri(cfg.run.tracking_uri, cfg.run.root) != tracking.uri:
+        cfg.run.tracking_uri = tracking.uri  # the children go where their parent run goes
+    start = time.perf_counter()
+    trained = fit(cfg)
+    run = tracking.client.get_run(trained.run_id)
+    seconds = time.perf_counter() - start
+    if trained.already_finished:  # what training took when it ran
+        seconds = (run.info.end_time - run.info.start_time) / 1000
+    checkpoint = trained.best_checkpoint or trained.last_checkpoint
+    row = {
+        "variant": variant.name,
+        "label": variant.label,
+        "head": cfg.model.head,
+        "mode": cfg.data.mode,
+        "seed": seed,
+        "run_id": trained.run_id,
+        "checkpoint": checkpoint,
+        "train_s": seconds,
+        **{k: run.data.metrics.get(k) for k in VAL_METRICS},
+    }
+    controller = LearnedController.load(checkpoint)
+    folder = out / f"{variant.name}-seed{seed}"
+    evaluation = Evaluation(
+        controller.dataset, episodes, folder, config=episode, record=1, progress=False, workers=workers
+    )
+    evaluated = evaluation.run(controller)
+    summary = evaluated.summary
+    row["evaluation_run_id"], _ = log_to_mlflow(summary, folder, tracking.uri, trained.run_id, evaluated.rows)
+    row.update({k: summary.get(k) for k in LOOP_METRICS})
+    row.update({f"unreached_{c}": k for c, k in summary["failure_classes"].items()})
+    row["inference_hz"] = 1000 / summary["step_ms"]["inference"]
+    row["loop_hz"] = summary["control_rate_hz"]
+    row["scene_seed"], row["scenes"] = summary["seed"], summary["scenes"]
+    return row, evaluated.rows

@@ -208,6 +208,76 @@ def _mean_std(values) -> str:
     return f"{v.mean():.4g} ± {v.std(ddof=1):.2g}" if len(v) > 1 else f"{v[0]:.4g}"
 
 
+def _columns() -> list[str]:
+    """The per-variant metrics of the report: validation, closed loop, why the unreached failed, timing."""
+    from clfnet.control.episode import FAILURE_CLASSES
+
+    failures = [f"unreached_{c}" for c in FAILURE_CLASSES]  # why the unreached episodes failed, counted
+    return [*VAL_METRICS, *LOOP_METRICS, *failures, "train_s", "inference_hz", "loop_hz"]
+
+
+def report_markdown(rows, found, views, config_paths, axis, episodes: int) -> str:
+    """``report.md``: the metrics per variant (mean ± sd over seeds), the paired table, the view
+    bins and the runs."""
+    variants = list(dict.fromkeys(r["variant"] for r in rows))
+    seeds = len({r["seed"] for r in rows})
+    configs = ", ".join(f"`{p}`" for p in config_paths)
+    lines = [
+        f"# {' against '.join(variants)} ({configs}, varying {', '.join(axis)}): {seeds} seed(s), "
+        f"{episodes} held-out episodes each",
+        "",
+        "| metric | " + " | ".join(variants) + " |",
+        "|---|" + "---|" * len(variants),
+    ]
+    for col in _columns():
+        cells = [_mean_std(r.get(col) for r in rows if r["variant"] == v) for v in variants]
+        lines.append(f"| {col} | " + " | ".join(cells) + " |")
+    lines += ["", "Mean ± standard deviation over seeds.", ""]
+    lines += paired_markdown(found)
+    lines += where_markdown(views)
+    lines += ["The runs:", ""]
+    lines += [
+        f"- {r['variant']} seed {r['seed']}: training run {r['run_id']}"
+        + (f", evaluation run {r['evaluation_run_id']}" if r.get("evaluation_run_id") else "")
+        for r in rows
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def parent_metrics(rows, found) -> dict[str, float]:
+    """The parent run's metrics: each variant's mean of every column, and the paired statistics."""
+    metrics = {}
+    for v in dict.fromkeys(r["variant"] for r in rows):
+        for col in _columns():
+            values = [r[col] for r in rows if r["variant"] == v and r.get(col) is not None]
+            if values:
+                metrics[f"{v}/{col.replace('/', '_')}"] = float(np.mean(values))
+    for key in OUTCOMES if found else ():
+        for stat in ("difference", "low", "high", "p", "detectable"):
+            metrics[f"paired/{key}_{stat}"] = found[key][stat]
+    return metrics
+
+
+def log_parent_run(tracking: Tracking, experiment: str, rows, found, table, out: Path, params: dict) -> str:
+    """The MLflow parent run of the training and evaluation runs (each tagged with it): the mean
+    metrics, the answer, the paired table and the files."""
+    variants = list(dict.fromkeys(r["variant"] for r in rows))
+    with tracking.run(experiment, "compare-" + "-".join(variants)) as pid:
+        tracking.log(pid, metrics=parent_metrics(rows, found), params=params)
+        if found:
+            tracking.client.set_tag(pid, "clfnet.answer", answer(found))
+        for r in rows:
+            for child in (r["run_id"], r.get("evaluation_run_id")):
+                if child:
+                    tracking.client.set_tag(child, PARENT_TAG, pid)
+        if len(table):
+            log_table(tracking.client, pid, table, PAIRED_TABLE)
+        for name in ("report.md", "rows.json", "paired.csv", "compare.png"):
+            if (out / name).is_file():
+                tracking.client.log_artifact(pid, str(out / name))
+    return pid
+
+
 def write_report(
     rows,
     episodes_of,
@@ -223,68 +293,21 @@ def write_report(
     training and evaluation runs, with the mean metrics, the paired table and the files."""
     import pandas as pd
 
-    from clfnet.control.episode import FAILURE_CLASSES
-
-    failures = [f"unreached_{c}" for c in FAILURE_CLASSES]  # why the unreached episodes failed, counted
-    columns = [*VAL_METRICS, *LOOP_METRICS, *failures, "train_s", "inference_hz", "loop_hz"]
-    variants = list(dict.fromkeys(r["variant"] for r in rows))
-    seeds = len({r["seed"] for r in rows})
-    configs = ", ".join(f"`{p}`" for p in config_paths)
-    lines = [
-        f"# {' against '.join(variants)} ({configs}, varying {', '.join(axis)}): {seeds} seed(s), "
-        f"{episodes} held-out episodes each",
-        "",
-        "| metric | " + " | ".join(variants) + " |",
-        "|---|" + "---|" * len(variants),
-    ]
-    for col in columns:
-        cells = [_mean_std(r.get(col) for r in rows if r["variant"] == v) for v in variants]
-        lines.append(f"| {col} | " + " | ".join(cells) + " |")
-    lines += ["", "Mean ± standard deviation over seeds.", ""]
     found = paired_variants(rows, episodes_of)
-    lines += paired_markdown(found)
-    lines += where_markdown(views)
-    lines += ["The runs:", ""]
-    lines += [
-        f"- {r['variant']} seed {r['seed']}: training run {r['run_id']}"
-        + (f", evaluation run {r['evaluation_run_id']}" if r.get("evaluation_run_id") else "")
-        for r in rows
-    ]
-    report = "\n".join(lines) + "\n"
+    report = report_markdown(rows, found, views, config_paths, axis, episodes)
     (out / "report.md").write_text(report)
     (out / "rows.json").write_text(json.dumps(rows, indent=2))
     table = pd.DataFrame(paired_table(rows, episodes_of, views["scenes"] if views else None))
     table.to_csv(out / "paired.csv", index=False)
     if found:
         plot(found, rows, out / "compare.png")
-    metrics = {}
-    for v in variants:
-        for col in columns:
-            values = [r[col] for r in rows if r["variant"] == v and r.get(col) is not None]
-            if values:
-                metrics[f"{v}/{col.replace('/', '_')}"] = float(np.mean(values))
-    for key in OUTCOMES if found else ():
-        for stat in ("difference", "low", "high", "p", "detectable"):
-            metrics[f"paired/{key}_{stat}"] = found[key][stat]
-    with tracking.run(experiment, "compare-" + "-".join(variants)) as pid:
-        params = {
-            "configs": ",".join(config_paths),
-            "episodes": episodes,
-            "seeds": seeds,
-            "axis": ",".join(axis),
-        }
-        tracking.log(pid, metrics=metrics, params=params)
-        if found:
-            tracking.client.set_tag(pid, "clfnet.answer", answer(found))
-        for r in rows:
-            for child in (r["run_id"], r.get("evaluation_run_id")):
-                if child:
-                    tracking.client.set_tag(child, PARENT_TAG, pid)
-        if len(table):
-            log_table(tracking.client, pid, table, PAIRED_TABLE)
-        for name in ("report.md", "rows.json", "paired.csv", "compare.png"):
-            if (out / name).is_file():
-                tracking.client.log_artifact(pid, str(out / name))
+    params = {
+        "configs": ",".join(config_paths),
+        "episodes": episodes,
+        "seeds": len({r["seed"] for r in rows}),
+        "axis": ",".join(axis),
+    }
+    pid = log_parent_run(tracking, experiment, rows, found, table, out, params)
     return {
         "report": report,
         "rows": rows,

@@ -39,7 +39,8 @@ class Timing:
 
     sample: float = 0.0  # cube layout, tool pose, IK and collision checks
     render: float = 0.0
-    labels: float = 0.0
+    visibility: float = 0.0  # each cube's visible fraction from the segmentation masks
+    labels: float = 0.0  # the exact cLf and its gradient (per block, batched)
     write: float = 0.0
     samples: int = 0
     busy: float = 0.0  # wall time from a process's first sample to its last write (max over processes)
@@ -47,7 +48,7 @@ class Timing:
     error: str | None = None  # why a worker could not write
 
     def add(self, other: Timing) -> None:
-        for k in ("sample", "render", "labels", "write", "samples"):
+        for k in ("sample", "render", "visibility", "labels", "write", "samples"):
             setattr(self, k, getattr(self, k) + getattr(other, k))
         self.busy = max(self.busy, other.busy)
         self.error = self.error or other.error
@@ -163,7 +164,7 @@ def generate_blocks(path: str, blocks: list[int], config: DatasetConfig, progres
                 visibility = scene.visibility(segmentation, draw.cubes, draw.present)
                 timing.sample += t1 - t0
                 timing.render += t2 - t1
-                timing.labels += time.perf_counter() - t2
+                timing.visibility += time.perf_counter() - t2
                 timing.samples += 1
                 buffer.add(
                     left=left,
@@ -244,6 +245,34 @@ def generate(
         return _generate(path, group, config, workers, shard, show_progress)
 
 
+def _watch(procs: list, progress, bar, already: int) -> bool:
+    """Start the worker processes and show their progress until they end; whether this process
+    was interrupted (Ctrl-C, or SIGTERM: ``kill`` stops cleanly too), which stops them."""
+    interrupted = False
+    previous = signal.signal(signal.SIGTERM, signal.default_int_handler)
+    try:
+        for p in procs:
+            p.start()
+        while any(p.is_alive() for p in procs):
+            time.sleep(0.2)
+            if bar is not None:
+                bar.n = already + progress.value
+                bar.refresh()
+    except KeyboardInterrupt:
+        interrupted = True
+        for p in procs:  # they got SIGINT from the terminal too; SIGTERM covers a kill of us alone
+            if p.is_alive():
+                os.kill(p.pid, signal.SIGTERM)
+        for p in procs:
+            p.join()
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+        if bar is not None:
+            bar.n = already + progress.value
+            bar.close()
+    return interrupted
+
+
 def _generate(
     path, group, config: DatasetConfig, workers: int, shard: tuple[int, int], show_progress
 ) -> Timing:
@@ -272,28 +301,7 @@ def _generate(
         bar = tqdm(
             total=mine, initial=already, unit="sample", desc=f"generate {Path(path).name}", smoothing=0.1
         )
-    interrupted = False
-    previous = signal.signal(signal.SIGTERM, signal.default_int_handler)  # `kill` stops cleanly too
-    try:
-        for p in procs:
-            p.start()
-        while any(p.is_alive() for p in procs):
-            time.sleep(0.2)
-            if bar is not None:
-                bar.n = already + progress.value
-                bar.refresh()
-    except KeyboardInterrupt:
-        interrupted = True
-        for p in procs:  # they got SIGINT from the terminal too; SIGTERM covers a kill of us alone
-            if p.is_alive():
-                os.kill(p.pid, signal.SIGTERM)
-        for p in procs:
-            p.join()
-    finally:
-        signal.signal(signal.SIGTERM, previous)
-        if bar is not None:
-            bar.n = already + progress.value
-            bar.close()
+    interrupted = _watch(procs, progress, bar, already)
     while not timings.empty():
         timing.add(timings.get())
     for p in procs:

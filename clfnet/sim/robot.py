@@ -105,6 +105,15 @@ def ur5_urdf(gripper: GripperGeometry = GRIPPER) -> str:
         + _inertial(4.0, 0.075, 0.02, "0 0 0.01")
         + "</link>"
     )
+    parent, origin = _arm(parts)
+    _gripper(parts, gripper, parent, origin)
+    parts.append("</robot>")
+    return "\n".join(parts)
+
+
+def _arm(parts: list[str]) -> tuple[str, tuple[str, str]]:
+    """The six links and revolute joints of the UR5 (its DH parameters), appended to ``parts``;
+    the last link and the origin of what it carries."""
     # Radii of the joint housings and of the links that follow them.
     housing = (0.065, 0.065, 0.055, 0.045, 0.045, 0.045)
     limb = (0.06, 0.05, 0.04, 0.04, 0.04, 0.04)
@@ -131,7 +140,11 @@ def ur5_urdf(gripper: GripperGeometry = GRIPPER) -> str:
             '<dynamics damping="0.0" friction="0.0"/></joint>'
         )
         parent, origin = link, (f"{a} 0 {d}", f"{alpha:.9f} 0 0")
-    g = gripper
+    return parent, origin
+
+
+def _gripper(parts: list[str], g: GripperGeometry, parent: str, origin: tuple[str, str]) -> None:
+    """The palm on the flange, two prismatic fingers and the tool point, appended to ``parts``."""
     palm = _cylinder_between(0.0, g.palm_length, g.palm_radius)
     parts.append(f'<link name="flange">{palm}{_inertial(g.palm_mass, g.palm_radius, g.palm_length)}</link>')
     parts.append(
@@ -157,5 +170,3 @@ def ur5_urdf(gripper: GripperGeometry = GRIPPER) -> str:
         '<joint name="tcp_fixed" type="fixed"><parent link="flange"/><child link="tcp"/>'
         f'<origin xyz="0 0 {TCP_OFFSET_M}"/></joint>'
     )
-    parts.append("</robot>")
-    return "\n".join(parts)

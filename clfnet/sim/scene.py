@@ -162,7 +162,21 @@ class Scene:
         c = self.client
         c.setPhysicsEngineParameter(deterministicOverlappingPairs=1)
         c.setGravity(0, 0, -9.81)
-        s = self.config.scene
+        self._build_room(self.config.scene)  # the bodies in a fixed order: pybullet's ids follow it
+        self._load_robot(self.config.scene)
+        self.cubes = [self._cube(rgba) for rgba in CUBE_COLOURS.values()]  # last: visibility relies on it
+        self._self_pairs = self._non_adjacent_pairs()
+        self._cameras = camera_poses(self.config.scene, self.config.camera)
+        self._view = {name: self._view_matrix(T) for name, T in self._cameras.items()}
+        cam = self.config.camera
+        self._projection = c.computeProjectionMatrixFOV(
+            cam.fov_deg, cam.width / cam.height, cam.near, cam.far
+        )
+
+    # --- building -------------------------------------------------------------------------
+    def _build_room(self, s) -> None:
+        """The floor, the table, the robot's pedestal and the wall behind the table."""
+        c = self.client
         self.floor = self._box((0, 0, s.floor_z - 0.05), (6, 6, 0.1), (0.35, 0.35, 0.36, 1))
         tx, ty = s.table_x, s.table_y
         table_thickness = 0.04
@@ -178,6 +192,10 @@ class Scene:
         )
         self.pedestal = c.createMultiBody(0, shape, visual, (0, 0, s.floor_z / 2))
         self.wall = self._box((s.wall_x + 0.05, 0, s.floor_z + 1.5), (0.1, 6, 3), (0.9, 0.9, 0.88, 1))
+
+    def _load_robot(self, s) -> None:
+        """The UR5 with its gripper (``ur5_urdf``), its joint and link indices, on the pedestal."""
+        c = self.client
         with tempfile.TemporaryDirectory() as tmp:
             path = os.path.join(tmp, "ur5.urdf")
             with open(path, "w") as f:
@@ -202,18 +220,7 @@ class Scene:
         # commands the lift and wrist joints drifted at up to 0.4 rad/s (issue 5).
         for link in (-1, self.arm_joints[0]):
             c.setCollisionFilterPair(self.robot, self.pedestal, link, -1, 0)
-        self.cubes = [
-            self._cube(rgba) for rgba in CUBE_COLOURS.values()
-        ]  # made last: visibility relies on it
-        self._self_pairs = self._non_adjacent_pairs()
-        self._cameras = camera_poses(s, self.config.camera)
-        self._view = {name: self._view_matrix(T) for name, T in self._cameras.items()}
-        cam = self.config.camera
-        self._projection = c.computeProjectionMatrixFOV(
-            cam.fov_deg, cam.width / cam.height, cam.near, cam.far
-        )
 
-    # --- building -------------------------------------------------------------------------
     def _box(self, centre, size, rgba, mass=0.0):
         c = self.client
         half = [v / 2 for v in size]
@@ -281,10 +288,6 @@ class Scene:
     def joint_angles(self) -> np.ndarray:
         """The arm's measured joint angles (rad, 6)."""
         return np.array([s[0] for s in self.client.getJointStates(self.robot, self.arm_joints)])
-
-    def finger_openings(self) -> np.ndarray:
-        """Each finger's distance from the tool axis (m, 2)."""
-        return np.array([s[0] for s in self.client.getJointStates(self.robot, self.finger_joints)])
 
     def cube_poses(self) -> np.ndarray:
         """The cubes' current poses ``(3, 7)`` (x, y, z, qx, qy, qz, qw)."""

@@ -67,29 +67,19 @@ def sweep_markdown(summary: dict, importance_rows: list[str]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def report(
-    config: SweepConfig, storage_url: str, name: str, uri: str, closed_loop: dict | None = None
-) -> dict:
-    """Best params, parameter importances and the optimisation history, logged to the parent run;
-    with ``closed_loop`` (rows, table, episodes, seed and the section's markdown, of :mod:`clfnet.sweep.closed_loop`) also the
-    trials' closed-loop rates and each validation metric's correlation with them."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+def study_summary(study, name: str, storage_url: str, config: SweepConfig) -> dict:
+    """The study in numbers: its trials by state, the best trial, the parameters' importances."""
     import optuna
     from optuna.trial import TrialState
 
-    study = optuna.load_study(study_name=name, storage=open_storage(storage_url))
     trials = study.get_trials(deepcopy=False)
-    counts = {s.name: sum(t.state == s for t in trials) for s in TrialState}
     complete = [t for t in trials if t.state == TrialState.COMPLETE]
     summary = {
         "study": name,
         "storage": shown(storage_url),
         "objective": config.objective,
         "direction": config.direction,
-        "trials": counts,
+        "trials": {s.name: sum(t.state == s for t in trials) for s in TrialState},
     }
     if complete:
         summary["best_value"] = study.best_value
@@ -103,13 +93,45 @@ def report(
         except (RuntimeError, ValueError) as err:  # too few distinct values
             summary["importance_error"] = str(err)
     summary["importance"] = importance
-    tracking = Tracking(uri)
+    return summary
+
+
+def save_plots(study, out: Path, importance: bool) -> None:
+    """``history.png`` and, where the importances were computed, ``importance.png``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import optuna
+
+    plots = {"history.png": optuna.visualization.matplotlib.plot_optimization_history}
+    if importance:
+        plots["importance.png"] = optuna.visualization.matplotlib.plot_param_importances
+    for name, plot in plots.items():
+        ax = plot(study)
+        ax.figure.tight_layout()
+        ax.figure.savefig(out / name, dpi=110)
+        plt.close(ax.figure)
+
+
+def report(
+    config: SweepConfig, storage_url: str, name: str, uri: str, closed_loop: dict | None = None
+) -> dict:
+    """Best params, parameter importances and the optimisation history, logged to the parent run;
+    with ``closed_loop`` (rows, table, episodes, seed and the section's markdown, of
+    :mod:`clfnet.sweep.closed_loop`) also the trials' closed-loop rates and each validation
+    metric's correlation with them."""
+    import optuna
+
+    study = optuna.load_study(study_name=name, storage=open_storage(storage_url))
+    summary = study_summary(study, name, storage_url, config)
+    complete = "best_value" in summary
     parent = study.user_attrs.get("mlflow_parent_run_id")
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp)
         (out / "best_params.json").write_text(json.dumps(summary, indent=2))
         rows = ["| parameter | importance |", "|---|---|"] + [
-            f"| {k} | {v:.3f} |" for k, v in importance.items()
+            f"| {k} | {v:.3f} |" for k, v in summary["importance"].items()
         ]
         (out / "importance.md").write_text("\n".join(rows) + "\n")
         markdown = sweep_markdown(summary, rows)
@@ -118,18 +140,13 @@ def report(
             summary["closed_loop"] = closed_loop["table"]
         (out / "report.md").write_text(markdown)  # what the MLflow UI shows first
         study.trials_dataframe().to_csv(out / "trials.csv", index=False)
-        plots = {"history.png": optuna.visualization.matplotlib.plot_optimization_history}
-        if importance:
-            plots["importance.png"] = optuna.visualization.matplotlib.plot_param_importances
-        for name, plot in plots.items() if complete else ():
-            ax = plot(study)
-            ax.figure.tight_layout()
-            ax.figure.savefig(out / name, dpi=110)
-            plt.close(ax.figure)
+        if complete:
+            save_plots(study, out, bool(summary["importance"]))
         if parent:
+            tracking = Tracking(uri)
             tracking.client.log_artifacts(parent, str(out))
-            metrics = {f"trials_{state.lower()}": n for state, n in counts.items()}
-            metrics["best_value"] = study.best_value if complete else None
+            metrics = {f"trials_{state.lower()}": n for state, n in summary["trials"].items()}
+            metrics["best_value"] = summary.get("best_value")
             tracking.log(parent, metrics=metrics)
     summary["mlflow_parent_run_id"] = parent
     return summary
