@@ -10,6 +10,8 @@ import time
 
 import torch
 
+from clfnet.sim.scene import views_of
+
 
 def best_of(fn, repeats: int = 5) -> float:
     fn()  # warm-up
@@ -207,7 +209,7 @@ def bench_train(steps: int, batch: int, out_dir: str | None) -> None:
         ("stereo, naive 7-pass Siamese", True, "stereo"),
     ):
         model = _thesis_regressor(mode, naive)
-        views = 2 if mode == "stereo" else 1
+        views = len(views_of(mode))
         rates[name] = _train_rate(model, views, steps, batch, device, gen)
         print(f"| {name} | {rates[name]:.2f} | {1000 * _latency(model, views, device):.1f} |")
     print(

@@ -124,6 +124,12 @@ def load_yaml(path: str | os.PathLike) -> dict:
     return data
 
 
+def differences(a: dict, b: dict) -> list[str]:
+    """The dotted keys whose values differ between two nested configs (or that only one has), sorted."""
+    fa, fb = flatten(a), flatten(b)
+    return sorted(k for k in fa.keys() | fb.keys() if fa.get(k) != fb.get(k))
+
+
 #: The key by which a recipe names the recipe it starts from (a path relative to the recipe's own
 #: folder); a recipe without it starts from the config dataclasses' defaults.
 BASE = "base"

@@ -60,12 +60,12 @@ def seconds_per_episode(cfg, dataset, episode, workers: int) -> float:
 
     from clfnet.data.datamodule import ClfDataModule
     from clfnet.lit.run import build_module
-    from clfnet.sim.scene import Scene
+    from clfnet.sim.scene import Scene, views_of
 
     datamodule = ClfDataModule(cfg.data)
     datamodule.setup()
     module = build_module(cfg, datamodule).eval()
-    views = 2 if cfg.data.mode == "stereo" else 1
+    views = len(views_of(cfg.data.mode))
     size = cfg.data.augment_config.size
     images, joints = torch.rand(1, views, 3, size, size), torch.zeros(1, 6)
     with torch.no_grad(), Scene(dataset.sim) as scene:

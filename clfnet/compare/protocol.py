@@ -14,7 +14,7 @@ from pathlib import Path
 from clfnet.compare.estimate import estimate
 from clfnet.compare.report import LOOP_METRICS, VAL_METRICS, write_report
 from clfnet.compare.stats import ALPHA, min_pairs, where
-from clfnet.config import build, merge
+from clfnet.config import build, differences, merge
 from clfnet.tracking import Tracking, flatten, resolve_tracking_uri
 
 MODES = ("stereo", "mono")
@@ -48,8 +48,9 @@ def plan(config_paths: list[str], vary: list[str] | None, overrides: dict) -> tu
             f"compare takes one --config (its stereo against its mono model) or two (A against B), "
             f"got {len(config_paths)}"
         )
-    a, b = (flatten(dataclasses.asdict(load_config(p, overrides))) for p in config_paths)
-    differ = sorted(k for k in a.keys() | b.keys() if a.get(k) != b.get(k))
+    configs = [dataclasses.asdict(load_config(p, overrides)) for p in config_paths]
+    differ = differences(*configs)
+    a, b = (flatten(c) for c in configs)
     if not differ:
         raise ValueError(f"{config_paths[0]} and {config_paths[1]} train the same model: nothing to compare")
     shown = ", ".join(f"{k} ({a.get(k)!r} against {b.get(k)!r})" for k in differ)
@@ -102,8 +103,7 @@ def check_scenes(configs) -> object:
                 f"data.path {path} does not exist: make it with `clfnet generate` (`make data-learn`)"
             )
         datasets.append(store_mod.config_of(store_mod.open_store(path)))
-    first, second = (flatten(scene_config(d)) for d in (datasets[0], datasets[-1]))
-    differ = sorted(k for k in first.keys() | second.keys() if first.get(k) != second.get(k))
+    differ = differences(scene_config(datasets[0]), scene_config(datasets[-1]))
     if differ:
         raise ValueError(
             f"the variants were trained for different scenes ({configs[0].data.path} and {configs[-1].data.path} "

@@ -28,6 +28,7 @@ from clfnet.data.augment import AugmentConfig, prepare_images
 from clfnet.data.config import DatasetConfig
 from clfnet.lit.checkpoints import weights_sha256
 from clfnet.lyapunov import cube_clf
+from clfnet.sim.scene import views_of
 
 
 class OracleController:
@@ -128,7 +129,7 @@ class LearnedController:
         self.name = f"learned-{self.head}-{self.mode}" + (
             "-true_state" if self.perception == "true_state" else ""
         )
-        self.views = ("left", "right") if self.mode == "stereo" else ("left",)
+        self.views = views_of(self.mode)
         if self.perception == "true_state":
             self.views = ()
         self.augment = AugmentConfig(size=int(hp["image_size"]))

@@ -58,7 +58,7 @@ class DatasetConfig:
     sampling: SamplingConfig = field(default_factory=SamplingConfig)
     position_scale: float = DEFAULT_POSITION_SCALE  # lambda of SPEC §3, in metres
     approach_scale: float = DEFAULT_APPROACH_SCALE  # lambda_a: along the tool axis (clfnet.lyapunov)
-    dtheta: float = 0.05  # step of the stored Siamese descriptors (rad)
+    dtheta: float = 0.05  # step of the stored ``descriptors`` (rad); training's own step is loss.dtheta
     block_size: int = 0  # samples per shard and per unit of work; 0 picks one from the resolution
 
     def check(self) -> None:

@@ -18,6 +18,7 @@ from torch.utils.data import DataLoader, Dataset
 
 from clfnet.data import store as store_mod
 from clfnet.data.augment import AugmentConfig, prepare_images
+from clfnet.sim.scene import views_of
 
 #: Arrays every batch carries, besides the images (name in the store -> key in the batch).
 LABELS = {
@@ -109,12 +110,10 @@ class ClfDataModule(pl.LightningDataModule):
 
     def __init__(self, config: DataConfig, validation: bool = True):
         super().__init__()
-        if config.mode not in ("stereo", "mono"):
-            raise ValueError(f"mode must be 'stereo' or 'mono', got {config.mode!r}")
         if not 0 <= config.val_fraction < 1:
             raise ValueError(f"val_fraction must be in [0, 1), got {config.val_fraction}")
         self.config, self.validation = config, validation
-        self.views = ("left", "right") if config.mode == "stereo" else ("left",)
+        self.views = views_of(config.mode)
         if config.perception == "true_state":
             self.views = ()
         self.dataset_config = None  # set by setup

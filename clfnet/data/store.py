@@ -23,7 +23,7 @@ from zarr.codecs import ZstdCodec
 
 import clfnet
 from clfnet import migrations
-from clfnet.config import relative_to_cwd
+from clfnet.config import differences, flatten, relative_to_cwd
 from clfnet.data.config import DatasetConfig
 from clfnet.sim.scene import camera_poses
 
@@ -294,14 +294,7 @@ def digest(group: zarr.Group) -> str:
     return hashlib.sha256(key + done).hexdigest()[:10]
 
 
-def _diff(a: dict, b: dict, prefix: str = "") -> str:
-    out = []
-    for key in sorted(set(a) | set(b)):
-        va, vb = a.get(key), b.get(key)
-        if isinstance(va, dict) and isinstance(vb, dict):
-            sub = _diff(va, vb, f"{prefix}{key}.")
-            if sub:
-                out.append(sub)
-        elif va != vb:
-            out.append(f"{prefix}{key}: stored {va!r}, asked {vb!r}")
-    return "; ".join(out)
+def _diff(stored: dict, asked: dict) -> str:
+    """What differs between a stored config and the one asked for, key by key."""
+    a, b = flatten(stored), flatten(asked)
+    return "; ".join(f"{k}: stored {a.get(k)!r}, asked {b.get(k)!r}" for k in differences(stored, asked))

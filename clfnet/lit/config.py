@@ -26,7 +26,7 @@ class LossConfig:
     alpha: float = 1.0
     beta: float = 6.0
     gamma: float = 0.5
-    dtheta: float = 0.05
+    dtheta: float = 0.05  # rad: the Siamese rows' step in l_c (SPEC §7), whatever the dataset's stored one
     pose_weight: float = 1.0  # grasp head: weight of the direct pose term (position, rays, yaw, presence)
     yaw_clf_gradient: bool = False  # grasp head: let the V/dV loss's gradient reach the yaw code too
 

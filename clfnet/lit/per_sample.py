@@ -20,10 +20,8 @@ import lightning.pytorch as pl
 import numpy as np
 import torch
 
+from clfnet.sim.scene import CAMERAS, CUBE_NAMES
 from clfnet.tracking import log_table
-
-CUBES = ("red", "green", "blue")
-CAMERAS = ("left", "right")
 
 
 class PerSampleTables(pl.Callback):
@@ -107,7 +105,7 @@ def per_sample_table(rows: dict[str, np.ndarray], epoch: int):
     rows = dict(rows)
     vis = rows.pop("visibility")
     table = pd.DataFrame(rows)
-    for j, cube in enumerate(CUBES):
+    for j, cube in enumerate(CUBE_NAMES):
         for m, cam in enumerate(CAMERAS):
             table[f"vis_{cube}_{cam}"] = vis[:, 2 * j + m]
     table["target_visibility"] = vis.reshape(-1, 3, 2)[np.arange(len(table)), table["target"]].min(1)

@@ -25,7 +25,6 @@ from clfnet.models.config import POOLS, ModelConfig
 
 AVG_FEATURES = 512
 KEYPOINTS = 32  # per view
-VIEWS = {"stereo": 2, "mono": 1}
 
 
 def imagenet_weights_file() -> Path:

@@ -19,15 +19,15 @@ import torch.nn as nn
 
 from clfnet.kinematics import DESCRIPTOR_SIZE
 from clfnet.models.config import ModelConfig
-from clfnet.models.encoder import PERCEPTIONS, STATE_FEATURES, VIEWS, ImageEncoder, state_features
+from clfnet.models.encoder import PERCEPTIONS, STATE_FEATURES, ImageEncoder, state_features
+from clfnet.sim.scene import views_of
 
 HEAD = (2048, 1024)
 OUTPUTS = 7  # V and its six derivatives
 
 
 def check_perception(mode: str, perception: str) -> None:
-    if mode not in VIEWS:
-        raise ValueError(f"mode must be 'stereo' or 'mono', got {mode!r}")
+    views_of(mode)
     if perception not in PERCEPTIONS:
         raise ValueError(f"data.perception must be one of {', '.join(PERCEPTIONS)}, got {perception!r}")
 
@@ -40,7 +40,7 @@ class Perceiving(nn.Module):
     def _perceive(self, config: ModelConfig, mode: str, perception: str, channels_last: bool) -> int:
         check_perception(mode, perception)
         config.check(perception)
-        self.mode, self.views, self.perception = mode, VIEWS[mode], perception
+        self.mode, self.views, self.perception = mode, len(views_of(mode)), perception
         self.encoder = None
         self.init_used = "none (true state)"
         if perception == "true_state":

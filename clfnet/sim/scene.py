@@ -28,6 +28,16 @@ CUBE_COLOURS = {"red": (0.85, 0.1, 0.1, 1.0), "green": (0.1, 0.7, 0.15, 1.0), "b
 CUBE_NAMES = tuple(CUBE_COLOURS)
 #: Where absent cubes are parked: far below the floor, out of every view (pose x, y, z, qx, qy, qz, qw).
 PARKED_POSE = (0.0, 0.0, -10.0, 0.0, 0.0, 0.0, 1.0)
+#: The cameras of the stereo rig, and those a model of each mode sees (the one place that says so).
+CAMERAS = ("left", "right")
+VIEWS_OF_MODE = {"stereo": CAMERAS, "mono": ("left",)}
+
+
+def views_of(mode: str) -> tuple[str, ...]:
+    """The cameras a ``stereo`` or ``mono`` model sees; another mode is refused."""
+    if mode not in VIEWS_OF_MODE:
+        raise ValueError(f"mode must be 'stereo' or 'mono', got {mode!r}")
+    return VIEWS_OF_MODE[mode]
 
 
 @dataclass(frozen=True)
@@ -140,7 +150,7 @@ def camera_poses(scene: SceneConfig, camera: CameraConfig) -> dict[str, np.ndarr
     down = np.cross(forward, right)
     centre = np.array([-camera.distance, camera.lateral, scene.floor_z + camera.height_above_floor])
     poses = {}
-    for name, offset in (("left", -camera.baseline / 2), ("right", camera.baseline / 2)):
+    for name, offset in zip(CAMERAS, (-camera.baseline / 2, camera.baseline / 2), strict=True):
         T = np.eye(4)
         T[:3, :3] = np.stack([right, down, forward], axis=1)
         T[:3, 3] = centre + offset * right
