@@ -35,6 +35,13 @@ NUM_JOINTS = 6
 DESCRIPTOR_SIZE = 72  # 6 joint frames x the 3 x 4 top block of each pose
 
 
+def validating() -> bool:
+    """Whether the value checks that read tensor contents (NaN, zero quaternions, masks) run: in
+    eager calls always; not while ``torch.export`` traces a graph, whose shapes are symbolic
+    (:mod:`clfnet.export`: the exported network is fed what the eager one was checked on)."""
+    return not (torch.compiler.is_exporting() or torch.compiler.is_compiling())
+
+
 def as_tensor(x, name: str, trailing: tuple[int, ...], dtype=None) -> torch.Tensor:
     """``x`` as a floating tensor whose trailing shape is ``trailing``; a clear ValueError otherwise."""
     t = torch.as_tensor(x, dtype=dtype)
@@ -43,7 +50,7 @@ def as_tensor(x, name: str, trailing: tuple[int, ...], dtype=None) -> torch.Tens
     if t.ndim < len(trailing) or tuple(t.shape[t.ndim - len(trailing) :]) != trailing:
         want = "(..., " + ", ".join(map(str, trailing)) + ")"
         raise ValueError(f"{name} must have shape {want}, got {tuple(t.shape)}")
-    if torch.isnan(t).any():
+    if validating() and torch.isnan(t).any():
         raise ValueError(f"{name} contains NaN at {torch.isnan(t).nonzero()[0].tolist()}")
     return t
 
@@ -231,7 +238,7 @@ def quaternion_to_matrix(q) -> torch.Tensor:
     """Rotation matrices ``(..., 3, 3)`` from unit quaternions ``(..., 4)`` in ``(x, y, z, w)`` order."""
     q = as_tensor(q, "quaternion", (4,))
     norm = torch.linalg.vector_norm(q, dim=-1, keepdim=True)
-    if (norm < 1e-8).any():
+    if validating() and (norm < 1e-8).any():
         raise ValueError("quaternion of zero length: give unit quaternions (x, y, z, w)")
     x, y, z, w = (q / norm).unbind(-1)
     return torch.stack(

@@ -36,7 +36,14 @@ from typing import NamedTuple
 
 import torch
 
-from clfnet.kinematics import NUM_JOINTS, as_tensor, joint_poses, quaternion_to_matrix, tcp_from_joint_poses
+from clfnet.kinematics import (
+    NUM_JOINTS,
+    as_tensor,
+    joint_poses,
+    quaternion_to_matrix,
+    tcp_from_joint_poses,
+    validating,
+)
 
 #: Length (m) in whose units the translation error across the tool axis is measured (SPEC §3).
 DEFAULT_POSITION_SCALE = 0.25
@@ -138,7 +145,7 @@ def _present_mask(present, shape, device) -> torch.Tensor | None:
         raise ValueError(
             f"present of shape {tuple(mask.shape)} does not match targets {tuple(shape)}"
         ) from None
-    if not mask.any(-1).all():
+    if validating() and not mask.any(-1).all():
         bad = (~mask.any(-1)).nonzero()[0].tolist()
         raise ValueError(f"no target is present for sample {bad}: every sample needs at least one")
     return mask
@@ -280,7 +287,7 @@ def velocity_command(V, dV, max_speed: float = 1.0) -> torch.Tensor:
     V = torch.as_tensor(V, dtype=dV.dtype, device=dV.device)
     if not (math.isfinite(max_speed) and max_speed > 0):
         raise ValueError(f"max_speed must be a positive speed in rad/s, got {max_speed}")
-    if (V < 0).any() or torch.isnan(V).any():
+    if validating() and ((V < 0).any() or torch.isnan(V).any()):
         raise ValueError("V must be non-negative and not NaN")
     mu = torch.clamp(1.0 / V, max=1.0)  # 1/0 = inf clamps to 1
     return (-mu[..., None] * dV).clamp(-max_speed, max_speed)
