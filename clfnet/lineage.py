@@ -31,10 +31,12 @@ import numpy as np
 from mlflow.data.dataset import Dataset
 from mlflow.data.dataset_source import DatasetSource
 
+from clfnet import migrations
 from clfnet.tracking import HEADLINE_VAL_METRICS
 
 DATASET_CONTEXT_TAG = "mlflow.data.context"  # MLflow's tag of an input's role (training, validation, ...)
 CHAMPION = "champion"
+PYFUNC_PATH = "pyfunc"  # the run artifact folder of a registered version's MLflow pyfunc model
 MODEL_URI = re.compile(r"models:/(?P<name>[^/@]+)(?:/(?P<version>\d+)|@(?P<alias>[\w-]+))")
 
 
@@ -234,10 +236,14 @@ def register(
     weights: str,
     dataset_digest: str,
     metrics: dict,
+    pyfunc: Path | None = None,
 ):
     """``checkpoint`` (the run's ``last.ckpt``, of which MLflow's logger holds a copy in the run's
     artifacts; ``weights``: its :func:`clfnet.lit.checkpoints.weights_sha256`) as a new version of
-    ``clfnet-<head>-<mode>``; the version."""
+    ``clfnet-<head>-<mode>``; the version. With ``pyfunc`` (an MLflow model folder,
+    :func:`clfnet.export.save_pyfunc`) the version's source is that model, logged into the run as
+    ``pyfunc/`` (``mlflow.pyfunc.load_model("models:/...")`` loads it), and the checkpoint's copy
+    is named by the tag ``clfnet.checkpoint_source``."""
     from mlflow.exceptions import MlflowException
 
     name = model_name(head, mode)
@@ -254,7 +260,12 @@ def register(
         "mode": mode,
         **{k: f"{metrics[k]:.6g}" for k in HEADLINE_VAL_METRICS if k in metrics},
     }
-    source = f"runs:/{run_id}/{Path(checkpoint).stem}/{Path(checkpoint).name}"
+    source = tags["clfnet.checkpoint_source"] = (
+        f"runs:/{run_id}/{Path(checkpoint).stem}/{Path(checkpoint).name}"
+    )
+    if pyfunc is not None:
+        client.log_artifacts(run_id, str(pyfunc), PYFUNC_PATH)
+        source = f"runs:/{run_id}/{PYFUNC_PATH}"
     return client.create_model_version(name, source, run_id=run_id, tags=tags)
 
 
@@ -314,17 +325,16 @@ def resolve_model(spec: str, uri: str, cache: str | os.PathLike = "runs/models")
     if not local.is_file():
         import mlflow.artifacts
 
+        source = migrations.checkpoint_source(found.tags, found.source)
         folder = Path(cache) / name / str(found.version)
-        local = folder / Path(found.source).name
+        local = folder / Path(source).name
         if not local.is_file():
             try:
                 mlflow.artifacts.download_artifacts(
-                    artifact_uri=found.source, dst_path=str(folder), tracking_uri=uri
+                    artifact_uri=source, dst_path=str(folder), tracking_uri=uri
                 )
             except (MlflowException, OSError) as err:
-                raise ValueError(
-                    f"the weights of {spec} ({found.source}) could not be fetched: {err}"
-                ) from None
+                raise ValueError(f"the weights of {spec} ({source}) could not be fetched: {err}") from None
     return ResolvedModel(
         f"models:/{name}/{found.version}",
         name,

@@ -110,6 +110,13 @@ def episodes_header(header: dict) -> dict:
     return {"weights_sha256": None, **header}
 
 
+# --- registered model versions -----------------------------------------------------------------
+def checkpoint_source(tags: dict, source: str) -> str:
+    """Where a registered version's checkpoint is in its run: a version registered before the pyfunc
+    model (2026-12-17) has the checkpoint itself as its source and no ``clfnet.checkpoint_source`` tag."""
+    return tags.get("clfnet.checkpoint_source", source)
+
+
 # --- dataset stores ----------------------------------------------------------------------------
 #: Arrays whose block can hold only the fill value (all zeros or False). Zarr does not write such a
 #: chunk unless told to; clfnet has told it since 2026-12-14 (af4b907), so in a store made before,

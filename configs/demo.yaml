@@ -11,3 +11,4 @@ trainer:
 run:
   experiment: clfnet-demo
   root: runs/demo  # checkpoints and the MLflow store beside the demo's data
+  pyfunc: false    # the registered version without its exported pyfunc model (20 s of the 2 minutes)

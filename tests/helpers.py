@@ -66,7 +66,8 @@ def tiny_train_config(store, root, **sections):
             "progress_bar": False,
             **sections.pop("trainer", {}),
         },
-        "run": {"root": str(root), "experiment": "test", **sections.pop("run", {})},
+        # The pyfunc export (about 20 s a fit) is the point of tests/test_serving.py alone.
+        "run": {"root": str(root), "experiment": "test", "pyfunc": False, **sections.pop("run", {})},
         **sections,
     }
     return cfg

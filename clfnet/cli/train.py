@@ -112,3 +112,33 @@ def cmd_overfit(args) -> int:
         )
         return 1
     return 0
+
+
+def export_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--checkpoint",
+        required=True,
+        help="a checkpoint, 'latest', a training config or models:/NAME/VERSION",
+    )
+    p.add_argument("--out", required=True, help="the MLflow model folder to write (must not exist)")
+    p.add_argument("--tracking-uri", help="the registry of a models:/ checkpoint")
+
+
+@command(
+    "export",
+    "write a checkpoint as an MLflow pyfunc model (mlflow.pyfunc.load_model, mlflow models serve)",
+    export_arguments,
+)
+def cmd_export(args) -> int:
+    from pathlib import Path
+
+    from clfnet.control.controllers import LearnedController
+    from clfnet.data.config import DatasetConfig
+    from clfnet.export import save_pyfunc
+
+    if Path(args.out).exists():
+        raise ValueError(f"{args.out} exists: give a new folder for the model")
+    controller = LearnedController.from_spec(args.checkpoint, args.tracking_uri)
+    save_pyfunc(controller.module, controller.dataset or DatasetConfig(samples=1), args.out)
+    print(f"wrote {args.out}: mlflow.pyfunc.load_model({str(args.out)!r}) loads it")
+    return 0

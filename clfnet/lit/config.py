@@ -109,6 +109,7 @@ class RunConfig:
     fresh: bool = False  # a new run (MLflow run and checkpoint folder) even if this config's exists
     run_id: str | None = None  # log into this existing MLflow run (a sweep's child run)
     register: bool = True  # a finished fit registers its last.ckpt as a model version (not a sweep's trials)
+    pyfunc: bool = True  # the registered version carries the exported MLflow pyfunc model (about 20 s)
 
 
 @dataclass

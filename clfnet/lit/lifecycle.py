@@ -96,30 +96,58 @@ def log_datasets(client, run_id: str, config: TrainConfig, datamodule: ClfDataMo
     log_inputs(client, run_id, inputs)
 
 
+def exported_pyfunc(module, dataset, path: Path) -> Path | None:
+    """The MLflow pyfunc model of a finished run's module at ``path`` (:func:`clfnet.export.save_pyfunc`),
+    or None, with a one-line warning, where it cannot be exported: the checkpoint is then
+    registered alone."""
+    import copy
+
+    from clfnet.export import save_pyfunc
+
+    try:
+        return save_pyfunc(copy.deepcopy(module).cpu(), dataset, path)
+    except Exception as err:
+        warnings.warn(
+            f"the pyfunc model was not exported ({type(err).__name__}: {err}); the checkpoint is registered alone",
+            stacklevel=2,
+        )
+        return None
+
+
 def register_model(
-    config: TrainConfig, client, run_id: str, run_dir: Path, module, digest: str, metrics: dict
+    config: TrainConfig, client, run_id: str, run_dir: Path, module, datamodule, metrics: dict
 ) -> None:
     """A finished run's ``last.ckpt`` (the weights ``module`` holds at the end) as a version of its
-    registered model (:func:`clfnet.lineage.register`). A failure only warns: the training is done."""
+    registered model (:func:`clfnet.lineage.register`), carrying its MLflow pyfunc model where
+    ``run.pyfunc``. A failure only warns: the training is done."""
+    import tempfile
+
     from clfnet.lineage import register
     from clfnet.lit.checkpoints import weights_sha256
 
-    try:
-        version = register(
-            client,
-            run_id,
-            run_dir / LAST,
-            head=config.model.head,
-            mode=config.data.mode,
-            weights=weights_sha256(module.state_dict()),
-            dataset_digest=digest,
-            metrics=metrics,
+    with tempfile.TemporaryDirectory() as tmp:
+        pyfunc = (
+            exported_pyfunc(module, datamodule.dataset_config, Path(tmp) / "pyfunc")
+            if config.run.pyfunc
+            else None
         )
-        print(f"registered as models:/{version.name}/{version.version}")
-    except Exception as err:
-        warnings.warn(
-            f"run {run_id} was not registered as a model ({type(err).__name__}: {err})", stacklevel=2
-        )
+        try:
+            version = register(
+                client,
+                run_id,
+                run_dir / LAST,
+                head=config.model.head,
+                mode=config.data.mode,
+                weights=weights_sha256(module.state_dict()),
+                dataset_digest=datamodule.digest,
+                metrics=metrics,
+                pyfunc=pyfunc,
+            )
+            print(f"registered as models:/{version.name}/{version.version}")
+        except Exception as err:
+            warnings.warn(
+                f"run {run_id} was not registered as a model ({type(err).__name__}: {err})", stacklevel=2
+            )
 
 
 def final_metrics(trainer: pl.Trainer) -> dict[str, float]:
@@ -159,7 +187,7 @@ class RunLifecycle(pl.Callback):
                     logger.run_id,
                     self.run_dir,
                     module,
-                    self.datamodule.digest,
+                    self.datamodule,
                     metrics,
                 )
         finished = {
