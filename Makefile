@@ -4,7 +4,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: setup test test-fast lint demo data data-cpu data-learn train train-cpu evaluate overfit ui bench-labels bench-data bench-train bench-control sweep sweep-ui server compare learn-cpu
+.PHONY: setup test test-fast lint demo data data-cpu data-learn train train-cpu evaluate overfit ui bench-labels bench-data bench-train bench-control bench-inference sweep sweep-ui server compare learn-cpu
 
 # The default dataset: the thesis's size (140,000 training + 10,000 validation samples).
 SAMPLES ?= 150000
@@ -44,6 +44,11 @@ bench-train: $(STAMP)
 
 bench-control: $(STAMP)
 	$(PY) -m clfnet.bench control
+
+# The grasp head as a controller at batch 1 and 8, 1 and 2 threads: eager PyTorch against its
+# torch.export program (what the registered pyfunc model runs).
+bench-inference: $(STAMP)
+	$(PY) -m clfnet.bench inference
 
 # Generate (or resume) the default dataset; rerun after an interruption to continue.
 data: $(STAMP)

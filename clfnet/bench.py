@@ -349,6 +349,48 @@ def bench_control(episodes: int, seconds: float, out_dir: str | None) -> None:
             print(f"  {pool} {mode} {device}: {ms / inference['thesis', pool, mode, device]:.2f}")
 
 
+def bench_inference(batches: tuple[int, ...], repeats: int) -> None:
+    """Milliseconds per call of ``make learn-cpu``'s stereo grasp head as a controller (the image
+    preparation, the network, the exact cLf and the velocity command: :class:`clfnet.export.ControllerNetwork`)
+    on 256x192 camera images: eager PyTorch, as the loop runs it, against its ``torch.export``
+    program, which the registered pyfunc model runs; batch sizes ``batches``, 1 and 2 threads."""
+    from clfnet.data.config import DatasetConfig
+    from clfnet.export import ControllerNetwork, export_program
+    from clfnet.lit.config import load_config
+    from clfnet.lit.module import ClfLitModule
+    from clfnet.sim.scene import CameraConfig, SimConfig
+
+    recipe = load_config("configs/learn-grasp.yaml", {"model": {"init": "none"}})
+    dataset = DatasetConfig(samples=1, sim=SimConfig(camera=CameraConfig(width=256, height=192)))
+    torch.manual_seed(0)
+    module = ClfLitModule.from_config(recipe, dataset).eval()
+    networks = {
+        "eager": ControllerNetwork(module).eval(),
+        "torch.export": export_program(module, dataset).module(),
+    }
+    print(f"inference: the grasp head of configs/learn-grasp.yaml, stereo 256x192 images, best of {repeats}")
+    print("| network | threads | batch | ms per call | ms per observation |")
+    print("|---|---|---|---|---|")
+    threads_before = torch.get_num_threads()
+    try:
+        for threads in (1, 2):
+            torch.set_num_threads(threads)
+            for batch in batches:
+                images = torch.randint(0, 256, (batch, 2, 192, 256, 3), dtype=torch.uint8)
+                joints = torch.zeros(batch, 6, dtype=torch.float64) + torch.tensor(
+                    [0.0, -1.2, 1.5, -1.9, -1.57, 0.0]
+                )
+                for name, network in networks.items():
+                    with torch.no_grad():
+                        network(images, joints)  # warm-up
+                        seconds = best_of(lambda n=network, x=images, j=joints: n(x, j), repeats=repeats)
+                    print(
+                        f"| {name} | {threads} | {batch} | {1000 * seconds:.1f} | {1000 * seconds / batch:.1f} |"
+                    )
+    finally:
+        torch.set_num_threads(threads_before)
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(prog="python -m clfnet.bench")
     sub = parser.add_subparsers(dest="what", required=True)
@@ -365,8 +407,13 @@ def main(argv=None) -> None:
     p.add_argument("--episodes", type=int, default=3)
     p.add_argument("--seconds", type=float, default=2.0, help="simulated seconds per episode")
     p.add_argument("--dir", default=None)
+    p = sub.add_parser("inference")
+    p.add_argument("--batch", type=int, action="append", help="batch sizes (default 1 and 8)")
+    p.add_argument("--repeats", type=int, default=10)
     args = parser.parse_args(argv)
-    if args.what == "labels":
+    if args.what == "inference":
+        bench_inference(tuple(args.batch or (1, 8)), args.repeats)
+    elif args.what == "labels":
         bench_labels(args.samples)
     elif args.what == "data":
         bench_data(args.samples, args.dir)
