@@ -21,6 +21,7 @@ import zarr
 
 from clfnet.data.augment import AugmentConfig, prepare_images
 from clfnet.data.config import DatasetConfig
+from clfnet.models.config import ModelConfig
 from clfnet.models.grasp import GraspGeometry, GraspRegressor, yaw_code, yaw_error_deg, yaw_from_code, yaw_of
 
 VALIDATION = 200
@@ -44,13 +45,8 @@ def main() -> None:
     g = zarr.open_group(args.store, mode="r")
     n = args.samples
     dataset = DatasetConfig.from_dict(g.attrs["config"])
-    model = GraspRegressor(
-        "stereo",
-        init="none",
-        pool="spatial_softmax",
-        trunk_size=args.size // 2,
-        geometry=GraspGeometry.from_sim(dataset.sim),
-    )
+    config = ModelConfig(init="none", pool="spatial_softmax", trunk_size=args.size // 2, refine=False)
+    model = GraspRegressor(config, "stereo", "images", False, GraspGeometry.from_sim(dataset.sim))
     cubes = torch.from_numpy(g["cubes"][:n])
     present = torch.from_numpy(g["present"][:n])
     images = torch.from_numpy(np.stack([g["left"][:n], g["right"][:n]], 1))

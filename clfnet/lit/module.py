@@ -98,7 +98,9 @@ class ClfLitModule(pl.LightningModule):
 
         scene = DatasetConfig.from_dict(dataset) if dataset else DatasetConfig(samples=1)
         self.clf_scales = scene.clf_scales
-        config = ModelConfig(head, pool, trunk_size, refine, init, weights_path)
+        config = ModelConfig(
+            head=head, pool=pool, trunk_size=trunk_size, refine=refine, init=init, weights_path=weights_path
+        )
         config.check(perception)
         if head == "thesis":
             self.model = ClfRegressor(config, mode, perception, channels_last)

@@ -16,7 +16,7 @@ unless given, and what running the same command again does depends on how the ru
 
 What a fit writes besides its checkpoints (MLflow params and datasets, the run record, the
 per-sample report, the registered model) is the :class:`~clfnet.lit.lifecycle.RunLifecycle`
-callback's; the per-sample tables are :class:`~clfnet.lit.per_sample.PerSampleTables`'.
+callback's; the per-sample tables are :class:`~clfnet.lit.per_sample.PerSampleTables`'s.
 """
 
 from __future__ import annotations
