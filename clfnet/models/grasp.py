@@ -371,7 +371,7 @@ def predicted_present(logit: torch.Tensor) -> torch.Tensor:
     """The loop's mask ``(B, 3)``: logit > 0, or the most likely cube where none is."""
     mask = logit > 0
     best = torch.nn.functional.one_hot(logit.argmax(-1), logit.shape[-1]).bool()
-    return torch.where(mask.any(-1, keepdim=True), mask, best)
+    return mask | (best & ~mask.any(-1, keepdim=True))  # logic, not a bool where: ONNX Runtime has none
 
 
 def siamese_clf(
