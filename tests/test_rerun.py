@@ -139,7 +139,7 @@ def test_overfit_trains_anew_every_time(tiny_store, tmp_path):
         tiny_store,
         root,
         trainer={"max_epochs": 30},
-        data={"augment": False},
+        data={"augment": False, "val_fraction": 0.0},  # as configs/overfit.yaml: no validation split at all
         optim={"lr": 1e-3},
         overfit={"factor": 3.0},
     )
