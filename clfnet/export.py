@@ -15,6 +15,7 @@ from pathlib import Path
 
 import torch
 
+from clfnet.control.episode import EpisodeConfig
 from clfnet.data.augment import AugmentConfig, prepare_images
 from clfnet.kinematics import joint_descriptor, siamese_descriptors
 from clfnet.lyapunov import cube_clf, velocity_command
@@ -23,8 +24,8 @@ from clfnet.sim.scene import views_of
 CODE = Path(__file__).with_name("pyfunc_model.py")
 GRASP_OUTPUTS = ("V", "dV", "velocity", "cubes", "present")
 THESIS_OUTPUTS = ("V", "dV", "velocity")
-#: The velocity command's joint-speed limit (rad/s): ``EpisodeConfig.max_speed``'s default.
-MAX_SPEED = 1.0
+#: The velocity command's joint-speed limit (rad/s): the closed loop's.
+MAX_SPEED = EpisodeConfig.max_speed
 
 
 class NotExportable(ValueError):
