@@ -31,32 +31,20 @@ class ClfController(PythonModel):
         self.network = torch.export.load(context.artifacts["network"]).module()
 
     def check(self, model_input) -> tuple[np.ndarray, np.ndarray]:
-        """The images ``(N, V, H, W, 3)`` and joints ``(N, 6)`` of a valid input, else InputError."""
+        """The images ``(N, V, H, W, 3)`` and joints ``(N, 6)`` of an input. MLflow's schema
+        enforcement (the signature) has refused a missing view, a wrong dtype and a wrong image
+        or joint shape before ``predict``; what it cannot see is a batch size that differs between
+        the views and the joints, refused here (InputError)."""
         views, (height, width) = self.spec["views"], self.spec["image_hw"]
-        if not isinstance(model_input, dict):
-            raise InputError(
-                f"the input must be a dict of arrays {views + ['joints']}, got {type(model_input).__name__}"
-            )
-        expected = {*views, "joints"}
-        if set(model_input) != expected:
-            raise InputError(
-                f"the input must have exactly the keys {sorted(expected)}, got {sorted(model_input)}"
-            )
-        joints = np.asarray(model_input["joints"])
-        if joints.ndim != 2 or joints.shape[1] != 6 or not np.issubdtype(joints.dtype, np.floating):
-            raise InputError(
-                f"joints must be float (N, 6) joint angles in rad, got {joints.dtype} {joints.shape}"
-            )
-        images = []
-        for view in views:
-            image = np.asarray(model_input[view])
-            if image.dtype != np.uint8 or image.shape != (len(joints), height, width, 3):
+        joints = np.asarray(model_input["joints"], dtype=np.float64)
+        images = [np.asarray(model_input[view]) for view in views]
+        for view, image in zip(views, images, strict=True):
+            if len(image) != len(joints):
                 raise InputError(
                     f"{view} must be uint8 ({len(joints)}, {height}, {width}, 3), one RGB image per row of "
                     f"joints at the trained resolution, got {image.dtype} {image.shape}"
                 )
-            images.append(image)
-        return np.stack(images, 1), joints.astype(np.float64)
+        return np.stack(images, 1), joints
 
     def predict(self, context, model_input, params=None):
         import torch

@@ -13,12 +13,12 @@ Prints a row per (threads, batch): eager ms, ONNX Runtime ms, ONNX Runtime ms pe
 the largest relative difference of the outputs.
 """
 
-import time
 import warnings
 
 import numpy as np
 import torch
 
+from clfnet.bench import best_of
 from clfnet.data.config import DatasetConfig
 from clfnet.lit.config import load_config
 from clfnet.lit.module import ClfLitModule
@@ -35,16 +35,6 @@ class RawOutputs(torch.nn.Module):
     def forward(self, images, descriptor):
         pred = self.net(images, descriptor)
         return pred.logit.float(), pred.xy.float(), pred.yaw_code.float()
-
-
-def best_of(fn, repeats: int = 10) -> float:
-    fn()
-    best = float("inf")
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - start)
-    return best
 
 
 def main() -> None:
@@ -76,13 +66,13 @@ def main() -> None:
             feed = {names[0]: x.numpy(), names[1]: d.numpy()}
             with torch.no_grad():
                 want = raw(x, d)
-                eager = best_of(lambda x=x, d=d: raw(x, d))
+                eager = best_of(lambda x=x, d=d: raw(x, d), repeats=10)
             got = session.run(None, feed)
             difference = max(
                 float(np.abs(g - w.numpy()).max() / np.abs(w.numpy()).max())
                 for g, w in zip(got, want, strict=True)
             )
-            seconds = best_of(lambda feed=feed, session=session: session.run(None, feed))
+            seconds = best_of(lambda feed=feed, session=session: session.run(None, feed), repeats=10)
             print(
                 f"| {threads} | {size} | {1000 * eager:.1f} | {1000 * seconds:.1f} | {1000 * seconds / size:.1f} "
                 f"| {difference:.1e} |"

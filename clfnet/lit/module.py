@@ -100,8 +100,7 @@ class ClfLitModule(pl.LightningModule):
         self.clf_scales = scene.clf_scales
         config = ModelConfig(
             head=head, pool=pool, trunk_size=trunk_size, refine=refine, init=init, weights_path=weights_path
-        )
-        config.check(perception)
+        )  # checked by the network it builds (Perceiving._perceive)
         if head == "thesis":
             self.model = ClfRegressor(config, mode, perception, channels_last)
         else:
