@@ -349,13 +349,34 @@ def bench_control(episodes: int, seconds: float, out_dir: str | None) -> None:
             print(f"  {pool} {mode} {device}: {ms / inference['thesis', pool, mode, device]:.2f}")
 
 
+def _observations(batch: int, gen) -> list:
+    """``batch`` observations of random 256x192 stereo images at one arm configuration."""
+    import numpy as np
+
+    from clfnet.control.episode import Observation
+
+    theta = np.array([0.0, -1.2, 1.5, -1.9, -1.57, 0.0])
+    views = ("left", "right")
+    return [
+        Observation(
+            theta, {v: gen.integers(0, 256, (192, 256, 3), dtype=np.uint8) for v in views}, None, None
+        )
+        for _ in range(batch)
+    ]
+
+
 def bench_inference(batches: tuple[int, ...], repeats: int) -> None:
-    """Milliseconds per call of ``make learn-cpu``'s stereo grasp head as a controller (the image
-    preparation, the network, the exact cLf and the velocity command: :class:`clfnet.export.ControllerNetwork`)
-    on 256x192 camera images: eager PyTorch, as the loop runs it, against its ``torch.export``
-    program, which the registered pyfunc model runs; batch sizes ``batches``, 1 and 2 threads."""
+    """Milliseconds per call of ``make learn-cpu``'s stereo grasp head as the closed loop calls it
+    (``LearnedController.answer`` on ``batch`` observations of 256x192 camera images: the image
+    preparation, the network, the exact cLf), its network in eager PyTorch and in ONNX Runtime;
+    beside them the ``torch.export`` program of the whole controller (images to velocity), which
+    the registered pyfunc model runs. Batch sizes ``batches`` (a lockstep worker's K), 1 and 2
+    threads, random weights (the time does not depend on them)."""
+    import numpy as np
+
+    from clfnet.control.controllers import LearnedController
     from clfnet.data.config import DatasetConfig
-    from clfnet.export import ControllerNetwork, export_program
+    from clfnet.export import export_program
     from clfnet.lit.config import load_config
     from clfnet.lit.module import ClfLitModule
     from clfnet.sim.scene import CameraConfig, SimConfig
@@ -364,10 +385,11 @@ def bench_inference(batches: tuple[int, ...], repeats: int) -> None:
     dataset = DatasetConfig(samples=1, sim=SimConfig(camera=CameraConfig(width=256, height=192)))
     torch.manual_seed(0)
     module = ClfLitModule.from_config(recipe, dataset).eval()
-    networks = {
-        "eager": ControllerNetwork(module).eval(),
-        "torch.export": export_program(module, dataset).module(),
+    controllers = {
+        runtime: LearnedController(module, dataset, runtime=runtime) for runtime in ("eager", "onnxruntime")
     }
+    program = export_program(module, dataset).module()
+    gen = np.random.default_rng(0)
     print(f"inference: the grasp head of configs/learn-grasp.yaml, stereo 256x192 images, best of {repeats}")
     print("| network | threads | batch | ms per call | ms per observation |")
     print("|---|---|---|---|---|")
@@ -376,14 +398,20 @@ def bench_inference(batches: tuple[int, ...], repeats: int) -> None:
         for threads in (1, 2):
             torch.set_num_threads(threads)
             for batch in batches:
-                images = torch.randint(0, 256, (batch, 2, 192, 256, 3), dtype=torch.uint8)
-                joints = torch.zeros(batch, 6, dtype=torch.float64) + torch.tensor(
-                    [0.0, -1.2, 1.5, -1.9, -1.57, 0.0]
+                obs = _observations(batch, gen)
+                calls = {
+                    f"loop, {runtime}": lambda c=c, o=obs: LearnedController.answer(c.lanes(len(o)), o)
+                    for runtime, c in controllers.items()
+                }
+                images = torch.from_numpy(
+                    np.stack([np.stack([o.images["left"], o.images["right"]]) for o in obs])
                 )
-                for name, network in networks.items():
+                joints = torch.from_numpy(np.stack([o.theta for o in obs]))
+                calls["pyfunc's torch.export program"] = lambda x=images, j=joints: program(x, j)
+                for name, call in calls.items():
                     with torch.no_grad():
-                        network(images, joints)  # warm-up
-                        seconds = best_of(lambda n=network, x=images, j=joints: n(x, j), repeats=repeats)
+                        call()  # warm-up
+                        seconds = best_of(call, repeats=repeats)
                     print(
                         f"| {name} | {threads} | {batch} | {1000 * seconds:.1f} | {1000 * seconds / batch:.1f} |"
                     )
@@ -408,11 +436,11 @@ def main(argv=None) -> None:
     p.add_argument("--seconds", type=float, default=2.0, help="simulated seconds per episode")
     p.add_argument("--dir", default=None)
     p = sub.add_parser("inference")
-    p.add_argument("--batch", type=int, action="append", help="batch sizes (default 1 and 8)")
+    p.add_argument("--batch", type=int, action="append", help="batch sizes (default 1, 4, 8)")
     p.add_argument("--repeats", type=int, default=10)
     args = parser.parse_args(argv)
     if args.what == "inference":
-        bench_inference(tuple(args.batch or (1, 8)), args.repeats)
+        bench_inference(tuple(args.batch or (1, 4, 8)), args.repeats)
     elif args.what == "labels":
         bench_labels(args.samples)
     elif args.what == "data":

@@ -29,6 +29,36 @@ def evaluate_arguments(p: argparse.ArgumentParser) -> None:
         help="point this alias of the registered model at the evaluated version; 'champion' only if "
         "its reach on these scenes beats the current champion's",
     )
+    _learned_arguments(p)
+    p.add_argument("--episodes", type=int, default=200)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--scenes", choices=("train", "heldout"), default="heldout")
+    p.add_argument("--dataset", help="take the scene (cameras, workspace, gripper) from this dataset")
+    p.add_argument("--record", type=int, default=3, help="GIFs of the first N episodes")
+    p.add_argument(
+        "--workers", type=int, default=1, help="processes running episodes side by side (one per core)"
+    )
+    p.add_argument(
+        "--lockstep",
+        type=int,
+        metavar="K",
+        help="episodes each worker steps together, one batched network call per step (default: "
+        "clfnet.control.runner.Evaluation's, chosen by measurement); 1 runs them one at a time",
+    )
+    p.add_argument("--out", help="output folder (default runs/evaluate/<scenes>-seed<S>)")
+    _tracking_uri_option(p)
+    p.add_argument("--no-mlflow", action="store_true", help="write the files only")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--set",
+        action="append",
+        metavar="KEY=VALUE",
+        help="episode setting, for example time_limit=5 (repeatable)",
+    )
+
+
+def _learned_arguments(p: argparse.ArgumentParser) -> None:
+    """How the learned controllers run: their mode, the fusion of cube estimates, the runtime."""
     p.add_argument("--mode", choices=("stereo", "mono"), help="refuse a checkpoint of the other mode")
     p.add_argument(
         "--fusion",
@@ -43,24 +73,13 @@ def evaluate_arguments(p: argparse.ArgumentParser) -> None:
         help="m (default 0.03): a cube estimate further than this from the fused one is held out; three in a row "
         "mean the cube moved and its fusion starts afresh",
     )
-    p.add_argument("--episodes", type=int, default=200)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--scenes", choices=("train", "heldout"), default="heldout")
-    p.add_argument("--dataset", help="take the scene (cameras, workspace, gripper) from this dataset")
     p.add_argument("--device", default="cpu", help="torch device of the learned controller")
-    p.add_argument("--record", type=int, default=3, help="GIFs of the first N episodes")
     p.add_argument(
-        "--workers", type=int, default=1, help="processes running episodes side by side (one per core)"
-    )
-    p.add_argument("--out", help="output folder (default runs/evaluate/<scenes>-seed<S>)")
-    _tracking_uri_option(p)
-    p.add_argument("--no-mlflow", action="store_true", help="write the files only")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.add_argument(
-        "--set",
-        action="append",
-        metavar="KEY=VALUE",
-        help="episode setting, for example time_limit=5 (repeatable)",
+        "--runtime",
+        choices=("eager", "onnxruntime"),
+        default="eager",
+        help="the learned controller's network in eager PyTorch (the reference) or exported to ONNX "
+        "Runtime (CPU; the exact cLf stays in PyTorch)",
     )
 
 
@@ -104,6 +123,7 @@ def cmd_evaluate(args) -> int:
             record=args.record,
             progress=not args.quiet,
             workers=args.workers,
+            **({} if args.lockstep is None else {"lockstep": args.lockstep}),
         )
         result = evaluation.run(controller)
         results.append(result)
@@ -134,7 +154,9 @@ def _learned(args, names: list[str]) -> list:
         raise ValueError(
             "--controller learned/teacher needs --checkpoint PATH (or 'latest', a training config or models:/...)"
         )
-    return plan.learned_controllers(args.checkpoint, fusions, args.tracking_uri, args.device, args.mode)
+    return plan.learned_controllers(
+        args.checkpoint, fusions, args.tracking_uri, args.device, args.mode, args.runtime
+    )
 
 
 def _report_evaluation(controller, result, uri: str | None, alias: str | None, version) -> None:

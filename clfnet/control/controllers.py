@@ -37,7 +37,7 @@ class OracleController:
     name = "oracle"
     views: tuple[str, ...] = ()
     prediction = None
-    checkpoint = weights_sha256 = training_run_id = model_version = None
+    checkpoint = weights_sha256 = training_run_id = model_version = runtime = None
 
     def reset(self) -> None:
         """Nothing to forget: it keeps no state."""
@@ -49,6 +49,13 @@ class OracleController:
     def __call__(self, obs: Observation) -> tuple[float, np.ndarray]:
         r = cube_clf(obs.theta, obs.cubes, obs.present, **self.clf_scales)
         return float(r.V), r.dV.numpy()
+
+    def lanes(self, k: int) -> list[OracleController]:
+        return [self] * k  # it keeps no state
+
+    @staticmethod
+    def answer(lanes, observations) -> list[tuple[float, np.ndarray]]:
+        return [lane(obs) for lane, obs in zip(lanes, observations, strict=True)]
 
 
 @dataclass(frozen=True)
@@ -118,11 +125,27 @@ class CubeFusion:
 
 
 class LearnedController:
-    """A trained ``ClfLitModule`` in the loop; ``dataset`` is the config it was trained on."""
+    """A trained ``ClfLitModule`` in the loop; ``dataset`` is the config it was trained on.
+    ``runtime``: its network in eager PyTorch (the reference) or in ONNX Runtime on the CPU
+    (:mod:`clfnet.models.onnx_runtime`); the exact cLf runs in PyTorch either way."""
 
-    def __init__(self, module, dataset: DatasetConfig | None = None, device: str = "cpu", checkpoint=None):
+    def __init__(
+        self,
+        module,
+        dataset: DatasetConfig | None = None,
+        device: str = "cpu",
+        checkpoint=None,
+        runtime: str = "eager",
+    ):
+        from clfnet.models.onnx_runtime import RUNTIMES, OnnxRuntimeNetwork
+
+        if runtime not in RUNTIMES:
+            raise ValueError(f"runtime must be one of {RUNTIMES}, got {runtime!r}")
+        if runtime == "onnxruntime" and device != "cpu":
+            raise ValueError(f"runtime onnxruntime runs on the CPU; give --device cpu, not {device!r}")
         self.device = torch.device(device)
         self.module = module.eval().to(self.device)
+        self.weights_sha256 = weights_sha256(module.state_dict())  # what it is, wherever it was saved
         hp = module.hparams
         self.mode = hp["mode"]
         self.head, self.pool, self.perception = hp["head"], hp["pool"], hp["perception"]
@@ -137,7 +160,11 @@ class LearnedController:
         self.checkpoint = checkpoint
         self.training_run_id = None
         self.model_version: str | None = None  # models:/NAME/VERSION when loaded by that name
-        self.weights_sha256 = weights_sha256(module.state_dict())  # what it is, wherever it was saved
+        self.runtime = runtime
+        if runtime == "onnxruntime":  # on a copy: the caller's module stays as it was
+            self.module = copy.deepcopy(self.module)
+            views = len(views_of(self.mode))
+            self.module.model = OnnxRuntimeNetwork(module.model, self.head, views, self.augment.size)
         self.prediction: Prediction | None = None
         self.fusion: CubeFusion | None = None
 
@@ -161,20 +188,27 @@ class LearnedController:
             self.fusion.reset()
 
     @classmethod
-    def load(cls, checkpoint: str | Path, device: str = "cpu", mode: str | None = None) -> LearnedController:
+    def load(
+        cls, checkpoint: str | Path, device: str = "cpu", mode: str | None = None, runtime: str = "eager"
+    ) -> LearnedController:
         """From a checkpoint; ``mode`` (if given) must match the checkpoint's."""
         from clfnet.lit.checkpoints import load_module, training_run_id
 
         checkpoint = Path(checkpoint)
         module = load_module(checkpoint, mode)
         dataset = module.hparams["dataset"]  # upgraded by load_module (clfnet.migrations)
-        self = cls(module, DatasetConfig.from_dict(dataset) if dataset else None, device, checkpoint)
+        self = cls(module, DatasetConfig.from_dict(dataset) if dataset else None, device, checkpoint, runtime)
         self.training_run_id = training_run_id(checkpoint)
         return self
 
     @classmethod
     def from_spec(
-        cls, spec: str, tracking_uri: str | None = None, device: str = "cpu", mode: str | None = None
+        cls,
+        spec: str,
+        tracking_uri: str | None = None,
+        device: str = "cpu",
+        mode: str | None = None,
+        runtime: str = "eager",
     ) -> LearnedController:
         """From a checkpoint path, ``latest``, a training config (its run's last checkpoint) or a
         registered model, ``models:/NAME/VERSION`` or ``models:/NAME@ALIAS``, in the registry of
@@ -182,47 +216,75 @@ class LearnedController:
         from clfnet.lit.checkpoints import resolve_checkpoint
 
         if not spec.startswith("models:/"):
-            return cls.load(resolve_checkpoint(spec), device=device, mode=mode)
+            return cls.load(resolve_checkpoint(spec), device=device, mode=mode, runtime=runtime)
         from clfnet.lineage import resolve_model
         from clfnet.tracking import resolve_tracking_uri
 
         model = resolve_model(spec, resolve_tracking_uri(tracking_uri))
-        self = cls.load(model.checkpoint, device=device, mode=mode)
+        self = cls.load(model.checkpoint, device=device, mode=mode, runtime=runtime)
         model.check(self.head, self.mode, self.weights_sha256)
         self.training_run_id = self.training_run_id or model.run_id
         self.model_version = model.uri
         return self
 
-    @torch.inference_mode()
+    def lanes(self, k: int) -> list[LearnedController]:
+        lanes = [copy.copy(self) for _ in range(k)]
+        for lane in lanes:
+            lane.prediction = None
+            if self.fusion is not None:
+                lane.fusion = CubeFusion(self.fusion.config, tuple(self.fusion.scale.tolist()))
+        return lanes
+
     def __call__(self, obs: Observation) -> tuple[float, np.ndarray]:
+        return self.answer([self], [obs])[0]
+
+    @staticmethod
+    @torch.inference_mode()
+    def answer(
+        lanes: list[LearnedController], observations: list[Observation]
+    ) -> list[tuple[float, np.ndarray]]:
+        """Each lane's V and dV, from one call of the network they share on the stacked
+        observations; each lane's ``prediction`` (and fusion) is set from its row."""
+        first = lanes[0]
         x, cubes, present = None, None, None
-        if self.views:
-            images = np.stack([obs.images[v] for v in self.views])[None]  # (1, views, H, W, 3)
-            x = prepare_images(torch.from_numpy(images).to(self.device), self.augment, train=False)
+        if first.views:
+            images = np.stack([np.stack([obs.images[v] for v in first.views]) for obs in observations])
+            x = prepare_images(torch.from_numpy(images).to(first.device), first.augment, train=False)
         else:  # true-state perception: the ablation reads the simulator's cube poses
-            cubes = torch.from_numpy(np.asarray(obs.cubes, dtype=np.float64))[None].to(self.device)
-            present = torch.from_numpy(np.asarray(obs.present, dtype=bool))[None].to(self.device)
-        joints = torch.from_numpy(np.asarray(obs.theta, dtype=np.float64))[None].to(self.device)
-        out, pred = self.module(x, joints, cubes, present)
+            cubes = torch.from_numpy(
+                np.stack([np.asarray(obs.cubes, dtype=np.float64) for obs in observations])
+            )
+            present = torch.from_numpy(
+                np.stack([np.asarray(obs.present, dtype=bool) for obs in observations])
+            )
+            cubes, present = cubes.to(first.device), present.to(first.device)
+        joints = torch.from_numpy(np.stack([np.asarray(obs.theta, dtype=np.float64) for obs in observations]))
+        out, pred = first.module(x, joints.to(first.device), cubes, present)
+        out = out[:, 0].double().cpu()
         if pred is None:  # the thesis head: V and dV only
-            out = out[0, 0].double().cpu()
-            V, dV = float(out[0]), out[1:].numpy()
-            self.prediction = Prediction(V, dV)
-            return V, dV
+            for i, lane in enumerate(lanes):
+                lane.prediction = Prediction(float(out[i, 0]), out[i, 1:].numpy())
+            return [(lane.prediction.V, lane.prediction.dV) for lane in lanes]
         from clfnet.models.grasp import GraspPrediction, predicted_present
 
-        if self.fusion is None:
-            poses, mask = self.module.model.cube_poses(pred), predicted_present(pred.logit)
-            out = out[0, 0].double().cpu()
-            V, dV = float(out[0]), out[1:].numpy()
-        else:  # the exact cLf of the fused cubes, as the module computes it of this step's
-            xy, code, logit = self.fusion(pred.xy[0].cpu(), pred.yaw_code[0].cpu(), pred.logit[0].cpu())
-            fused = GraspPrediction(logit[None], xy[None], code[None])
-            poses, mask = self.module.model.cube_poses(fused), predicted_present(fused.logit)
-            r = cube_clf(joints.double().cpu(), poses, mask, **self.module.clf_scales)
-            V, dV = float(r.V[0]), r.dV[0].numpy()
-        self.prediction = Prediction(V, dV, poses[0].cpu().numpy(), mask[0].cpu().numpy())
-        return V, dV
+        model = first.module.model
+        if first.fusion is None:
+            poses, mask = model.cube_poses(pred), predicted_present(pred.logit)
+            V, dV = out[:, 0], out[:, 1:]
+        else:  # the exact cLf of each lane's fused cubes, as the module computes it of this step's
+            fused = [
+                lane.fusion(pred.xy[i].cpu(), pred.yaw_code[i].cpu(), pred.logit[i].cpu())
+                for i, lane in enumerate(lanes)
+            ]
+            xy, code, logit = (torch.stack(parts) for parts in zip(*fused, strict=True))
+            fused = GraspPrediction(logit, xy, code)
+            poses, mask = model.cube_poses(fused), predicted_present(fused.logit)
+            r = cube_clf(joints, poses, mask, **first.module.clf_scales)
+            V, dV = r.V, r.dV
+        poses, mask = poses.cpu().numpy(), mask.cpu().numpy()
+        for i, lane in enumerate(lanes):
+            lane.prediction = Prediction(float(V[i]), dV[i].numpy(), poses[i], mask[i])
+        return [(lane.prediction.V, lane.prediction.dV) for lane in lanes]
 
 
 class TeacherForced:
@@ -236,6 +298,7 @@ class TeacherForced:
         self.training_run_id = learned.training_run_id
         self.weights_sha256 = learned.weights_sha256
         self.model_version = learned.model_version
+        self.runtime = learned.runtime
 
     def reset(self) -> None:
         self.learned.reset()
@@ -245,5 +308,12 @@ class TeacherForced:
         return self.learned.prediction
 
     def __call__(self, obs: Observation) -> tuple[float, np.ndarray]:
-        self.learned(obs)
-        return self.oracle(obs)
+        return self.answer([self], [obs])[0]
+
+    def lanes(self, k: int) -> list[TeacherForced]:
+        return [TeacherForced(learned, self.oracle) for learned in self.learned.lanes(k)]
+
+    @staticmethod
+    def answer(lanes: list[TeacherForced], observations) -> list[tuple[float, np.ndarray]]:
+        LearnedController.answer([lane.learned for lane in lanes], observations)
+        return OracleController.answer([lane.oracle for lane in lanes], observations)

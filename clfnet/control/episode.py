@@ -25,6 +25,11 @@ and, for the grasp head, the predicted cubes) is compared at every step with the
 simulator knows: the cosine of predicted and true dV, whether following it makes the true V
 fall (descent), and the error of the predicted target cube (m, degrees modulo 90).
 
+An episode is a generator (:func:`episode`): it yields each observation the controller must
+answer and is sent the answer, so that one worker can step several episodes in lockstep and ask
+a learned controller about all of them in one batched call (:mod:`clfnet.control.lockstep`);
+:func:`run_episode` answers each observation as it comes (one episode at a time).
+
 The scenes (step 1) are drawn by :mod:`clfnet.control.scenes`.
 """
 
@@ -32,14 +37,15 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Generator
 from dataclasses import dataclass, field, fields
 from typing import Protocol
 
 import numpy as np
 import torch
 
+from clfnet.control.lift import grasp_and_lift
 from clfnet.data.config import DatasetConfig
-from clfnet.kinematics import nearest_ik
 from clfnet.lyapunov import ClfResult, cube_clf, grasp_frames, velocity_command
 from clfnet.sim.scene import Scene
 
@@ -129,6 +135,7 @@ class Controller(Protocol):
     weights_sha256: str | None  # what those weights are, wherever they were saved
     training_run_id: str | None  # the MLflow run that trained them, where known
     model_version: str | None  # models:/NAME/VERSION when loaded as a registered model
+    runtime: str | None  # what runs its network: "eager" PyTorch, "onnxruntime" (None: no network)
 
     def reset(self) -> None:
         """Called as every episode starts: a controller that keeps state across steps (the fusion
@@ -136,6 +143,21 @@ class Controller(Protocol):
 
     def __call__(self, obs: Observation) -> tuple[float, np.ndarray]:
         """V and dV/dtheta (6,) at the observed state: what the arm follows."""
+
+    def lanes(self, k: int) -> list[Controller]:
+        """``k`` copies of this controller for episodes stepped in lockstep: each with its own
+        per-episode state (``reset``, ``prediction``, the fusion of cube estimates), the weights
+        shared."""
+
+    @staticmethod
+    def answer(lanes: list[Controller], observations: list[Observation]) -> list[tuple[float, np.ndarray]]:
+        """Each lane's ``(V, dV)`` for its observation, as its ``__call__`` would give it; a learned
+        controller answers all of them in one batched network call."""
+
+
+#: What an episode is sent for each observation it yields: the controller's V, dV (6,) and the
+#: seconds of inference it cost (a lockstep worker's batched call, shared among its lanes).
+Answer = tuple[float, np.ndarray, float]
 
 
 @dataclass
@@ -288,6 +310,33 @@ class _Stop:
     reached_cube: int | None = None
 
 
+def episode(
+    scene: Scene,
+    scenario: Scenario,
+    controller: Controller,
+    config: EpisodeConfig,
+    dataset: DatasetConfig,
+    record: bool = False,
+) -> Generator[Observation, Answer, EpisodeResult]:
+    """One episode from ``scenario``, as a generator: it yields each observation ``controller``
+    must answer, is sent the :data:`Answer`, and returns the result. ``dataset`` gives the cLf's
+    scales and the gripper opening; ``controller`` renders (its ``views``), forgets the last
+    episode (``reset``) and shows its ``prediction``; it is not called here.
+
+    The phases: start (the scene set to the scenario), reach (the servo loop until the stop test
+    ends it), judge (the errors at the end of the reach), then grasp and lift unless the reach
+    failed. ``record`` keeps the left image and the state of every step.
+    """
+    _start(scene, scenario, controller, config, dataset)
+    trace = _Trace()
+    stop = yield from _reach(scene, scenario, controller, config, dataset, record, trace)
+    result, nearest = _judge(scene, scenario, stop, trace, config, dataset)
+    if result.grasp_attempted:
+        result.lift = grasp_and_lift(scene, nearest, config, record, trace.frames)
+        result.grasped = result.lift >= config.lift_success
+    return result
+
+
 def run_episode(
     scene: Scene,
     scenario: Scenario,
@@ -296,20 +345,16 @@ def run_episode(
     dataset: DatasetConfig,
     record: bool = False,
 ) -> EpisodeResult:
-    """Run one episode from ``scenario``; ``dataset`` gives the cLf's scales and the gripper opening.
-
-    The phases: start (the scene set to the scenario), reach (the servo loop until the stop test
-    ends it), judge (the errors at the end of the reach), then grasp and lift unless the reach
-    failed. ``record`` keeps the left image and the state of every step.
-    """
-    _start(scene, scenario, controller, config, dataset)
-    trace = _Trace()
-    stop = _reach(scene, scenario, controller, config, dataset, record, trace)
-    result, nearest = _judge(scene, scenario, stop, trace, config, dataset)
-    if result.grasp_attempted:
-        result.lift = grasp_and_lift(scene, nearest, config, record, trace.frames)
-        result.grasped = result.lift >= config.lift_success
-    return result
+    """One :func:`episode`, ``controller`` called on each observation as it comes."""
+    steps = episode(scene, scenario, controller, config, dataset, record)
+    try:
+        obs = next(steps)
+        while True:
+            t0 = time.perf_counter()
+            V, dV = controller(obs)
+            obs = steps.send((V, dV, time.perf_counter() - t0))
+    except StopIteration as done:
+        return done.value
 
 
 def _start(
@@ -324,7 +369,9 @@ def _start(
     scene.drive_fingers(half_opening, config.grip_force)
 
 
-def _reach(scene, scenario, controller, config: EpisodeConfig, dataset, record: bool, trace: _Trace) -> _Stop:
+def _reach(
+    scene, scenario, controller, config: EpisodeConfig, dataset, record: bool, trace: _Trace
+) -> Generator[Observation, Answer, _Stop]:
     """The servo loop: the stop test, then one control step, every control period."""
     steps = int(round(config.time_limit / config.control_period))
     dwell = int(round(config.converge_dwell / config.control_period)) if config.converge_dwell > 0 else 0
@@ -338,7 +385,7 @@ def _reach(scene, scenario, controller, config: EpisodeConfig, dataset, record: 
         )
         if stop is not None:
             return stop
-        V, velocity = _control_step(
+        V, velocity = yield from _control_step(
             scene, controller, theta, cubes, scenario.present, true, config, dataset, record, trace
         )
         slow = velocity.abs().max() < config.converge_speed or V < config.converge_V
@@ -365,14 +412,14 @@ def _stop_test(
 
 def _control_step(
     scene, controller, theta, cubes, present, true: ClfResult, config, dataset, record, trace: _Trace
-):
-    """Render, ask the controller, command the arm and step the physics; the shadow diagnostics
-    and (when recording) the frame and state go into ``trace``. Returns the controller's V and the
-    commanded joint velocity."""
+) -> Generator[Observation, Answer, tuple]:
+    """Render, ask for the controller's answer (yield the observation), command the arm and step
+    the physics; the shadow diagnostics and (when recording) the frame and state go into
+    ``trace``. Returns the controller's V and the commanded joint velocity."""
     t0 = time.perf_counter()
     images = {name: scene.render(name)[0] for name in controller.views}
-    t1 = time.perf_counter()
-    V, dV = controller(Observation(theta, images, cubes, present))
+    render = time.perf_counter() - t0
+    V, dV, inference = yield Observation(theta, images, cubes, present)
     t2 = time.perf_counter()
     if record:  # not timed: the oracle renders nothing otherwise
         trace.frames.append(images["left"] if "left" in images else scene.render("left")[0])
@@ -394,8 +441,8 @@ def _control_step(
             )
     scene.drive_arm(velocity.numpy())
     scene.step(config.physics_substeps)
-    trace.timing["render"] += t1 - t0
-    trace.timing["inference"] += t2 - t1
+    trace.timing["render"] += render
+    trace.timing["inference"] += inference
     trace.timing["physics"] += time.perf_counter() - t2
     return V, velocity
 
@@ -440,32 +487,3 @@ def _judge(
         frames=trace.frames,
     )
     return result, nearest
-
-
-def grasp_and_lift(scene: Scene, cube: int, config: EpisodeConfig, record: bool, frames: list) -> float:
-    """Close the fingers on ``cube``, lift the tool; how far (m) the cube rose while held."""
-    dt = config.control_period
-    theta = scene.joint_angles()
-    z0 = scene.cube_poses()[cube, 2]
-
-    def hold(seconds, reference):
-        for _ in range(max(1, int(round(seconds / dt)))):
-            scene.hold_arm(reference)
-            scene.step(config.physics_substeps)
-            if record:
-                frames.append(scene.render("left")[0])
-
-    scene.drive_fingers(0.0, config.grip_force)
-    hold(config.close_time, theta)
-    H = scene.tcp_pose()
-    H[2, 3] += config.lift_height
-    top = nearest_ik(H[None], theta)[0]
-    if top is None:
-        return 0.0
-    n = max(1, int(round(config.lift_time / dt)))
-    for k in range(1, n + 1):
-        hold(dt, theta + (top - theta) * k / n)
-    hold(config.hold_time, top)
-    pose = scene.cube_poses()[cube]
-    held = np.linalg.norm(pose[:3] - scene.tcp_pose()[:3, 3]) < scene.config.scene.cube_size
-    return float(pose[2] - z0) if held else 0.0

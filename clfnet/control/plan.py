@@ -18,9 +18,11 @@ def learned_controllers(
     tracking_uri: str | None,
     device: str,
     mode: str | None,
+    runtime: str = "eager",
 ) -> list[LearnedController]:
-    """Each checkpoint (a path, ``latest``, a training config or ``models:/...``) once per fusion."""
-    models = [LearnedController.from_spec(s, tracking_uri, device=device, mode=mode) for s in specs]
+    """Each checkpoint (a path, ``latest``, a training config or ``models:/...``) once per fusion,
+    its network run by ``runtime``."""
+    models = [LearnedController.from_spec(s, tracking_uri, device, mode, runtime) for s in specs]
     return [model.fused(f) for model in models for f in fusions]
 
 

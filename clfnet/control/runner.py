@@ -6,7 +6,9 @@ seed gives the same scenes and, for the oracle, the same results. Episodes are a
 ``episodes.jsonl`` as they finish: an interrupted evaluation resumes where it stopped, and a
 finished one is read back, not driven again. ``workers`` processes run episodes side by side
 (:mod:`clfnet.control.pool`); the log then holds the episodes in the order they finished, each
-row with its ``index``; the result holds them in index order.
+row with its ``index``; the result holds them in index order. Each worker steps ``lockstep``
+episodes together, one batched network call per step for all of them (:mod:`clfnet.control.lockstep`);
+``lockstep=1`` runs them one at a time, the reference the lockstep's outcomes are measured against.
 
 Outputs in the evaluation's folder: ``episodes.jsonl``, ``summary.json``, ``V_t.png`` and the
 GIFs of the first ``record`` episodes (:mod:`clfnet.control.report`). Its MLflow run is
@@ -47,7 +49,8 @@ class EvaluationResult:
 @dataclass
 class Evaluation:
     """``episodes`` episodes in the ``scenes`` (``heldout`` or ``train`` layouts) of ``seed`` and
-    the scene of ``dataset``; the first ``record`` recorded as GIFs; ``workers`` processes."""
+    the scene of ``dataset``; the first ``record`` recorded as GIFs; ``workers`` processes, each
+    stepping ``lockstep`` episodes together."""
 
     dataset: DatasetConfig
     episodes: int
@@ -58,6 +61,7 @@ class Evaluation:
     record: int = 3
     progress: bool = True
     workers: int = 1
+    lockstep: int = 1
 
     def check(self) -> None:
         """Every setting, and that the scenes can be drawn: refused before anything is written."""
@@ -66,6 +70,8 @@ class Evaluation:
             raise ValueError(f"episodes must be a positive integer, got {self.episodes!r}")
         if not isinstance(self.workers, int) or self.workers < 1:
             raise ValueError(f"workers must be a positive integer, got {self.workers!r}")
+        if not isinstance(self.lockstep, int) or self.lockstep < 1:
+            raise ValueError(f"lockstep must be a positive integer, got {self.lockstep!r}")
         if self.scenes not in SCENE_KINDS:
             raise ValueError(f"scenes must be one of {SCENE_KINDS}, got {self.scenes!r}")
         self.dataset.check()
@@ -98,7 +104,9 @@ class Evaluation:
                 (out / LOG).write_text(json.dumps(header) + "\n")
             self._drive(controller, out, rows)
         rows = sorted((row for row in rows if row["index"] < self.episodes), key=lambda row: row["index"])
-        summary = {**header, **summarise(rows, self.config)}
+        # How the episodes were run: not part of what they are (outcomes equal; floats to ~1e-7).
+        how = {"lockstep": self.lockstep, "runtime": controller.runtime}
+        summary = {**header, **how, **summarise(rows, self.config)}
         (out / "summary.json").write_text(json.dumps(summary, indent=2))
         plot_V(out / "V_t.png", rows, self.config.control_period, f"{controller.name}, {self.scenes} scenes")
         return EvaluationResult(summary, rows, out)
@@ -118,7 +126,7 @@ class Evaluation:
         )
         episodes = Episodes(controller, self.dataset, self.seed, self.scenes, self.config, out, self.record)
         with (out / LOG).open("a") as f:
-            for row in rows_as_they_finish(episodes, todo, self.workers):
+            for row in rows_as_they_finish(episodes, todo, self.workers, self.lockstep):
                 f.write(json.dumps(row) + "\n")
                 f.flush()
                 rows.append(row)
