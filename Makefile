@@ -4,7 +4,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: setup test test-fast lint demo data data-cpu data-learn train train-cpu evaluate overfit ui bench-labels bench-data bench-train bench-control bench-inference sweep sweep-ui server compare learn-cpu
+.PHONY: setup test test-fast lint demo data data-cpu data-learn train train-cpu evaluate overfit ui bench-labels bench-data bench-train bench-control bench-inference bench-render bench-loop sweep sweep-ui server compare learn-cpu
 
 # The default dataset: the thesis's size (140,000 training + 10,000 validation samples).
 SAMPLES ?= 150000
@@ -45,10 +45,23 @@ bench-train: $(STAMP)
 bench-control: $(STAMP)
 	$(PY) -m clfnet.bench control
 
-# The grasp head as a controller at batch 1 and 8, 1 and 2 threads: eager PyTorch against its
-# torch.export program (what the registered pyfunc model runs).
+# The grasp head as the closed loop calls it at batch 1, 4 and 8 (a lockstep worker's K), 1 and 2
+# threads: its network in eager PyTorch and in ONNX Runtime, beside the torch.export program of the
+# whole controller (what the registered pyfunc model runs).
 bench-inference: $(STAMP)
 	$(PY) -m clfnet.bench inference
+
+# The closed loop's rendering: TinyRenderer with and without the segmentation mask, at half the
+# resolution, and OpenGL through EGL where it loads; each image's difference from the loop's.
+bench-render: $(STAMP)
+	$(PY) -m clfnet.bench render
+
+# A trained controller's 100 held-out episodes run one at a time (the reference), in lockstep, with
+# ONNX Runtime and at render scale 2, side by side on the same scenes (about 25 minutes on 2 cores).
+# CHECKPOINT as clfnet evaluate's --checkpoint (default: make learn-cpu's grasp head).
+CHECKPOINT ?= configs/learn-grasp.yaml
+bench-loop: $(STAMP)
+	$(PY) -m clfnet.bench loop --checkpoint $(CHECKPOINT) --workers $(WORKERS)
 
 # Generate (or resume) the default dataset; rerun after an interruption to continue.
 data: $(STAMP)

@@ -1,6 +1,6 @@
 """Benchmarks behind ``make bench-*``. Timings are best-of-N wall clock on this machine.
 
-python -m clfnet.bench labels|data|train|control [options]
+python -m clfnet.bench labels|data|train|control|inference|render [options]
 """
 
 from __future__ import annotations
@@ -8,9 +8,10 @@ from __future__ import annotations
 import argparse
 import time
 
+import numpy as np
 import torch
 
-from clfnet.sim.scene import views_of
+from clfnet.sim.scene import Scene, views_of
 
 
 def best_of(fn, repeats: int = 5) -> float:
@@ -419,6 +420,131 @@ def bench_inference(batches: tuple[int, ...], repeats: int) -> None:
         torch.set_num_threads(threads_before)
 
 
+def _render_time(scene: Scene, render, repeats: int) -> tuple[float, np.ndarray]:
+    """ms per image of ``render(scene)`` (best of ``repeats`` rounds of 10) and its last image."""
+    image = render(scene)
+    return 100 * best_of(lambda: [render(scene) for _ in range(10)], repeats=repeats), image
+
+
+def bench_render(repeats: int) -> None:
+    """The closed loop's rendering at the recipe's 256x192 cameras (one image, the left camera, a
+    start of held-out scene 0): TinyRenderer with and without the segmentation mask, pybullet's
+    OpenGL renderer through EGL where its plugin loads (on a CPU: Mesa's llvmpipe), TinyRenderer at
+    half the resolution upsampled (fewer pixels, not the same image); the mean absolute pixel
+    difference (0-255) from the loop's image beside each."""
+    from clfnet.control.episode import EpisodeConfig
+    from clfnet.control.scenes import draw_scenario
+    from clfnet.data.config import DatasetConfig
+    from clfnet.sim.scene import CameraConfig, RenderConfig, SimConfig
+
+    def world(renderer="tiny", scale=1):
+        camera = CameraConfig(width=256 // scale, height=192 // scale)
+        return SimConfig(camera=camera, render=RenderConfig(renderer=renderer))
+
+    dataset = DatasetConfig(samples=1, sim=world())
+    with Scene(dataset.sim) as scene:
+        scenario = draw_scenario(0, 0, "heldout", scene, dataset, EpisodeConfig())
+
+    def staged(sim):
+        scene = Scene(sim)
+        scene.set_cubes(scenario.cubes, scenario.present)
+        scene.set_joints(scenario.start, dataset.sampling.half_opening)
+        return scene
+
+    rows = {}
+    with staged(world()) as scene:
+        rows["TinyRenderer, image and segmentation mask (scene.render)"] = _render_time(
+            scene, lambda s: s.render("left")[0], repeats
+        )
+        rows["TinyRenderer, image only (scene.image: the loop's)"] = _render_time(
+            scene, lambda s: s.image("left"), repeats
+        )
+    with staged(world(scale=2)) as scene:
+        rows["TinyRenderer at 128x96, upsampled 2x"] = _render_time(
+            scene, lambda s: s.image("left").repeat(2, 0).repeat(2, 1), repeats
+        )
+    try:
+        with staged(world("egl")) as scene:
+            rows["OpenGL through EGL (Mesa llvmpipe on a CPU)"] = _render_time(
+                scene, lambda s: s.image("left"), repeats
+            )
+    except RuntimeError as e:
+        print(f"EGL: {e}")
+    reference = rows["TinyRenderer, image only (scene.image: the loop's)"][1].astype(float)
+    print(f"render: the left camera at 256x192, held-out scene 0's start, best of {repeats} x 10 images")
+    print("| renderer | ms per image | mean abs difference from the loop's image (0-255) |")
+    print("|---|---|---|")
+    for name, (ms, image) in rows.items():
+        print(f"| {name} | {ms:.1f} | {np.abs(image.astype(float) - reference).mean():.2f} |")
+
+
+#: The ways of running the closed loop ``bench_loop`` times: (name, lockstep, runtime, render
+#: scale). The first, one episode at a time in eager PyTorch at full resolution, is the reference.
+LOOP_WAYS = (
+    ("one at a time, eager (reference)", 1, "eager", 1),
+    ("lockstep K, eager", None, "eager", 1),
+    ("lockstep K, onnxruntime", None, "onnxruntime", 1),
+    ("lockstep K, onnxruntime, render scale 2", None, "onnxruntime", 2),
+)
+
+
+def bench_loop(checkpoint: str, episodes: int, workers: int, lockstep: int, out_dir: str) -> None:
+    """A learned controller's held-out evaluation (seed 0) run each way of :data:`LOOP_WAYS` on the
+    same scenes, in one run: wall time, reach and grasp, and episode by episode against the
+    reference: how many outcomes and step counts are equal, the largest difference of the final
+    position error, and the exact McNemar p of reach (the render scale changes the images)."""
+    import dataclasses
+    import tempfile
+    from pathlib import Path
+
+    from clfnet.control.controllers import LearnedController
+    from clfnet.control.episode import EpisodeConfig
+    from clfnet.control.runner import Evaluation
+    from clfnet.control.stats import paired
+
+    Path(out_dir).mkdir(parents=True, exist_ok=True)
+    root = Path(tempfile.mkdtemp(prefix="bench-loop-", dir=out_dir))  # fresh: a resumed one is not timed
+    print(
+        f"loop: {checkpoint}, {episodes} held-out episodes of seed 0, {workers} workers, lockstep K={lockstep}"
+    )
+    print(f"(the evaluations are kept in {root})")
+    print(
+        "| way | wall s | x faster | reach | grasp | equal outcomes | equal steps "
+        "| largest final error difference m | reach McNemar p |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|")
+    reference = None
+    for name, k, runtime, scale in LOOP_WAYS:
+        controller = LearnedController.from_spec(checkpoint, runtime=runtime)
+        config = dataclasses.replace(EpisodeConfig(), render_scale=scale)
+        folder = root / "-".join(str(part) for part in (k or lockstep, runtime, scale))
+        evaluation = Evaluation(
+            controller.dataset,
+            episodes,
+            folder,
+            config=config,
+            record=0,
+            progress=False,
+            workers=workers,
+            lockstep=k or lockstep,
+        )
+        t0 = time.perf_counter()
+        result = evaluation.run(controller)
+        wall = time.perf_counter() - t0
+        reference = reference or (wall, result.rows)
+        pairs = list(zip(reference[1], result.rows, strict=True))
+        same = sum(a["outcome"] == b["outcome"] and a["grasped"] == b["grasped"] for a, b in pairs)
+        steps = sum(a["steps"] == b["steps"] for a, b in pairs)
+        error = max(abs(a["position_error"] - b["position_error"]) for a, b in pairs)
+        s = result.summary
+        print(
+            f"| {name} | {wall:.0f} | {reference[0] / wall:.2f} | {s['reach_rate']:.0%} | {s['grasp_rate']:.0%} "
+            f"| {same}/{len(pairs)} | {steps}/{len(pairs)} | {error:.1e} "
+            f"| {paired(reference[1], result.rows, 'reached')['p']:.2f} |",
+            flush=True,
+        )
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(prog="python -m clfnet.bench")
     sub = parser.add_subparsers(dest="what", required=True)
@@ -435,12 +561,26 @@ def main(argv=None) -> None:
     p.add_argument("--episodes", type=int, default=3)
     p.add_argument("--seconds", type=float, default=2.0, help="simulated seconds per episode")
     p.add_argument("--dir", default=None)
+    p = sub.add_parser("loop")
+    p.add_argument("--checkpoint", default="configs/learn-grasp.yaml", help="as clfnet evaluate's")
+    p.add_argument("--episodes", type=int, default=100)
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--lockstep", type=int, default=8, help="K of the lockstep ways")
+    p.add_argument(
+        "--dir", default="runs/bench-loop", help="the evaluations (rerun: read back, not timed again)"
+    )
+    p = sub.add_parser("render")
+    p.add_argument("--repeats", type=int, default=5)
     p = sub.add_parser("inference")
     p.add_argument("--batch", type=int, action="append", help="batch sizes (default 1, 4, 8)")
     p.add_argument("--repeats", type=int, default=10)
     args = parser.parse_args(argv)
     if args.what == "inference":
         bench_inference(tuple(args.batch or (1, 4, 8)), args.repeats)
+    elif args.what == "loop":
+        bench_loop(args.checkpoint, args.episodes, args.workers, args.lockstep, args.dir)
+    elif args.what == "render":
+        bench_render(args.repeats)
     elif args.what == "labels":
         bench_labels(args.samples)
     elif args.what == "data":

@@ -106,8 +106,10 @@ def episode_row(row: dict, classify) -> dict:
 
 def episodes_header(header: dict) -> dict:
     """An ``episodes.jsonl`` header from before the weights' hash (2026-12-14, 7d184de) lacks the
-    key: right for a controller without weights (the oracle), so it reads as None."""
-    return {"weights_sha256": None, **header}
+    key: right for a controller without weights (the oracle), so it reads as None. One from before
+    ``EpisodeConfig.render_scale`` (2026-12-17) rendered the cameras' full resolution: 1."""
+    header = {"weights_sha256": None, **header}
+    return {**header, "episode": {"render_scale": 1, **header["episode"]}}
 
 
 # --- registered model versions -----------------------------------------------------------------

@@ -81,7 +81,8 @@ def test_an_episode_row_of_the_first_logs_reads_as_today_s():
         migrations.episode_row({**row, "failure": "estimate"}, classify(EpisodeConfig()))["failure"]
         == "estimate"
     )
-    assert migrations.episodes_header({"controller": "oracle"}) == {
+    assert migrations.episodes_header({"controller": "oracle", "episode": {"time_limit": 5.0}}) == {
         "controller": "oracle",
         "weights_sha256": None,
+        "episode": {"render_scale": 1, "time_limit": 5.0},  # rendered at full resolution then
     }

@@ -69,6 +69,8 @@ def test_both_cameras_see_the_cubes_from_different_viewpoints(scene):
     assert cols_left > cols_right + 1  # disparity: the left camera sees it further right
     red = (left[..., 0] > 150) & (left[..., 1] < 80) & (left[..., 2] < 80)
     assert red[seg_left == red_body].mean() > 0.5  # the segmented pixels are the red cube's colour
+    # The closed loop's image without the mask: the same pixels.
+    assert np.array_equal(scene.image("left"), left) and np.array_equal(scene.image("right"), right)
 
 
 def test_hidden_cube_has_zero_visibility(scene):
@@ -107,3 +109,15 @@ def test_egl_renderer_sees_the_same_scene():
         segs.append(s.render("left")[1])
         s.close()
     assert (segs[0] == segs[1]).mean() > 0.98  # same geometry, same camera
+
+
+def test_an_image_rendered_at_a_lower_scale_keeps_the_cameras_size(scene):
+    # EpisodeConfig.render_scale: a quarter of the pixels rendered, each repeated 2 x 2.
+    scene.set_joints(K.UR5_HOME, 0.04)
+    full, half = scene.image("left"), scene.image("left", scale=2)
+    assert half.shape == full.shape == (240, 320, 3)
+    assert np.array_equal(half[::2, ::2], half[1::2, 1::2])  # blocks of 2 x 2 equal pixels
+    assert not np.array_equal(half, full)
+    assert np.abs(half.astype(float) - full).mean() < 3  # the same view: a few levels of 255 apart
+    with pytest.raises(ValueError, match="render scale 7 does not divide the 320x240 cameras"):
+        scene.image("left", scale=7)

@@ -81,6 +81,10 @@ class EpisodeConfig:
     converge_speed: float = 0.01
     converge_V: float = 5e-4
     converge_dwell: float = 0.3
+    # The controller's images rendered at 1/render_scale of the cameras' resolution and each pixel
+    # repeated up to it: render_scale**2 times fewer pixels for TinyRenderer to shade (its cost
+    # goes with them), not the same images (``make bench-render``); 1 renders them exactly.
+    render_scale: int = 1
 
     def check(self) -> None:
         if not (self.control_period > 0 and self.physics_substeps >= 1 and self.time_limit > 0):
@@ -91,6 +95,8 @@ class EpisodeConfig:
             raise ValueError("lift_success must be positive and at most lift_height")
         if not (self.converge_speed >= 0 and self.converge_V >= 0):
             raise ValueError("converge_speed and converge_V must be >= 0")
+        if not (isinstance(self.render_scale, int) and self.render_scale >= 1):
+            raise ValueError(f"render_scale must be a positive integer, got {self.render_scale!r}")
         lo, hi = self.start_height
         if not 0 < lo <= hi:
             raise ValueError(f"start_height {self.start_height} must be a positive range")
@@ -417,12 +423,12 @@ def _control_step(
     the physics; the shadow diagnostics and (when recording) the frame and state go into
     ``trace``. Returns the controller's V and the commanded joint velocity."""
     t0 = time.perf_counter()
-    images = {name: scene.render(name)[0] for name in controller.views}
+    images = {name: scene.image(name, config.render_scale) for name in controller.views}
     render = time.perf_counter() - t0
     V, dV, inference = yield Observation(theta, images, cubes, present)
     t2 = time.perf_counter()
     if record:  # not timed: the oracle renders nothing otherwise
-        trace.frames.append(images["left"] if "left" in images else scene.render("left")[0])
+        trace.frames.append(images["left"] if "left" in images else scene.image("left", config.render_scale))
     trace.V_pred.append(float(V))
     velocity = velocity_command(torch.tensor(max(float(V), 0.0)), torch.as_tensor(dV), config.max_speed)
     prediction = controller.prediction

@@ -21,7 +21,7 @@ def grasp_and_lift(scene: Scene, cube: int, config, record: bool, frames: list) 
             scene.hold_arm(reference)
             scene.step(config.physics_substeps)
             if record:
-                frames.append(scene.render("left")[0])
+                frames.append(scene.image("left"))
 
     scene.drive_fingers(0.0, config.grip_force)
     hold(config.close_time, theta)

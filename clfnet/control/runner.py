@@ -75,6 +75,11 @@ class Evaluation:
         if self.scenes not in SCENE_KINDS:
             raise ValueError(f"scenes must be one of {SCENE_KINDS}, got {self.scenes!r}")
         self.dataset.check()
+        cam = self.dataset.sim.camera
+        if cam.width % self.config.render_scale or cam.height % self.config.render_scale:
+            raise ValueError(
+                f"render_scale {self.config.render_scale} does not divide the {cam.width}x{cam.height} cameras"
+            )
         check_reachable(self.dataset.sim.scene, self.dataset.sampling)
         with Scene(self.dataset.sim) as scene:  # a layout that cannot be drawn fails now
             draw_scenario(self.seed, 0, self.scenes, scene, self.dataset, self.config)

@@ -158,6 +158,11 @@ def camera_poses(scene: SceneConfig, camera: CameraConfig) -> dict[str, np.ndarr
     return poses
 
 
+def _rgb(rgba, cam: CameraConfig, scale: int = 1) -> np.ndarray:
+    shape = (cam.height // scale, cam.width // scale, 4)
+    return np.ascontiguousarray(np.asarray(rgba, dtype=np.uint8).reshape(shape)[..., :3])
+
+
 class Scene:
     """The simulated lab: one pybullet client with the robot, the table and three cubes."""
 
@@ -375,19 +380,36 @@ class Scene:
     # --- cameras ------------------------------------------------------------------------------
     def render(self, camera: str) -> tuple[np.ndarray, np.ndarray]:
         """RGB image ``(H, W, 3) uint8`` and the segmentation mask ``(H, W) int32`` (body ids)."""
+        rgba, seg = self._camera_image(camera, segmentation=True)
+        cam = self.config.camera
+        return _rgb(rgba, cam), np.asarray(seg, dtype=np.int32).reshape(cam.height, cam.width)
+
+    def image(self, camera: str, scale: int = 1) -> np.ndarray:
+        """The RGB image of :meth:`render` alone (the same pixels), without the segmentation mask's
+        cost: what the closed loop renders. ``scale`` > 1 renders ``1/scale`` of the resolution in
+        each direction (the same view, ``scale**2`` times fewer pixels to shade) and repeats each
+        pixel ``scale`` times across and down: the camera's size, not the same image."""
+        cam = self.config.camera
+        if cam.width % scale or cam.height % scale:
+            raise ValueError(f"render scale {scale} does not divide the {cam.width}x{cam.height} cameras")
+        rgba = self._camera_image(camera, segmentation=False, scale=scale)[0]
+        small = _rgb(rgba, cam, scale)
+        return small if scale == 1 else small.repeat(scale, 0).repeat(scale, 1)
+
+    def _camera_image(self, camera: str, segmentation: bool, scale: int = 1):
         cam, c = self.config.camera, self.client
         renderer = c.ER_TINY_RENDERER if self._egl is None else c.ER_BULLET_HARDWARE_OPENGL
         _, _, rgba, _, seg = c.getCameraImage(
-            cam.width,
-            cam.height,
+            cam.width // scale,
+            cam.height // scale,
             self._view[camera],
             self._projection,
             shadow=int(self.config.scene.shadows),
             lightDirection=self.config.render.light_direction,
             renderer=renderer,
+            flags=0 if segmentation else c.ER_NO_SEGMENTATION_MASK,
         )
-        rgb = np.asarray(rgba, dtype=np.uint8).reshape(cam.height, cam.width, 4)[..., :3]
-        return np.ascontiguousarray(rgb), np.asarray(seg, dtype=np.int32).reshape(cam.height, cam.width)
+        return rgba, seg
 
     def cube_silhouette_area(self, camera: str, pose) -> float:
         """Area (px) the whole cube would cover in the image, in or out of the frame, unoccluded.
