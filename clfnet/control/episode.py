@@ -193,6 +193,8 @@ class EpisodeResult:
     shadow_descent: list[bool] = field(default_factory=list)  # true dV . predicted dV > 0
     shadow_target_error_m: list[float] = field(default_factory=list)  # predicted target cube's position
     shadow_target_error_deg: list[float] = field(default_factory=list)  # ... and yaw (mod 90) error
+    # The world's perturbation and its draws (clfnet.control.perturb); empty at nominal.
+    perturbation: dict = field(default_factory=dict)
     # When recorded: per step theta, the true cubes, the predicted dV and cubes (to recompute the above).
     states: list[dict] = field(default_factory=list)
     frames: list[np.ndarray] = field(default_factory=list)  # left images, when recorded
@@ -305,6 +307,7 @@ class _Trace:
     timing: dict[str, float] = field(
         default_factory=lambda: {"render": 0.0, "inference": 0.0, "physics": 0.0}
     )
+    start_distance: float = 0.0  # m from the tool to the target at the start (a push's reference)
 
 
 @dataclass
@@ -323,6 +326,7 @@ def episode(
     config: EpisodeConfig,
     dataset: DatasetConfig,
     record: bool = False,
+    disturbance=None,
 ) -> Generator[Observation, Answer, EpisodeResult]:
     """One episode from ``scenario``, as a generator: it yields each observation ``controller``
     must answer, is sent the :data:`Answer`, and returns the result. ``dataset`` gives the cLf's
@@ -331,12 +335,19 @@ def episode(
 
     The phases: start (the scene set to the scenario), reach (the servo loop until the stop test
     ends it), judge (the errors at the end of the reach), then grasp and lift unless the reach
-    failed. ``record`` keeps the left image and the state of every step.
+    failed. ``record`` keeps the left image and the state of every step. ``disturbance``: a
+    :class:`clfnet.control.perturb.Disturbance` (a lab unlike its config), None at nominal.
     """
     _start(scene, scenario, controller, config, dataset)
     trace = _Trace()
-    stop = yield from _reach(scene, scenario, controller, config, dataset, record, trace)
+    if disturbance is not None:
+        target = int(cube_clf(scenario.start, scenario.cubes, scenario.present, **dataset.clf_scales).target)
+        disturbance.stage(scene, target, scenario.present, config)
+        trace.start_distance = float(np.linalg.norm(scene.tcp_pose()[:3, 3] - scenario.cubes[target, :3]))
+    stop = yield from _reach(scene, scenario, controller, config, dataset, record, trace, disturbance)
     result, nearest = _judge(scene, scenario, stop, trace, config, dataset)
+    if disturbance is not None:
+        result.perturbation = disturbance.record
     if result.grasp_attempted:
         result.lift = grasp_and_lift(scene, nearest, config, record, trace.frames)
         result.grasped = result.lift >= config.lift_success
@@ -350,9 +361,10 @@ def run_episode(
     config: EpisodeConfig,
     dataset: DatasetConfig,
     record: bool = False,
+    disturbance=None,
 ) -> EpisodeResult:
     """One :func:`episode`, ``controller`` called on each observation as it comes."""
-    steps = episode(scene, scenario, controller, config, dataset, record)
+    steps = episode(scene, scenario, controller, config, dataset, record, disturbance)
     try:
         obs = next(steps)
         while True:
@@ -376,13 +388,16 @@ def _start(
 
 
 def _reach(
-    scene, scenario, controller, config: EpisodeConfig, dataset, record: bool, trace: _Trace
+    scene, scenario, controller, config: EpisodeConfig, dataset, record: bool, trace: _Trace, disturbance
 ) -> Generator[Observation, Answer, _Stop]:
-    """The servo loop: the stop test, then one control step, every control period."""
+    """The servo loop: the stop test, then one control step, every control period (a disturbance
+    moves the cube first)."""
     steps = int(round(config.time_limit / config.control_period))
     dwell = int(round(config.converge_dwell / config.control_period)) if config.converge_dwell > 0 else 0
     settled = 0  # consecutive steps below the convergence thresholds
     for step in range(steps + 1):
+        if disturbance is not None:
+            disturbance.move(scene, scene.tcp_pose()[:3, 3], trace.start_distance)
         theta, cubes = scene.joint_angles(), scene.cube_poses()
         true = cube_clf(theta, cubes, scenario.present, **dataset.clf_scales)
         trace.V.append(float(true.V))
@@ -392,7 +407,17 @@ def _reach(
         if stop is not None:
             return stop
         V, velocity = yield from _control_step(
-            scene, controller, theta, cubes, scenario.present, true, config, dataset, record, trace
+            scene,
+            controller,
+            theta,
+            cubes,
+            scenario.present,
+            true,
+            config,
+            dataset,
+            record,
+            trace,
+            disturbance,
         )
         slow = velocity.abs().max() < config.converge_speed or V < config.converge_V
         settled = settled + 1 if slow else 0
@@ -417,7 +442,17 @@ def _stop_test(
 
 
 def _control_step(
-    scene, controller, theta, cubes, present, true: ClfResult, config, dataset, record, trace: _Trace
+    scene,
+    controller,
+    theta,
+    cubes,
+    present,
+    true: ClfResult,
+    config,
+    dataset,
+    record,
+    trace: _Trace,
+    disturbance,
 ) -> Generator[Observation, Answer, tuple]:
     """Render, ask for the controller's answer (yield the observation), command the arm and step
     the physics; the shadow diagnostics and (when recording) the frame and state go into
@@ -425,7 +460,8 @@ def _control_step(
     t0 = time.perf_counter()
     images = {name: scene.image(name, config.render_scale) for name in controller.views}
     render = time.perf_counter() - t0
-    V, dV, inference = yield Observation(theta, images, cubes, present)
+    obs = Observation(theta, images, cubes, present)
+    V, dV, inference = yield obs if disturbance is None else disturbance.observe(obs)
     t2 = time.perf_counter()
     if record:  # not timed: the oracle renders nothing otherwise
         trace.frames.append(images["left"] if "left" in images else scene.image("left", config.render_scale))

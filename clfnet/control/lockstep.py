@@ -15,8 +15,6 @@ from __future__ import annotations
 import time
 from collections.abc import Iterator
 
-from clfnet.sim.scene import Scene
-
 
 def lockstep_rows(episodes, indices: Iterator[int], k: int) -> Iterator[dict]:
     """The rows of the episodes ``indices`` of ``episodes`` (a :class:`clfnet.control.pool.Episodes`),
@@ -54,7 +52,7 @@ def lockstep_rows(episodes, indices: Iterator[int], k: int) -> Iterator[dict]:
 def _start(episodes, index: int, lane: int, controller, running: dict) -> dict | None:
     """Episode ``index`` started in lane ``lane`` (its first observation in ``running``), or its
     row if it ended at once."""
-    scene = Scene(episodes.dataset.sim)
+    scene = episodes.world()
     try:
         steps = episodes.start(index, scene, controller)
         running[lane] = (scene, steps, next(steps))

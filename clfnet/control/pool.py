@@ -24,23 +24,36 @@ class Episodes:
     """The episodes of an evaluation: episode ``index`` run alone (``__call__``) or started as a
     generator for a lockstep worker (``start``), and its row (a GIF written if recorded)."""
 
-    def __init__(self, controller, dataset, seed, scenes, config, out: Path, record: int):
+    def __init__(self, controller, dataset, seed, scenes, config, out: Path, record: int, perturbation=None):
         self.controller, self.dataset, self.seed, self.scenes = controller, dataset, seed, scenes
         self.config, self.out, self.record = config, out, record
+        self.perturbation = perturbation  # None or nominal: the lab as its config says
+
+    def world(self) -> Scene:
+        """A fresh pybullet world for one episode: the perturbation's lab, if any."""
+        p = self.perturbation
+        return Scene(self.dataset.sim if p is None else p.world(self.dataset.sim))
 
     def __call__(self, index: int) -> dict:
-        with Scene(self.dataset.sim) as scene:
-            scenario = draw_scenario(self.seed, index, self.scenes, scene, self.dataset, self.config)
+        with self.world() as scene:
+            scenario, disturbance = self._scenario(index, scene)
             result = run_episode(
-                scene, scenario, self.controller, self.config, self.dataset, record=index < self.record
+                scene, scenario, self.controller, self.config, self.dataset, index < self.record, disturbance
             )
         return self.row(result)
 
     def start(self, index: int, scene: Scene, controller):
-        """Episode ``index`` in ``scene`` as a generator (:func:`clfnet.control.episode.episode`)
-        for ``controller``, one of the lanes of ``self.controller``."""
+        """Episode ``index`` in ``scene`` (:meth:`world`) as a generator
+        (:func:`clfnet.control.episode.episode`) for ``controller``, a lane of ``self.controller``."""
+        scenario, disturbance = self._scenario(index, scene)
+        return episode(
+            scene, scenario, controller, self.config, self.dataset, index < self.record, disturbance
+        )
+
+    def _scenario(self, index: int, scene: Scene):
         scenario = draw_scenario(self.seed, index, self.scenes, scene, self.dataset, self.config)
-        return episode(scene, scenario, controller, self.config, self.dataset, record=index < self.record)
+        p = self.perturbation
+        return scenario, None if p is None or p.factor == "nominal" else p.disturbance(self.seed, index)
 
     def row(self, result) -> dict:
         if result.frames:

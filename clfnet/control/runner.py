@@ -25,6 +25,7 @@ from pathlib import Path
 from clfnet import migrations
 from clfnet.config import build
 from clfnet.control.episode import Controller, EpisodeConfig
+from clfnet.control.perturb import Perturbation
 from clfnet.control.pool import Episodes, rows_as_they_finish
 from clfnet.control.report import plot_V
 from clfnet.control.scenes import SCENE_KINDS, draw_scenario
@@ -62,10 +63,12 @@ class Evaluation:
     progress: bool = True
     workers: int = 1
     lockstep: int = 1
+    perturbation: Perturbation = field(default_factory=Perturbation)  # the lab unlike its config
 
     def check(self) -> None:
         """Every setting, and that the scenes can be drawn: refused before anything is written."""
         self.config.check()
+        self.perturbation.check()
         if not isinstance(self.episodes, int) or self.episodes < 1:
             raise ValueError(f"episodes must be a positive integer, got {self.episodes!r}")
         if not isinstance(self.workers, int) or self.workers < 1:
@@ -81,7 +84,9 @@ class Evaluation:
                 f"render_scale {self.config.render_scale} does not divide the {cam.width}x{cam.height} cameras"
             )
         check_reachable(self.dataset.sim.scene, self.dataset.sampling)
-        with Scene(self.dataset.sim) as scene:  # a layout that cannot be drawn fails now
+        with Scene(
+            self.perturbation.world(self.dataset.sim)
+        ) as scene:  # a layout that cannot be drawn fails now
             draw_scenario(self.seed, 0, self.scenes, scene, self.dataset, self.config)
 
     def header(self, controller: Controller) -> dict:
@@ -94,6 +99,10 @@ class Evaluation:
             "seed": self.seed,
             "dataset_config_hash": self.dataset.fingerprint(),
             "episode": dataclasses.asdict(self.config),
+            # only where there is one: the logs of nominal evaluations stay as they were
+            **(
+                {} if self.perturbation.factor == "nominal" else {"perturbation": self.perturbation.to_dict()}
+            ),
         }
 
     def run(self, controller: Controller) -> EvaluationResult:
@@ -129,7 +138,9 @@ class Evaluation:
             unit="episode",
             disable=not self.progress,
         )
-        episodes = Episodes(controller, self.dataset, self.seed, self.scenes, self.config, out, self.record)
+        episodes = Episodes(
+            controller, self.dataset, self.seed, self.scenes, self.config, out, self.record, self.perturbation
+        )
         with (out / LOG).open("a") as f:
             for row in rows_as_they_finish(episodes, todo, self.workers, self.lockstep):
                 f.write(json.dumps(row) + "\n")

@@ -187,6 +187,7 @@ class Scene:
         self._projection = c.computeProjectionMatrixFOV(
             cam.fov_deg, cam.width / cam.height, cam.near, cam.far
         )
+        self.light_direction = self.config.render.light_direction
 
     # --- building -------------------------------------------------------------------------
     def _build_room(self, s) -> None:
@@ -405,7 +406,7 @@ class Scene:
             self._view[camera],
             self._projection,
             shadow=int(self.config.scene.shadows),
-            lightDirection=self.config.render.light_direction,
+            lightDirection=self.light_direction,
             renderer=renderer,
             flags=0 if segmentation else c.ER_NO_SEGMENTATION_MASK,
         )
@@ -422,6 +423,27 @@ class Scene:
         R = np.array(self.client.getMatrixFromQuaternion(pose[3:])).reshape(3, 3)
         uv = self.project(camera, corners @ R.T + np.asarray(pose[:3]))
         return 0.0 if np.isnan(uv).any() else _convex_hull_area(uv)
+
+    # --- a lab that differs from its config (clfnet.control.perturb) -----------------------------
+    def move_camera(self, camera: str, T: np.ndarray) -> None:
+        """Render ``camera`` from the world-from-camera pose ``T`` (4 x 4) from now on: the camera
+        moved, while whatever was calibrated from the config (a network's geometry) stays."""
+        self._cameras[camera] = np.asarray(T, dtype=float)
+        self._view[camera] = self._view_matrix(self._cameras[camera])
+
+    def set_fov(self, fov_deg: float) -> None:
+        """Render both cameras with a vertical field of view of ``fov_deg`` (another focal length)."""
+        cam = self.config.camera
+        self._projection = self.client.computeProjectionMatrixFOV(
+            fov_deg, cam.width / cam.height, cam.near, cam.far
+        )
+
+    def set_cube_colour(self, cube: int, rgba) -> None:
+        self.client.changeVisualShape(self.cubes[cube], -1, rgbaColor=[float(x) for x in rgba])
+
+    def camera_pose(self, camera: str) -> np.ndarray:
+        """The world-from-camera pose (4 x 4) ``camera`` renders from."""
+        return self._cameras[camera].copy()
 
     def project(self, camera: str, points) -> np.ndarray:
         """Pixel coordinates ``(n, 2)`` (u right, v down) of world points ``(n, 3)``; NaN behind the camera."""
