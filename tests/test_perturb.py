@@ -185,3 +185,36 @@ def test_bad_perturbations_are_refused_before_anything_is_written(tmp_path, fact
     with pytest.raises(ValueError, match=message):
         Evaluation(DATASET, 2, tmp_path / "x", perturbation=Perturbation(factor, severity)).run(oracle())
     assert not (tmp_path / "x").exists()
+
+
+@pytest.mark.parametrize("lockstep", [1, 2])
+def test_the_open_loop_controller_looks_once(tmp_path, lockstep):
+    from helpers import tiny_module
+
+    from clfnet.control.controllers import LearnedController, OpenLoopController
+
+    learned = LearnedController(tiny_module(), DATASET)
+    calls, answer = [], LearnedController.answer
+
+    def counted(lanes, observations):
+        calls.append([sorted(o.images) for o in observations])
+        return answer(lanes, observations)
+
+    LearnedController.answer = staticmethod(counted)
+    try:
+        evaluation = Evaluation(
+            DATASET,
+            3,
+            tmp_path / "x",
+            config=EpisodeConfig(time_limit=1.0),
+            record=0,
+            progress=False,
+            lockstep=lockstep,
+        )
+        result = evaluation.run(OpenLoopController(learned))
+    finally:
+        LearnedController.answer = staticmethod(answer)
+    looks = [images for call in calls for images in call]
+    assert len(looks) == 3 and all(images == ["left", "right"] for images in looks)  # once per episode
+    assert all(r["steps"] > 1 for r in result.rows)  # and it went on servoing blind
+    assert result.summary["controller"] == "open-loop-learned-grasp-stereo"

@@ -15,7 +15,7 @@ from clfnet.cli.registry import COMMANDS
 
 #: The modules whose commands ``clfnet --help`` lists, in the pipeline's order; importing one
 #: registers its commands.
-LAYERS = ("data", "train", "evaluate", "study")
+LAYERS = ("data", "train", "evaluate", "robustness", "study")
 for _layer in LAYERS:
     importlib.import_module(f"clfnet.cli.{_layer}")
 

@@ -20,10 +20,11 @@ def log_to_mlflow(
     training_run_id: str | None,
     rows: list[dict],
     model_version: str | None = None,
+    parent: str | None = None,
 ) -> tuple[str, bool]:
     """One MLflow run for one evaluation: its metrics and files, its scene set as a dataset input,
     a table with a row per episode (``episodes_table.json``), tagged with (and so linked to) the
-    training run and the model version. The run's id, and whether it was logged now: an
+    training run and the model version (and, given, a child of the run ``parent``). The run's id, and whether it was logged now: an
     evaluation already logged whole (the same folder and summary) is not logged again."""
     from clfnet.lineage import log_inputs, scenes_dataset
     from clfnet.tracking import Tracking, flatten, log_table
@@ -56,7 +57,9 @@ def log_to_mlflow(
         metrics[f"{rate}_ci95_low"], metrics[f"{rate}_ci95_high"] = summary[f"{rate}_ci95"]
     scenes = scenes_dataset(summary)
     name = f"evaluate-{summary['controller']}-{summary['scenes']}"
-    with tracking.run(EVALUATE_EXPERIMENT, name, tags=tags) as run_id:
+    if "perturbation" in summary:  # a cell of a robustness suite
+        name += f"-{summary['perturbation']['factor']}={summary['perturbation']['severity']:g}"
+    with tracking.run(EVALUATE_EXPERIMENT, name, tags=tags, parent=parent) as run_id:
         tracking.log(run_id, metrics=metrics, params=params)
         log_inputs(tracking.client, run_id, [(scenes, "evaluation")])
         log_table(tracking.client, run_id, episode_table(rows, summary, out_dir), EPISODES_TABLE)

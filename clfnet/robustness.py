@@ -1,0 +1,350 @@
+"""``clfnet robustness``: controllers driven over the same held-out scenes, each scene once at
+nominal and once per (factor, severity) of :mod:`clfnet.control.perturb`, and what each factor
+costs them: reach and grasp with Wilson intervals, the paired drop from nominal with a bootstrap
+interval over scenes and the exact McNemar p, and the failure classes.
+
+Each (controller, factor, severity) is a *cell*: one :class:`~clfnet.control.runner.Evaluation`
+in its own folder, ``<out>/<controller>/<factor>=<severity>``, which resumes where it stopped; a
+finished cell is read back, not driven again. Outputs in ``<out>``: ``rows.csv`` (a row per
+controller, factor, severity and scene), ``report.md``, ``robustness.png`` (success against
+severity, a panel per factor, a line per controller) and, with MLflow, a parent run whose children
+are the cells' evaluations, with the table as an MLflow table.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from clfnet.control.perturb import FACTORS, NOMINAL, Perturbation
+
+#: Columns of ``rows.csv``, in order.
+COLUMNS = (
+    "controller",
+    "factor",
+    "severity",
+    "scene",
+    "reached",
+    "grasped",
+    "outcome",
+    "failure",
+    "position_error_m",
+)
+#: Seconds one episode takes per worker before any is measured (``make bench-loop``, this CPU):
+#: the time estimate printed before a suite starts; the oracle renders nothing.
+PRIOR_SECONDS = {"oracle": 0.6, "learned": 8.0}
+
+
+def parse_factors(specs: list[str] | None) -> list[Perturbation]:
+    """``--factor NAME`` (its default severities), ``NAME=S1,S2,...`` or ``nominal`` -> the
+    perturbations to drive, nominal first (every drop is measured from it). None: every factor."""
+    perturbations = [Perturbation()]
+    for spec in specs or list(FACTORS):
+        name, _, values = spec.partition("=")
+        if name == NOMINAL:
+            if values:
+                raise ValueError("--factor nominal takes no severities")
+            continue
+        if name not in FACTORS:
+            raise ValueError(
+                f"unknown factor {name!r}; `clfnet robustness --list` names them: {', '.join(FACTORS)}"
+            )
+        try:
+            severities = [float(v) for v in values.split(",")] if values else list(FACTORS[name].severities)
+        except ValueError:
+            raise ValueError(f"--factor {spec}: severities must be numbers separated by commas") from None
+        for severity in severities:
+            p = Perturbation(name, severity)
+            p.check()
+            if p not in perturbations:
+                perturbations.append(p)
+    return perturbations
+
+
+def factor_list() -> str:
+    """What ``--list`` prints: each factor, its kind, unit, default severities and what it does."""
+    lines = []
+    for f in FACTORS.values():
+        severities = ", ".join(f"{s:g}" for s in f.severities)
+        lines.append(
+            f"{f.name} ({f.kind}, {f.unit}; default {severities}; range {f.lowest:g} to {f.highest:g}): {f.what}"
+        )
+    return "\n".join(lines)
+
+
+@dataclass
+class Cell:
+    controller: str
+    perturbation: Perturbation
+    summary: dict
+    rows: list[dict]
+    folder: Path
+
+
+def cell_rows(cell: Cell) -> list[dict]:
+    """The cell's episodes as rows of ``rows.csv``."""
+    p = cell.perturbation
+    return [
+        {
+            "controller": cell.controller,
+            "factor": p.factor,
+            "severity": p.severity,
+            "scene": r["index"],
+            "reached": bool(r["reached"]),
+            "grasped": bool(r["grasped"]),
+            "outcome": r["outcome"],
+            "failure": r["failure"] or "",
+            "position_error_m": r["position_error"],
+        }
+        for r in cell.rows
+    ]
+
+
+def table(cells: list[Cell]) -> list[dict]:
+    """Per cell: reach and grasp with Wilson intervals, the paired drop of each from the
+    controller's nominal cell (bootstrap interval over scenes, exact McNemar p) and the failures."""
+    from clfnet.compare.stats import paired_difference
+
+    nominal = {c.controller: c for c in cells if c.perturbation.factor == NOMINAL}
+    out = []
+    for c in cells:
+        base = nominal[c.controller]
+        row = {
+            "controller": c.controller,
+            "factor": c.perturbation.factor,
+            "severity": c.perturbation.severity,
+            "episodes": len(c.rows),
+            "reach": c.summary["reach_rate"],
+            "reach_ci95": c.summary["reach_ci95"],
+            "grasp": c.summary["grasp_rate"],
+            "grasp_ci95": c.summary["grasp_ci95"],
+            "failures": c.summary["failure_classes"],
+        }
+        for key, name in (("reached", "reach"), ("grasped", "grasp")):
+            a = np.array([[r[key] for r in c.rows]])
+            b = np.array([[r[key] for r in base.rows]])
+            d = paired_difference(a, b)
+            row[f"{name}_drop"] = {
+                "difference": d["difference"],
+                "low": d["low"],
+                "high": d["high"],
+                "p": d["p"],
+            }
+        out.append(row)
+    return out
+
+
+def _points(x: float) -> str:
+    return f"{100 * x:+.0f}"
+
+
+def markdown(found: list[dict], episodes: int, seed: int, scenes: str) -> str:
+    """``report.md``: a table per controller, a row per factor and severity."""
+    lines = [
+        "# Robustness",
+        "",
+        f"{episodes} {scenes} scenes of seed {seed}, each driven at nominal and once per factor and severity "
+        "(`clfnet robustness --list` says what each does). Reach and grasp: rate (Wilson 95% interval). "
+        "Change: paired against the same controller at nominal, in points (bootstrap 95% interval over "
+        "scenes; exact McNemar p).",
+    ]
+    for controller in dict.fromkeys(r["controller"] for r in found):
+        lines += [
+            "",
+            f"## {controller}",
+            "",
+            "| factor | severity | reach | change | p | grasp | change | p | unreached: approach / wrong cube / estimate / stopped short |",
+            "|---|---|---|---|---|---|---|---|---|",
+        ]
+        for r in (r for r in found if r["controller"] == controller):
+            unit = FACTORS[r["factor"]].unit if r["factor"] in FACTORS else ""
+            cells = [r["factor"], f"{r['severity']:g} {unit}".strip() if r["factor"] != NOMINAL else ""]
+            for name in ("reach", "grasp"):
+                low, high = r[f"{name}_ci95"]
+                drop = r[f"{name}_drop"]
+                cells.append(f"{100 * r[name]:.0f}% ({100 * low:.0f}-{100 * high:.0f})")
+                if r["factor"] == NOMINAL:
+                    cells += ["", ""]
+                else:
+                    cells.append(
+                        f"{_points(drop['difference'])} ({_points(drop['low'])} to {_points(drop['high'])})"
+                    )
+                    cells.append(f"{drop['p']:.2g}")
+            f = r["failures"]
+            cells.append(
+                " / ".join(str(f.get(k, 0)) for k in ("approach", "wrong_cube", "estimate", "stopped_short"))
+            )
+            lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def write_rows(path: Path, cells: list[Cell]) -> None:
+    with path.open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=COLUMNS)
+        writer.writeheader()
+        for cell in cells:
+            writer.writerows(cell_rows(cell))
+
+
+def plot(path: Path, found: list[dict]) -> None:
+    """Reach (solid) and grasp (dashed) against severity, a panel per factor, a line per controller;
+    each panel's nominal point at severity 0."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    factors = [f for f in dict.fromkeys(r["factor"] for r in found) if f != NOMINAL] or [NOMINAL]
+    columns = min(4, len(factors))
+    rows = math.ceil(len(factors) / columns)
+    fig, axes = plt.subplots(rows, columns, figsize=(4 * columns, 3 * rows), squeeze=False)
+    controllers = list(dict.fromkeys(r["controller"] for r in found))
+    for ax, factor in zip(axes.flat, factors, strict=False):
+        for k, controller in enumerate(controllers):
+            mine = [r for r in found if r["controller"] == controller]
+            nominal = [r for r in mine if r["factor"] == NOMINAL]
+            points = sorted(nominal + [r for r in mine if r["factor"] == factor], key=lambda r: r["severity"])
+            x = [r["severity"] for r in points]
+            colour = f"C{k}"
+            ax.plot(x, [r["reach"] for r in points], "o-", color=colour, label=f"{controller} reach")
+            ax.plot(
+                x, [r["grasp"] for r in points], "s--", color=colour, alpha=0.6, label=f"{controller} grasp"
+            )
+        unit = FACTORS[factor].unit if factor in FACTORS else ""
+        ax.set(title=factor, xlabel=unit, ylim=(-0.05, 1.05))
+        ax.grid(alpha=0.3)
+    for ax in list(axes.flat)[len(factors) :]:
+        ax.axis("off")
+    axes.flat[0].set_ylabel("success")
+    axes.flat[0].legend(fontsize=6)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def _folder_name(controller) -> str:
+    return (
+        controller.name
+        if controller.checkpoint is None
+        else f"{controller.name}-{controller.weights_sha256[:8]}"
+    )
+
+
+@dataclass
+class Suite:
+    """``controllers`` x ``perturbations`` (nominal first) over ``episodes`` scenes of ``seed``."""
+
+    controllers: list
+    perturbations: list[Perturbation]
+    dataset: object  # the DatasetConfig whose scene the episodes are drawn in
+    episodes: int
+    out: Path
+    seed: int = 0
+    scenes: str = "heldout"
+    config: object = None  # EpisodeConfig; None: the defaults
+    workers: int = 1
+    lockstep: int = 1
+    progress: bool = True
+
+    def evaluation(self, controller, perturbation: Perturbation):
+        from clfnet.control.episode import EpisodeConfig
+        from clfnet.control.runner import Evaluation
+
+        return Evaluation(
+            self.dataset,
+            self.episodes,
+            Path(self.out) / _folder_name(controller) / perturbation.label,
+            seed=self.seed,
+            scenes=self.scenes,
+            config=self.config or EpisodeConfig(),
+            record=0,
+            progress=self.progress,
+            workers=self.workers,
+            lockstep=self.lockstep,
+            perturbation=perturbation,
+        )
+
+    def check(self) -> None:
+        """Every world's settings and that its scenes can be drawn, before anything is written."""
+        if not self.controllers:
+            raise ValueError("no controller to drive: give --controller")
+        for p in self.perturbations:
+            self.evaluation(self.controllers[0], p).check()
+
+    def remaining(self) -> dict[str, int]:
+        """Episodes still to drive, per controller (a cell's log holds the ones it finished)."""
+        left = {}
+        for controller in self.controllers:
+            n = 0
+            for p in self.perturbations:
+                log = self.evaluation(controller, p).out_dir / "episodes.jsonl"
+                done = max(len(log.read_text().splitlines()) - 1, 0) if log.is_file() else 0
+                n += max(self.episodes - done, 0)
+            left[controller.name] = n
+        return left
+
+    def estimate(self) -> str:
+        """The line printed before the suite starts: how many episodes are left and how long they take."""
+        left = self.remaining()
+        seconds = sum(
+            n * PRIOR_SECONDS["oracle" if c.checkpoint is None else "learned"] / self.workers
+            for c, n in zip(self.controllers, left.values(), strict=True)
+        )
+        cells = len(self.controllers) * len(self.perturbations)
+        return (
+            f"robustness: {len(self.controllers)} controllers x {len(self.perturbations)} worlds = {cells} cells of "
+            f"{self.episodes} episodes; {sum(left.values())} episodes left, about {seconds / 3600:.1f} h on "
+            f"{self.workers} worker(s) (at {PRIOR_SECONDS['learned']:g} s per learned and "
+            f"{PRIOR_SECONDS['oracle']:g} s per oracle episode and worker)"
+        )
+
+    def run(self, uri: str | None = None) -> list[Cell]:
+        """Drive every cell (a finished one is read back), then write the outputs; with ``uri``,
+        the parent MLflow run and a child per cell."""
+        self.check()
+        cells = []
+        for controller in self.controllers:
+            for p in self.perturbations:
+                result = self.evaluation(controller, p).run(controller)
+                cells.append(Cell(controller.name, p, result.summary, result.rows, result.out_dir))
+        found = table(cells)
+        out = Path(self.out)
+        write_rows(out / "rows.csv", cells)
+        (out / "report.md").write_text(markdown(found, self.episodes, self.seed, self.scenes))
+        plot(out / "robustness.png", found)
+        if uri is not None:
+            log_suite(uri, cells, found, out)
+        return cells
+
+
+def log_suite(uri: str, cells: list[Cell], found: list[dict], out: Path) -> str:
+    """The parent run ``robustness`` (the report, the figure, ``rows.csv`` and the table as an MLflow
+    table) with each cell's evaluation as a child run; the parent's id."""
+    from clfnet.control.tracking import EVALUATE_EXPERIMENT, log_to_mlflow
+    from clfnet.tracking import Tracking, log_table
+
+    tracking = Tracking(uri)
+    with tracking.run(
+        EVALUATE_EXPERIMENT, "robustness", tags={"clfnet.robustness": str(out.resolve())}
+    ) as parent:
+        for cell in cells:
+            log_to_mlflow(cell.summary, cell.folder, uri, None, cell.rows, parent=parent)
+        rows = [
+            {
+                **{k: r[k] for k in ("controller", "factor", "severity", "episodes", "reach", "grasp")},
+                "reach_change": r["reach_drop"]["difference"],
+                "reach_p": r["reach_drop"]["p"],
+                "grasp_change": r["grasp_drop"]["difference"],
+            }
+            for r in found
+        ]
+        import pandas as pd
+
+        log_table(tracking.client, parent, pd.DataFrame(rows), "robustness_table.json")
+        for name in ("report.md", "robustness.png", "rows.csv"):
+            tracking.client.log_artifact(parent, str(out / name))
+    return parent

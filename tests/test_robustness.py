@@ -1,0 +1,96 @@
+"""``clfnet robustness`` (issue 35): the suite's command line, its outputs and MLflow runs, its resume."""
+
+import csv
+
+from cli import clfnet
+from helpers import one_error_line
+
+from clfnet.control.perturb import FACTORS
+from clfnet.robustness import COLUMNS
+
+SHORT = ("--episodes", "3", "--set", "time_limit=4", "--quiet")
+
+
+def test_list_names_every_factor_with_its_unit():
+    proc = clfnet("robustness", "--list")
+    assert proc.returncode == 0, proc.stderr
+    lines = proc.stdout.strip().splitlines()
+    assert [line.split(" ")[0] for line in lines] == list(FACTORS)
+    assert all(f"{f.unit};" in line for f, line in zip(FACTORS.values(), lines, strict=True))
+
+
+def test_bad_input_is_refused_with_one_line_and_nothing_written(tmp_path):
+    out = tmp_path / "suite"
+    for args, message in (
+        (("--factor", "wind"), "unknown factor 'wind'"),
+        (("--factor", "camera_pose=-1"), "outside"),
+        (("--factor", "noise=loud"), "severities must be numbers"),
+        (("--factor", "nominal=1"), "nominal takes no severities"),
+        (("--factor", "table_height=0"), "severity 0 is the nominal world"),
+        (("--controller", "learned"), "needs --checkpoint"),
+    ):
+        proc = clfnet("robustness", *args, "--out", str(out), "--no-mlflow", *SHORT)
+        assert message in one_error_line(proc, "robustness"), proc.stderr
+        assert not out.exists()
+
+
+def test_a_suite_writes_its_table_and_runs_and_resumes_without_driving_a_cell_twice(tmp_path):
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    out = tmp_path / "suite"
+    args = (
+        "robustness",
+        "--factor",
+        "camera_pose=1",
+        "--factor",
+        "push=5",
+        "--out",
+        str(out),
+        "--tracking-uri",
+        uri,
+    )
+    proc = clfnet(*args, *SHORT)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.startswith(
+        "robustness: 1 controllers x 3 worlds = 3 cells of 3 episodes; 9 episodes left"
+    )
+    with (out / "rows.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    assert tuple(rows[0]) == COLUMNS and len(rows) == 9
+    assert [(r["factor"], r["severity"]) for r in rows[::3]] == [
+        ("nominal", "0.0"),
+        ("camera_pose", "1.0"),
+        ("push", "5.0"),
+    ]
+    # The oracle reads the true state: a camera error changes nothing it does.
+    by_cell = {(r["factor"], r["scene"]): r for r in rows}
+    assert all(
+        by_cell["camera_pose", s]["position_error_m"] == by_cell["nominal", s]["position_error_m"]
+        for s in "012"
+    )
+    report = (out / "report.md").read_text()
+    assert "| camera_pose | 1 deg |" in report and "| push | 5 cm |" in report
+    assert (out / "robustness.png").stat().st_size > 0
+
+    import mlflow
+
+    client = mlflow.MlflowClient(uri)
+    runs = client.search_runs([client.get_experiment_by_name("clfnet-evaluate").experiment_id])
+    parents = [r for r in runs if r.info.run_name == "robustness"]
+    assert len(parents) == 1
+    children = [r for r in runs if r.data.tags.get("mlflow.parentRunId") == parents[0].info.run_id]
+    assert sorted(r.info.run_name.rsplit("-", 1)[-1] for r in children) == [
+        "camera_pose=1",
+        "heldout",
+        "push=5",
+    ]
+
+    # An interrupted cell (its log cut to one episode) drives its two missing episodes, and only them.
+    cell = out / "oracle" / "push=5" / "episodes.jsonl"
+    lines = cell.read_text().splitlines(keepends=True)
+    cell.write_text("".join(lines[:2]))
+    others = {p: p.read_bytes() for p in out.glob("oracle/*/episodes.jsonl") if p != cell}
+    proc = clfnet(*args, *SHORT)
+    assert proc.returncode == 0, proc.stderr
+    assert "2 episodes left" in proc.stdout.splitlines()[0]
+    assert len(cell.read_text().splitlines()) == 4
+    assert {p: p.read_bytes() for p in others} == others  # the finished cells were read back
