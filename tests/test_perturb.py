@@ -154,7 +154,15 @@ def test_what_the_controller_is_given():
 def test_lighting_shade_and_focal_change_the_rendered_images():
     with Scene(DATASET.sim) as scene:
         nominal = scene.image("left")
-    for factor, severity in (("lighting", 60.0), ("cube_shade", 40.0), ("focal", 5.0)):
+    changes = (
+        ("lighting", 60.0),
+        ("light_intensity", 50.0),
+        ("light_colour", 25.0),
+        ("cube_shade", 40.0),
+        ("focal", 5.0),
+        ("distractors", 4.0),
+    )
+    for factor, severity in changes:
         scene, _, disturbance = staged(Perturbation(factor, severity))
         with scene:
             assert not np.array_equal(scene.image("left"), nominal), factor
@@ -162,6 +170,10 @@ def test_lighting_shade_and_focal_change_the_rendered_images():
                 a, b = np.asarray(DATASET.sim.render.light_direction), np.asarray(scene.light_direction)
                 cos = a @ b / np.linalg.norm(a) / np.linalg.norm(b)
                 assert math.degrees(math.acos(cos)) == pytest.approx(60.0)
+            if factor == "distractors":
+                placed = disturbance.record["distractors"]
+                assert len(placed) == 4 and placed[0]["shape"] == "box"
+                assert scene.collisions() == []  # seen only: nothing to touch
 
 
 def test_draws_are_the_scenes_own_and_recorded(tmp_path):

@@ -323,6 +323,17 @@ class Disturbance:
             axis /= np.linalg.norm(axis)
             scene.light_direction = tuple((_rotation(axis, s) @ light).tolist())
             self.record["light_direction"] = list(scene.light_direction)
+        elif f == "light_intensity":
+            sign = float(rng.choice([-1.0, 1.0]))
+            scale = 1 + sign * s / 100
+            scene.light = {**scene.light, "lightAmbientCoeff": 0.6 * scale, "lightDiffuseCoeff": 0.35 * scale}
+            self.record["sign"] = sign
+        elif f == "light_colour":
+            colour = np.clip(1 + rng.uniform(-s / 100, s / 100, size=3), 0, None)
+            scene.light = {**scene.light, "lightColor": colour.tolist()}
+            self.record["light_colour"] = colour.tolist()
+        elif f == "distractors":
+            self.record["distractors"] = self._distractors(scene, int(s))
         elif f == "cube_shade":
             signs = rng.choice([-1.0, 1.0], size=len(CUBE_COLOURS))
             for k, (rgba, sign) in enumerate(zip(CUBE_COLOURS.values(), signs, strict=True)):
@@ -334,6 +345,32 @@ class Disturbance:
             self.record["direction"] = self._direction.tolist()
             if f == "slide":
                 self._motion, self._moves_left = self._direction * s / 100 * self.period, -1
+
+    def _distractors(self, scene, n: int) -> list[dict]:
+        """``n`` seen-only objects at free places of the workspace (away from the present cubes)."""
+        ws, cubes = scene.config.scene, scene.cube_poses()
+        size = ws.cube_size
+        taken = [cubes[k, :2] for k in range(len(cubes)) if self.present[k]]
+        placed = []
+        for k in range(n):
+            if k == 0:  # a colour near a present cube's: its hue turned a little
+                near = list(CUBE_COLOURS.values())[int(self.rng.choice(np.flatnonzero(self.present)))]
+                rgba, shape = (*np.roll(near[:3], 1) * 0.35 + np.asarray(near[:3]) * 0.65, 1.0), "box"
+            else:
+                rgba, shape = (
+                    (*self.rng.uniform(0.2, 0.9, 3), 1.0),
+                    str(self.rng.choice(["cylinder", "sphere"])),
+                )
+            for _ in range(100):
+                xy = np.array([self.rng.uniform(*ws.workspace_x), self.rng.uniform(*ws.workspace_y)])
+                if all(np.linalg.norm(xy - t) > CLEARANCE for t in taken):
+                    break
+            else:
+                continue  # no room left on this table
+            scene.add_distractor(shape, size, rgba, xy.tolist())
+            taken.append(xy)
+            placed.append({"shape": shape, "rgba": [float(x) for x in rgba], "xy": xy.tolist()})
+        return placed
 
     def _free_direction(self, scene) -> np.ndarray:
         """A direction (x, y) along which the target can move ``push`` cm (or slide a while) and stay

@@ -188,6 +188,9 @@ class Scene:
             cam.fov_deg, cam.width / cam.height, cam.near, cam.far
         )
         self.light_direction = self.config.render.light_direction
+        # More of TinyRenderer's light (lightColor, lightAmbientCoeff, ...), only where a perturbed
+        # lab sets it: left empty, pybullet's defaults (white; ambient 0.6, diffuse 0.35, specular 0.05).
+        self.light: dict = {}
 
     # --- building -------------------------------------------------------------------------
     def _build_room(self, s) -> None:
@@ -408,6 +411,7 @@ class Scene:
             shadow=int(self.config.scene.shadows),
             lightDirection=self.light_direction,
             renderer=renderer,
+            **self.light,
             flags=0 if segmentation else c.ER_NO_SEGMENTATION_MASK,
         )
         return rgba, seg
@@ -440,6 +444,20 @@ class Scene:
 
     def set_cube_colour(self, cube: int, rgba) -> None:
         self.client.changeVisualShape(self.cubes[cube], -1, rgbaColor=[float(x) for x in rgba])
+
+    def add_distractor(self, shape: str, size: float, rgba, position) -> int:
+        """A seen-only object (``box``, ``cylinder`` or ``sphere`` of ``size`` m, resting on the table
+        at ``position`` x, y): it is rendered but has no collision shape, so it changes what the
+        cameras see and nothing the physics does."""
+        c, half = self.client, size / 2
+        if shape == "box":
+            visual = c.createVisualShape(c.GEOM_BOX, halfExtents=[half] * 3, rgbaColor=list(rgba))
+        elif shape == "cylinder":
+            visual = c.createVisualShape(c.GEOM_CYLINDER, radius=half, length=size, rgbaColor=list(rgba))
+        else:
+            visual = c.createVisualShape(c.GEOM_SPHERE, radius=half, rgbaColor=list(rgba))
+        z = self.config.scene.table_top_z + half
+        return c.createMultiBody(baseMass=0, baseVisualShapeIndex=visual, basePosition=[*position, z])
 
     def camera_pose(self, camera: str) -> np.ndarray:
         """The world-from-camera pose (4 x 4) ``camera`` renders from."""
