@@ -39,9 +39,10 @@ COLUMNS = (
 PRIOR_SECONDS = {"oracle": 0.6, "learned": 8.0}
 
 
-def parse_factors(specs: list[str] | None) -> list[Perturbation]:
+def parse_factors(specs: list[str] | None, push_at: float = Perturbation.push_at) -> list[Perturbation]:
     """``--factor NAME`` (its default severities), ``NAME=S1,S2,...`` or ``nominal`` -> the
-    perturbations to drive, nominal first (every drop is measured from it). None: every factor."""
+    perturbations to drive, nominal first (every drop is measured from it). None: every factor.
+    ``push_at``: when a ``push`` comes (the fraction of the starting distance covered)."""
     perturbations = [Perturbation()]
     for spec in specs or list(FACTORS):
         name, _, values = spec.partition("=")
@@ -58,7 +59,7 @@ def parse_factors(specs: list[str] | None) -> list[Perturbation]:
         except ValueError:
             raise ValueError(f"--factor {spec}: severities must be numbers separated by commas") from None
         for severity in severities:
-            p = Perturbation(name, severity)
+            p = Perturbation(name, severity, push_at if name == "push" else Perturbation.push_at)
             p.check()
             if p not in perturbations:
                 perturbations.append(p)

@@ -29,6 +29,12 @@ def robustness_arguments(p: argparse.ArgumentParser) -> None:
         help="a factor at its default severities, or at these; repeatable (default: every factor); "
         "'nominal' alone drives only the nominal world",
     )
+    p.add_argument(
+        "--push-at",
+        type=float,
+        default=0.5,
+        help="a push comes when the tool has covered this fraction of its starting distance to the target",
+    )
     p.add_argument("--open-loop-frames", type=int, default=1, help="frames the open-loop controller looks at")
     p.add_argument("--episodes", type=int, default=100)
     p.add_argument("--seed", type=int, default=0)
@@ -66,7 +72,7 @@ def cmd_robustness(args) -> int:
         return 0
     if args.episodes < 1:
         raise ValueError(f"--episodes must be at least 1, got {args.episodes}")
-    perturbations = robustness.parse_factors(args.factor)
+    perturbations = robustness.parse_factors(args.factor, args.push_at)
     names = args.controller or ["oracle"]
     if ("learned" in names or "open-loop" in names) and not args.checkpoint:
         raise ValueError(

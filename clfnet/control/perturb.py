@@ -242,7 +242,11 @@ class Perturbation:
 
     @property
     def label(self) -> str:
-        return NOMINAL if self.factor == NOMINAL else f"{self.factor}={self.severity:g}"
+        """``factor=severity`` (``push=5@0.3`` for a push at another time): a cell's folder name."""
+        if self.factor == NOMINAL:
+            return NOMINAL
+        when = f"@{self.push_at:g}" if self.push_at != Perturbation.push_at else ""
+        return f"{self.factor}={self.severity:g}{when}"
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
