@@ -41,14 +41,14 @@ def test_lockstep_workers_give_the_rows_of_one_process(tmp_path):
 
 
 def counted(controller: LearnedController) -> list[int]:
-    """The batch size of every network call ``controller``'s module makes, as it makes them."""
-    batches, forward = [], controller.module.forward
+    """The batch size of every call of ``controller``'s network, as it makes them."""
+    batches, forward = [], controller.module.model.forward
 
-    def forward_counted(images, joints, *rest):
-        batches.append(len(joints))
-        return forward(images, joints, *rest)
+    def forward_counted(images, descriptor, *rest):
+        batches.append(len(descriptor))
+        return forward(images, descriptor, *rest)
 
-    controller.module.forward = forward_counted
+    controller.module.model.forward = forward_counted
     return batches
 
 

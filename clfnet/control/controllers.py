@@ -26,6 +26,7 @@ import torch
 from clfnet.control.episode import Observation, Prediction
 from clfnet.data.augment import AugmentConfig, prepare_images
 from clfnet.data.config import DatasetConfig
+from clfnet.kinematics import joint_descriptor
 from clfnet.lit.checkpoints import weights_sha256
 from clfnet.lyapunov import cube_clf
 from clfnet.sim.scene import views_of
@@ -259,28 +260,28 @@ class LearnedController:
             )
             cubes, present = cubes.to(first.device), present.to(first.device)
         joints = torch.from_numpy(np.stack([np.asarray(obs.theta, dtype=np.float64) for obs in observations]))
-        out, pred = first.module(x, joints.to(first.device), cubes, present)
-        out = out[:, 0].double().cpu()
-        if pred is None:  # the thesis head: V and dV only
+        if first.head == "thesis":  # V and dV from the network (its row 0: theta itself)
+            out = first.module(x, joints.to(first.device), cubes, present)[0][:, 0].double().cpu()
             for i, lane in enumerate(lanes):
                 lane.prediction = Prediction(float(out[i, 0]), out[i, 1:].numpy())
             return [(lane.prediction.V, lane.prediction.dV) for lane in lanes]
         from clfnet.models.grasp import GraspPrediction, predicted_present
 
+        # The grasp head's network, then the exact cLf of its cubes at theta alone (the module's
+        # forward computes it at the 6 Siamese neighbours too, for the training loss).
         model = first.module.model
-        if first.fusion is None:
-            poses, mask = model.cube_poses(pred), predicted_present(pred.logit)
-            V, dV = out[:, 0], out[:, 1:]
-        else:  # the exact cLf of each lane's fused cubes, as the module computes it of this step's
+        descriptor = joint_descriptor(joints).float().to(first.device)
+        pred = model(x, descriptor, cubes, present)
+        if first.fusion is not None:  # each lane's fused cubes instead of this step's
             fused = [
                 lane.fusion(pred.xy[i].cpu(), pred.yaw_code[i].cpu(), pred.logit[i].cpu())
                 for i, lane in enumerate(lanes)
             ]
             xy, code, logit = (torch.stack(parts) for parts in zip(*fused, strict=True))
-            fused = GraspPrediction(logit, xy, code)
-            poses, mask = model.cube_poses(fused), predicted_present(fused.logit)
-            r = cube_clf(joints, poses, mask, **first.module.clf_scales)
-            V, dV = r.V, r.dV
+            pred = GraspPrediction(logit, xy, code)
+        poses, mask = model.cube_poses(pred).cpu(), predicted_present(pred.logit).cpu()
+        r = cube_clf(joints, poses, mask, **first.module.clf_scales)
+        V, dV = r.V, r.dV
         poses, mask = poses.cpu().numpy(), mask.cpu().numpy()
         for i, lane in enumerate(lanes):
             lane.prediction = Prediction(float(V[i]), dV[i].numpy(), poses[i], mask[i])
