@@ -4,7 +4,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: setup test test-fast lint demo data data-cpu data-learn train train-cpu evaluate overfit ui bench-labels bench-data bench-train bench-control bench-inference bench-render bench-loop sweep sweep-ui server compare learn-cpu
+.PHONY: setup test test-fast lint demo data data-cpu data-learn train train-cpu evaluate overfit ui bench-labels bench-data bench-train bench-control bench-inference bench-render bench-loop robustness sweep sweep-ui server compare learn-cpu
 
 # The default dataset: the thesis's size (140,000 training + 10,000 validation samples).
 SAMPLES ?= 150000
@@ -134,6 +134,20 @@ SEEDS ?= 3
 COMPARE_CONFIG ?= configs/learn-grasp.yaml
 compare: data-learn
 	$(PY) -m clfnet compare --config $(COMPARE_CONFIG) --seeds $(SEEDS) --episodes 100 --workers $(WORKERS)
+
+# The robustness suite (clfnet robustness, issue 35): the oracle, the stereo grasp head of
+# make learn-cpu (CHECKPOINT) and its open-loop variant, at nominal and under every factor at its
+# default severities (clfnet robustness --list), on the same ROBUSTNESS_EPISODES held-out scenes.
+# MONO_CHECKPOINT= adds a mono grasp head (one of make compare's). The default budget fits 2
+# cores in about 2 hours (docs/results.md); the full suite is ROBUSTNESS_EPISODES=100, about
+# 5 times longer. Rerun to resume: a finished cell is read back.
+ROBUSTNESS_EPISODES ?= 20
+MONO_CHECKPOINT ?=
+robustness: $(STAMP)
+	$(PY) -m clfnet robustness --controller oracle --controller learned --controller open-loop \
+		--checkpoint $(CHECKPOINT) $(if $(MONO_CHECKPOINT),--checkpoint $(MONO_CHECKPOINT)) \
+		--episodes $(ROBUSTNESS_EPISODES) --workers $(WORKERS) --lockstep 8 --runtime onnxruntime \
+		--out runs/robustness --quiet
 
 # An MLflow tracking server for several machines: runs in runs/server/mlflow.db (PostgreSQL when
 # CLFNET_DB_URL=postgresql://... is set), artifacts proxied into runs/server/artifacts. It prints

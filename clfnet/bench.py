@@ -478,21 +478,26 @@ def bench_render(repeats: int) -> None:
         print(f"| {name} | {ms:.1f} | {np.abs(image.astype(float) - reference).mean():.2f} |")
 
 
-#: The ways of running the closed loop ``bench_loop`` times: (name, lockstep, runtime, render
+#: The ways of running the closed loop ``bench_loop`` times: (name, lockstep K, runtime, render
 #: scale). The first, one episode at a time in eager PyTorch at full resolution, is the reference.
 LOOP_WAYS = (
     ("one at a time, eager (reference)", 1, "eager", 1),
-    ("lockstep K, eager", None, "eager", 1),
-    ("lockstep K, onnxruntime", None, "onnxruntime", 1),
-    ("lockstep K, onnxruntime, render scale 2", None, "onnxruntime", 2),
+    ("lockstep 4, eager", 4, "eager", 1),
+    ("lockstep 8, eager", 8, "eager", 1),
+    ("lockstep 8, onnxruntime", 8, "onnxruntime", 1),
+    ("lockstep 8, onnxruntime, render scale 2", 8, "onnxruntime", 2),
 )
 
 
-def bench_loop(checkpoint: str, episodes: int, workers: int, lockstep: int, out_dir: str) -> None:
-    """A learned controller's held-out evaluation (seed 0) run each way of :data:`LOOP_WAYS` on the
-    same scenes, in one run: wall time, reach and grasp, and episode by episode against the
-    reference: how many outcomes and step counts are equal, the largest difference of the final
-    position error, and the exact McNemar p of reach (the render scale changes the images)."""
+def bench_loop(
+    checkpoint: str, episodes: int, workers: int, out_dir: str, ways: list[int], root: str | None = None
+) -> None:
+    """A learned controller's held-out evaluation (seed 0) run the ways ``ways`` (indices of
+    :data:`LOOP_WAYS`, the reference 0 first) on the same scenes: wall time, reach and grasp, and
+    episode by episode against the reference: how many outcomes and step counts are equal, the
+    largest difference of the final position error, and the exact McNemar p of reach (the render
+    scale changes the images). Each way's wall time is kept in its folder (``wall_s.txt``): with
+    ``root`` (an earlier run's folder) a way finished there is read back with it, not run again."""
     import dataclasses
     import tempfile
     from pathlib import Path
@@ -502,11 +507,11 @@ def bench_loop(checkpoint: str, episodes: int, workers: int, lockstep: int, out_
     from clfnet.control.runner import Evaluation
     from clfnet.control.stats import paired
 
+    if ways[0] != 0:
+        raise ValueError("--ways starts with the reference, 0")
     Path(out_dir).mkdir(parents=True, exist_ok=True)
-    root = Path(tempfile.mkdtemp(prefix="bench-loop-", dir=out_dir))  # fresh: a resumed one is not timed
-    print(
-        f"loop: {checkpoint}, {episodes} held-out episodes of seed 0, {workers} workers, lockstep K={lockstep}"
-    )
+    root = Path(root or tempfile.mkdtemp(prefix="bench-loop-", dir=out_dir))
+    print(f"loop: {checkpoint}, {episodes} held-out episodes of seed 0, {workers} workers")
     print(f"(the evaluations are kept in {root})")
     print(
         "| way | wall s | x faster | reach | grasp | equal outcomes | equal steps "
@@ -514,10 +519,10 @@ def bench_loop(checkpoint: str, episodes: int, workers: int, lockstep: int, out_
     )
     print("|---|---|---|---|---|---|---|---|---|")
     reference = None
-    for name, k, runtime, scale in LOOP_WAYS:
+    for name, k, runtime, scale in (LOOP_WAYS[i] for i in ways):
         controller = LearnedController.from_spec(checkpoint, runtime=runtime)
         config = dataclasses.replace(EpisodeConfig(), render_scale=scale)
-        folder = root / "-".join(str(part) for part in (k or lockstep, runtime, scale))
+        folder = root / "-".join(str(part) for part in (k, runtime, scale))
         evaluation = Evaluation(
             controller.dataset,
             episodes,
@@ -526,11 +531,16 @@ def bench_loop(checkpoint: str, episodes: int, workers: int, lockstep: int, out_
             record=0,
             progress=False,
             workers=workers,
-            lockstep=k or lockstep,
+            lockstep=k,
         )
+        timed = folder / "wall_s.txt"
+        if folder.exists() and not timed.is_file():
+            raise ValueError(f"{folder} holds an untimed (interrupted) way: delete it or give another --root")
         t0 = time.perf_counter()
         result = evaluation.run(controller)
-        wall = time.perf_counter() - t0
+        if not timed.is_file():
+            timed.write_text(f"{time.perf_counter() - t0:.1f}\n")
+        wall = float(timed.read_text())
         reference = reference or (wall, result.rows)
         pairs = list(zip(reference[1], result.rows, strict=True))
         same = sum(a["outcome"] == b["outcome"] and a["grasped"] == b["grasped"] for a, b in pairs)
@@ -565,10 +575,14 @@ def main(argv=None) -> None:
     p.add_argument("--checkpoint", default="configs/learn-grasp.yaml", help="as clfnet evaluate's")
     p.add_argument("--episodes", type=int, default=100)
     p.add_argument("--workers", type=int, default=2)
-    p.add_argument("--lockstep", type=int, default=8, help="K of the lockstep ways")
+    p.add_argument("--dir", default="runs/bench-loop", help="where each run's evaluations are kept")
     p.add_argument(
-        "--dir", default="runs/bench-loop", help="the evaluations (rerun: read back, not timed again)"
+        "--ways",
+        type=lambda text: [int(i) for i in text.split(",")],
+        default=list(range(len(LOOP_WAYS))),
+        help="indices of clfnet.bench.LOOP_WAYS, 0 (the reference) first; default all",
     )
+    p.add_argument("--root", help="an earlier run's folder: its finished ways are read back")
     p = sub.add_parser("render")
     p.add_argument("--repeats", type=int, default=5)
     p = sub.add_parser("inference")
@@ -578,7 +592,7 @@ def main(argv=None) -> None:
     if args.what == "inference":
         bench_inference(tuple(args.batch or (1, 4, 8)), args.repeats)
     elif args.what == "loop":
-        bench_loop(args.checkpoint, args.episodes, args.workers, args.lockstep, args.dir)
+        bench_loop(args.checkpoint, args.episodes, args.workers, args.dir, args.ways, args.root)
     elif args.what == "render":
         bench_render(args.repeats)
     elif args.what == "labels":
