@@ -210,7 +210,7 @@ def _mean_std(values) -> str:
 
 def _columns() -> list[str]:
     """The per-variant metrics of the report: validation, closed loop, why the unreached failed, timing."""
-    from clfnet.control.episode import FAILURE_CLASSES
+    from clfnet.control.failures import FAILURE_CLASSES
 
     failures = [f"unreached_{c}" for c in FAILURE_CLASSES]  # why the unreached episodes failed, counted
     return [*VAL_METRICS, *LOOP_METRICS, *failures, "train_s", "inference_hz", "loop_hz"]

@@ -44,6 +44,7 @@ from typing import Protocol
 import numpy as np
 import torch
 
+from clfnet.control.failures import failed, failure_class
 from clfnet.control.lift import grasp_and_lift
 from clfnet.data.config import DatasetConfig
 from clfnet.lyapunov import ClfResult, cube_clf, grasp_frames, velocity_command
@@ -202,44 +203,6 @@ class EpisodeResult:
     def summary(self) -> dict:
         """Everything but the frames, JSON-ready."""
         return {f.name: getattr(self, f.name) for f in fields(self) if f.name != "frames"}
-
-
-FAILED = ("collision", "joint_limit", "cube_knocked")
-#: Why a reach failed, in the order they are tested (``failure_class``).
-FAILURE_CLASSES = ("approach", "wrong_cube", "estimate", "stopped_short")
-
-
-def failed(outcome: str) -> bool:
-    """Whether a reach phase that ended so is a failure (no grasp follows)."""
-    return outcome.split(":")[0] in FAILED
-
-
-def failure_class(
-    outcome: str, final_error_m: float | None, final_error_deg: float | None, config: EpisodeConfig
-) -> str | None:
-    """Why a reach phase that ended in ``outcome`` did not reach, from the true state:
-
-    - ``approach``: it ended in a failure on the way (a collision, a joint limit, a knocked cube);
-    - ``wrong_cube``: the model's last target was a cube that is not there;
-    - ``estimate``: the model's last estimate of its target cube was off by more than the reach
-      test (``reach_position`` m or ``reach_angle_deg``), so even a perfect servo could not pass;
-    - ``stopped_short``: the estimate was within the reach test (or there was none: the oracle)
-      and the servo converged or timed out away from the cube.
-
-    ``final_error_m`` and ``final_error_deg``: the model's target-cube error at the last control
-    step (infinite for an absent cube; None without a cube estimate). None when it reached.
-    """
-    if outcome == "reached":
-        return None
-    if failed(outcome):
-        return "approach"
-    if final_error_m is None:
-        return "stopped_short"
-    if math.isinf(final_error_m):
-        return "wrong_cube"
-    if final_error_m > config.reach_position or final_error_deg > config.reach_angle_deg:
-        return "estimate"
-    return "stopped_short"
 
 
 def shadow_metrics(theta, true: ClfResult, prediction: Prediction, cubes, present, scales: dict) -> dict:

@@ -342,7 +342,7 @@ class Disturbance:
             signs = rng.choice([-1.0, 1.0], size=len(CUBE_COLOURS))
             for k, (rgba, sign) in enumerate(zip(CUBE_COLOURS.values(), signs, strict=True)):
                 rgb = np.clip(np.asarray(rgba[:3]) * (1 + sign * s / 100), 0, 1)
-                scene.set_cube_colour(k, (*rgb, rgba[3]))
+                scene.client.changeVisualShape(scene.cubes[k], -1, rgbaColor=[*rgb.tolist(), rgba[3]])
             self.record["signs"] = signs.tolist()
         elif f in ("push", "slide"):
             self._direction = self._free_direction(scene)
@@ -371,7 +371,7 @@ class Disturbance:
                     break
             else:
                 continue  # no room left on this table
-            scene.add_distractor(shape, size, rgba, xy.tolist())
+            _add_distractor(scene, shape, size, rgba, xy.tolist())
             taken.append(xy)
             placed.append({"shape": shape, "rgba": [float(x) for x in rgba], "xy": xy.tolist()})
         return placed
@@ -446,3 +446,18 @@ class Disturbance:
         buffer = io.BytesIO()
         Image.fromarray(image).save(buffer, format="JPEG", quality=int(round(s)))
         return np.asarray(Image.open(buffer).convert("RGB"))
+
+
+def _add_distractor(scene, shape: str, size: float, rgba, position) -> int:
+    """A seen-only object (``box``, ``cylinder`` or ``sphere`` of ``size`` m, resting on the table
+    at ``position`` x, y): it is rendered but has no collision shape, so it changes what the
+    cameras see and nothing the physics does."""
+    c, half = scene.client, size / 2
+    if shape == "box":
+        visual = c.createVisualShape(c.GEOM_BOX, halfExtents=[half] * 3, rgbaColor=list(rgba))
+    elif shape == "cylinder":
+        visual = c.createVisualShape(c.GEOM_CYLINDER, radius=half, length=size, rgbaColor=list(rgba))
+    else:
+        visual = c.createVisualShape(c.GEOM_SPHERE, radius=half, rgbaColor=list(rgba))
+    z = scene.config.scene.table_top_z + half
+    return c.createMultiBody(baseMass=0, baseVisualShapeIndex=visual, basePosition=[*position, z])

@@ -9,7 +9,8 @@ import math
 
 import numpy as np
 
-from clfnet.control.episode import FAILURE_CLASSES, EpisodeConfig, failure_class
+from clfnet.control.episode import EpisodeConfig
+from clfnet.control.failures import FAILURE_CLASSES, failure_class
 
 
 def wilson(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:

@@ -188,9 +188,7 @@ class Scene:
             cam.fov_deg, cam.width / cam.height, cam.near, cam.far
         )
         self.light_direction = self.config.render.light_direction
-        # More of TinyRenderer's light (lightColor, lightAmbientCoeff, ...), only where a perturbed
-        # lab sets it: left empty, pybullet's defaults (white; ambient 0.6, diffuse 0.35, specular 0.05).
-        self.light: dict = {}
+        self.light: dict = {}  # more of the light (lightColor, ...) where a perturbed lab sets it
 
     # --- building -------------------------------------------------------------------------
     def _build_room(self, s) -> None:
@@ -384,15 +382,13 @@ class Scene:
     # --- cameras ------------------------------------------------------------------------------
     def render(self, camera: str) -> tuple[np.ndarray, np.ndarray]:
         """RGB image ``(H, W, 3) uint8`` and the segmentation mask ``(H, W) int32`` (body ids)."""
-        rgba, seg = self._camera_image(camera, segmentation=True)
-        cam = self.config.camera
+        (rgba, seg), cam = self._camera_image(camera, segmentation=True), self.config.camera
         return _rgb(rgba, cam), np.asarray(seg, dtype=np.int32).reshape(cam.height, cam.width)
 
     def image(self, camera: str, scale: int = 1) -> np.ndarray:
-        """The RGB image of :meth:`render` alone (the same pixels), without the segmentation mask's
-        cost: what the closed loop renders. ``scale`` > 1 renders ``1/scale`` of the resolution in
-        each direction (the same view, ``scale**2`` times fewer pixels to shade) and repeats each
-        pixel ``scale`` times across and down: the camera's size, not the same image."""
+        """The RGB image of :meth:`render` alone (the same pixels, not the mask's cost): the loop's.
+        ``scale`` > 1 renders ``1/scale`` of the resolution (``scale**2`` times fewer pixels) and
+        repeats each pixel ``scale`` times across and down: the camera's size, not the same image."""
         cam = self.config.camera
         if cam.width % scale or cam.height % scale:
             raise ValueError(f"render scale {scale} does not divide the {cam.width}x{cam.height} cameras")
@@ -430,8 +426,7 @@ class Scene:
 
     # --- a lab that differs from its config (clfnet.control.perturb) -----------------------------
     def move_camera(self, camera: str, T: np.ndarray) -> None:
-        """Render ``camera`` from the world-from-camera pose ``T`` (4 x 4) from now on: the camera
-        moved, while whatever was calibrated from the config (a network's geometry) stays."""
+        """Render ``camera`` from pose ``T`` (4 x 4) from now on; what was calibrated from the config stays."""
         self._cameras[camera] = np.asarray(T, dtype=float)
         self._view[camera] = self._view_matrix(self._cameras[camera])
 
@@ -442,26 +437,8 @@ class Scene:
             fov_deg, cam.width / cam.height, cam.near, cam.far
         )
 
-    def set_cube_colour(self, cube: int, rgba) -> None:
-        self.client.changeVisualShape(self.cubes[cube], -1, rgbaColor=[float(x) for x in rgba])
-
-    def add_distractor(self, shape: str, size: float, rgba, position) -> int:
-        """A seen-only object (``box``, ``cylinder`` or ``sphere`` of ``size`` m, resting on the table
-        at ``position`` x, y): it is rendered but has no collision shape, so it changes what the
-        cameras see and nothing the physics does."""
-        c, half = self.client, size / 2
-        if shape == "box":
-            visual = c.createVisualShape(c.GEOM_BOX, halfExtents=[half] * 3, rgbaColor=list(rgba))
-        elif shape == "cylinder":
-            visual = c.createVisualShape(c.GEOM_CYLINDER, radius=half, length=size, rgbaColor=list(rgba))
-        else:
-            visual = c.createVisualShape(c.GEOM_SPHERE, radius=half, rgbaColor=list(rgba))
-        z = self.config.scene.table_top_z + half
-        return c.createMultiBody(baseMass=0, baseVisualShapeIndex=visual, basePosition=[*position, z])
-
     def camera_pose(self, camera: str) -> np.ndarray:
-        """The world-from-camera pose (4 x 4) ``camera`` renders from."""
-        return self._cameras[camera].copy()
+        return self._cameras[camera].copy()  # world-from-camera (4 x 4), as it renders
 
     def project(self, camera: str, points) -> np.ndarray:
         """Pixel coordinates ``(n, 2)`` (u right, v down) of world points ``(n, 3)``; NaN behind the camera."""
