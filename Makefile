@@ -138,10 +138,11 @@ compare: data-learn
 # The robustness suite (clfnet robustness, issue 35): the oracle, the stereo grasp head of
 # make learn-cpu (CHECKPOINT) and its open-loop variant, at nominal and under every factor at its
 # default severities (clfnet robustness --list), on the same ROBUSTNESS_EPISODES held-out scenes.
-# MONO_CHECKPOINT= adds a mono grasp head (one of make compare's). The default budget fits 2
-# cores in about 2 hours (docs/results.md); the full suite is ROBUSTNESS_EPISODES=100, about
-# 5 times longer. Rerun to resume: a finished cell is read back.
-ROBUSTNESS_EPISODES ?= 20
+# MONO_CHECKPOINT= adds a mono grasp head (one of make compare's). The default budget, 10 scenes
+# of 56 worlds, fits 2 cores in about 2 hours (a learned episode costs about 18 s per worker here:
+# a screen, with intervals of +-30 points); the full suite is ROBUSTNESS_EPISODES=100 (about 17 h
+# on 2 cores, 2 h with WORKERS=16). Rerun to resume: a finished cell is read back.
+ROBUSTNESS_EPISODES ?= 10
 MONO_CHECKPOINT ?=
 robustness: $(STAMP)
 	$(PY) -m clfnet robustness --controller oracle --controller learned --controller open-loop \

@@ -34,9 +34,11 @@ COLUMNS = (
     "failure",
     "position_error_m",
 )
-#: Seconds one episode takes per worker before any is measured (``make bench-loop``, this CPU):
-#: the time estimate printed before a suite starts; the oracle renders nothing.
-PRIOR_SECONDS = {"oracle": 0.6, "learned": 8.0}
+#: Seconds one episode takes per worker, for the estimate printed before a suite starts: a learned
+#: controller in lockstep 8 with ONNX Runtime on 2 AMD EPYC cores (``make bench-loop``: 904 s for
+#: 100 episodes on 2 workers); the oracle (and the open-loop controller after its first look)
+#: render nothing.
+PRIOR_SECONDS = {"oracle": 1.5, "learned": 18.0}
 
 
 def parse_factors(specs: list[str] | None, push_at: float = Perturbation.push_at) -> list[Perturbation]:
@@ -292,7 +294,7 @@ class Suite:
         """The line printed before the suite starts: how many episodes are left and how long they take."""
         left = self.remaining()
         seconds = sum(
-            n * PRIOR_SECONDS["oracle" if c.checkpoint is None else "learned"] / self.workers
+            n * PRIOR_SECONDS["learned" if c.views else "oracle"] / self.workers  # it renders or not
             for c, n in zip(self.controllers, left.values(), strict=True)
         )
         cells = len(self.controllers) * len(self.perturbations)
