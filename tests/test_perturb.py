@@ -53,6 +53,10 @@ def staged(perturbation, index=0):
     return scene, scenario, disturbance
 
 
+def rig_centre(poses):
+    return (poses["left"][:3, 3] + poses["right"][:3, 3]) / 2
+
+
 def angle_deg(R):
     return math.degrees(math.acos(np.clip((np.trace(R) - 1) / 2, -1, 1)))
 
@@ -60,7 +64,6 @@ def angle_deg(R):
 def test_the_rendered_cameras_move_and_nothing_else():
     with Scene(DATASET.sim) as nominal:
         before = {name: nominal.camera_pose(name) for name in ("left", "right")}
-        image = nominal.image("left")
     for factor, severity in (("camera_pose", 1.0), ("camera_shift", 10.0), ("camera_one", 2.0)):
         scene, scenario, disturbance = staged(Perturbation(factor, severity))
         with scene:
@@ -69,8 +72,7 @@ def test_the_rendered_cameras_move_and_nothing_else():
             if factor == "camera_pose":
                 for name in after:
                     assert angle_deg(after[name][:3, :3] @ before[name][:3, :3].T) == pytest.approx(1.0)
-                centre = lambda poses: (poses["left"][:3, 3] + poses["right"][:3, 3]) / 2  # noqa: E731
-                np.testing.assert_allclose(centre(after), centre(before), atol=1e-12)
+                np.testing.assert_allclose(rig_centre(after), rig_centre(before), atol=1e-12)
             if factor == "camera_shift":
                 for name in after:
                     assert np.linalg.norm(after[name][:3, 3] - before[name][:3, 3]) == pytest.approx(0.010)
@@ -82,7 +84,6 @@ def test_the_rendered_cameras_move_and_nothing_else():
             assert len(disturbance.record["axis"]) == 3
             # The world's physics and the config's calibration are untouched.
             assert scene.config == DATASET.sim and scene.config.camera == DATASET.sim.camera
-    del image
 
 
 def test_table_height_and_cube_size_change_the_world_they_draw_in():
