@@ -15,6 +15,7 @@ from pathlib import Path
 
 from clfnet.control.episode import episode, run_episode
 from clfnet.control.lockstep import lockstep_rows
+from clfnet.control.perturb import NOMINAL
 from clfnet.control.report import write_gif
 from clfnet.control.scenes import draw_scenario
 from clfnet.sim.scene import Scene
@@ -24,15 +25,14 @@ class Episodes:
     """The episodes of an evaluation: episode ``index`` run alone (``__call__``) or started as a
     generator for a lockstep worker (``start``), and its row (a GIF written if recorded)."""
 
-    def __init__(self, controller, dataset, seed, scenes, config, out: Path, record: int, perturbation=None):
+    def __init__(self, controller, dataset, seed, scenes, config, out: Path, record: int, perturbation):
         self.controller, self.dataset, self.seed, self.scenes = controller, dataset, seed, scenes
         self.config, self.out, self.record = config, out, record
-        self.perturbation = perturbation  # None or nominal: the lab as its config says
+        self.perturbation = perturbation  # a clfnet.control.perturb.Perturbation (nominal: the config's lab)
 
     def world(self) -> Scene:
         """A fresh pybullet world for one episode: the perturbation's lab, if any."""
-        p = self.perturbation
-        return Scene(self.dataset.sim if p is None else p.world(self.dataset.sim))
+        return Scene(self.perturbation.world(self.dataset.sim))
 
     def __call__(self, index: int) -> dict:
         with self.world() as scene:
@@ -53,7 +53,7 @@ class Episodes:
     def _scenario(self, index: int, scene: Scene):
         scenario = draw_scenario(self.seed, index, self.scenes, scene, self.dataset, self.config)
         p = self.perturbation
-        return scenario, None if p is None or p.factor == "nominal" else p.disturbance(self.seed, index)
+        return scenario, None if p.factor == NOMINAL else p.disturbance(self.seed, index)
 
     def row(self, result) -> dict:
         if result.frames:
