@@ -25,6 +25,7 @@ CHECKPOINT_KEYS_ADDED = (
     ("trunk_size", None, "before 2026-12-14 (8540792)"),
     ("yaw_clf_gradient", False, "before 2026-12-14 (d488490)"),
     ("refine", False, "before refined keypoints, 2026-12-16 (60815bb)"),
+    ("tool_keypoint", False, "before the tool keypoint, 2026-12-17"),
 )
 #: Hyperparameters checkpoints stored that the module no longer takes: (key, why).
 CHECKPOINT_KEYS_REMOVED = (
@@ -69,7 +70,7 @@ def state_dict(state: dict) -> dict:
 #: (section, key, value) of the training-config keys added after run names were first hashed, with
 #: the value every run had before (2026-12-16, 17133bf: model.refine): a config at that value hashes
 #: as it did then, whatever the default is now, so that a run trained before is found again.
-RUN_NAME_KEYS_ADDED = (("model", "refine", False),)
+RUN_NAME_KEYS_ADDED = (("model", "refine", False), ("model", "tool_keypoint", False))
 
 
 def run_name_dict(config: dict) -> dict:

@@ -63,7 +63,7 @@ def validation_errors(config, checkpoint: str, batches: int | None = None):
 
     from clfnet.data.datamodule import ClfDataModule
     from clfnet.lit.checkpoints import load_module
-    from clfnet.models.grasp import cube_position_errors
+    from clfnet.models.grasp_loss import cube_position_errors
 
     module = load_module(checkpoint).eval()
     if module.hparams.head != "grasp":

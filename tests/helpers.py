@@ -96,10 +96,12 @@ def store_arrays(path):
 
 
 def assert_same_store(a, b):
+    import zarr
+
     from clfnet.data import store as store_mod
 
     arrays_a, arrays_b = store_arrays(a), store_arrays(b)
-    assert arrays_a.keys() == arrays_b.keys() == store_mod.SCHEMA.keys()
+    assert arrays_a.keys() == arrays_b.keys() == set(store_mod.arrays_in(zarr.open_group(a, mode="r")))
     for name in arrays_a:
         np.testing.assert_array_equal(arrays_a[name], arrays_b[name], err_msg=name)
 

@@ -192,6 +192,10 @@ def snapshot(path):
             ["generate", "--out", "{tmp}/x.zarr", "--samples", "4", "--config", "{tmp}/typo.yaml"],
             "unknown key",
         ),
+        (
+            ["generate", "--out", "{tmp}/x.zarr", "--samples", "4", "--config", "{tmp}/empty.yaml"],
+            "randomize.table_mm range 10..-10 is empty",
+        ),
         (["generate", "--out", "/nonexistent/x.zarr", "--samples", "4"], "does not exist"),
         (["show", "{tmp}/plain", "--index", "0", "--out", "{tmp}/a.png"], "not a zarr v3 dataset"),
     ],
@@ -200,6 +204,7 @@ def test_bad_input_fails_with_one_clear_message(args, message, tmp_path):
     (tmp_path / "camera.yaml").write_text("sim: {camera: {height_above_floor: 0.7, distance: 0.6}}\n")
     (tmp_path / "reach.yaml").write_text("sim: {scene: {workspace_x: [-1.0, -0.9]}}\n")
     (tmp_path / "typo.yaml").write_text("sampling: {sigmaa: 0.1}\n")
+    (tmp_path / "empty.yaml").write_text("randomize: {table_mm: [10, -10]}\n")
     (tmp_path / "plain").mkdir()
     args = [a.replace("{tmp}", str(tmp_path)) for a in args]
     result = run_cli(*args, timeout=60)

@@ -24,7 +24,8 @@ from clfnet.control.episode import EpisodeConfig, run_episode
 from clfnet.lit.loss import clf_loss
 from clfnet.lyapunov import cube_clf
 from clfnet.models.encoder import SpatialSoftmax
-from clfnet.models.grasp import GraspGeometry, siamese_clf, yaw_code, yaw_from_code, yaw_of
+from clfnet.models.grasp import GraspGeometry, yaw_code, yaw_from_code, yaw_of
+from clfnet.models.grasp_loss import siamese_clf
 from clfnet.sim.scene import Scene
 
 
@@ -301,7 +302,8 @@ def test_glimpses_are_cut_at_the_true_cubes_in_training_and_train_the_yaw_only(g
     """In training a present cube's glimpses sit at its true image position (jittered by about a
     pixel); an absent cube's, and every glimpse in evaluation, at the keypoints. The yaw term's
     gradient reaches the glimpse networks and neither the keypoints nor the MLP."""
-    from clfnet.models.grasp import GLIMPSE_JITTER_PIXELS, pose_loss
+    from clfnet.models.grasp import GLIMPSE_JITTER_PIXELS
+    from clfnet.models.grasp_loss import pose_loss
 
     model = grasp_regressor(pool="spatial_softmax")
     seen = []
@@ -341,7 +343,8 @@ def test_a_grasp_head_with_no_pose_term_is_refused(tiny_store, tmp_path):
 def test_the_ray_term_asks_for_ray_points_a_keypoint_can_give():
     """table_points limits ray points softly (RAY_BOX tanh): the ray term's target is limited the
     same way, so a keypoint exactly on a far cube costs nothing (the raw target cost 3.5% extra)."""
-    from clfnet.models.grasp import RAY_BOX, GraspPrediction, pose_loss
+    from clfnet.models.grasp import RAY_BOX, GraspPrediction
+    from clfnet.models.grasp_loss import pose_loss
     from clfnet.sim.scene import SimConfig
 
     g = GraspGeometry.from_sim(SimConfig())

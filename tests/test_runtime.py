@@ -11,7 +11,8 @@ from clfnet.control.controllers import FusionConfig, LearnedController
 from clfnet.control.episode import EpisodeConfig, Observation
 from clfnet.control.runner import Evaluation
 
-HEADS = {"grasp": {}, "thesis": {"head": "thesis", "refine": False}}
+#: The grasp head with a tool keypoint runs recalibrated (its tool and placing points come out of ONNX too).
+HEADS = {"grasp": {}, "grasp-tool": {"tool_keypoint": True}, "thesis": {"head": "thesis", "refine": False}}
 
 
 def observations(n, seed=0):
@@ -40,6 +41,8 @@ def test_onnx_runtime_gives_eager_pytorchs_answers(head):
     module = tiny_module(model=HEADS[head])
     eager = LearnedController(module, DATASET)
     ort = LearnedController(module, DATASET, runtime="onnxruntime")
+    if head == "grasp-tool":
+        eager, ort = eager.recalibrated(), ort.recalibrated()
     assert ort.weights_sha256 == eager.weights_sha256  # the same weights, whatever runs them
     assert type(module.model).__name__ != "OnnxRuntimeNetwork"  # the caller's module is left alone
     obs = observations(4)
@@ -48,7 +51,7 @@ def test_onnx_runtime_gives_eager_pytorchs_answers(head):
     got = LearnedController.answer(lanes, obs)
     for (V, dV), (V_ref, dV_ref) in zip(got, want, strict=True):
         assert relative(V, V_ref) < 1e-4 and relative(dV, dV_ref) < 1e-4
-    if head == "grasp":
+    if head != "thesis":
         eager_lanes = eager.lanes(4)
         LearnedController.answer(eager_lanes, obs)
         for a, b in zip(lanes, eager_lanes, strict=True):

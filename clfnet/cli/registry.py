@@ -40,3 +40,14 @@ def _train_config(args):
     if getattr(args, "fresh", False):
         config.run.fresh = True
     return config
+
+
+def _calibration_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--calibration",
+        action="append",
+        choices=("config", "tool"),
+        help="the learned grasp head's cameras: as the scene config says (config, the default) or "
+        "corrected over each episode from where it sees the tool (tool: a head trained with "
+        "model.tool_keypoint); repeat to drive both on the same scenes",
+    )

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from clfnet.cli.registry import _tracking_uri_option, command
+from clfnet.cli.registry import _calibration_option, _tracking_uri_option, command
 from clfnet.config import parse_overrides
 
 
@@ -35,6 +35,7 @@ def robustness_arguments(p: argparse.ArgumentParser) -> None:
         default=0.5,
         help="a push comes when the tool has covered this fraction of its starting distance to the target",
     )
+    _calibration_option(p)
     p.add_argument("--open-loop-frames", type=int, default=1, help="frames the open-loop controller looks at")
     p.add_argument("--episodes", type=int, default=100)
     p.add_argument("--seed", type=int, default=0)
@@ -79,7 +80,15 @@ def cmd_robustness(args) -> int:
             "--controller learned/open-loop needs --checkpoint PATH (or 'latest', a config, models:/...)"
         )
     learned = (
-        plan.learned_controllers(args.checkpoint, [None], args.tracking_uri, "cpu", None, args.runtime)
+        plan.learned_controllers(
+            args.checkpoint,
+            [None],
+            args.tracking_uri,
+            "cpu",
+            None,
+            args.runtime,
+            list(dict.fromkeys(args.calibration or ["config"])),
+        )
         if args.checkpoint
         else []
     )

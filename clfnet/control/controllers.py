@@ -24,9 +24,10 @@ import numpy as np
 import torch
 
 from clfnet.control.episode import Observation, Prediction
+from clfnet.control.recalibrate import Recalibration
 from clfnet.data.augment import AugmentConfig, prepare_images
 from clfnet.data.config import DatasetConfig
-from clfnet.kinematics import joint_descriptor
+from clfnet.kinematics import joint_descriptor, tcp_pose
 from clfnet.lit.checkpoints import weights_sha256
 from clfnet.lyapunov import cube_clf
 from clfnet.sim.scene import views_of
@@ -168,6 +169,7 @@ class LearnedController:
             self.module.model = OnnxRuntimeNetwork(module.model, self.head, views, self.augment.size)
         self.prediction: Prediction | None = None
         self.fusion: CubeFusion | None = None
+        self.recalibration: Recalibration | None = None
 
     def fused(self, config: FusionConfig | None) -> LearnedController:
         """This controller with its cube estimates fused over each episode (``config``), or
@@ -184,9 +186,25 @@ class LearnedController:
             other.name = f"{self.name}-fused"
         return other
 
+    def recalibrated(self) -> LearnedController:
+        """This controller correcting each camera's calibration from the tool it sees, over each
+        episode (:mod:`clfnet.control.recalibrate`); the weights are shared. Only a grasp head
+        trained with ``model.tool_keypoint`` finds the tool."""
+        if not self.module.hparams.get("tool_keypoint"):
+            raise ValueError(
+                f"--calibration tool needs a grasp head trained with model.tool_keypoint=true "
+                f"(configs/learn-grasp-tool.yaml); {self.name} has no tool keypoint"
+            )
+        other = copy.copy(self)
+        other.recalibration = Recalibration(len(self.views))
+        other.name = f"{self.name}-recalibrated"
+        return other
+
     def reset(self) -> None:
         if self.fusion is not None:
             self.fusion.reset()
+        if self.recalibration is not None:
+            self.recalibration.reset()
 
     @classmethod
     def load(
@@ -234,6 +252,8 @@ class LearnedController:
             lane.prediction = None
             if self.fusion is not None:
                 lane.fusion = CubeFusion(self.fusion.config, tuple(self.fusion.scale.tolist()))
+            if self.recalibration is not None:
+                lane.recalibration = Recalibration(self.recalibration.views)
         return lanes
 
     def __call__(self, obs: Observation) -> tuple[float, np.ndarray]:
@@ -272,6 +292,10 @@ class LearnedController:
         model = first.module.model
         descriptor = joint_descriptor(joints).float().to(first.device)
         pred = model(x, descriptor, cubes, present)
+        if first.recalibration is not None:  # each lane's cameras as its episode has corrected them
+            omega, inside = model.tool_rotations(pred.tool.cpu(), tcp_pose(joints)[:, :3, 3])
+            rotations = torch.stack([lane.recalibration(omega[i], inside[i]) for i, lane in enumerate(lanes)])
+            pred = model.recast(pred, rotations.to(pred.xy.device))
         if first.fusion is not None:  # each lane's fused cubes instead of this step's
             fused = [
                 lane.fusion(pred.xy[i].cpu(), pred.yaw_code[i].cpu(), pred.logit[i].cpu())

@@ -32,6 +32,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from clfnet.sim import lab
 from clfnet.sim.scene import CUBE_COLOURS, SimConfig
 
 
@@ -268,18 +269,6 @@ class Perturbation:
         return Disturbance(self, self.rng(seed, index))
 
 
-def _rotation(axis: np.ndarray, degrees: float) -> np.ndarray:
-    """Rodrigues: the rotation by ``degrees`` about the unit ``axis``."""
-    a = math.radians(degrees)
-    K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-    return np.eye(3) + math.sin(a) * K + (1 - math.cos(a)) * K @ K
-
-
-def _unit(rng: np.random.Generator, dims: int = 3) -> np.ndarray:
-    v = rng.normal(size=dims)
-    return v / np.linalg.norm(v)
-
-
 class Disturbance:
     """What a perturbation does in one episode: ``stage`` changes the drawn scene before the first
     step (cameras, focal length, light, shades), ``move`` moves the target cube at each step
@@ -297,23 +286,14 @@ class Disturbance:
         """Called once the scenario is set, with the target cube (smallest true V at the start)."""
         f, s, rng = self.p.factor, self.p.severity, self.rng
         self.target, self.present, self.period = target, present, config.control_period
-        if f in ("camera_pose", "camera_shift"):
-            poses = {name: scene.camera_pose(name) for name in ("left", "right")}
-            centre = (poses["left"][:3, 3] + poses["right"][:3, 3]) / 2
-            axis = _unit(rng)
-            for name, T in poses.items():
-                if f == "camera_pose":
-                    R = _rotation(axis, s)
-                    T[:3, :3], T[:3, 3] = R @ T[:3, :3], centre + R @ (T[:3, 3] - centre)
-                else:
-                    T[:3, 3] += s / 1000 * axis
-                scene.move_camera(name, T)
-            self.record["axis"] = axis.tolist()
-        elif f == "camera_one":
-            axis = _unit(rng)
-            T = scene.camera_pose("right")
-            T[:3, :3] = _rotation(axis, s) @ T[:3, :3]
-            scene.move_camera("right", T)
+        if f in ("camera_pose", "camera_shift", "camera_one"):
+            axis = lab.unit(rng)
+            if f == "camera_pose":
+                lab.turn_rig(scene, axis, s)
+            elif f == "camera_shift":
+                lab.shift_rig(scene, s / 1000 * axis)
+            else:
+                lab.turn_camera(scene, "right", axis, s)
             self.record["axis"] = axis.tolist()
         elif f == "focal":
             sign = float(rng.choice([-1.0, 1.0]))
@@ -322,27 +302,21 @@ class Disturbance:
             scene.set_fov(math.degrees(2 * half))
             self.record["sign"] = sign
         elif f == "lighting":
-            light = np.asarray(scene.light_direction, dtype=float)
-            axis = np.cross(light, _unit(rng))
-            axis /= np.linalg.norm(axis)
-            scene.light_direction = tuple((_rotation(axis, s) @ light).tolist())
+            lab.turn_light(scene, lab.unit(rng), s)
             self.record["light_direction"] = list(scene.light_direction)
         elif f == "light_intensity":
             sign = float(rng.choice([-1.0, 1.0]))
-            scale = 1 + sign * s / 100
-            scene.light = {**scene.light, "lightAmbientCoeff": 0.6 * scale, "lightDiffuseCoeff": 0.35 * scale}
+            lab.scale_light(scene, 1 + sign * s / 100)
             self.record["sign"] = sign
         elif f == "light_colour":
             colour = np.clip(1 + rng.uniform(-s / 100, s / 100, size=3), 0, None)
-            scene.light = {**scene.light, "lightColor": colour.tolist()}
+            lab.colour_light(scene, colour)
             self.record["light_colour"] = colour.tolist()
         elif f == "distractors":
             self.record["distractors"] = self._distractors(scene, int(s))
         elif f == "cube_shade":
             signs = rng.choice([-1.0, 1.0], size=len(CUBE_COLOURS))
-            for k, (rgba, sign) in enumerate(zip(CUBE_COLOURS.values(), signs, strict=True)):
-                rgb = np.clip(np.asarray(rgba[:3]) * (1 + sign * s / 100), 0, 1)
-                scene.client.changeVisualShape(scene.cubes[k], -1, rgbaColor=[*rgb.tolist(), rgba[3]])
+            lab.shade_cubes(scene, 1 + signs * s / 100)
             self.record["signs"] = signs.tolist()
         elif f in ("push", "slide"):
             self._direction = self._free_direction(scene)
@@ -371,7 +345,7 @@ class Disturbance:
                     break
             else:
                 continue  # no room left on this table
-            _add_distractor(scene, shape, size, rgba, xy.tolist())
+            lab.add_distractor(scene, shape, size, rgba, xy.tolist(), ws.table_top_z)
             taken.append(xy)
             placed.append({"shape": shape, "rgba": [float(x) for x in rgba], "xy": xy.tolist()})
         return placed
@@ -383,7 +357,7 @@ class Disturbance:
         reach = self.p.severity / 100 if self.p.factor == "push" else 0.05
         start = cubes[self.target, :2]
         for _ in range(100):
-            d = _unit(self.rng, 2)
+            d = lab.unit(self.rng, 2)
             end = start + reach * d
             inside = (
                 ws.workspace_x[0] + CLEARANCE <= end[0] <= ws.workspace_x[1] - CLEARANCE
@@ -446,18 +420,3 @@ class Disturbance:
         buffer = io.BytesIO()
         Image.fromarray(image).save(buffer, format="JPEG", quality=int(round(s)))
         return np.asarray(Image.open(buffer).convert("RGB"))
-
-
-def _add_distractor(scene, shape: str, size: float, rgba, position) -> int:
-    """A seen-only object (``box``, ``cylinder`` or ``sphere`` of ``size`` m, resting on the table
-    at ``position`` x, y): it is rendered but has no collision shape, so it changes what the
-    cameras see and nothing the physics does."""
-    c, half = scene.client, size / 2
-    if shape == "box":
-        visual = c.createVisualShape(c.GEOM_BOX, halfExtents=[half] * 3, rgbaColor=list(rgba))
-    elif shape == "cylinder":
-        visual = c.createVisualShape(c.GEOM_CYLINDER, radius=half, length=size, rgbaColor=list(rgba))
-    else:
-        visual = c.createVisualShape(c.GEOM_SPHERE, radius=half, rgbaColor=list(rgba))
-    z = scene.config.scene.table_top_z + half
-    return c.createMultiBody(baseMass=0, baseVisualShapeIndex=visual, basePosition=[*position, z])

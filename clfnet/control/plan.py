@@ -11,6 +11,9 @@ from clfnet.control.controllers import FusionConfig, LearnedController, OracleCo
 from clfnet.control.episode import Controller
 from clfnet.data.config import DatasetConfig
 
+#: Where a learned controller's cameras are: as the scene config says, or corrected from the tool.
+CALIBRATIONS = ("config", "tool")
+
 
 def learned_controllers(
     specs: list[str],
@@ -19,11 +22,23 @@ def learned_controllers(
     device: str,
     mode: str | None,
     runtime: str = "eager",
+    calibrations: list[str] = ("config",),
 ) -> list[LearnedController]:
-    """Each checkpoint (a path, ``latest``, a training config or ``models:/...``) once per fusion,
-    its network run by ``runtime``."""
+    """Each checkpoint (a path, ``latest``, a training config or ``models:/...``) once per fusion
+    and per calibration (``config``: the scene config's cameras; ``tool``: corrected over each
+    episode from the tool the cameras see), its network run by ``runtime``."""
     models = [LearnedController.from_spec(s, tracking_uri, device, mode, runtime) for s in specs]
-    return [model.fused(f) for model in models for f in fusions]
+    out = []
+    for model in models:
+        for f in fusions:
+            for calibration in calibrations:
+                if calibration not in CALIBRATIONS:
+                    raise ValueError(
+                        f"--calibration must be one of {', '.join(CALIBRATIONS)}, got {calibration!r}"
+                    )
+                fused = model.fused(f)
+                out.append(fused.recalibrated() if calibration == "tool" else fused)
+    return out
 
 
 def evaluation_scene(learned: list[LearnedController], dataset_store: str | None) -> DatasetConfig:

@@ -13,6 +13,7 @@ import math
 from dataclasses import dataclass, field
 
 from clfnet.config import build
+from clfnet.data.randomize import RandomizeConfig
 from clfnet.kinematics import UR5_HOME
 from clfnet.lyapunov import DEFAULT_APPROACH_SCALE, DEFAULT_POSITION_SCALE
 from clfnet.sim.scene import CameraConfig, RenderConfig, SceneConfig, SimConfig
@@ -60,6 +61,7 @@ class DatasetConfig:
     approach_scale: float = DEFAULT_APPROACH_SCALE  # lambda_a: along the tool axis (clfnet.lyapunov)
     dtheta: float = 0.05  # step of the stored ``descriptors`` (rad); training's own step is loss.dtheta
     block_size: int = 0  # samples per shard and per unit of work; 0 picks one from the resolution
+    randomize: RandomizeConfig = field(default_factory=RandomizeConfig)  # off unless a range is given
 
     def check(self) -> None:
         if not isinstance(self.samples, int) or self.samples <= 0:
@@ -72,6 +74,7 @@ class DatasetConfig:
             raise ValueError("position_scale, approach_scale and dtheta must be positive")
         self.sim.check()
         self.sampling.check()
+        self.randomize.check()
 
     @property
     def clf_scales(self) -> dict[str, float]:
@@ -95,7 +98,12 @@ class DatasetConfig:
         return block
 
     def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
+        """The config as plain values; ``randomize`` only where a factor is on, so that a plain
+        dataset's dict (and fingerprint) is what it was before randomisation existed."""
+        out = dataclasses.asdict(self)
+        if not self.randomize.on:
+            del out["randomize"]
+        return out
 
     def fingerprint(self) -> str:
         """SHA-256 of the canonical JSON of the config: equal configs give equal datasets."""

@@ -27,6 +27,7 @@ import torch
 
 from clfnet.data import store as store_mod
 from clfnet.data.config import DatasetConfig
+from clfnet.data.randomize import Randomizer
 from clfnet.data.sampling import check_reachable, draw_sample
 from clfnet.kinematics import siamese_descriptors
 from clfnet.locks import exclusive
@@ -110,7 +111,7 @@ def write_block(group, buffer: BlockBuffer, config: DatasetConfig, timing: Timin
     t1 = time.perf_counter()
     sl = slice(buffer.start, buffer.start + len(buffer))
     with store_mod.writing():
-        for name in store_mod.SCHEMA:
+        for name in store_mod.arrays_in(group):
             if name != "done":
                 group[name][sl] = data[name]
         group["done"][sl] = True  # last: a sample marked done is complete
@@ -132,6 +133,45 @@ class _Stop:
         signal.signal(signal.SIGTERM, handler)
 
 
+def make_sample(
+    index: int, scene, config: DatasetConfig, randomizer: Randomizer | None, timing: Timing
+) -> dict:
+    """Sample ``index``: drawn (in its randomised lab, with ``randomizer``), rendered and its
+    visibility measured, as the arrays of one row of the store (the labels come per block)."""
+    t0 = time.perf_counter()
+    table_top_z, draws = None, None
+    if randomizer is not None:
+        draws = config.randomize.draw(config.seed, index, config.sim.render.light_direction)
+        table_top_z = randomizer.table_top(scene, draws)
+    draw = draw_sample(config.seed, index, scene, config.sampling, table_top_z)
+    if randomizer is not None:
+        randomizer.stage(scene, draws, draw.cubes, draw.present, index)
+    t1 = time.perf_counter()
+    (left, seg_left), (right, seg_right) = scene.render("left"), scene.render("right")
+    t2 = time.perf_counter()
+    visibility = scene.visibility({"left": seg_left, "right": seg_right}, draw.cubes, draw.present)
+    images = {"left": left, "right": right}
+    extra = {}
+    if randomizer is not None:
+        images, extra = randomizer.images(images, draws, index), {"randomization": draws}
+    timing.sample += t1 - t0
+    timing.render += t2 - t1
+    timing.visibility += time.perf_counter() - t2
+    timing.samples += 1
+    return dict(
+        **images,
+        joints=draw.joints,
+        cubes=draw.cubes,
+        present=draw.present,
+        visibility=visibility,
+        anchor=np.int8(draw.anchor),
+        attempts=np.int32(draw.attempts),
+        rejected_ik=np.int32(draw.rejected_ik),
+        rejected_collision=np.int32(draw.rejected_collision),
+        **extra,
+    )
+
+
 def generate_blocks(path: str, blocks: list[int], config: DatasetConfig, progress=None, scene=None) -> Timing:
     """Fill ``blocks`` of the store at ``path`` (skipping samples already done). Returns timings."""
     from clfnet.sim.scene import Scene
@@ -140,6 +180,7 @@ def generate_blocks(path: str, blocks: list[int], config: DatasetConfig, progres
     done = group["done"]
     own_scene = scene is None
     scene = scene or Scene(config.sim)
+    randomizer = Randomizer(config.randomize, config.seed) if config.randomize.on else None
     timing = Timing()
     began = time.perf_counter()
     try:
@@ -154,30 +195,7 @@ def generate_blocks(path: str, blocks: list[int], config: DatasetConfig, progres
             for index in range(first, stop):
                 if _Stop.requested:
                     break
-                t0 = time.perf_counter()
-                draw = draw_sample(config.seed, index, scene, config.sampling)
-                t1 = time.perf_counter()
-                left, seg_left = scene.render("left")
-                right, seg_right = scene.render("right")
-                t2 = time.perf_counter()
-                segmentation = {"left": seg_left, "right": seg_right}
-                visibility = scene.visibility(segmentation, draw.cubes, draw.present)
-                timing.sample += t1 - t0
-                timing.render += t2 - t1
-                timing.visibility += time.perf_counter() - t2
-                timing.samples += 1
-                buffer.add(
-                    left=left,
-                    right=right,
-                    joints=draw.joints,
-                    cubes=draw.cubes,
-                    present=draw.present,
-                    visibility=visibility,
-                    anchor=np.int8(draw.anchor),
-                    attempts=np.int32(draw.attempts),
-                    rejected_ik=np.int32(draw.rejected_ik),
-                    rejected_collision=np.int32(draw.rejected_collision),
-                )
+                buffer.add(**make_sample(index, scene, config, randomizer, timing))
                 if progress is not None:
                     with progress.get_lock():
                         progress.value += 1

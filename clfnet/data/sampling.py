@@ -37,8 +37,12 @@ def sample_rng(seed: int, index: int) -> np.random.Generator:
     return np.random.default_rng([seed, index])
 
 
-def draw_cubes(rng: np.random.Generator, scene, sampling) -> tuple[np.ndarray, np.ndarray]:
-    """Cube poses ``(3, 7)`` and presence ``(3,)``: each present with p_present, at least one, no overlap."""
+def draw_cubes(
+    rng: np.random.Generator, scene, sampling, table_top_z: float | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Cube poses ``(3, 7)`` and presence ``(3,)``: each present with p_present, at least one, no
+    overlap, resting on the table top at ``table_top_z`` (default: the scene config's)."""
+    table_top_z = scene.table_top_z if table_top_z is None else table_top_z
     while True:
         present = rng.random(NUM_CUBES) < sampling.p_present
         if present.any():
@@ -62,7 +66,7 @@ def draw_cubes(rng: np.random.Generator, scene, sampling) -> tuple[np.ndarray, n
         yaw = rng.uniform(-math.pi, math.pi)
         cubes[k] = [
             *xy,
-            scene.table_top_z + scene.cube_size / 2,
+            table_top_z + scene.cube_size / 2,
             0.0,
             0.0,
             math.sin(yaw / 2),
@@ -92,12 +96,13 @@ def draw_tool_pose(rng: np.random.Generator, centre: np.ndarray, sampling) -> np
 CANDIDATES_PER_ROUND = 4
 
 
-def draw_sample(seed: int, index: int, scene: Scene, sampling) -> Draw:
-    """Draw sample ``index`` of the dataset with ``seed``; leaves ``scene`` in that state."""
+def draw_sample(seed: int, index: int, scene: Scene, sampling, table_top_z: float | None = None) -> Draw:
+    """Draw sample ``index`` of the dataset with ``seed``; leaves ``scene`` in that state.
+    ``table_top_z``: where the table's top is (a randomised sample's; default the config's)."""
     rng = sample_rng(seed, index)
     attempts = rejected_ik = rejected_collision = 0
     while True:
-        cubes, present = draw_cubes(rng, scene.config.scene, sampling)
+        cubes, present = draw_cubes(rng, scene.config.scene, sampling, table_top_z)
         scene.set_cubes(cubes, present)
         tried = 0
         while tried < sampling.max_attempts:

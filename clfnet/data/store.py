@@ -25,6 +25,7 @@ import clfnet
 from clfnet import migrations
 from clfnet.config import differences, flatten, relative_to_cwd
 from clfnet.data.config import DatasetConfig
+from clfnet.data.randomize import COLUMNS
 from clfnet.sim.scene import camera_poses
 
 SCHEMA_VERSION = 2  # 2: labels with the approach-axis scale (config.approach_scale)
@@ -78,14 +79,36 @@ SCHEMA: dict[str, Field] = {
     "done": Field("bool", "", "sample written and complete", ""),
 }
 IMAGE_FIELDS = ("left", "right")
+#: Arrays only some stores have: ``randomization`` where ``config.randomize`` is on.
+OPTIONAL: dict[str, Field] = {
+    "randomization": Field(
+        "float64",
+        str(len(COLUMNS)),
+        "the sample's domain-randomisation draws, columns in attrs['columns'] (clfnet.data.randomize)",
+        "deg, mm, 1",
+        "world",
+    ),
+}
+
+
+def fields_of(config: DatasetConfig) -> dict[str, Field]:
+    """The arrays a store of ``config`` has: the schema's, and the optional ones it uses."""
+    return {**SCHEMA, **({"randomization": OPTIONAL["randomization"]} if config.randomize.on else {})}
+
+
+def arrays_in(group: zarr.Group) -> list[str]:
+    """The names of the arrays this store has (the schema's, then its optional ones)."""
+    return [*SCHEMA, *(name for name in OPTIONAL if name in group)]
 
 
 def _create_arrays(group: zarr.Group, config: DatasetConfig) -> None:
     n, block = config.samples, config.block
     flat_keys = {"name": "v2", "separator": "."}
-    for name, f in SCHEMA.items():
+    for name, f in fields_of(config).items():
         per = f.per_sample(config)
         attrs = {"meaning": f.meaning, "units": f.units, "frame": f.frame}
+        if name == "randomization":
+            attrs["columns"] = list(COLUMNS)
         if name in IMAGE_FIELDS:
             group.create_array(
                 name,
@@ -133,7 +156,10 @@ def create(path: str | os.PathLike, config: DatasetConfig) -> zarr.Group:
             "clfnet_version": clfnet.__version__,
             "created": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
             "camera": camera_attrs(config),
-            "fields": {k: {"dtype": f.dtype, "shape": f.shape, "units": f.units} for k, f in SCHEMA.items()},
+            "fields": {
+                k: {"dtype": f.dtype, "shape": f.shape, "units": f.units}
+                for k, f in fields_of(config).items()
+            },
             "every_chunk_written": True,  # see writing(): a missing chunk file is a lost one
         }
     )
@@ -236,7 +262,7 @@ def verify(group: zarr.Group, path: str | os.PathLike, full: bool = False, block
     ]
     damage = []
     every = group.attrs.get("every_chunk_written", False)
-    for name in SCHEMA:
+    for name in arrays_in(group):
         if name in migrations.MAY_BE_FILL and not every:  # a store from before every chunk was written
             continue
         array = group[name]

@@ -23,7 +23,8 @@ import torch
 from clfnet.kinematics import joint_descriptor, siamese_descriptors, tcp_pose
 from clfnet.lit.loss import clf_loss
 from clfnet.models.config import ModelConfig
-from clfnet.models.grasp import GraspGeometry, GraspRegressor, pose_loss, siamese_clf
+from clfnet.models.grasp import GraspGeometry, GraspRegressor
+from clfnet.models.grasp_loss import pose_loss, siamese_clf, tool_loss
 from clfnet.models.regressor import ClfRegressor
 
 #: The grasp head's extra metrics, per epoch and per validation sample.
@@ -49,6 +50,22 @@ class NonFiniteLoss(RuntimeError):
     pass
 
 
+def _pose_metrics(config: ModelConfig, perception: str) -> tuple[str, ...]:
+    """The grasp head's per-sample pose metrics (none for the thesis head): with keypoints, their
+    errors, and those of the refined points and the tool's where the head has them."""
+    if config.head != "grasp":
+        return ()
+    if config.pool != "spatial_softmax" or perception != "images":
+        return POSE_METRICS
+    refined = ("refined_error_px",) if config.refine else ()
+    return (
+        *POSE_METRICS,
+        "keypoint_error_px",
+        *refined,
+        *(("tool_error_px",) if config.tool_keypoint else ()),
+    )
+
+
 class ClfLitModule(pl.LightningModule):
     """Every argument is required: the defaults live in the config dataclasses, and a module is
     built from a config by :meth:`from_config` or from a checkpoint's stored hyperparameters by
@@ -65,6 +82,7 @@ class ClfLitModule(pl.LightningModule):
         pool: str,
         trunk_size: int | None,
         refine: bool,
+        tool_keypoint: bool,
         init: str,
         weights_path: str | None,
         alpha: float,
@@ -99,16 +117,20 @@ class ClfLitModule(pl.LightningModule):
         scene = DatasetConfig.from_dict(dataset) if dataset else DatasetConfig(samples=1)
         self.clf_scales = scene.clf_scales
         config = ModelConfig(
-            head=head, pool=pool, trunk_size=trunk_size, refine=refine, init=init, weights_path=weights_path
+            head=head,
+            pool=pool,
+            trunk_size=trunk_size,
+            refine=refine,
+            tool_keypoint=tool_keypoint,
+            init=init,
+            weights_path=weights_path,
         )  # checked by the network it builds (Perceiving._perceive)
         if head == "thesis":
             self.model = ClfRegressor(config, mode, perception, channels_last)
         else:
             self.geometry = GraspGeometry.from_sim(scene.sim)
             self.model = GraspRegressor(config, mode, perception, channels_last, self.geometry)
-        self.pose_metrics = POSE_METRICS if head == "grasp" else ()
-        if head == "grasp" and pool == "spatial_softmax" and perception == "images":
-            self.pose_metrics += ("keypoint_error_px",) + (("refined_error_px",) if refine else ())
+        self.pose_metrics = _pose_metrics(config, perception)
         self.metric_names = EPOCH_METRICS + self.pose_metrics
 
     @classmethod
@@ -142,7 +164,8 @@ class ClfLitModule(pl.LightningModule):
             return self.model(images, rows, cubes, present), None
         from clfnet.models.grasp import predicted_present
 
-        pred = self.model(images, joint_descriptor(joints.double()).float(), cubes, present)
+        tool = tcp_pose(joints.double())[:, :3, 3] if self.hparams.tool_keypoint and self.training else None
+        pred = self.model(images, joint_descriptor(joints.double()).float(), cubes, present, tool=tool)
         if mask is None:
             mask = predicted_present(pred.logit)
         poses = self.model.cube_poses(pred, yaw_gradient=self.hparams.yaw_clf_gradient)
@@ -165,7 +188,12 @@ class ClfLitModule(pl.LightningModule):
         if grasp:
             pose = pose_loss(pred, batch["cubes"], batch["present"], self.geometry)
             terms.update(pose)
-            terms["loss"] = terms["loss"] + h.pose_weight * pose["pose"]
+            if pred.tool is not None:  # where the calibrated cameras see the tool (forward kinematics)
+                tcp = tcp_pose(batch["joints"].double())[:, :3, 3]
+                true = self.model.image_points(tcp[:, None])[:, :, 0]
+                terms.update(tool_loss(pred, true, batch["images"].shape[-1]))
+                terms["pose"] = terms["pose"] + terms["pose_tool"]
+            terms["loss"] = terms["loss"] + h.pose_weight * terms["pose"]
             if pred.keypoints is not None:
                 terms.update(
                     self._keypoint_errors(pred, batch["cubes"], batch["present"], batch["images"].shape[-1])

@@ -21,6 +21,10 @@ class ModelConfig:
     )
     trunk_size: int | None = None  # grasp head: the ResNet sees the input downsampled to this side
     refine: bool = True  # grasp head with keypoints: each glimpse's soft-argmax moves its keypoint
+    # grasp head with keypoints: each view's 4th keypoint (refined by a glimpse of its own) is
+    # trained onto where the calibrated camera sees the tool (forward kinematics), so that the loop
+    # can correct a camera's calibration from the arm it sees (issue 35; LearnedController.recalibrated)
+    tool_keypoint: bool = False
     init: str = "auto"  # imagenet | none | auto (ImageNet weights where they are on disk, else random)
     weights_path: str | None = None
 
@@ -34,6 +38,13 @@ class ModelConfig:
             raise ValueError(
                 "model.trunk_size and model.refine are for the grasp head's glimpses; the thesis head has "
                 "none (set model.refine=false: the default is the grasp head's)"
+            )
+        if self.tool_keypoint and not (
+            self.head == "grasp" and perception == "images" and self.pool == "spatial_softmax"
+        ):
+            raise ValueError(
+                "model.tool_keypoint is a keypoint of the grasp head: it needs model.head grasp, "
+                "model.pool spatial_softmax and images"
             )
         if self.refine and not (perception == "images" and self.pool == "spatial_softmax"):
             raise ValueError(

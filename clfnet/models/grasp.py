@@ -48,7 +48,6 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from clfnet.lyapunov import cube_clf
 from clfnet.models.config import ModelConfig
 from clfnet.models.encoder import SpatialSoftmax
 from clfnet.models.regressor import Perceiving
@@ -68,8 +67,9 @@ GLIMPSE_JITTER_PIXELS = 1.5
 #: ``refine``: the glimpse's own soft-argmax (SpatialSoftmax over a full-resolution score map of
 #: the patch) moves each keypoint to where in its glimpse the cube's centre is.
 LOCATOR_CHANNELS = 16
-#: Length (m) in whose units the pose term measures position errors: the cube's edge.
-POSE_POSITION_UNIT = 0.05
+#: A view's tool point counts in the loss only where the calibrated camera sees the tool inside
+#: this much of the image's half-extent (near the border the soft-argmax cannot reach it).
+TOOL_INSIDE = 0.95
 
 
 #: The most a keypoint's ray may rise (its z direction component): rays above the horizon are
@@ -125,7 +125,7 @@ class GraspPrediction(NamedTuple):
     with keypoints also ``rays (B, V, 3, 2)``: each view's ray point alone, before the views are
     averaged and corrected (normalised like ``xy``), and the ``keypoints (B, V, 3, 2)`` in the
     input's [-1, 1]; with ``refine`` also the ``refined`` points and their ``refined_rays``, which
-    then place ``xy``."""
+    then place ``xy``; with ``tool_keypoint`` also each view's tool point (:func:`tool_loss`)."""
 
     logit: torch.Tensor
     xy: torch.Tensor
@@ -134,6 +134,8 @@ class GraspPrediction(NamedTuple):
     keypoints: torch.Tensor | None = None
     refined: torch.Tensor | None = None
     refined_rays: torch.Tensor | None = None
+    tool_keypoints: torch.Tensor | None = None  # with ``tool_keypoint``: (B, V, 2), as ``keypoints``
+    tool: torch.Tensor | None = None  # ... and refined by the tool's glimpse
 
 
 def yaw_of(quaternions: torch.Tensor) -> torch.Tensor:
@@ -172,6 +174,7 @@ class GraspRegressor(Perceiving):
         self.geometry = geometry
         self.rays = perception == "images" and pool == "spatial_softmax"
         self.refine = refine
+        self.tool_keypoint = config.tool_keypoint
         # With keypoints the yaw is the glimpses' alone: the MLP gives presence and a position correction.
         self.outputs = 3 if self.rays else OUTPUTS_PER_CUBE
         self.head = nn.Sequential(
@@ -186,6 +189,8 @@ class GraspRegressor(Perceiving):
             nn.init.zeros_(self.head[-1].bias)
         if self.rays:
             self._build_glimpses(refine)
+            if self.tool_keypoint:  # the tool's own locator: its glimpse looks nothing like a cube's
+                self.tool_locator = _locator(1)
             self._register_cameras(geometry)
             with torch.no_grad():  # the MLP's position outputs start as a zero correction of the rays
                 rows = self.head[-1].weight.view(NUM_CUBES, self.outputs, -1)
@@ -216,16 +221,7 @@ class GraspRegressor(Perceiving):
             nn.Linear(GLIMPSE_HIDDEN, 3),
         )
         if refine:
-            self.locator = nn.Sequential(
-                nn.Conv2d(3, LOCATOR_CHANNELS, 3, padding=1),
-                nn.ReLU(),
-                nn.Conv2d(LOCATOR_CHANNELS, LOCATOR_CHANNELS, 3, padding=1),
-                nn.ReLU(),
-                SpatialSoftmax(LOCATOR_CHANNELS, NUM_CUBES),
-            )
-            # Uniform scores at the start: the expectation is the patch's centre, no move.
-            nn.init.zeros_(self.locator[-1].scores.weight)
-            nn.init.zeros_(self.locator[-1].scores.bias)
+            self.locator = _locator(NUM_CUBES)
 
     def _register_cameras(self, g: GraspGeometry) -> None:
         """The views' cameras as buffers, in float64: exact geometry, kept out of any autocast or
@@ -238,21 +234,55 @@ class GraspRegressor(Perceiving):
         self.register_buffer("intrinsics_inverse", inverse)
         self.register_buffer("intrinsics", torch.linalg.inv(inverse), persistent=False)  # derived
 
-    def table_points(self, keypoints: torch.Tensor) -> torch.Tensor:
-        """Keypoints ``(B, V, n, 2)`` in [-1, 1] of the network input -> where their camera rays
-        meet the plane of resting cube centroids: world ``(B, V, n, 2)`` x, y in normalised workspace units."""
+    def ray_directions(self, keypoints: torch.Tensor) -> torch.Tensor:
+        """Keypoints ``(B, V, n, 2)`` in [-1, 1] of the network input -> the world directions
+        ``(B, V, n, 3)`` of their rays from the calibrated cameras (float64, not unit length)."""
         g = self.geometry
         width, height = g.image_size
         u = (keypoints[..., 0].double() + 1) / 2 * width
         v = (keypoints[..., 1].double() + 1) / 2 * (height + 2 * g.pad_rows) - g.pad_rows
         pixel = torch.stack([u, v, torch.ones_like(u)], -1)
-        R, c = self.camera_rotations, self.camera_centres
-        direction = torch.einsum("vij,jk,bvnk->bvni", R, self.intrinsics_inverse, pixel)
+        return torch.einsum("vij,jk,bvnk->bvni", self.camera_rotations, self.intrinsics_inverse, pixel)
+
+    def table_points(self, keypoints: torch.Tensor, rotations: torch.Tensor | None = None) -> torch.Tensor:
+        """Keypoints ``(B, V, n, 2)`` in [-1, 1] of the network input -> where their camera rays
+        meet the plane of resting cube centroids: world ``(B, V, n, 2)`` x, y in normalised workspace
+        units. ``rotations (B, V, 3, 3)``: each view's rays turned by this first (a corrected
+        calibration, :meth:`recast`)."""
+        g = self.geometry
+        c = self.camera_centres
+        direction = self.ray_directions(keypoints)
+        if rotations is not None:
+            direction = torch.einsum("bvij,bvnj->bvni", rotations.double(), direction)
         descent = direction[..., 2].clamp(max=-MIN_RAY_DESCENT)
         t = (g.cube_z - c[None, :, None, 2]) / descent
         x = (c[None, :, None, 0] + t * direction[..., 0] - g.centre_x) / g.half_x
         y = (c[None, :, None, 1] + t * direction[..., 1] - g.centre_y) / g.half_y
         return RAY_BOX * torch.tanh(torch.stack([x, y], -1) / RAY_BOX)
+
+    def recast(self, pred: GraspPrediction, rotations: torch.Tensor) -> GraspPrediction:
+        """``pred`` with its table positions cast again along each view's rays turned by
+        ``rotations (B, V, 3, 3)``: the views' ray points are replaced, the MLP's correction kept."""
+        placed = pred.refined if pred.refined is not None else pred.keypoints
+        shift = self.table_points(placed, rotations).mean(1) - self.table_points(placed).mean(1)
+        return pred._replace(xy=(pred.xy.double() + shift).to(pred.xy.dtype))
+
+    def tool_rotations(self, tool: torch.Tensor, tcp: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per view, the rotation (a rotation vector, rad, world frame) that takes the ray of the
+        tool the camera sees (``tool (B, V, 2)``, the refined tool keypoints) to the ray towards
+        where forward kinematics puts it (``tcp (B, 3)``, world): ``(B, V, 3)``, and whether the
+        calibrated camera sees the tool inside the image ``(B, V)`` (elsewhere the keypoint is not
+        trained and the rotation means nothing)."""
+        seen = self.ray_directions(tool[:, :, None])[:, :, 0]
+        expected = tcp.double()[:, None] - self.camera_centres[None]
+        a = seen / seen.norm(dim=-1, keepdim=True)
+        b = expected / expected.norm(dim=-1, keepdim=True)
+        cross = torch.linalg.cross(a, b)
+        sine = cross.norm(dim=-1, keepdim=True)
+        angle = torch.atan2(sine, (a * b).sum(-1, keepdim=True))
+        omega = cross / sine.clamp(min=1e-12) * angle
+        inside = (self.image_points(tcp[:, None]).abs() < TOOL_INSIDE).all(-1)[:, :, 0]
+        return omega, inside
 
     def image_points(self, points: torch.Tensor) -> torch.Tensor:
         """World points ``(B, n, 3)`` -> where each camera sees them: ``(B, V, n, 2)`` in the
@@ -283,7 +313,11 @@ class GraspRegressor(Perceiving):
         absent = torch.tensor([-STATE_LOGIT, 0.0, 0.0, 1.0, 0.0], dtype=out.dtype, device=out.device)
         return torch.where(present[..., None], out, absent).flatten(1)
 
-    def forward(self, images, descriptor: torch.Tensor, cubes=None, present=None) -> GraspPrediction:
+    def forward(
+        self, images, descriptor: torch.Tensor, cubes=None, present=None, tool=None
+    ) -> GraspPrediction:
+        """``tool (B, 3)``: the tool point (world), in training with ``tool_keypoint`` (its glimpse is
+        then cut around where the calibrated cameras see it, as the cubes' are)."""
         feats = self.features(images, cubes, present)
         out = self.head(torch.cat([feats, descriptor.to(feats.dtype)], -1))
         if self.perception == "true_state":  # in float64, so that untrained it is the oracle to 1e-12
@@ -318,9 +352,21 @@ class GraspRegressor(Perceiving):
         # The views' ray points, averaged, plus the MLP's correction; in float32 at least (a bf16
         # sum would round the position to about 1 mm).
         xy = xy.float() + placed.mean(1).float()
-        return GraspPrediction(
+        pred = GraspPrediction(
             logit + local[..., 0], xy, local[..., 1:], rays, keypoints, refined, refined_rays
         )
+        if not self.tool_keypoint:
+            return pred
+        tool_keypoints = self.encoder.keypoints_of(feats, NUM_CUBES + 1)[:, :, NUM_CUBES]  # (B, V, 2)
+        centre = tool_keypoints.detach()
+        if self.training and tool is not None:  # teacher forcing, as for the cubes
+            true = self.image_points(tool[:, None]).to(centre.dtype)[:, :, 0]
+            centre = true + torch.randn_like(true) * (2 * GLIMPSE_JITTER_PIXELS / images.shape[-1])
+        patches = self.patches(images, centre[:, :, None])  # (B, V, 1, 3, P, P)
+        b, v = patches.shape[:2]
+        located = self.tool_locator(patches.flatten(0, 2).float()).reshape(b, v, 3)[..., :2]
+        refined_tool = centre + located * (GLIMPSE_PIXELS / images.shape[-1])
+        return pred._replace(tool_keypoints=tool_keypoints, tool=refined_tool)
 
     def patches(self, images: torch.Tensor, centres: torch.Tensor) -> torch.Tensor:
         """Per view and cube, the ``GLIMPSE_PIXELS``-wide patch of the full-size input around its
@@ -367,105 +413,24 @@ class GraspRegressor(Perceiving):
         return torch.stack([x, y, zero + g.cube_z, zero, zero, torch.sin(half_yaw), torch.cos(half_yaw)], -1)
 
 
+def _locator(points: int) -> nn.Sequential:
+    """A score map of a glimpse at full resolution -> the soft-argmax of each of ``points``
+    channels, ``(N, 3 points)``: x, y in the patch's [-1, 1] and a peak."""
+    locator = nn.Sequential(
+        nn.Conv2d(3, LOCATOR_CHANNELS, 3, padding=1),
+        nn.ReLU(),
+        nn.Conv2d(LOCATOR_CHANNELS, LOCATOR_CHANNELS, 3, padding=1),
+        nn.ReLU(),
+        SpatialSoftmax(LOCATOR_CHANNELS, points),
+    )
+    # Uniform scores at the start: the expectation is the patch's centre, no move.
+    nn.init.zeros_(locator[-1].scores.weight)
+    nn.init.zeros_(locator[-1].scores.bias)
+    return locator
+
+
 def predicted_present(logit: torch.Tensor) -> torch.Tensor:
     """The loop's mask ``(B, 3)``: logit > 0, or the most likely cube where none is."""
     mask = logit > 0
     best = torch.nn.functional.one_hot(logit.argmax(-1), logit.shape[-1]).bool()
     return mask | (best & ~mask.any(-1, keepdim=True))  # logic, not a bool where: ONNX Runtime has none
-
-
-def siamese_clf(
-    joints: torch.Tensor,
-    cubes: torch.Tensor,
-    present: torch.Tensor,
-    dtheta: float,
-    *,
-    position_scale: float,
-    approach_scale: float,
-) -> torch.Tensor:
-    """The exact cLf of predicted cubes at the 7 Siamese rows: ``(B, 7, 7)`` as the thesis head's output.
-
-    joints ``(B, 6)`` rad, cubes ``(B, 3, 7)``, present ``(B, 3)`` bool; the scales are the dataset's
-    (``DatasetConfig.clf_scales``). Row 0 at theta, row i at
-    ``theta + dtheta e_i``; column 0 is V, columns 1..6 dV/dtheta. Float64, outside autocast.
-    """
-    device_type = joints.device.type
-    with torch.autocast(device_type, enabled=False):
-        theta = joints.double()[:, None, :] + dtheta * torch.cat(
-            [
-                torch.zeros(1, 6, dtype=torch.float64, device=joints.device),
-                torch.eye(6, dtype=torch.float64, device=joints.device),
-            ]
-        )
-        r = cube_clf(
-            theta,
-            cubes.double()[:, None],
-            present[:, None],
-            position_scale=position_scale,
-            approach_scale=approach_scale,
-        )
-        return torch.cat([r.V[..., None], r.dV], -1)
-
-
-def cube_position_errors(pred: GraspPrediction, cubes: torch.Tensor, geometry: GraspGeometry) -> torch.Tensor:
-    """Each cube's predicted table position's distance (m) to its true one: ``(B, 3)``."""
-    g = geometry
-    xy_true = torch.stack(
-        [(cubes[..., 0] - g.centre_x) / g.half_x, (cubes[..., 1] - g.centre_y) / g.half_y], -1
-    )
-    scale = torch.tensor([g.half_x, g.half_y], device=cubes.device, dtype=torch.float32)
-    return ((pred.xy.float() - xy_true.float()) * scale).norm(dim=-1)
-
-
-def pose_loss(pred: GraspPrediction, cubes: torch.Tensor, present: torch.Tensor, geometry: GraspGeometry):
-    """Per-sample direct pose term ``(B,)`` and its parts, against the store's ``cubes`` and ``present``.
-
-    position: mean over present cubes of ``|xy error|^2`` in units of POSE_POSITION_UNIT (m);
-    rays (with keypoints): the same for every view's ray point alone, averaged over the views, so
-    that each keypoint sits on its cube's centre and the glimpse around it is centred (left to
-    the MLP's correction, the red and green keypoints sat 5 px off and the yaw was not learned);
-    refined (with ``refine``): the same for the refined points;
-    yaw: mean over present cubes of the squared error of the yaw code; presence: mean BCE over
-    the three cubes. Also the per-sample metrics ``position_error_m`` (mean over present cubes)
-    and ``yaw_error_deg`` (modulo 90 degrees).
-    """
-    g = geometry
-    xy_true = torch.stack(
-        [(cubes[..., 0] - g.centre_x) / g.half_x, (cubes[..., 1] - g.centre_y) / g.half_y], -1
-    )
-    scale = torch.tensor([g.half_x, g.half_y], device=cubes.device, dtype=torch.float32)
-    error_m = cube_position_errors(pred, cubes, geometry)  # (B, 3)
-    yaw_true = yaw_of(cubes[..., 3:]).float()
-    code_true = yaw_code(yaw_true)
-    weight = present.float()
-    count = weight.sum(-1).clamp(min=1)
-    position = ((error_m / POSE_POSITION_UNIT) ** 2 * weight).sum(-1) / count
-    rays, refined = torch.zeros_like(position), torch.zeros_like(position)
-    if pred.rays is not None:
-        # Against the target as table_points limits it: a far cube's raw target would ask the
-        # keypoint to sit further out than any ray point can (3.5% at the workspace edge).
-        ray_true = RAY_BOX * torch.tanh(xy_true[:, None].float() / RAY_BOX)
-
-        def ray_term(points):  # mean over views of the present cubes' squared error, in cube edges
-            error_m = ((points.float() - ray_true) * scale).norm(dim=-1)  # (B, V, 3)
-            return ((error_m / POSE_POSITION_UNIT) ** 2 * weight[:, None]).sum(-1).mean(-1) / count
-
-        rays = ray_term(pred.rays)
-        if pred.refined_rays is not None:  # the same for the refined points
-            refined = ray_term(pred.refined_rays)
-    yaw = (((pred.yaw_code.float() - code_true) ** 2).sum(-1) * weight).sum(-1) / count
-    presence = nn.functional.binary_cross_entropy_with_logits(
-        pred.logit.float(), weight, reduction="none"
-    ).mean(-1)
-    yaw_error = yaw_error_deg(yaw_from_code(pred.yaw_code.float()), yaw_true)
-    return {
-        "pose": position + rays + refined + yaw + presence,
-        "pose_position": position,
-        "pose_rays": rays,
-        "pose_refined": refined,
-        "pose_yaw": yaw,
-        "pose_presence": presence,
-        "position_error_m": (error_m * weight).sum(-1) / count,
-        "yaw_error_deg": (yaw_error * weight).sum(-1) / count,
-        "presence_accuracy": ((pred.logit > 0) == present).float().mean(-1),
-    }

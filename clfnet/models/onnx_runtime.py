@@ -1,7 +1,8 @@
 """A controller's network run by ONNX Runtime on the CPU, called as the PyTorch network is.
 
 The network alone is exported (prepared images and the joint descriptor in; the grasp head's
-presence logit, table position and yaw code, or the thesis head's V and dV rows, out), with the
+presence logit, table position and yaw code, with a tool keypoint also the points that placed the
+table positions and the tool points, or the thesis head's V and dV rows, out), with the
 batch size free; the exact cLf of the predicted cubes stays in PyTorch in float64, because ONNX
 Runtime's CPU provider has no float64 ``Atan`` (the yaw decode). At batch 1 on 2 cores it runs
 the stereo grasp head's network in about half the time of eager PyTorch (``make bench-inference``),
@@ -35,7 +36,11 @@ class _RawOutputs(torch.nn.Module):
         out = self.net(images, descriptor)
         if self.head == "thesis":
             return (out.float(),)
-        return out.logit.float(), out.xy.float(), out.yaw_code.float()
+        raw = (out.logit.float(), out.xy.float(), out.yaw_code.float())
+        if out.tool is None:
+            return raw
+        placed = out.refined if out.refined is not None else out.keypoints  # what recast turns
+        return (*raw, placed.float(), out.tool.float())
 
 
 class OnnxRuntimeNetwork(torch.nn.Module):
@@ -83,6 +88,12 @@ class OnnxRuntimeNetwork(torch.nn.Module):
     def cube_poses(self, pred, **kwargs):
         return self.net.cube_poses(pred, **kwargs)
 
+    def recast(self, pred, rotations):
+        return self.net.recast(pred, rotations)
+
+    def tool_rotations(self, tool, tcp):
+        return self.net.tool_rotations(tool, tcp)
+
     def session(self):
         threads = torch.get_num_threads()
         if self._session is None or self._session_threads != threads:
@@ -105,4 +116,8 @@ class OnnxRuntimeNetwork(torch.nn.Module):
         outs = [torch.from_numpy(np.asarray(o)) for o in session.run(None, feed)]
         if self.head == "thesis":
             return outs[0]
-        return GraspPrediction(*outs)
+        pred = GraspPrediction(*outs[:3])
+        if len(outs) == 3:
+            return pred
+        placed = {"refined" if self.net.refine else "keypoints": outs[3]}
+        return pred._replace(tool=outs[4], **placed)

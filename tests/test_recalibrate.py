@@ -1,0 +1,169 @@
+"""The tool keypoint and the loop's calibration corrected from it (issue 35, section 2)."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from helpers import DATASET, grasp_regressor, random_cubes, tiny_module
+
+from clfnet.control.controllers import LearnedController
+from clfnet.control.recalibrate import Recalibration, rotation_matrices
+from clfnet.data.augment import pad_rows
+from clfnet.kinematics import tcp_pose
+from clfnet.models.grasp_loss import tool_loss
+from clfnet.sim.lab import rotation as _rotation
+from clfnet.sim.scene import SimConfig, camera_poses
+
+
+def input_points(points: np.ndarray, T: np.ndarray, sim: SimConfig) -> np.ndarray:
+    """World points ``(..., 3)`` seen by a camera at pose ``T`` -> the network input's [-1, 1]."""
+    cam = sim.camera
+    local = (points - T[:3, 3]) @ T[:3, :3]
+    uv = (local @ cam.intrinsics().T)[..., :2] / local[..., 2:]
+    pad = pad_rows(cam.height)
+    return np.stack([uv[..., 0] / cam.width * 2 - 1, (uv[..., 1] + pad) / (cam.height + 2 * pad) * 2 - 1], -1)
+
+
+def test_rotation_matrices_are_rodrigues():
+    omega = torch.tensor([[0.0, 0.0, math.pi / 2], [0.0, 0.0, 0.0], [0.3, -0.2, 0.1]])
+    R = rotation_matrices(omega)
+    torch.testing.assert_close(R[0], torch.tensor([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]], dtype=torch.float64))
+    torch.testing.assert_close(R[1], torch.eye(3, dtype=torch.float64))
+    np.testing.assert_allclose(
+        R[2].numpy(), _rotation(np.array([0.3, -0.2, 0.1]) / 0.374166, 21.4386), atol=1e-4
+    )
+    torch.testing.assert_close(R[2] @ R[2].T, torch.eye(3, dtype=torch.float64))
+
+
+def pitched_views(sim: SimConfig, degrees: float) -> dict[str, np.ndarray]:
+    """The rig's cameras turned ``degrees`` further down (about each camera's own x axis)."""
+    out = {}
+    for name, T in camera_poses(sim.scene, sim.camera).items():
+        T = T.copy()
+        T[:3, :3] = _rotation(T[:3, 0], -degrees) @ T[:3, :3]
+        out[name] = T
+    return out
+
+
+def test_the_tool_seen_through_a_pitched_camera_corrects_the_cubes_rays(gen):
+    """Both cameras pitched 1 degree further down than calibrated: the rays of what they see land
+    about 3 cm off on the table; turned by the rotation that takes the seen tool's ray to the
+    calibrated one's, they land within a few millimetres (exactly where the tool is beside the cube)."""
+    sim = SimConfig()
+    model = grasp_regressor(sim=sim)
+    g = model.geometry
+    cubes = random_cubes(gen, 6)[..., :3].numpy()
+    cubes[..., 2] = g.cube_z
+    tcp = cubes[:, 0] + np.array([0.0, 0.0, 0.08])  # the tool 8 cm above the first cube
+    views = pitched_views(sim, 1.0)
+    seen_cubes = torch.from_numpy(
+        np.stack([input_points(cubes, views[v], sim) for v in ("left", "right")], 1)
+    )
+    seen_tool = torch.from_numpy(np.stack([input_points(tcp, views[v], sim) for v in ("left", "right")], 1))
+
+    def error_m(points):  # each view's ray points against the true cubes (first cube), metres
+        p = 3.0 * torch.atanh(points / 3.0)
+        return np.hypot(
+            g.centre_x + g.half_x * p[..., 0, 0].numpy() - cubes[:, None, 0, 0],
+            g.centre_y + g.half_y * p[..., 0, 1].numpy() - cubes[:, None, 0, 1],
+        )
+
+    plain = error_m(model.table_points(seen_cubes))
+    omega, inside = model.tool_rotations(seen_tool, torch.from_numpy(tcp))
+    assert inside.all()
+    angle = np.degrees(omega.norm(dim=-1).numpy())  # the pitch, less its part about the tool's ray
+    assert 0.85 < angle.min() and angle.max() < 1.0 + 1e-6
+    corrected = error_m(model.table_points(seen_cubes, rotation_matrices(omega)))
+    assert plain.min() > 0.02
+    assert corrected.max() < 0.002
+    # seen through the calibrated cameras the tool needs no correction
+    calibrated = torch.from_numpy(
+        np.stack([input_points(tcp, T, sim) for T in camera_poses(sim.scene, sim.camera).values()], 1)
+    )
+    assert model.tool_rotations(calibrated, torch.from_numpy(tcp))[0].norm(dim=-1).max() < 1e-9
+
+
+def test_recast_replaces_the_ray_points_and_keeps_the_mlps_correction(gen):
+    model = grasp_regressor(tool_keypoint=True).eval()
+    images, descriptor = torch.rand(3, 2, 3, 64, 64, generator=gen), torch.randn(3, 72, generator=gen)
+    pred = model(images, descriptor)
+    assert pred.tool.shape == pred.tool_keypoints.shape == (3, 2, 2)
+    same = model.recast(pred, torch.eye(3, dtype=torch.float64).expand(3, 2, 3, 3))
+    torch.testing.assert_close(same.xy, pred.xy)
+    turn = rotation_matrices(torch.tensor([0.0, 0.01, 0.0]).expand(3, 2, 3))
+    moved = model.recast(pred, turn)
+    shift = model.table_points(pred.keypoints, turn).mean(1) - model.table_points(pred.keypoints).mean(1)
+    torch.testing.assert_close(moved.xy.double(), pred.xy.double() + shift, atol=1e-6, rtol=0)
+    assert shift.abs().max() > 1e-3
+
+
+def test_the_running_correction_counts_only_steps_that_see_the_tool():
+    r = Recalibration(2)
+    torch.testing.assert_close(
+        r(torch.zeros(2, 3), torch.tensor([False, False])), torch.eye(3, dtype=torch.float64).expand(2, 3, 3)
+    )
+    r(torch.tensor([[0.0, 0.02, 0.0], [0.0, 0.0, 5.0]]), torch.tensor([True, False]))
+    out = r(torch.tensor([[0.0, 0.04, 0.0], [0.0, 0.0, 0.01]]), torch.tensor([True, True]))
+    torch.testing.assert_close(out[0], rotation_matrices(torch.tensor([0.0, 0.03, 0.0])))
+    torch.testing.assert_close(out[1], rotation_matrices(torch.tensor([0.0, 0.0, 0.01])))
+    np.testing.assert_allclose(r.angles_deg, [math.degrees(0.03), math.degrees(0.01)])
+    r.reset()
+    assert r.angles_deg == [0.0, 0.0]
+
+
+def test_the_tool_term_is_zero_at_the_true_points_and_ignores_views_without_the_tool(gen):
+    model = grasp_regressor(tool_keypoint=True).train()
+    images = torch.rand(2, 2, 3, 64, 64, generator=gen)
+    joints = torch.tensor(
+        [[0.0, -1.6, 1.6, -1.6, -1.6, 0.0], [0.3, -1.4, 1.5, -1.7, -1.6, 0.2]], dtype=torch.float64
+    )
+    tcp = tcp_pose(joints)[:, :3, 3]
+    pred = model(images, torch.randn(2, 72, generator=gen), tool=tcp)
+    true = model.image_points(tcp[:, None])[:, :, 0]
+    exact = tool_loss(pred._replace(tool_keypoints=true, tool=true), true, 64)
+    torch.testing.assert_close(exact["pose_tool"], torch.zeros(2, dtype=exact["pose_tool"].dtype))
+    off = true.clone()
+    off[:, :, 0] += 8 / 32  # 8 input pixels to the right
+    loss = tool_loss(pred._replace(tool_keypoints=true, tool=off), true, 64)
+    torch.testing.assert_close(loss["tool_error_px"], torch.full((2,), 8.0), atol=1e-4, rtol=0)
+    outside = true.clone()
+    outside[:, 1] = 1.0  # the right view cannot see the tool: its (wrong) point does not count
+    loss = tool_loss(pred._replace(tool_keypoints=true, tool=off), outside, 64)
+    assert loss["tool_error_px"].shape == (2,)
+    # and the term trains the tool's keypoint and its locator
+    model.zero_grad()
+    tool_loss(pred, true, 64)["pose_tool"].mean().backward()
+    assert (
+        model.tool_locator[-1].scores.weight.grad.abs().sum() > 0
+    )  # its first layers start at zero gradient
+    assert model.encoder.keypoints.scores.weight.grad.abs().sum() > 0
+
+
+def test_a_module_with_a_tool_keypoint_trains_its_term_and_reports_its_error(gen):
+    module = tiny_module(model={"tool_keypoint": True})
+    assert "tool_error_px" in module.pose_metrics
+    batch = {
+        "images": torch.rand(2, 2, 3, 32, 32, generator=gen),
+        "joints": torch.tensor([[0.0, -1.6, 1.6, -1.6, -1.6, 0.0]] * 2, dtype=torch.float64),
+        "cubes": random_cubes(gen, 2),
+        "present": torch.tensor([[True, True, False]] * 2),
+        "V": torch.rand(2, dtype=torch.float64),
+        "dV": torch.randn(2, 6, dtype=torch.float64),
+        "index": torch.arange(2),
+    }
+    terms = module.train()._terms(batch)
+    assert (terms["pose_tool"] > 0).all() and "tool_error_px" in terms
+    plain = tiny_module()
+    assert "tool_error_px" not in plain.pose_metrics
+
+
+def test_calibration_tool_needs_a_tool_keypoint_and_the_thesis_head_has_none():
+    with pytest.raises(ValueError, match="model.tool_keypoint"):
+        LearnedController(tiny_module(), DATASET).recalibrated()
+    with pytest.raises(ValueError, match="tool_keypoint is a keypoint of the grasp head"):
+        tiny_module(model={"tool_keypoint": True, "head": "thesis", "pool": "avg", "refine": False})
+    controller = LearnedController(tiny_module(model={"tool_keypoint": True}), DATASET).recalibrated()
+    assert controller.name.endswith("-recalibrated")
+    lanes = controller.lanes(2)
+    assert lanes[0].recalibration is not lanes[1].recalibration
