@@ -4,7 +4,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: setup test test-fast lint demo data data-cpu data-learn train train-cpu evaluate overfit ui bench-labels bench-data bench-train bench-control bench-inference bench-render bench-loop robustness sweep sweep-ui server compare learn-cpu
+.PHONY: setup test test-fast lint demo data data-cpu data-learn train train-cpu evaluate overfit ui bench-labels bench-data bench-train bench-control bench-inference bench-render bench-loop robustness robustness-tool sweep sweep-ui server compare learn-cpu
 
 # The default dataset: the thesis's size (140,000 training + 10,000 validation samples).
 SAMPLES ?= 150000
@@ -149,6 +149,17 @@ robustness: $(STAMP)
 		--checkpoint $(CHECKPOINT) $(if $(MONO_CHECKPOINT),--checkpoint $(MONO_CHECKPOINT)) \
 		--episodes $(ROBUSTNESS_EPISODES) --workers $(WORKERS) --lockstep 8 --runtime onnxruntime \
 		--out runs/robustness --quiet
+
+# The design that uses the arm (issue 35): make learn-cpu's grasp head with a tool keypoint
+# (configs/learn-grasp-tool.yaml; trained first unless it is, about 35 min alone on 2 cores),
+# driven with the scene config's calibration and with each camera's calibration corrected from
+# the tool it sees, at nominal and under the camera factors, on the same ROBUSTNESS_EPISODES scenes.
+robustness-tool: data-learn
+	$(PY) -m clfnet fit --config configs/learn-grasp-tool.yaml --set trainer.progress_bar=false
+	$(PY) -m clfnet robustness --controller learned --checkpoint configs/learn-grasp-tool.yaml \
+		--calibration config --calibration tool --factor camera_pose --factor camera_one --factor focal \
+		--episodes $(ROBUSTNESS_EPISODES) --workers $(WORKERS) --lockstep 8 --runtime onnxruntime \
+		--out runs/robustness-tool --quiet
 
 # An MLflow tracking server for several machines: runs in runs/server/mlflow.db (PostgreSQL when
 # CLFNET_DB_URL=postgresql://... is set), artifacts proxied into runs/server/artifacts. It prints
