@@ -38,6 +38,21 @@ def val_history(root, run_id):
     return MlflowClient(f"sqlite:///{root}/mlflow.db").get_metric_history(run_id, "val/mse_dV")
 
 
+def inside_an_epoch(proc, checkpoint: Path, fraction: float, timeout: float = 240) -> None:
+    """Wait for two epochs to end (``checkpoint`` written twice), then ``fraction`` of the time
+    between them: the moment falls inside an epoch whatever the machine's speed or load (a fixed
+    wait after one epoch's end landed in the pause between epochs under load: steps [7, 14, 21, 28, 35])."""
+    ends = []
+    written = checkpoint.stat().st_mtime if checkpoint.is_file() else 0
+    deadline = time.time() + timeout
+    while proc.poll() is None and time.time() < deadline and len(ends) < 2:
+        if checkpoint.is_file() and checkpoint.stat().st_mtime > written:
+            written = checkpoint.stat().st_mtime
+            ends.append(time.time())
+        time.sleep(0.01)
+    time.sleep(fraction * (ends[1] - ends[0]) if len(ends) == 2 else 0.3)
+
+
 def test_a_finished_fit_is_reported_and_fresh_starts_a_new_run_beside_it(tiny_store, tmp_path):
     root = tmp_path / "runs"
     config = write_config(
@@ -76,7 +91,7 @@ def test_an_interrupted_fit_resumes_where_it_stopped(tiny_store, tmp_path):
     from mlflow.tracking import MlflowClient
 
     root = tmp_path / "runs"
-    epochs, steps_per_epoch = 10, 7  # batch 1 over the 7 training samples
+    epochs, steps_per_epoch = 14, 7  # batch 1 over the 7 training samples
     config = write_config(
         tiny_train_config(
             tiny_store, root, data={"batch_size": 1}, trainer={"max_epochs": epochs, "limit_val_batches": 1}
@@ -88,15 +103,9 @@ def test_an_interrupted_fit_resumes_where_it_stopped(tiny_store, tmp_path):
 
     steps = []
     for how in (signal.SIGINT, signal.SIGTERM):
-        for attempt in range(5):  # a stop can land between two epochs (more often on a loaded machine)
+        for fraction in (0.5, 0.3, 0.7, 0.4, 0.6):  # a stop can still land between two epochs
             proc = start("fit", "--config", config, env=env)  # forked (tests/cli.py)
-            before = (run_dir / "last.ckpt").stat().st_mtime if (run_dir / "last.ckpt").is_file() else 0
-            deadline = time.time() + 240
-            while proc.poll() is None and time.time() < deadline:
-                if (run_dir / "last.ckpt").is_file() and (run_dir / "last.ckpt").stat().st_mtime > before:
-                    break
-                time.sleep(0.02)
-            time.sleep(0.3 + 0.2 * attempt)  # an epoch or so in
+            inside_an_epoch(proc, run_dir / "last.ckpt", fraction)
             proc.send_signal(how)
             _, stderr = proc.communicate(timeout=120)
             assert proc.returncode == 130, (
