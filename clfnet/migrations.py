@@ -92,6 +92,7 @@ EPISODE_KEYS_ADDED = {
     "shadow_descent": [],
     "shadow_target_error_m": [],
     "shadow_target_error_deg": [],
+    "calibration_deg": [],
 }
 
 

@@ -33,6 +33,7 @@ COLUMNS = (
     "outcome",
     "failure",
     "position_error_m",
+    "calibration_deg",  # each camera's correction, ";"-separated, where --calibration tool made one
 )
 #: Seconds one episode takes per worker, for the estimate printed before a suite starts: a learned
 #: controller in lockstep 8 with ONNX Runtime on 2 AMD EPYC cores (``make bench-loop``: 904 s for
@@ -102,6 +103,7 @@ def cell_rows(cell: Cell) -> list[dict]:
             "outcome": r["outcome"],
             "failure": r["failure"] or "",
             "position_error_m": r["position_error"],
+            "calibration_deg": ";".join(f"{a:.3f}" for a in r["calibration_deg"]),
         }
         for r in cell.rows
     ]

@@ -5,15 +5,16 @@ import math
 import numpy as np
 import pytest
 import torch
-from helpers import DATASET, grasp_regressor, random_cubes, tiny_module
+from helpers import DATASET, above_cube, grasp_regressor, random_cubes, tiny_module
 
 from clfnet.control.controllers import LearnedController
+from clfnet.control.episode import EpisodeConfig, run_episode
 from clfnet.control.recalibrate import Recalibration, rotation_matrices
 from clfnet.data.augment import pad_rows
 from clfnet.kinematics import tcp_pose
 from clfnet.models.grasp_loss import tool_loss
 from clfnet.sim.lab import rotation as _rotation
-from clfnet.sim.scene import SimConfig, camera_poses
+from clfnet.sim.scene import Scene, SimConfig, camera_poses
 
 
 def input_points(points: np.ndarray, T: np.ndarray, sim: SimConfig) -> np.ndarray:
@@ -167,3 +168,15 @@ def test_calibration_tool_needs_a_tool_keypoint_and_the_thesis_head_has_none():
     assert controller.name.endswith("-recalibrated")
     lanes = controller.lanes(2)
     assert lanes[0].recalibration is not lanes[1].recalibration
+
+
+def test_an_episode_row_records_each_cameras_correction_only_when_recalibrating():
+    config = EpisodeConfig(time_limit=0.2)  # a few control steps: the row, not the reach, is tested
+    plain = LearnedController(tiny_module(model={"tool_keypoint": True}), DATASET)
+    rows = {}
+    for controller in (plain, plain.recalibrated()):
+        with Scene(DATASET.sim) as scene:
+            rows[controller.name] = run_episode(scene, above_cube(), controller, config, DATASET)
+    recalibrated = rows[f"{plain.name}-recalibrated"].calibration_deg
+    assert len(recalibrated) == 2 and all(0 <= a < 180 for a in recalibrated)
+    assert rows[plain.name].calibration_deg == []

@@ -196,6 +196,9 @@ class EpisodeResult:
     shadow_target_error_deg: list[float] = field(default_factory=list)  # ... and yaw (mod 90) error
     # The world's perturbation and its draws (clfnet.control.perturb); empty at nominal.
     perturbation: dict = field(default_factory=dict)
+    # A recalibrating controller's correction of each camera at the end of the reach, in degrees
+    # (clfnet.control.recalibrate); empty for the others.
+    calibration_deg: list[float] = field(default_factory=list)
     # When recorded: per step theta, the true cubes, the predicted dV and cubes (to recompute the above).
     states: list[dict] = field(default_factory=list)
     frames: list[np.ndarray] = field(default_factory=list)  # left images, when recorded
@@ -311,6 +314,9 @@ def episode(
     result, nearest = _judge(scene, scenario, stop, trace, config, dataset)
     if disturbance is not None:
         result.perturbation = disturbance.record
+    recalibration = getattr(controller, "recalibration", None)  # only a learned controller has one
+    if recalibration is not None:
+        result.calibration_deg = recalibration.angles_deg
     if result.grasp_attempted:
         result.lift = grasp_and_lift(scene, nearest, config, record, trace.frames)
         result.grasped = result.lift >= config.lift_success
