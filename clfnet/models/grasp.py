@@ -260,6 +260,23 @@ class GraspRegressor(Perceiving):
         y = (c[None, :, None, 1] + t * direction[..., 1] - g.centre_y) / g.half_y
         return RAY_BOX * torch.tanh(torch.stack([x, y], -1) / RAY_BOX)
 
+    def triangulate(self, keypoints: torch.Tensor) -> torch.Tensor:
+        """Keypoints ``(B, V, n, 2)`` of two or more views -> the world points ``(B, n, 3)`` closest
+        to their rays from the calibrated cameras in the least-squares sense (for two views, the
+        midpoint of the rays' common perpendicular): the cube's position from the pair alone, with
+        no table-plane prior (issue 36). Float64."""
+        if keypoints.shape[1] < 2:
+            raise ValueError("triangulation needs two views; a mono model has one")
+        d = self.ray_directions(keypoints)
+        d = d / d.norm(dim=-1, keepdim=True)
+        # Each ray's projector onto the plane normal to it: sum_v P_v x = sum_v P_v c_v.
+        P = (
+            torch.eye(3, dtype=d.dtype, device=d.device) - d[..., :, None] * d[..., None, :]
+        )  # (B, V, n, 3, 3)
+        A = P.sum(1)
+        b = torch.einsum("bvnij,vj->bni", P, self.camera_centres)
+        return torch.linalg.solve(A, b)
+
     def recast(self, pred: GraspPrediction, rotations: torch.Tensor) -> GraspPrediction:
         """``pred`` with its table positions cast again along each view's rays turned by
         ``rotations (B, V, 3, 3)``: the views' ray points are replaced, the MLP's correction kept."""

@@ -1,0 +1,63 @@
+"""Stereo as stereo (issue 36): cube positions from the pair's rays, with no table-plane prior."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from helpers import grasp_regressor, random_cubes
+
+from clfnet.sim.scene import SimConfig, camera_poses
+
+
+def points_off_the_plane(gen, model, n=64):
+    """Cube centres across the workspace, up to 5 cm above or below the resting plane: ``(n, 1, 3)``."""
+    points = random_cubes(gen, n)[:, :1, :3].clone()
+    points[..., 2] = (
+        model.geometry.cube_z + (torch.rand(n, 1, generator=gen, dtype=torch.float64) - 0.5) * 0.1
+    )
+    return points
+
+
+def test_triangulated_keypoints_give_their_points_back_off_the_plane(gen):
+    model = grasp_regressor()
+    points = points_off_the_plane(gen, model)
+    keypoints = model.image_points(points)  # (n, 2 views, 1, 2)
+    assert (keypoints.abs() < 1).all()  # all seen, none clamped to the border
+    np.testing.assert_allclose(model.triangulate(keypoints).numpy(), points.numpy(), atol=1e-9)
+    # The plane's rays put the same keypoints where the plane is, centimetres away: the prior.
+    plane = model.table_points(keypoints)
+    g = model.geometry
+    x = g.centre_x + g.half_x * 3 * torch.atanh(plane[..., 0] / 3)
+    assert (x - points[:, None, :, 0]).abs().max() > 0.05
+
+
+def test_triangulation_degrades_along_the_viewing_direction_as_stereo_predicts(gen):
+    """With Gaussian pixel noise sigma in each view, the error along the viewing direction is
+    about Z^2 * sqrt(2) sigma / (f b) (the disparity's), and much larger than the error across it."""
+    sim = SimConfig()
+    model = grasp_regressor(sim=sim)
+    points = points_off_the_plane(gen, model, n=2000)
+    clean = model.image_points(points)
+    width, height = model.geometry.image_size
+    pad = model.geometry.pad_rows
+    sigma = 0.5  # pixels
+    scale = torch.tensor([2 / width, 2 / (height + 2 * pad)], dtype=torch.float64)
+    noisy = clean + torch.randn(clean.shape, generator=gen, dtype=torch.float64) * sigma * scale
+    error = model.triangulate(noisy)[:, 0] - points[:, 0]
+    centre = torch.as_tensor(np.mean([T[:3, 3] for T in camera_poses(sim.scene, sim.camera).values()], 0))
+    ray = points[:, 0] - centre
+    Z = ray.norm(dim=-1)
+    along = (error * ray / Z[:, None]).sum(-1)
+    across = (error - along[:, None] * ray / Z[:, None]).norm(dim=-1)
+    f = height / 2 / math.tan(math.radians(sim.camera.fov_deg) / 2)
+    expected = Z**2 * math.sqrt(2) * sigma / (f * sim.camera.baseline)
+    ratio = (along.abs() / expected).mean().item()
+    assert 0.6 < ratio < 1.1  # E|N(0, 1)| = 0.80 of the rms
+    assert along.abs().mean() > 10 * across.mean()
+
+
+def test_triangulation_is_refused_to_a_mono_model():
+    model = grasp_regressor(mode="mono")
+    with pytest.raises(ValueError, match="two views"):
+        model.triangulate(torch.zeros(1, 1, 3, 2))
