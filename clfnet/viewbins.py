@@ -82,20 +82,51 @@ def validation_errors(config, checkpoint: str, batches: int | None = None):
         )
         error = cube_position_errors(pred, batch["cubes"], module.geometry).numpy()  # (B, 3)
         vis = batch["visibility"].reshape(-1, 3, 2).numpy()
-        distance = (batch["cubes"][..., :3].double() - centre).norm(dim=-1).numpy()
+        true = batch["cubes"][..., :3].double()
+        distance = (true - centre).norm(dim=-1).numpy()
         present = batch["present"].numpy()
+        split = {"plane": along_and_across(module.model.cube_poses(pred)[..., :3] - true, true - centre)}
+        if pred.keypoints is not None and pred.keypoints.shape[1] == 2:  # stereo keypoints: triangulate them
+            placed = pred.refined if pred.refined is not None else pred.keypoints
+            split["triangulated"] = along_and_across(module.model.triangulate(placed) - true, true - centre)
         for b, c in zip(*np.nonzero(present), strict=True):
-            rows.append(
-                {
-                    "sample": int(batch["index"][b]),
-                    "cube": int(c),
-                    "error_m": float(error[b, c]),
-                    "seen_left": float(vis[b, c, 0]),
-                    "seen_right": float(vis[b, c, 1]),
-                    "distance_m": float(distance[b, c]),
-                }
-            )
+            row = {
+                "sample": int(batch["index"][b]),
+                "cube": int(c),
+                "error_m": float(error[b, c]),
+                "seen_left": float(vis[b, c, 0]),
+                "seen_right": float(vis[b, c, 1]),
+                "distance_m": float(distance[b, c]),
+            }
+            for name, (along, across) in split.items():
+                row[f"{name}_along_m"], row[f"{name}_across_m"] = float(along[b, c]), float(across[b, c])
+            rows.append(row)
     return pd.DataFrame(rows)
+
+
+def along_and_across(error: torch.Tensor, sight: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
+    """3D position errors ``(..., 3)`` split along the line of sight ``sight`` (from the rig to
+    the cube; the stereo pair's depth, signed, m) and across it (its norm, m)."""
+    unit = sight / sight.norm(dim=-1, keepdim=True)
+    along = (error * unit).sum(-1)
+    across = (error - along[..., None] * unit).norm(dim=-1)
+    return along.numpy(), across.numpy()
+
+
+def depth_table(errors) -> list[dict]:
+    """Per distance third of :func:`validation_errors`' cubes (and all of them): the mean absolute
+    error along the line of sight and the mean error across it, in mm, of each geometry it holds."""
+    labels = label_bins(errors.seen_left, errors.seen_right, errors.distance_m)["distance"]
+    geometries = [c.removesuffix("_along_m") for c in errors.columns if c.endswith("_along_m")]
+    out = []
+    for label in (*DISTANCE_BINS, "all"):
+        part = errors if label == "all" else errors[labels == label]
+        row = {"bin": label, "cubes": len(part), "distance_m": (part.distance_m.min(), part.distance_m.max())}
+        for g in geometries:
+            row[f"{g}_along_mm"] = 1000 * float(part[f"{g}_along_m"].abs().mean())
+            row[f"{g}_across_mm"] = 1000 * float(part[f"{g}_across_m"].mean())
+        out.append(row)
+    return out
 
 
 def scene_views(dataset, seed: int, scenes: str, episodes: int, episode_config):
@@ -136,6 +167,8 @@ def scene_views(dataset, seed: int, scenes: str, episodes: int, episode_config):
 
 __all__ = [
     "BINS",
+    "along_and_across",
+    "depth_table",
     "DISTANCE_BINS",
     "SEEN_BINS",
     "VIEW_BINS",

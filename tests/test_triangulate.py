@@ -61,3 +61,34 @@ def test_triangulation_is_refused_to_a_mono_model():
     model = grasp_regressor(mode="mono")
     with pytest.raises(ValueError, match="two views"):
         model.triangulate(torch.zeros(1, 1, 3, 2))
+
+
+def test_clfnet_depth_splits_the_validation_errors_along_and_across_the_line_of_sight(tiny_store, tmp_path):
+    import pandas as pd
+    import yaml
+    from cli import clfnet as run
+    from helpers import tiny_train_config
+
+    grasp = {"init": "none", "head": "grasp", "pool": "spatial_softmax"}
+    cfg = tiny_train_config(
+        tiny_store, tmp_path, trainer={"max_epochs": 1, "limit_train_batches": 1}, model=grasp
+    )
+    (tmp_path / "c.yaml").write_text(yaml.safe_dump(cfg))
+    before = run("depth", "--config", str(tmp_path / "c.yaml"))
+    assert before.returncode == 2 and "train it first" in before.stderr
+    assert run("fit", "--config", str(tmp_path / "c.yaml")).returncode == 0
+    result = run("depth", "--config", str(tmp_path / "c.yaml"), "--out", str(tmp_path / "e.csv"))
+    assert result.returncode == 0, result.stderr
+    assert "plane: along / across | triangulated: along / across" in result.stdout
+    errors = pd.read_csv(tmp_path / "e.csv")
+    assert len(errors) > 0 and "| all (" in result.stdout
+    # The plane's point differs from the true cube in x, y only (z is the prior, true to ~1e-5 m):
+    # split along and across the line of sight, its length is the table error the head reports.
+    split = np.hypot(errors.plane_along_m, errors.plane_across_m)
+    np.testing.assert_allclose(split, errors.error_m, atol=1e-4)
+    assert np.isfinite(errors.triangulated_along_m).all()
+    mono = {**cfg, "data": {**cfg["data"], "mode": "mono"}}
+    (tmp_path / "m.yaml").write_text(yaml.safe_dump(mono))
+    assert run("fit", "--config", str(tmp_path / "m.yaml")).returncode == 0
+    result = run("depth", "--config", str(tmp_path / "m.yaml"))
+    assert result.returncode == 0 and "triangulated" not in result.stdout  # one view: nothing to triangulate

@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
-from clfnet.cli.registry import _tracking_uri_option, command
+from clfnet.cli.registry import _tracking_uri_option, _train_config, _train_config_options, command
 from clfnet.config import parse_overrides
 from clfnet.servers import DEFAULT_ARTIFACTS, DEFAULT_PORT, DEFAULT_STORE
 
@@ -106,6 +107,46 @@ def cmd_inspect(args) -> int:
     )
     for context, name, digest, source in run_datasets(MlflowClient(uri), args.run_id):
         print(f"{context} data: {name}, digest {digest}, {source}")
+    return 0
+
+
+def depth_arguments(p: argparse.ArgumentParser) -> None:
+    _train_config_options(p)
+    p.add_argument("--checkpoint", help="the weights (default: the last checkpoint of the config's run)")
+    p.add_argument("--out", help="also write every validation cube's errors to this CSV file")
+
+
+@command(
+    "depth",
+    "the grasp head's validation errors along and across each cube's line of sight, by distance: "
+    "the table plane's point against the pair's keypoints triangulated",
+    depth_arguments,
+)
+def cmd_depth(args) -> int:
+    from clfnet.lit.checkpoints import LAST, resolve_checkpoint, run_checkpoint_dir
+    from clfnet.viewbins import depth_table, validation_errors
+
+    if args.config is None:
+        raise ValueError("--config: the training config whose validation split (and run) to read")
+    config = _train_config(args)
+    checkpoint = resolve_checkpoint(args.checkpoint) if args.checkpoint else run_checkpoint_dir(config) / LAST
+    if not Path(checkpoint).is_file():
+        raise ValueError(f"{checkpoint}: no checkpoint; train it first (clfnet fit --config {args.config})")
+    errors = validation_errors(config, str(checkpoint))
+    if args.out:
+        errors.to_csv(args.out, index=False)
+    rows = depth_table(errors)
+    geometries = [k.removesuffix("_along_mm") for k in rows[0] if k.endswith("_along_mm")]
+    print(
+        f"{checkpoint}: {len(errors)} present cubes of the validation split; mm, mean |along| / mean across"
+    )
+    print("| distance | cubes | " + " | ".join(f"{g}: along / across" for g in geometries) + " |")
+    print("|---|---|" + "---|" * len(geometries))
+    for r in rows:
+        low, high = r["distance_m"]
+        cells = [f"{r['bin']} ({low:.2f}-{high:.2f} m)", str(r["cubes"])]
+        cells += [f"{r[f'{g}_along_mm']:.1f} / {r[f'{g}_across_mm']:.1f}" for g in geometries]
+        print("| " + " | ".join(cells) + " |")
     return 0
 
 
