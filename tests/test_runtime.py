@@ -11,8 +11,14 @@ from clfnet.control.controllers import FusionConfig, LearnedController
 from clfnet.control.episode import EpisodeConfig, Observation
 from clfnet.control.runner import Evaluation
 
-#: The grasp head with a tool keypoint runs recalibrated (its tool and placing points come out of ONNX too).
-HEADS = {"grasp": {}, "grasp-tool": {"tool_keypoint": True}, "thesis": {"head": "thesis", "refine": False}}
+#: The grasp head with a tool keypoint runs recalibrated (its tool and placing points come out of ONNX
+#: too); the plain one also triangulated (its placing points come out without a tool).
+HEADS = {
+    "grasp": {},
+    "grasp-triangulated": {},
+    "grasp-tool": {"tool_keypoint": True},
+    "thesis": {"head": "thesis", "refine": False},
+}
 
 
 def observations(n, seed=0):
@@ -43,6 +49,8 @@ def test_onnx_runtime_gives_eager_pytorchs_answers(head):
     ort = LearnedController(module, DATASET, runtime="onnxruntime")
     if head == "grasp-tool":
         eager, ort = eager.recalibrated(), ort.recalibrated()
+    if head == "grasp-triangulated":
+        eager, ort = eager.triangulating(), ort.triangulating()
     assert ort.weights_sha256 == eager.weights_sha256  # the same weights, whatever runs them
     assert type(module.model).__name__ != "OnnxRuntimeNetwork"  # the caller's module is left alone
     obs = observations(4)

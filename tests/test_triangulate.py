@@ -11,18 +11,18 @@ from clfnet.sim.scene import SimConfig, camera_poses
 
 
 def points_off_the_plane(gen, model, n=64):
-    """Cube centres across the workspace, up to 5 cm above or below the resting plane: ``(n, 1, 3)``."""
-    points = random_cubes(gen, n)[:, :1, :3].clone()
-    points[..., 2] = (
-        model.geometry.cube_z + (torch.rand(n, 1, generator=gen, dtype=torch.float64) - 0.5) * 0.1
-    )
+    """The three cubes' centres of ``n`` scenes, each up to 5 cm above or below the resting plane:
+    ``(n, 3, 3)``."""
+    points = random_cubes(gen, n)[..., :3].clone()
+    up = (torch.rand(n, 3, generator=gen, dtype=torch.float64) - 0.5) * 0.1
+    points[..., 2] = model.geometry.cube_z + up
     return points
 
 
 def test_triangulated_keypoints_give_their_points_back_off_the_plane(gen):
     model = grasp_regressor()
     points = points_off_the_plane(gen, model)
-    keypoints = model.image_points(points)  # (n, 2 views, 1, 2)
+    keypoints = model.image_points(points)  # (n, 2 views, 3, 2)
     assert (keypoints.abs() < 1).all()  # all seen, none clamped to the border
     np.testing.assert_allclose(model.triangulate(keypoints).numpy(), points.numpy(), atol=1e-9)
     # The plane's rays put the same keypoints where the plane is, centimetres away: the prior.
@@ -37,16 +37,16 @@ def test_triangulation_degrades_along_the_viewing_direction_as_stereo_predicts(g
     about Z^2 * sqrt(2) sigma / (f b) (the disparity's), and much larger than the error across it."""
     sim = SimConfig()
     model = grasp_regressor(sim=sim)
-    points = points_off_the_plane(gen, model, n=2000)
+    points = points_off_the_plane(gen, model, n=700)
     clean = model.image_points(points)
     width, height = model.geometry.image_size
     pad = model.geometry.pad_rows
     sigma = 0.5  # pixels
     scale = torch.tensor([2 / width, 2 / (height + 2 * pad)], dtype=torch.float64)
     noisy = clean + torch.randn(clean.shape, generator=gen, dtype=torch.float64) * sigma * scale
-    error = model.triangulate(noisy)[:, 0] - points[:, 0]
+    error = (model.triangulate(noisy) - points).flatten(0, 1)
     centre = torch.as_tensor(np.mean([T[:3, 3] for T in camera_poses(sim.scene, sim.camera).values()], 0))
-    ray = points[:, 0] - centre
+    ray = points.flatten(0, 1) - centre
     Z = ray.norm(dim=-1)
     along = (error * ray / Z[:, None]).sum(-1)
     across = (error - along[:, None] * ray / Z[:, None]).norm(dim=-1)
@@ -92,3 +92,45 @@ def test_clfnet_depth_splits_the_validation_errors_along_and_across_the_line_of_
     assert run("fit", "--config", str(tmp_path / "m.yaml")).returncode == 0
     result = run("depth", "--config", str(tmp_path / "m.yaml"))
     assert result.returncode == 0 and "triangulated" not in result.stdout  # one view: nothing to triangulate
+
+
+def test_triangulated_cube_poses_put_cubes_off_the_plane_where_the_rays_meet(gen):
+    from clfnet.models.grasp import GraspPrediction, yaw_code
+
+    model = grasp_regressor()
+    points = points_off_the_plane(gen, model, n=8)
+    yaw = torch.rand(8, 3, generator=gen, dtype=torch.float64) - 0.5
+    pred = GraspPrediction(
+        logit=torch.ones(8, 3),
+        xy=torch.zeros(8, 3, 2),  # the plane's answer: the workspace centre, at the resting height
+        yaw_code=yaw_code(yaw),
+        keypoints=model.image_points(points).float(),
+    )
+    poses = model.cube_poses(pred, positions="triangulated")
+    np.testing.assert_allclose(poses[..., :3].numpy(), points.numpy(), atol=1e-4)  # float32 keypoints
+    np.testing.assert_allclose(poses[..., 3:].numpy(), model.cube_poses(pred)[..., 3:].numpy())
+    assert (model.cube_poses(pred)[..., 2] == model.geometry.cube_z).all()
+    with pytest.raises(ValueError, match="geometry must be one of plane, triangulated"):
+        model.cube_poses(pred, positions="disparity")
+    # A keypoint at the image's edge in one view and the other's in the other: kept in the box.
+    stray = pred._replace(keypoints=torch.tensor([[[[-1.0, -1.0]] * 3, [[1.0, 1.0]] * 3]]))
+    z = model.cube_poses(
+        stray._replace(logit=torch.ones(1, 3), yaw_code=yaw_code(yaw[:1])), positions="triangulated"
+    )
+    assert ((z[..., 2] - model.geometry.cube_z).abs() <= 0.3 + 1e-12).all()
+
+
+def test_triangulating_controllers_need_a_stereo_grasp_head_with_keypoints():
+    from helpers import DATASET, tiny_module
+
+    from clfnet.control.controllers import LearnedController
+
+    controller = LearnedController(tiny_module(), DATASET).triangulating()
+    assert controller.name == "learned-grasp-stereo-triangulated" and controller.geometry == "triangulated"
+    for model, data, message in (
+        ({"pool": "avg", "refine": False}, {}, "has none"),
+        ({"head": "thesis", "pool": "avg", "refine": False}, {}, "has none"),
+        ({}, {"mode": "mono"}, "needs two views"),
+    ):
+        with pytest.raises(ValueError, match=message):
+            LearnedController(tiny_module(model=model, data=data), DATASET).triangulating()

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import re
 
-from clfnet.cli.registry import _calibration_option, _tracking_uri_option, command
+from clfnet.cli.registry import _grasp_head_options, _tracking_uri_option, command
 from clfnet.config import parse_overrides
 
 
@@ -73,7 +73,7 @@ def _learned_arguments(p: argparse.ArgumentParser) -> None:
         help="m (default 0.03): a cube estimate further than this from the fused one is held out; three in a row "
         "mean the cube moved and its fusion starts afresh",
     )
-    _calibration_option(p)
+    _grasp_head_options(p)
     p.add_argument("--device", default="cpu", help="torch device of the learned controller")
     p.add_argument(
         "--runtime",
@@ -163,6 +163,7 @@ def _learned(args, names: list[str]) -> list:
         args.mode,
         args.runtime,
         list(dict.fromkeys(args.calibration or ["config"])),
+        list(dict.fromkeys(args.geometry or ["plane"])),
     )
 
 

@@ -42,7 +42,7 @@ def _train_config(args):
     return config
 
 
-def _calibration_option(p: argparse.ArgumentParser) -> None:
+def _grasp_head_options(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--calibration",
         action="append",
@@ -50,4 +50,12 @@ def _calibration_option(p: argparse.ArgumentParser) -> None:
         help="the learned grasp head's cameras: as the scene config says (config, the default) or "
         "corrected over each episode from where it sees the tool (tool: a head trained with "
         "model.tool_keypoint); repeat to drive both on the same scenes",
+    )
+    p.add_argument(
+        "--geometry",
+        action="append",
+        choices=("plane", "triangulated"),
+        help="where the learned grasp head's cubes are: its views' rays met with the table plane and "
+        "corrected, as trained (plane, the default), or the point where the two views' rays pass "
+        "closest, no plane (triangulated: stereo's depth); repeat to drive both on the same scenes",
     )

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from clfnet.cli.registry import _calibration_option, _tracking_uri_option, command
+from clfnet.cli.registry import _grasp_head_options, _tracking_uri_option, command
 from clfnet.config import parse_overrides
 
 
@@ -35,7 +35,7 @@ def robustness_arguments(p: argparse.ArgumentParser) -> None:
         default=0.5,
         help="a push comes when the tool has covered this fraction of its starting distance to the target",
     )
-    _calibration_option(p)
+    _grasp_head_options(p)
     p.add_argument("--open-loop-frames", type=int, default=1, help="frames the open-loop controller looks at")
     p.add_argument("--episodes", type=int, default=100)
     p.add_argument("--seed", type=int, default=0)
@@ -88,6 +88,7 @@ def cmd_robustness(args) -> int:
             None,
             args.runtime,
             list(dict.fromkeys(args.calibration or ["config"])),
+            list(dict.fromkeys(args.geometry or ["plane"])),
         )
         if args.checkpoint
         else []

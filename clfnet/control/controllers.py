@@ -170,6 +170,7 @@ class LearnedController:
         self.prediction: Prediction | None = None
         self.fusion: CubeFusion | None = None
         self.recalibration: Recalibration | None = None
+        self.geometry = "plane"  # where its cubes' positions come from (clfnet.models.grasp.GEOMETRIES)
 
     def fused(self, config: FusionConfig | None) -> LearnedController:
         """This controller with its cube estimates fused over each episode (``config``), or
@@ -198,6 +199,23 @@ class LearnedController:
         other = copy.copy(self)
         other.recalibration = Recalibration(len(self.views))
         other.name = f"{self.name}-recalibrated"
+        return other
+
+    def triangulating(self) -> LearnedController:
+        """This controller placing each cube where the two views' refined rays pass closest, with
+        no table plane and no MLP correction (``geometry triangulated``, issue 36); the weights
+        are shared. Only a stereo grasp head with keypoints has rays to meet."""
+        if self.head != "grasp" or self.pool != "spatial_softmax" or self.perception != "images":
+            raise ValueError(
+                f"--geometry triangulated needs a grasp head with keypoints; {self.name} has none"
+            )
+        if len(self.views) != 2:
+            raise ValueError(f"--geometry triangulated needs two views; {self.name} has one")
+        if self.fusion is not None or self.recalibration is not None:
+            raise ValueError("--geometry triangulated is not built with --fusion or --calibration tool")
+        other = copy.copy(self)
+        other.geometry = "triangulated"
+        other.name = f"{self.name}-triangulated"
         return other
 
     def reset(self) -> None:
@@ -303,7 +321,10 @@ class LearnedController:
             ]
             xy, code, logit = (torch.stack(parts) for parts in zip(*fused, strict=True))
             pred = GraspPrediction(logit, xy, code)
-        poses, mask = model.cube_poses(pred).cpu(), predicted_present(pred.logit).cpu()
+        poses, mask = (
+            model.cube_poses(pred, positions=first.geometry).cpu(),
+            predicted_present(pred.logit).cpu(),
+        )
         r = cube_clf(joints, poses, mask, **first.module.clf_scales)
         V, dV = r.V, r.dV
         poses, mask = poses.cpu().numpy(), mask.cpu().numpy()

@@ -23,21 +23,30 @@ def learned_controllers(
     mode: str | None,
     runtime: str = "eager",
     calibrations: list[str] = ("config",),
+    geometries: list[str] = ("plane",),
 ) -> list[LearnedController]:
-    """Each checkpoint (a path, ``latest``, a training config or ``models:/...``) once per fusion
-    and per calibration (``config``: the scene config's cameras; ``tool``: corrected over each
-    episode from the tool the cameras see), its network run by ``runtime``."""
+    """Each checkpoint (a path, ``latest``, a training config or ``models:/...``) once per fusion,
+    per calibration (``config``: the scene config's cameras; ``tool``: corrected over each
+    episode from the tool the cameras see) and per geometry (``plane``: the table plane's rays, as
+    trained; ``triangulated``: the views' rays met, no plane), its network run by ``runtime``."""
+    from clfnet.models.grasp import GEOMETRIES
+
+    for name, given, known in (
+        ("calibration", calibrations, CALIBRATIONS),
+        ("geometry", geometries, GEOMETRIES),
+    ):
+        for value in given:
+            if value not in known:
+                raise ValueError(f"--{name} must be one of {', '.join(known)}, got {value!r}")
     models = [LearnedController.from_spec(s, tracking_uri, device, mode, runtime) for s in specs]
     out = []
     for model in models:
         for f in fusions:
             for calibration in calibrations:
-                if calibration not in CALIBRATIONS:
-                    raise ValueError(
-                        f"--calibration must be one of {', '.join(CALIBRATIONS)}, got {calibration!r}"
-                    )
-                fused = model.fused(f)
-                out.append(fused.recalibrated() if calibration == "tool" else fused)
+                for geometry in geometries:
+                    c = model.fused(f)
+                    c = c.recalibrated() if calibration == "tool" else c
+                    out.append(c.triangulating() if geometry == "triangulated" else c)
     return out
 
 

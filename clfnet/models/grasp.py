@@ -80,6 +80,15 @@ MIN_RAY_DESCENT = 0.05
 RAY_BOX = 3.0
 
 
+#: Where the loop's cube positions come from (``GraspRegressor.cube_poses``): the views' rays met
+#: with the plane of resting cubes and corrected by the MLP (``plane``, what the head is trained
+#: on), or the point closest to the views' refined rays, with no plane and no correction
+#: (``triangulated``: stereo's own depth, issue 36).
+GEOMETRIES = ("plane", "triangulated")
+#: The heights (m, about the resting plane) a triangulated cube is kept between.
+TRIANGULATED_Z = (-0.1, 0.3)
+
+
 class GraspGeometry(NamedTuple):
     """What the head takes from the scene config: where the workspace is, how high cubes rest,
     and where the cameras are (world-from-camera rotations and centres, the pinhole inverse)."""
@@ -417,17 +426,36 @@ class GraspRegressor(Perceiving):
         own = torch.arange(n, device=patches.device)
         return out[:, :, own, :2, own].permute(1, 2, 0, 3)  # (n, B, V, 2) -> (B, V, n, 2)
 
-    def cube_poses(self, pred: GraspPrediction, yaw_gradient: bool = True) -> torch.Tensor:
-        """Predicted cube poses ``(B, 3, 7)`` float64, world frame, upright at the table prior.
-        ``yaw_gradient=False``: no gradient flows back from the poses into the yaw code."""
+    def cube_poses(
+        self, pred: GraspPrediction, yaw_gradient: bool = True, positions: str = "plane"
+    ) -> torch.Tensor:
+        """Predicted cube poses ``(B, 3, 7)`` float64, world frame, upright. ``positions``: the
+        geometry they come from (:data:`GEOMETRIES`). ``yaw_gradient=False``: no gradient flows
+        back from the poses into the yaw code."""
         g = self.geometry
-        xy = pred.xy.double()
-        x = g.centre_x + g.half_x * xy[..., 0]
-        y = g.centre_y + g.half_y * xy[..., 1]
         code = pred.yaw_code if yaw_gradient else pred.yaw_code.detach()
         half_yaw = yaw_from_code(code.double()) / 2
+        if positions == "plane":
+            xy = pred.xy.double()
+            x = g.centre_x + g.half_x * xy[..., 0]
+            y = g.centre_y + g.half_y * xy[..., 1]
+            z = torch.zeros_like(x) + g.cube_z
+        elif positions == "triangulated":
+            placed = pred.refined if pred.refined is not None else pred.keypoints
+            if placed is None:
+                raise ValueError(
+                    "geometry triangulated needs the keypoints of a grasp head with spatial_softmax"
+                )
+            x, y, z = self.triangulate(placed).unbind(-1)
+            # A stray keypoint (an absent cube's) can put the rays' closest point anywhere: into the
+            # box the plane's points have, and between the heights a cube can be at.
+            x = x.clamp(g.centre_x - RAY_BOX * g.half_x, g.centre_x + RAY_BOX * g.half_x)
+            y = y.clamp(g.centre_y - RAY_BOX * g.half_y, g.centre_y + RAY_BOX * g.half_y)
+            z = z.clamp(g.cube_z + TRIANGULATED_Z[0], g.cube_z + TRIANGULATED_Z[1])
+        else:
+            raise ValueError(f"geometry must be one of {', '.join(GEOMETRIES)}, got {positions!r}")
         zero = torch.zeros_like(x)
-        return torch.stack([x, y, zero + g.cube_z, zero, zero, torch.sin(half_yaw), torch.cos(half_yaw)], -1)
+        return torch.stack([x, y, z, zero, zero, torch.sin(half_yaw), torch.cos(half_yaw)], -1)
 
 
 def _locator(points: int) -> nn.Sequential:

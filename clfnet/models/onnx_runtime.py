@@ -1,8 +1,8 @@
 """A controller's network run by ONNX Runtime on the CPU, called as the PyTorch network is.
 
 The network alone is exported (prepared images and the joint descriptor in; the grasp head's
-presence logit, table position and yaw code, with a tool keypoint also the points that placed the
-table positions and the tool points, or the thesis head's V and dV rows, out), with the
+presence logit, table position and yaw code, with keypoints also the points that placed the
+table positions, with a tool keypoint also the tool points, or the thesis head's V and dV rows, out), with the
 batch size free; the exact cLf of the predicted cubes stays in PyTorch in float64, because ONNX
 Runtime's CPU provider has no float64 ``Atan`` (the yaw decode). At batch 1 on 2 cores it runs
 the stereo grasp head's network in about half the time of eager PyTorch (``make bench-inference``),
@@ -37,10 +37,12 @@ class _RawOutputs(torch.nn.Module):
         if self.head == "thesis":
             return (out.float(),)
         raw = (out.logit.float(), out.xy.float(), out.yaw_code.float())
-        if out.tool is None:
+        if out.keypoints is None:
             return raw
-        placed = out.refined if out.refined is not None else out.keypoints  # what recast turns
-        return (*raw, placed.float(), out.tool.float())
+        placed = (
+            out.refined if out.refined is not None else out.keypoints
+        )  # what recast turns, triangulate meets
+        return (*raw, placed.float()) + (() if out.tool is None else (out.tool.float(),))
 
 
 class OnnxRuntimeNetwork(torch.nn.Module):
@@ -120,4 +122,4 @@ class OnnxRuntimeNetwork(torch.nn.Module):
         if len(outs) == 3:
             return pred
         placed = {"refined" if self.net.refine else "keypoints": outs[3]}
-        return pred._replace(tool=outs[4], **placed)
+        return pred._replace(tool=outs[4] if len(outs) == 5 else None, **placed)
