@@ -40,6 +40,7 @@ class OracleController:
     views: tuple[str, ...] = ()
     prediction = None
     checkpoint = weights_sha256 = training_run_id = model_version = runtime = None
+    calibration_deg: list[float] = []  # it corrects no camera
 
     def reset(self) -> None:
         """Nothing to forget: it keeps no state."""
@@ -218,6 +219,11 @@ class LearnedController:
         other.name = f"{self.name}-triangulated"
         return other
 
+    @property
+    def calibration_deg(self) -> list[float]:
+        """Each camera's correction this episode, in degrees ([] unless it recalibrates)."""
+        return [] if self.recalibration is None else self.recalibration.angles_deg
+
     def reset(self) -> None:
         if self.fusion is not None:
             self.fusion.reset()
@@ -393,6 +399,10 @@ class OpenLoopController:
     @property
     def views(self) -> tuple[str, ...]:
         return self.learned.views if self.seen < self.frames else ()
+
+    @property
+    def calibration_deg(self) -> list[float]:
+        return self.learned.calibration_deg
 
     def __call__(self, obs: Observation) -> tuple[float, np.ndarray]:
         return self.answer([self], [obs])[0]

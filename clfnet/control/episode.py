@@ -143,6 +143,7 @@ class Controller(Protocol):
     training_run_id: str | None  # the MLflow run that trained them, where known
     model_version: str | None  # models:/NAME/VERSION when loaded as a registered model
     runtime: str | None  # what runs its network: "eager" PyTorch, "onnxruntime" (None: no network)
+    calibration_deg: list[float]  # each camera's correction so far (clfnet.control.recalibrate); [] if none
 
     def reset(self) -> None:
         """Called as every episode starts: a controller that keeps state across steps (the fusion
@@ -314,9 +315,7 @@ def episode(
     result, nearest = _judge(scene, scenario, stop, trace, config, dataset)
     if disturbance is not None:
         result.perturbation = disturbance.record
-    recalibration = getattr(controller, "recalibration", None)  # only a learned controller has one
-    if recalibration is not None:
-        result.calibration_deg = recalibration.angles_deg
+    result.calibration_deg = list(controller.calibration_deg)
     if result.grasp_attempted:
         result.lift = grasp_and_lift(scene, nearest, config, record, trace.frames)
         result.grasped = result.lift >= config.lift_success
