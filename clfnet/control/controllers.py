@@ -359,6 +359,10 @@ class TeacherForced:
     def prediction(self) -> Prediction | None:
         return self.learned.prediction
 
+    @property
+    def calibration_deg(self) -> list[float]:
+        return self.learned.calibration_deg
+
     def __call__(self, obs: Observation) -> tuple[float, np.ndarray]:
         return self.answer([self], [obs])[0]
 
