@@ -2,9 +2,9 @@
 
 The network alone is exported (prepared images and the joint descriptor in; the grasp head's
 presence logit, table position and yaw code, with keypoints also the points that placed the
-table positions, with a tool keypoint also the tool points, or the thesis head's V and dV rows, out), with the
-batch size free; the exact cLf of the predicted cubes stays in PyTorch in float64, because ONNX
-Runtime's CPU provider has no float64 ``Atan`` (the yaw decode). At batch 1 on 2 cores it runs
+table positions, with a tool keypoint also the tool points, or the thesis head's V and dV rows,
+out), with the batch size free; the exact cLf of the predicted cubes stays in PyTorch in float64,
+because ONNX Runtime's CPU provider has no float64 ``Atan`` (the yaw decode). At batch 1 on 2 cores it runs
 the stereo grasp head's network in about half the time of eager PyTorch (``make bench-inference``),
 and it agrees with it to about 1e-6 relative (float32 kernels summed in another order).
 
@@ -39,9 +39,8 @@ class _RawOutputs(torch.nn.Module):
         raw = (out.logit.float(), out.xy.float(), out.yaw_code.float())
         if out.keypoints is None:
             return raw
-        placed = (
-            out.refined if out.refined is not None else out.keypoints
-        )  # what recast turns, triangulate meets
+        # The points that placed the table positions: what recast turns and triangulate meets.
+        placed = out.refined if out.refined is not None else out.keypoints
         return (*raw, placed.float()) + (() if out.tool is None else (out.tool.float(),))
 
 
