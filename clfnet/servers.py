@@ -79,6 +79,9 @@ def allowed_hosts(names: list[str]) -> str:
     return ",".join(dict.fromkeys([*get_default_allowed_hosts(), *names, *(f"{n}:*" for n in names)]))
 
 
+GRACEFUL_SHUTDOWN_S = 10  # seconds a stopping server gives its open requests
+
+
 def server_command(
     store: str, artifacts: str, host: str, port: int, workers: int, names: list[str] = ()
 ) -> list[str]:
@@ -100,6 +103,10 @@ def server_command(
         str(workers),
         "--allowed-hosts",
         allowed_hosts(list(names)),
+        # A client that holds a connection open cannot keep a stopped server up: uvicorn waits
+        # for its connections without end unless told how long.
+        "--uvicorn-opts",
+        f"--timeout-graceful-shutdown {GRACEFUL_SHUTDOWN_S}",
     ]
 
 

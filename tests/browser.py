@@ -16,6 +16,7 @@ import sys
 import tempfile
 import time
 import urllib.request
+import warnings
 from pathlib import Path
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
@@ -54,10 +55,19 @@ class Server:
                 time.sleep(0.2)
         raise AssertionError(f"{self.command[0]} did not answer in {seconds} s")
 
-    def stop(self):
-        if self.proc is not None and self.proc.poll() is None:
-            os.killpg(self.proc.pid, signal.SIGTERM)
-            self.proc.wait(timeout=60)
+    def stop(self, seconds: float = 60):
+        """SIGTERM to the server's process group; one still up after ``seconds`` is killed, with a
+        warning that carries its log's end (a stop is the harness's business, not the test's)."""
+        if self.proc is None or self.proc.poll() is not None:
+            return
+        os.killpg(self.proc.pid, signal.SIGTERM)
+        try:
+            self.proc.wait(timeout=seconds)
+        except subprocess.TimeoutExpired:
+            os.killpg(self.proc.pid, signal.SIGKILL)
+            self.proc.wait(timeout=30)
+            tail = Path(self.log).read_text(errors="replace")[-3000:]
+            warnings.warn(f"{self.command[:3]} ignored SIGTERM for {seconds} s and was killed; its log ends:\n{tail}")
 
 
 def mlflow_ui(db: Path, log: Path) -> Server:
