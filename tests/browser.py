@@ -67,7 +67,10 @@ class Server:
             os.killpg(self.proc.pid, signal.SIGKILL)
             self.proc.wait(timeout=30)
             tail = Path(self.log).read_text(errors="replace")[-3000:]
-            warnings.warn(f"{self.command[:3]} ignored SIGTERM for {seconds} s and was killed; its log ends:\n{tail}")
+            warnings.warn(
+                f"{self.command[:3]} ignored SIGTERM for {seconds} s and was killed; its log ends:\n{tail}",
+                stacklevel=2,
+            )
 
 
 def mlflow_ui(db: Path, log: Path) -> Server:

@@ -16,6 +16,7 @@ from clfnet.control.runner import Evaluation
 HEADS = {
     "grasp": {},
     "grasp-triangulated": {},
+    "grasp-fitted": {},
     "grasp-tool": {"tool_keypoint": True},
     "thesis": {"head": "thesis", "refine": False},
 }
@@ -49,8 +50,9 @@ def test_onnx_runtime_gives_eager_pytorchs_answers(head):
     ort = LearnedController(module, DATASET, runtime="onnxruntime")
     if head == "grasp-tool":
         eager, ort = eager.recalibrated(), ort.recalibrated()
-    if head == "grasp-triangulated":
-        eager, ort = eager.triangulating(), ort.triangulating()
+    if head in ("grasp-triangulated", "grasp-fitted"):
+        geometry = head.removeprefix("grasp-")
+        eager, ort = eager.with_geometry(geometry), ort.with_geometry(geometry)
     assert ort.weights_sha256 == eager.weights_sha256  # the same weights, whatever runs them
     assert type(module.model).__name__ != "OnnxRuntimeNetwork"  # the caller's module is left alone
     obs = observations(4)

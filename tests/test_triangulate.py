@@ -125,7 +125,7 @@ def test_triangulating_controllers_need_a_stereo_grasp_head_with_keypoints():
 
     from clfnet.control.controllers import LearnedController
 
-    controller = LearnedController(tiny_module(), DATASET).triangulating()
+    controller = LearnedController(tiny_module(), DATASET).with_geometry("triangulated")
     assert controller.name == "learned-grasp-stereo-triangulated" and controller.geometry == "triangulated"
     for model, data, message in (
         ({"pool": "avg", "refine": False}, {}, "has none"),
@@ -133,4 +133,83 @@ def test_triangulating_controllers_need_a_stereo_grasp_head_with_keypoints():
         ({}, {"mode": "mono"}, "needs two views"),
     ):
         with pytest.raises(ValueError, match=message):
-            LearnedController(tiny_module(model=model, data=data), DATASET).triangulating()
+            LearnedController(tiny_module(model=model, data=data), DATASET).with_geometry("triangulated")
+
+
+def test_the_table_fit_keeps_a_calibrated_table_and_measures_one_that_is_off(gen):
+    from clfnet.control.table import TABLE_TOLERANCE_M, TableFit
+
+    fit = TableFit()
+    present = torch.tensor([True, True, False])
+    assert fit.measured is None and fit.offset == 0.0  # nothing seen yet: the config's table
+    for _ in range(20):  # the pair's heights scatter by a centimetre about a calibrated table
+        noise = torch.randn(3, generator=gen, dtype=torch.float64) * 0.01
+        assert (
+            fit(noise + torch.tensor([0.0, 0.0, 0.25]), present) == 0.0
+        )  # the absent cube's stray height ignored
+    assert abs(fit.measured) < TABLE_TOLERANCE_M
+    fit.reset()
+    offsets = [
+        fit(torch.full((3,), 0.03) + torch.randn(3, generator=gen, dtype=torch.float64) * 0.01, present)
+        for _ in range(20)
+    ]
+    assert abs(offsets[-1] - 0.03) < 0.005
+    fit(torch.tensor([-1.0, -1.0, 0.0]), present)  # one step of stray keypoints: the median holds
+    assert abs(fit.offset - 0.03) < 0.005
+    fit.reset()
+    assert (
+        fit(torch.full((3,), 0.03), torch.zeros(3, dtype=torch.bool)) == 0.0
+    )  # no cube seen: nothing measured
+    with pytest.raises(ValueError, match="tolerance"):
+        TableFit(tolerance=-0.01)
+
+
+def test_the_fitted_geometry_puts_cubes_on_a_raised_table_where_they_are(gen):
+    """Cubes resting on a table 3 cm above the config's: the plane's rays put them centimetres away
+    along their lines of sight; the table measured from the same keypoints' triangulation, and the
+    rays cast onto it, gives them back."""
+    from clfnet.control.table import TableFit
+    from clfnet.models.grasp import GraspPrediction, yaw_code
+
+    model = grasp_regressor()
+    g = model.geometry
+    points = random_cubes(gen, 8)[..., :3].clone()
+    points[..., 2] = g.cube_z + 0.03
+    keypoints = model.image_points(points)
+    pred = GraspPrediction(
+        logit=torch.ones(8, 3),
+        xy=model.table_points(keypoints).mean(1),  # the plane's answer, no correction
+        yaw_code=yaw_code(torch.zeros(8, 3, dtype=torch.float64)),
+        keypoints=keypoints,
+    )
+    plane = model.cube_poses(pred)[..., :3]
+    assert ((plane - points).norm(dim=-1) > 0.03).all()
+    above = model.triangulate(keypoints)[..., 2] - g.cube_z
+    heights = torch.tensor([TableFit()(above[i], torch.ones(3, dtype=torch.bool)) for i in range(8)])
+    np.testing.assert_allclose(heights.numpy(), 0.03, atol=1e-9)
+    fitted = model.cube_poses(model.recast(pred, heights=heights), positions="fitted", heights=heights)
+    xy = (fitted[..., :2] - torch.tensor([g.centre_x, g.centre_y])) / torch.tensor([g.half_x, g.half_y])
+    xy = 3 * torch.atanh(xy / 3)  # table_points' soft box undone (RAY_BOX)
+    back = torch.tensor([g.centre_x, g.centre_y]) + xy * torch.tensor([g.half_x, g.half_y])
+    np.testing.assert_allclose(back.numpy(), points[..., :2].numpy(), atol=1e-9)
+    np.testing.assert_allclose(fitted[..., 2].numpy(), points[..., 2].numpy(), atol=1e-12)
+    for positions, given in (("fitted", None), ("plane", heights)):
+        with pytest.raises(ValueError, match="heights go with positions='fitted'"):
+            model.cube_poses(pred, positions=positions, heights=given)
+
+
+def test_a_fitting_controller_measures_the_table_per_lane_and_forgets_it_per_episode():
+    from helpers import DATASET, tiny_module
+
+    from clfnet.control.controllers import LearnedController
+    from clfnet.control.table import TableFit
+
+    controller = LearnedController(tiny_module(), DATASET).with_geometry("fitted")
+    assert controller.name == "learned-grasp-stereo-fitted" and isinstance(controller.table, TableFit)
+    a, b = controller.lanes(2)
+    assert a.table is not b.table and a.table is not controller.table
+    a.table.steps.append(0.03)
+    a.reset()
+    assert a.table.measured is None
+    with pytest.raises(ValueError, match="needs two views"):
+        LearnedController(tiny_module(data={"mode": "mono"}), DATASET).with_geometry("fitted")

@@ -54,8 +54,9 @@ def _grasp_head_options(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--geometry",
         action="append",
-        choices=("plane", "triangulated"),
+        choices=("plane", "triangulated", "fitted"),  # clfnet.models.grasp.GEOMETRIES, torch unimported
         help="where the learned grasp head's cubes are: its views' rays met with the table plane and "
-        "corrected, as trained (plane, the default), or the point where the two views' rays pass "
-        "closest, no plane (triangulated: stereo's depth); repeat to drive both on the same scenes",
+        "corrected, as trained (plane, the default), the point where the two views' rays pass "
+        "closest, no plane (triangulated: stereo's depth), or the plane's at the table height the "
+        "pair measures over the episode (fitted); repeat to drive several on the same scenes",
     )

@@ -25,6 +25,7 @@ import torch
 
 from clfnet.control.episode import Observation, Prediction
 from clfnet.control.recalibrate import Recalibration
+from clfnet.control.table import TableFit
 from clfnet.data.augment import AugmentConfig, prepare_images
 from clfnet.data.config import DatasetConfig
 from clfnet.kinematics import joint_descriptor, tcp_pose
@@ -172,6 +173,7 @@ class LearnedController:
         self.fusion: CubeFusion | None = None
         self.recalibration: Recalibration | None = None
         self.geometry = "plane"  # where its cubes' positions come from (clfnet.models.grasp.GEOMETRIES)
+        self.table: TableFit | None = None  # the table's height measured over each episode (fitted)
 
     def fused(self, config: FusionConfig | None) -> LearnedController:
         """This controller with its cube estimates fused over each episode (``config``), or
@@ -202,21 +204,24 @@ class LearnedController:
         other.name = f"{self.name}-recalibrated"
         return other
 
-    def triangulating(self) -> LearnedController:
-        """This controller placing each cube where the two views' refined rays pass closest, with
-        no table plane and no MLP correction (``geometry triangulated``, issue 36); the weights
-        are shared. Only a stereo grasp head with keypoints has rays to meet."""
+    def with_geometry(self, geometry: str) -> LearnedController:
+        """This controller placing its cubes by ``geometry`` (:data:`clfnet.models.grasp.GEOMETRIES`);
+        the weights are shared. ``triangulated``: where the two views' refined rays pass closest,
+        no table plane and no MLP correction; ``fitted``: the plane's, at the table height the
+        pair measures over each episode (:mod:`clfnet.control.table`). Both need a stereo grasp
+        head with keypoints (issue 36)."""
+        if geometry == "plane":
+            return self
         if self.head != "grasp" or self.pool != "spatial_softmax" or self.perception != "images":
-            raise ValueError(
-                f"--geometry triangulated needs a grasp head with keypoints; {self.name} has none"
-            )
+            raise ValueError(f"--geometry {geometry} needs a grasp head with keypoints; {self.name} has none")
         if len(self.views) != 2:
-            raise ValueError(f"--geometry triangulated needs two views; {self.name} has one")
+            raise ValueError(f"--geometry {geometry} needs two views; {self.name} has one")
         if self.fusion is not None or self.recalibration is not None:
-            raise ValueError("--geometry triangulated is not built with --fusion or --calibration tool")
+            raise ValueError(f"--geometry {geometry} is not built with --fusion or --calibration tool")
         other = copy.copy(self)
-        other.geometry = "triangulated"
-        other.name = f"{self.name}-triangulated"
+        other.geometry = geometry
+        other.table = TableFit() if geometry == "fitted" else None
+        other.name = f"{self.name}-{geometry}"
         return other
 
     @property
@@ -229,6 +234,8 @@ class LearnedController:
             self.fusion.reset()
         if self.recalibration is not None:
             self.recalibration.reset()
+        if self.table is not None:
+            self.table.reset()
 
     @classmethod
     def load(
@@ -278,6 +285,8 @@ class LearnedController:
                 lane.fusion = CubeFusion(self.fusion.config, tuple(self.fusion.scale.tolist()))
             if self.recalibration is not None:
                 lane.recalibration = Recalibration(self.recalibration.views)
+            if self.table is not None:
+                lane.table = TableFit(self.table.tolerance)
         return lanes
 
     def __call__(self, obs: Observation) -> tuple[float, np.ndarray]:
@@ -327,10 +336,14 @@ class LearnedController:
             ]
             xy, code, logit = (torch.stack(parts) for parts in zip(*fused, strict=True))
             pred = GraspPrediction(logit, xy, code)
-        poses, mask = (
-            model.cube_poses(pred, positions=first.geometry).cpu(),
-            predicted_present(pred.logit).cpu(),
-        )
+        mask = predicted_present(pred.logit).cpu()
+        heights = None
+        if first.table is not None:  # each lane's table as its episode has measured it
+            placed = pred.refined if pred.refined is not None else pred.keypoints
+            above = model.triangulate(placed.cpu())[..., 2] - model.geometry.cube_z
+            heights = torch.tensor([lane.table(above[i], mask[i]) for i, lane in enumerate(lanes)])
+            pred = model.recast(pred, heights=heights.to(pred.xy.device))
+        poses = model.cube_poses(pred, positions=first.geometry, heights=heights).cpu()
         r = cube_clf(joints, poses, mask, **first.module.clf_scales)
         V, dV = r.V, r.dV
         poses, mask = poses.cpu().numpy(), mask.cpu().numpy()

@@ -28,7 +28,8 @@ def learned_controllers(
     """Each checkpoint (a path, ``latest``, a training config or ``models:/...``) once per fusion,
     per calibration (``config``: the scene config's cameras; ``tool``: corrected over each
     episode from the tool the cameras see) and per geometry (``plane``: the table plane's rays, as
-    trained; ``triangulated``: the views' rays met, no plane), its network run by ``runtime``."""
+    trained; ``triangulated``: the views' rays met, no plane; ``fitted``: the plane at the height
+    the pair measures), its network run by ``runtime``."""
     from clfnet.models.grasp import GEOMETRIES
 
     for name, given, known in (
@@ -46,7 +47,7 @@ def learned_controllers(
                 for geometry in geometries:
                     c = model.fused(f)
                     c = c.recalibrated() if calibration == "tool" else c
-                    out.append(c.triangulating() if geometry == "triangulated" else c)
+                    out.append(c.with_geometry(geometry))
     return out
 
 

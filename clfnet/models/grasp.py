@@ -83,8 +83,9 @@ RAY_BOX = 3.0
 #: Where the loop's cube positions come from (``GraspRegressor.cube_poses``): the views' rays met
 #: with the plane of resting cubes and corrected by the MLP (``plane``, what the head is trained
 #: on), or the point closest to the views' refined rays, with no plane and no correction
-#: (``triangulated``: stereo's own depth, issue 36).
-GEOMETRIES = ("plane", "triangulated")
+#: (``triangulated``: stereo's own depth, issue 36), or the plane's again at the table height
+#: the pair measures over the episode (``fitted``: :mod:`clfnet.control.table`).
+GEOMETRIES = ("plane", "triangulated", "fitted")
 #: The heights (m, about the resting plane) a triangulated cube is kept between.
 TRIANGULATED_Z = (-0.1, 0.3)
 
@@ -253,18 +254,24 @@ class GraspRegressor(Perceiving):
         pixel = torch.stack([u, v, torch.ones_like(u)], -1)
         return torch.einsum("vij,jk,bvnk->bvni", self.camera_rotations, self.intrinsics_inverse, pixel)
 
-    def table_points(self, keypoints: torch.Tensor, rotations: torch.Tensor | None = None) -> torch.Tensor:
+    def table_points(
+        self,
+        keypoints: torch.Tensor,
+        rotations: torch.Tensor | None = None,
+        heights: torch.Tensor | None = None,
+    ) -> torch.Tensor:
         """Keypoints ``(B, V, n, 2)`` in [-1, 1] of the network input -> where their camera rays
         meet the plane of resting cube centroids: world ``(B, V, n, 2)`` x, y in normalised workspace
         units. ``rotations (B, V, 3, 3)``: each view's rays turned by this first (a corrected
-        calibration, :meth:`recast`)."""
+        calibration, :meth:`recast`); ``heights (B,)``: the plane that far (m) above the config's."""
         g = self.geometry
         c = self.camera_centres
         direction = self.ray_directions(keypoints)
         if rotations is not None:
             direction = torch.einsum("bvij,bvnj->bvni", rotations.double(), direction)
         descent = direction[..., 2].clamp(max=-MIN_RAY_DESCENT)
-        t = (g.cube_z - c[None, :, None, 2]) / descent
+        plane = g.cube_z if heights is None else g.cube_z + heights.double()[:, None, None]
+        t = (plane - c[None, :, None, 2]) / descent
         x = (c[None, :, None, 0] + t * direction[..., 0] - g.centre_x) / g.half_x
         y = (c[None, :, None, 1] + t * direction[..., 1] - g.centre_y) / g.half_y
         return RAY_BOX * torch.tanh(torch.stack([x, y], -1) / RAY_BOX)
@@ -286,11 +293,17 @@ class GraspRegressor(Perceiving):
         b = torch.einsum("bvnij,vj->bni", P, self.camera_centres)
         return torch.linalg.solve(A, b)
 
-    def recast(self, pred: GraspPrediction, rotations: torch.Tensor) -> GraspPrediction:
+    def recast(
+        self,
+        pred: GraspPrediction,
+        rotations: torch.Tensor | None = None,
+        heights: torch.Tensor | None = None,
+    ) -> GraspPrediction:
         """``pred`` with its table positions cast again along each view's rays turned by
-        ``rotations (B, V, 3, 3)``: the views' ray points are replaced, the MLP's correction kept."""
+        ``rotations (B, V, 3, 3)`` and/or onto the plane ``heights (B,)`` m above the config's:
+        the views' ray points are replaced, the MLP's correction kept."""
         placed = pred.refined if pred.refined is not None else pred.keypoints
-        shift = self.table_points(placed, rotations).mean(1) - self.table_points(placed).mean(1)
+        shift = self.table_points(placed, rotations, heights).mean(1) - self.table_points(placed).mean(1)
         return pred._replace(xy=(pred.xy.double() + shift).to(pred.xy.dtype))
 
     def tool_rotations(self, tool: torch.Tensor, tcp: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -427,19 +440,28 @@ class GraspRegressor(Perceiving):
         return out[:, :, own, :2, own].permute(1, 2, 0, 3)  # (n, B, V, 2) -> (B, V, n, 2)
 
     def cube_poses(
-        self, pred: GraspPrediction, yaw_gradient: bool = True, positions: str = "plane"
+        self,
+        pred: GraspPrediction,
+        yaw_gradient: bool = True,
+        positions: str = "plane",
+        heights: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Predicted cube poses ``(B, 3, 7)`` float64, world frame, upright. ``positions``: the
-        geometry they come from (:data:`GEOMETRIES`). ``yaw_gradient=False``: no gradient flows
-        back from the poses into the yaw code."""
+        geometry they come from (:data:`GEOMETRIES`); ``fitted`` needs ``heights (B,)``, the
+        table's (m above the config's), and ``pred`` already recast onto it (:meth:`recast`).
+        ``yaw_gradient=False``: no gradient flows back from the poses into the yaw code."""
         g = self.geometry
         code = pred.yaw_code if yaw_gradient else pred.yaw_code.detach()
         half_yaw = yaw_from_code(code.double()) / 2
-        if positions == "plane":
+        if (positions == "fitted") != (heights is not None):
+            raise ValueError("cube_poses: heights go with positions='fitted', and only with it")
+        if positions in ("plane", "fitted"):
             xy = pred.xy.double()
             x = g.centre_x + g.half_x * xy[..., 0]
             y = g.centre_y + g.half_y * xy[..., 1]
             z = torch.zeros_like(x) + g.cube_z
+            if heights is not None:
+                z = z + heights.to(z)[:, None]
         elif positions == "triangulated":
             placed = pred.refined if pred.refined is not None else pred.keypoints
             if placed is None:

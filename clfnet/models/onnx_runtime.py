@@ -89,8 +89,11 @@ class OnnxRuntimeNetwork(torch.nn.Module):
     def cube_poses(self, pred, **kwargs):
         return self.net.cube_poses(pred, **kwargs)
 
-    def recast(self, pred, rotations):
-        return self.net.recast(pred, rotations)
+    def recast(self, pred, rotations=None, heights=None):
+        return self.net.recast(pred, rotations, heights)
+
+    def triangulate(self, keypoints):
+        return self.net.triangulate(keypoints)
 
     def tool_rotations(self, tool, tcp):
         return self.net.tool_rotations(tool, tcp)
