@@ -86,9 +86,12 @@ def validation_errors(config, checkpoint: str, batches: int | None = None):
         distance = (true - centre).norm(dim=-1).numpy()
         present = batch["present"].numpy()
         split = {"plane": along_and_across(module.model.cube_poses(pred)[..., :3] - true, true - centre)}
+        height = None
         if pred.keypoints is not None and pred.keypoints.shape[1] == 2:  # stereo keypoints: triangulate them
             placed = pred.refined if pred.refined is not None else pred.keypoints
-            split["triangulated"] = along_and_across(module.model.triangulate(placed) - true, true - centre)
+            triangulated = module.model.triangulate(placed)
+            split["triangulated"] = along_and_across(triangulated - true, true - centre)
+            height = (triangulated[..., 2] - true[..., 2]).numpy()
         for b, c in zip(*np.nonzero(present), strict=True):
             row = {
                 "sample": int(batch["index"][b]),
@@ -100,6 +103,8 @@ def validation_errors(config, checkpoint: str, batches: int | None = None):
             }
             for name, (along, across) in split.items():
                 row[f"{name}_along_m"], row[f"{name}_across_m"] = float(along[b, c]), float(across[b, c])
+            if height is not None:
+                row["triangulated_height_m"] = float(height[b, c])
             rows.append(row)
     return pd.DataFrame(rows)
 
@@ -127,6 +132,13 @@ def depth_table(errors) -> list[dict]:
             row[f"{g}_across_mm"] = 1000 * float(part[f"{g}_across_m"].mean())
         out.append(row)
     return out
+
+
+def table_heights(errors) -> np.ndarray:
+    """Per validation sample of :func:`validation_errors` (stereo), the table's height above the
+    true one as one image measures it: the median of its cubes' triangulated heights (m), what
+    ``--geometry fitted`` takes at each step (:class:`clfnet.control.table.TableFit`)."""
+    return errors.groupby("sample").triangulated_height_m.median().to_numpy()
 
 
 def scene_views(dataset, seed: int, scenes: str, episodes: int, episode_config):
@@ -175,5 +187,6 @@ __all__ = [
     "label_bins",
     "rig_centre",
     "scene_views",
+    "table_heights",
     "validation_errors",
 ]

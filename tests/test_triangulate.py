@@ -87,6 +87,12 @@ def test_clfnet_depth_splits_the_validation_errors_along_and_across_the_line_of_
     split = np.hypot(errors.plane_along_m, errors.plane_across_m)
     np.testing.assert_allclose(split, errors.error_m, atol=1e-4)
     assert np.isfinite(errors.triangulated_along_m).all()
+    assert "the table's height from one image's triangulated cubes" in result.stdout
+    # The triangulated height error is the z part of the triangulated error, along or across.
+    assert (
+        errors.triangulated_height_m.abs()
+        <= np.hypot(errors.triangulated_along_m, errors.triangulated_across_m) + 1e-9
+    ).all()
     mono = {**cfg, "data": {**cfg["data"], "mode": "mono"}}
     (tmp_path / "m.yaml").write_text(yaml.safe_dump(mono))
     assert run("fit", "--config", str(tmp_path / "m.yaml")).returncode == 0

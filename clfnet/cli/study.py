@@ -123,8 +123,10 @@ def depth_arguments(p: argparse.ArgumentParser) -> None:
     depth_arguments,
 )
 def cmd_depth(args) -> int:
+    import numpy as np
+
     from clfnet.lit.checkpoints import LAST, resolve_checkpoint, run_checkpoint_dir
-    from clfnet.viewbins import depth_table, validation_errors
+    from clfnet.viewbins import depth_table, table_heights, validation_errors
 
     if args.config is None:
         raise ValueError("--config: the training config whose validation split (and run) to read")
@@ -147,6 +149,16 @@ def cmd_depth(args) -> int:
         cells = [f"{r['bin']} ({low:.2f}-{high:.2f} m)", str(r["cubes"])]
         cells += [f"{r[f'{g}_along_mm']:.1f} / {r[f'{g}_across_mm']:.1f}" for g in geometries]
         print("| " + " | ".join(cells) + " |")
+    if "triangulated_height_m" in errors:
+        from clfnet.control.table import TABLE_TOLERANCE_M
+
+        h = 1000 * table_heights(errors)
+        print(
+            f"the table's height from one image's triangulated cubes (median over each of {len(h)} "
+            f"samples' cubes), mm above the true: mean {h.mean():+.1f}, sd {h.std():.1f}, 95% within "
+            f"{np.quantile(np.abs(h), 0.95):.1f} (--geometry fitted keeps the config's table within "
+            f"{1000 * TABLE_TOLERANCE_M:.0f})"
+        )
     return 0
 
 
