@@ -19,6 +19,7 @@ limit_train: 3000       # ... in epochs and training samples
 sampler: tpe
 seed: 0
 pruner: none            # median | threshold | none
+baseline: true          # trial 0 is configs/cpu.yaml's own values: the best is never worse than it
 heartbeat_interval: 30  # RDB storage (--storage postgresql://...): a trial's heartbeat, seconds;
 grace_period: 120       # a trial silent this long (its worker died) is failed and run again once
 space:

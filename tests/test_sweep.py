@@ -12,6 +12,7 @@ from helpers import write_sweep
 from mlflow import MlflowClient
 from optuna.trial import TrialState
 
+from clfnet.lit.config import load_config
 from clfnet.sweep import load_sweep, sweep
 from clfnet.sweep.closed_loop import METRICS
 from clfnet.sweep.storage import fail_dead_trials, open_storage
@@ -32,6 +33,12 @@ def test_sweep_logs_parent_and_child_runs_reports_to_the_pruner_and_resumes(tiny
     assert {t.state for t in trials} <= {TrialState.COMPLETE, TrialState.PRUNED}
     assert trials[0].state == TrialState.COMPLETE  # the median pruner waits for one finished trial
     assert summary["trials"]["COMPLETE"] + summary["trials"]["PRUNED"] == 3
+    # Trial 0 is the base config's own values, marked; the sampler draws the others.
+    base = load_config(config.base_config)
+    assert trials[0].params == {"loss.alpha": base.loss.alpha, "optim.lr": base.optim.lr}
+    assert trials[0].user_attrs["baseline"]
+    assert not any(t.user_attrs.get("baseline") for t in trials[1:])
+    assert summary["baseline_trial"] == 0 and summary["baseline_value"] == trials[0].value
     for t in trials:
         assert set(t.params) == {"loss.alpha", "optim.lr"} and 0.5 <= t.params["loss.alpha"] <= 2.0
         # Every epoch reports to the pruner, in order; a pruned trial stops at the epoch it was pruned,
@@ -68,10 +75,21 @@ def test_sweep_logs_parent_and_child_runs_reports_to_the_pruner_and_resumes(tiny
     assert client.search_registered_models() == []  # a trial is a candidate, not a registered model
     report = (Path(client.download_artifacts(parent, "report.md", str(tmp_path)))).read_text()
     assert f"Best: {summary['best_value']:.4g} (trial {summary['best_trial']}" in report
+    assert f"Baseline, the base config's own values: {summary['baseline_value']:.4g} (trial 0)" in report
     # The same command again: the study is complete, nothing runs; a larger budget resumes it.
     assert sum(sweep(config)["trials"].values()) == 3
     more = load_sweep(write_sweep(tmp_path, tiny_store), {"trials": 4})
     assert sum(sweep(more)["trials"].values()) == 4 and len(study_of(tmp_path).trials) == 4
+    assert [t.number for t in study_of(tmp_path).trials if t.user_attrs.get("baseline")] == [0]  # not again
+    # How long the trials left take: from the finished trials' mean duration, the workers side by side.
+    from clfnet.compare.estimate import sweep_estimate
+
+    line = sweep_estimate(load_sweep(write_sweep(tmp_path, tiny_store), {"trials": 6}), study_of(tmp_path), 2)
+    assert (
+        line.startswith("sweep tiny: 2 of 6 trials to run, about ")
+        and "mean of its 4 finished trials" in line
+    )
+    assert sweep_estimate(more, study_of(tmp_path), 1) == "sweep tiny: its 4 trials are done: reporting"
 
     # Every finished trial's model in the loop, the metrics ranked against it, in the report.
     from clfnet.control.episode import EpisodeConfig
@@ -105,10 +123,22 @@ def test_pruned_and_failing_trials_do_not_stop_the_study(tiny_store, tmp_path):
         assert client.get_run(t.user_attrs["mlflow_run_id"]).data.tags["optuna.state"] == "PRUNED"
     # A learning rate that blows the loss up: every trial fails, the study still runs all three.
     path = write_sweep(
-        tmp_path, tiny_store, name="nan.yaml", study="nan", space={"optim.lr": {"low": 1e8, "high": 1e9}}
+        tmp_path,
+        tiny_store,
+        name="nan.yaml",
+        study="nan",
+        space={"optim.lr": {"low": 1e8, "high": 1e9}},
+        baseline=False,
     )
     result = clfnet("sweep", "--config", path, timeout=300)
     assert result.returncode == 1 and "no trial completed" in result.stderr
+    # Before it started, a new study said how long it would take, timed on its base config.
+    (said,) = [line for line in result.stdout.splitlines() if line.startswith("sweep nan:")]
+    assert (
+        said.startswith("sweep nan: 3 of 3 trials to run, about ")
+        and "an epoch" in said
+        and "timed now" in said
+    )
     failed = study_of(tmp_path, "nan").trials
     assert [t.state for t in failed] == [TrialState.FAIL] * 3
     assert {client.get_run(t.user_attrs["mlflow_run_id"]).info.status for t in failed} == {"FAILED"}
@@ -191,6 +221,10 @@ def test_bad_sweep_files_are_one_line_exit_2_and_make_no_study(tmp_path, tiny_st
         ({"objective": "closed_loop_reach"}, "closed_loop_reach needs episodes: N"),
         ({"samplr": "tpe"}, "unknown key"),
         ({"base_config": str(tmp_path / "missing.yaml")}, "does not exist"),
+        (
+            {"space": {"loss.alpha": {"low": 2.0, "high": 4.0}}},
+            "its loss.alpha = 1.0 is outside space.loss.alpha 2..4: widen the range, or baseline: false",
+        ),
     ]
     for extra, message in cases:
         path = write_sweep(tmp_path, tiny_store, name="bad.yaml", **extra)

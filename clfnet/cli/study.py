@@ -44,7 +44,14 @@ def cmd_sweep(args) -> int:
     config = load_sweep(args.config, overrides)
     if args.closed_loop is not None and args.closed_loop < 1:
         raise ValueError(f"--closed-loop takes the episodes per trial, at least 1, got {args.closed_loop}")
-    summary = sweep(config, args.workers, args.storage, args.study, args.tracking_uri)
+    summary = sweep(
+        config,
+        args.workers,
+        args.storage,
+        args.study,
+        args.tracking_uri,
+        say=lambda line: print(line, flush=True),
+    )
     if args.closed_loop:
         from clfnet.sweep import closed_loop
         from clfnet.sweep.closed_loop import best_predictor
@@ -73,6 +80,10 @@ def cmd_sweep(args) -> int:
         f"best {summary['objective']} = {summary['best_value']:.4g} (trial {summary['best_trial']}, "
         f"MLflow run {summary['best_mlflow_run_id']})"
     )
+    if "baseline_value" in summary:
+        print(
+            f"baseline (the base config's values, trial {summary['baseline_trial']}) = {summary['baseline_value']:.4g}"
+        )
     print(f"best params: {summary['best_params']}")
     for name, value in summary["importance"].items():
         print(f"  importance {name}: {value:.3f}")

@@ -1,5 +1,5 @@
-"""How long a compare's remaining work will take, timed before it starts: a few training batches
-and control steps of each variant, scaled by the epochs and episodes still to do."""
+"""How long a compare's or a sweep's remaining work will take, timed before it starts: a few
+training batches and control steps of each variant, scaled by the epochs and episodes still to do."""
 
 from __future__ import annotations
 
@@ -51,6 +51,18 @@ def seconds_per_batch(cfg, batches: int = 3):
             default_root_dir=tmp,
         ).fit(module, datamodule)
     return float(np.median(clock.seconds[1:])), datamodule
+
+
+def seconds_per_epoch(cfg) -> float:
+    """Seconds of one training epoch of ``cfg`` (its train batches, as limited, and its validation),
+    from :func:`seconds_per_batch`."""
+    batch, datamodule = seconds_per_batch(cfg)
+    train_batches = math.ceil(len(datamodule.train_indices) / cfg.data.batch_size)
+    if cfg.trainer.limit_train_batches is not None:
+        train_batches = min(train_batches, int(cfg.trainer.limit_train_batches))
+    val_batches = math.ceil(len(datamodule.val_indices) / cfg.data.batch_size)
+    # A validation batch is a forward pass: about a third of a training step.
+    return batch * (train_batches + val_batches / 3)
 
 
 def seconds_per_episode(cfg, dataset, episode, workers: int) -> float:
@@ -105,13 +117,7 @@ def estimate(jobs, episodes: int, episode, dataset, out: Path, workers: int) -> 
         epoch, per_episode = measured.get(variant.name, (None, None))
         if not finished:
             if epoch is None:
-                batch, datamodule = seconds_per_batch(cfg)
-                train_batches = math.ceil(len(datamodule.train_indices) / cfg.data.batch_size)
-                if cfg.trainer.limit_train_batches is not None:
-                    train_batches = min(train_batches, int(cfg.trainer.limit_train_batches))
-                val_batches = math.ceil(len(datamodule.val_indices) / cfg.data.batch_size)
-                # A validation batch is a forward pass: about a third of a training step.
-                epoch = batch * (train_batches + val_batches / 3)
+                epoch = seconds_per_epoch(cfg)
             total += epoch * cfg.trainer.max_epochs
             trainings += 1
         if per_episode is None:
@@ -127,4 +133,42 @@ def estimate(jobs, episodes: int, episode, dataset, out: Path, workers: int) -> 
     return (
         f"compare: {trainings} training(s) and {driven} episode(s) to run, about {_duration(total)} at most"
         f" ({'; '.join(parts)})"
+    )
+
+
+def sweep_estimate(config, study, workers: int) -> str:
+    """The line ``clfnet sweep`` prints before it starts: the trials left and how long they take.
+    From the mean duration of the study's finished trials where it has some (their workers side
+    by side), else timed now: an epoch of the baseline trial's config at the sweep's budget and,
+    for the closed-loop objective, an episode at most, the trials one after another on these cores."""
+    from optuna.trial import TrialState
+
+    from clfnet.control.episode import EpisodeConfig
+    from clfnet.data.store import config_of, open_store
+    from clfnet.sweep.objective import trial_config
+    from clfnet.sweep.workers import counted_trials
+
+    left = max(config.trials - counted_trials(study), 0)
+    if not left:
+        return f"sweep {study.study_name}: its {config.trials} trials are done: reporting"
+    done = [
+        (t.datetime_complete - t.datetime_start).total_seconds()
+        for t in study.get_trials(deepcopy=False, states=(TrialState.COMPLETE, TrialState.PRUNED))
+        if t.datetime_start and t.datetime_complete
+    ]
+    if done:
+        total = float(np.mean(done)) * left / workers
+        how = f"at the mean of its {len(done)} finished trials, {_duration(float(np.mean(done)))}"
+    else:
+        cfg = trial_config(config, {}, 0, "", "")
+        epoch = seconds_per_epoch(cfg)
+        per_trial, how = epoch * config.max_epochs, f"an epoch {_duration(epoch)} timed now"
+        if config.objective == "closed_loop_reach":
+            episode = seconds_per_episode(cfg, config_of(open_store(cfg.data.path)), EpisodeConfig(), 1)
+            per_trial += episode * config.episodes
+            how += f", an episode at most {episode:.1f} s"
+        total = per_trial * left
+    return (
+        f"sweep {study.study_name}: {left} of {config.trials} trials to run, about {_duration(total)} "
+        f"on {workers} worker(s) ({how})"
     )

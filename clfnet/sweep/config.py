@@ -46,6 +46,9 @@ class SweepConfig:
     heartbeat_interval: int = 30  # RDB storage: seconds between a running trial's heartbeats ...
     grace_period: int = 120  # ... and without one before the trial is failed and retried
     space: dict[str, Param] = field(default_factory=dict)  # dotted training-config key -> range
+    # Trial 0 of a new study is the base config's own values of the searched keys (Optuna's
+    # enqueue_trial): the study's best is then never worse than the recipe at its budget.
+    baseline: bool = True
     overrides: dict = field(default_factory=dict)  # training-config keys set in every trial
     root: str = "runs"
 

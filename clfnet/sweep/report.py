@@ -9,7 +9,7 @@ from pathlib import Path
 
 from clfnet.servers import shown
 from clfnet.sweep.config import SweepConfig
-from clfnet.sweep.storage import open_storage
+from clfnet.sweep.storage import BASELINE_KEY, open_storage
 from clfnet.tracking import Tracking
 
 
@@ -50,6 +50,14 @@ def sweep_markdown(summary: dict, importance_rows: list[str]) -> str:
             f"Best: {summary['best_value']:.4g} (trial {summary['best_trial']}, MLflow run "
             f"{summary['best_mlflow_run_id']}).",
             "",
+        ]
+        if "baseline_value" in summary:
+            lines += [
+                f"Baseline, the base config's own values: {summary['baseline_value']:.4g} (trial "
+                f"{summary['baseline_trial']}).",
+                "",
+            ]
+        lines += [
             "| parameter | best value |",
             "|---|---|",
         ]
@@ -86,6 +94,9 @@ def study_summary(study, name: str, storage_url: str, config: SweepConfig) -> di
         summary["best_params"] = study.best_params
         summary["best_trial"] = study.best_trial.number
         summary["best_mlflow_run_id"] = study.best_trial.user_attrs.get("mlflow_run_id")
+    baseline = [t for t in complete if t.user_attrs.get(BASELINE_KEY)]
+    if baseline:  # the base config's values, what the search has to beat
+        summary["baseline_value"], summary["baseline_trial"] = baseline[0].value, baseline[0].number
     importance = {}
     if len(complete) >= 2:
         try:

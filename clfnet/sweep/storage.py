@@ -15,6 +15,7 @@ from clfnet.servers import database_error, engine_options, shown
 from clfnet.sweep.config import SweepConfig
 
 RETRY_KEY = "retry_of"  # user attribute of a trial that runs a dead worker's parameters again
+BASELINE_KEY = "baseline"  # user attribute of the trial of the base config's own values
 
 #: How long a study's call waits for its database to answer again (a restarted or failed-over
 #: server) before its error stands: within the heartbeat's grace period, so that no live trial is

@@ -16,6 +16,7 @@ from clfnet.sweep.config import SweepConfig
 from clfnet.sweep.objective import objective, trial_config
 from clfnet.sweep.report import parent_run, report
 from clfnet.sweep.storage import (
+    BASELINE_KEY,
     RETRY_KEY,
     check_space,
     default_storage,
@@ -66,7 +67,7 @@ def make_study(config: SweepConfig, storage, study_name: str, shared: bool = Fal
     )
 
 
-def _counted(study) -> int:
+def counted_trials(study) -> int:
     """Trials that count against the budget: every finished or running one, except a failure that
     was retried (its retry counts instead)."""
     from optuna.trial import TrialState
@@ -107,11 +108,11 @@ def run_worker(
     parent = parent_run(study, config, tracking)
 
     def stop_at_budget(study, _trial):
-        if _counted(study) >= config.trials:
+        if counted_trials(study) >= config.trials:
             study.stop()
 
     while True:
-        if _counted(study) < config.trials:
+        if counted_trials(study) < config.trials:
             study.optimize(
                 lambda trial: objective(trial, config, tracking, parent),
                 callbacks=[stop_at_budget],
@@ -121,16 +122,35 @@ def run_worker(
         if "://" not in storage_url:
             return
         if not study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
-            if _counted(study) >= config.trials:
+            if counted_trials(study) >= config.trials:
                 return
             continue
         time.sleep(config.heartbeat_interval)
         optuna.storages.fail_stale_trials(study)
 
 
+def baseline_params(config: SweepConfig) -> dict[str, float]:
+    """The base config's own values of the searched keys: trial 0 of a new study (``baseline``).
+    Each must be a number inside its range, or the sweep is refused."""
+    train = trial_config(config, {}, 0, "", "")
+    params = {}
+    for key, p in config.space.items():
+        value = train
+        for part in key.split("."):
+            value = getattr(value, part)
+        if isinstance(value, bool) or not isinstance(value, int | float) or not p.low <= value <= p.high:
+            raise ValueError(
+                f"the sweep's first trial is its base config's values, and its {key} = {value!r} is "
+                f"outside space.{key} {p.low:g}..{p.high:g}: widen the range, or baseline: false"
+            )
+        params[key] = float(value)
+    return params
+
+
 def check_base_config(config: SweepConfig) -> None:
     """Every searched key is one of the base config's, of a type that takes the range's values: a
-    trial at each range's low end builds (before anything is made in the study's storage)."""
+    trial at each range's low end builds, and the baseline trial is inside the space (before
+    anything is made in the study's storage)."""
     from clfnet.config import ConfigError
 
     try:
@@ -139,6 +159,8 @@ def check_base_config(config: SweepConfig) -> None:
         raise ValueError(
             f"the sweep's space does not fit its base_config {relative_to_cwd(config.base_config)}: {err}"
         ) from None
+    if config.baseline:
+        baseline_params(config)
 
 
 def sweep(
@@ -147,8 +169,10 @@ def sweep(
     storage: str | None = None,
     study_name: str | None = None,
     tracking_uri: str | None = None,
+    say=None,
 ) -> dict:
-    """Run (or resume) the study with ``workers`` local processes; returns its summary."""
+    """Run (or resume) the study with ``workers`` local processes; returns its summary. ``say``
+    (``print``, say): given the line of how long the trials left will take, before they start."""
     if workers < 1:
         raise ValueError(f"workers must be at least 1, got {workers}")
     if not Path(config.base_config).is_file():
@@ -162,7 +186,13 @@ def sweep(
     # The study and its parent run are made here once, before the workers race for them.
     study = make_study(config, open_storage(storage_url), name)
     check_space(study, config)
+    if config.baseline and not study.get_trials(deepcopy=False):  # a new study: never on resume
+        study.enqueue_trial(baseline_params(config), user_attrs={BASELINE_KEY: True})
     parent_run(study, config, tracking)
+    if say is not None:
+        from clfnet.compare.estimate import sweep_estimate
+
+        say(sweep_estimate(config, study, workers))
     if workers == 1:
         run_worker(config, storage_url, name, uri)
     else:
