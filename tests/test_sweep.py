@@ -163,6 +163,46 @@ def test_the_closed_loop_objective_drives_the_scenes_of_the_closed_loop_report(t
     assert Path(trial.user_attrs["checkpoint"]).is_file()
 
 
+def test_the_rungs_prune_by_the_closed_loop_reach(tiny_store, tmp_path, monkeypatch):
+    """Each trial is trained afresh and driven at the cheap rung, then at the sweep's own budget if
+    successive halving keeps it. The fits and episodes are real; the tiny models reach nothing, so
+    the rung's reach is set per trial (0.5, 0.9, 0.1) to give halving a ranking to act on."""
+    import clfnet.sweep.objective as objective_module
+
+    real = objective_module.drive_trial
+    reaches = {0: 0.5, 1: 0.9, 2: 0.1}
+
+    def drive(checkpoint, root, study, number, episodes, rung=None, **kwargs):
+        summary = real(checkpoint, root, study, number, episodes, rung=rung, **kwargs)
+        return {**summary, "reach_rate": reaches[number]} if rung is not None else summary
+
+    monkeypatch.setattr(objective_module, "drive_trial", drive)
+    rung = {"max_epochs": 1, "limit_train": 4, "episodes": 1}
+    spec = {"objective": "closed_loop_reach", "episodes": 1, "max_epochs": 1, "pruner": "halving"}
+    config = load_sweep(write_sweep(tmp_path, tiny_store, trials=3, rungs=[rung], reduction_factor=2, **spec))
+    sweep(config)
+    trials = study_of(tmp_path).trials
+    # Halving with factor 2 promotes the best half of the trials at the rung so far: trial 0 alone,
+    # trial 1 (0.9, the best of two), and not trial 2 (0.1).
+    assert [t.state for t in trials] == [TrialState.COMPLETE, TrialState.COMPLETE, TrialState.PRUNED]
+    assert [t.intermediate_values for t in trials] == [{1: 0.5}, {1: 0.9}, {1: 0.1}]
+    sweeps = tmp_path / "runs/sweeps/tiny"
+    for t in trials:
+        assert (sweeps / f"trial{t.number:04d}-rung0-heldout-seed2/summary.json").is_file()
+        top = sweeps / f"trial{t.number:04d}-heldout-seed2/summary.json"
+        assert top.is_file() == (t.state == TrialState.COMPLETE)  # a pruned trial never climbs
+        if top.is_file():
+            assert t.value == json.loads(top.read_text())["reach_rate"]
+    client = MlflowClient(f"sqlite:///{tmp_path}/runs/mlflow.db")
+    rungs = client.search_runs(
+        [client.get_experiment_by_name("tiny").experiment_id], "tags.`optuna.rung` = '0'"
+    )
+    assert sorted(r.data.tags["mlflow.parentRunId"] for r in rungs) == sorted(
+        t.user_attrs["mlflow_run_id"] for t in trials
+    )
+    assert sorted(r.data.metrics["closed_loop/reach_rate"] for r in rungs) == [0.1, 0.5, 0.9]
+
+
 def test_a_kill_of_the_sweep_stops_its_workers_too(tiny_store, tmp_path):
     path = write_sweep(tmp_path, tiny_store, trials=4, max_epochs=50, pruner="none")
     parent = start("sweep", "--config", path, "--workers", "2")  # forked (tests/cli.py)
@@ -221,6 +261,21 @@ def test_bad_sweep_files_are_one_line_exit_2_and_make_no_study(tmp_path, tiny_st
         ({"objective": "closed_loop_reach"}, "closed_loop_reach needs episodes: N"),
         ({"samplr": "tpe"}, "unknown key"),
         ({"base_config": str(tmp_path / "missing.yaml")}, "does not exist"),
+        ({"pruner": "halving"}, "pruner halving goes with rungs"),
+        (
+            {
+                "objective": "closed_loop_reach",
+                "episodes": 20,
+                "max_epochs": 2,
+                "pruner": "halving",
+                "rungs": [{"max_epochs": 4, "episodes": 10}],
+            },
+            "rungs[0] (4 epochs on all samples, 10 episodes) is not below the sweep's own budget",
+        ),
+        (
+            {"pruner": "halving", "rungs": [{"max_epochs": 1, "episodes": 5}]},
+            "need objective closed_loop_reach",
+        ),
         (
             {"space": {"loss.alpha": {"low": 2.0, "high": 4.0}}},
             "its loss.alpha = 1.0 is outside space.loss.alpha 2..4: widen the range, or baseline: false",

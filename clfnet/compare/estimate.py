@@ -159,14 +159,23 @@ def sweep_estimate(config, study, workers: int) -> str:
     if done:
         total = float(np.mean(done)) * left / workers
         how = f"at the mean of its {len(done)} finished trials, {_duration(float(np.mean(done)))}"
-    else:
-        cfg = trial_config(config, {}, 0, "", "")
-        epoch = seconds_per_epoch(cfg)
-        per_trial, how = epoch * config.max_epochs, f"an epoch {_duration(epoch)} timed now"
-        if config.objective == "closed_loop_reach":
-            episode = seconds_per_episode(cfg, config_of(open_store(cfg.data.path)), EpisodeConfig(), 1)
-            per_trial += episode * config.episodes
-            how += f", an episode at most {episode:.1f} s"
+    else:  # every rung of every trial, none pruned: at most
+        per_trial, episode = 0.0, None
+        for rung in [*range(len(config.rungs)), None]:
+            cfg, budget = trial_config(config, {}, 0, "", "", rung), config.budget(rung)
+            epoch = seconds_per_epoch(cfg)
+            per_trial += epoch * budget.max_epochs
+            if config.objective == "closed_loop_reach":
+                if episode is None:
+                    episode = seconds_per_episode(
+                        cfg, config_of(open_store(cfg.data.path)), EpisodeConfig(), 1
+                    )
+                per_trial += episode * budget.episodes
+        how = f"an epoch {_duration(epoch)} timed now" + (
+            f", an episode at most {episode:.1f} s" if episode is not None else ""
+        )
+        if config.rungs:
+            how += f"; every trial up all {len(config.rungs) + 1} rungs, none pruned"
         total = per_trial * left
     return (
         f"sweep {study.study_name}: {left} of {config.trials} trials to run, about {_duration(total)} "

@@ -41,10 +41,12 @@ def drive_trial(
     seed: int = SELECTION_SEED,
     workers: int = 1,
     episode=None,
+    rung: int | None = None,
 ) -> dict:
     """Trial ``number``'s last checkpoint in ``episodes`` held-out scenes of ``seed``; the evaluation's
-    summary. It is kept in ``root/sweeps/<study>/trialNNNN-heldout-seedS`` and resumes there, so the
-    ``closed_loop_reach`` objective and ``--closed-loop`` drive a trial once."""
+    summary. It is kept in ``root/sweeps/<study>/trialNNNN-heldout-seedS`` (``trialNNNN-rungK-...``
+    for a lower rung's model) and resumes there, so the ``closed_loop_reach`` objective and
+    ``--closed-loop`` drive a trial once."""
     from clfnet.control.controllers import LearnedController
     from clfnet.control.episode import EpisodeConfig
     from clfnet.control.runner import Evaluation
@@ -56,7 +58,10 @@ def drive_trial(
     evaluation = Evaluation(
         controller.dataset,
         episodes,
-        Path(root) / "sweeps" / study / f"trial{number:04d}-heldout-seed{seed}",
+        Path(root)
+        / "sweeps"
+        / study
+        / f"trial{number:04d}{'' if rung is None else f'-rung{rung}'}-heldout-seed{seed}",
         seed=seed,
         config=episode or EpisodeConfig(),
         record=0,

@@ -55,6 +55,10 @@ def make_study(config: SweepConfig, storage, study_name: str, shared: bool = Fal
             else {"lower": config.pruner_upper}
         )
         pruner = optuna.pruners.ThresholdPruner(**bound)
+    elif config.pruner == "halving":  # rung k reports at step reduction_factor**k (objective.py)
+        pruner = optuna.pruners.SuccessiveHalvingPruner(
+            min_resource=1, reduction_factor=config.reduction_factor, min_early_stopping_rate=0
+        )
     else:
         pruner = optuna.pruners.NopPruner()
     return optuna.create_study(
