@@ -4,7 +4,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: setup test test-fast lint demo data data-cpu data-learn train train-cpu evaluate overfit ui bench-labels bench-data bench-train bench-control bench-inference bench-render bench-loop robustness robustness-tool sweep sweep-ui server compare learn-cpu
+.PHONY: setup test test-fast lint demo data data-cpu data-learn train train-cpu evaluate overfit ui bench-labels bench-data bench-train bench-control bench-inference bench-render bench-loop robustness robustness-tool sweep sweep-ui server compare learn-cpu learn-thesis
 
 # The default dataset: the thesis's size (140,000 training + 10,000 validation samples).
 SAMPLES ?= 150000
@@ -96,18 +96,23 @@ evaluate: $(STAMP)
 	$(PY) -m clfnet evaluate --controller oracle --controller learned --checkpoint latest --episodes $(EPISODES) \
 		--workers $(WORKERS)
 
-# The learned controller on this CPU (issue 11): 10,000 samples, the grasp head (refined keypoints,
-# bf16 where the CPU has it: issue 22), the thesis head with images and with the true cube poses,
-# then 100 held-out episodes of each beside the oracle, compared episode by episode.
+# The learned controller on this CPU (issues 11, 37): 10,000 samples, the grasp head (refined
+# keypoints, bf16 where the CPU has it: issue 22), then 100 held-out episodes beside the oracle.
+# make learn-thesis: the thesis head with images and with the true cube poses (the reproduction,
+# about half of the old recipe's time, answering nothing new), driven on the same scenes.
 # Rerun: an interrupted step resumes, a finished one is reported. Figures in the README.
 LEARN_EPISODES ?= 100
 learn-cpu: data-learn
 	$(PY) -m clfnet fit --config configs/learn-grasp.yaml --set trainer.progress_bar=false
+	$(PY) -m clfnet evaluate --controller oracle --controller learned --episodes $(LEARN_EPISODES) --record 3 --workers $(WORKERS) \
+		--checkpoint configs/learn-grasp.yaml --out runs/learn-cpu/evaluate
+
+learn-thesis: data-learn
 	$(PY) -m clfnet fit --config configs/learn-thesis.yaml --set trainer.progress_bar=false
 	$(PY) -m clfnet fit --config configs/learn-thesis-state.yaml --set trainer.progress_bar=false
-	$(PY) -m clfnet evaluate --controller oracle --controller learned --episodes $(LEARN_EPISODES) --record 3 --workers $(WORKERS) \
-		--checkpoint configs/learn-grasp.yaml --checkpoint configs/learn-thesis.yaml \
-		--checkpoint configs/learn-thesis-state.yaml --out runs/learn-cpu/evaluate
+	$(PY) -m clfnet evaluate --controller learned --episodes $(LEARN_EPISODES) --record 3 --workers $(WORKERS) \
+		--checkpoint configs/learn-thesis.yaml --checkpoint configs/learn-thesis-state.yaml \
+		--out runs/learn-thesis/evaluate
 
 # Sanity check: on one fixed batch of 32 samples without augmentation the training loss must fall
 # 100-fold (about 90 s for both modes on 2 cores; configs/overfit.yaml says why lr 1e-3).
