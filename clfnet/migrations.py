@@ -93,6 +93,7 @@ EPISODE_KEYS_ADDED = {
     "shadow_target_error_m": [],
     "shadow_target_error_deg": [],
     "calibration_deg": [],
+    "table_offset_m": None,
 }
 
 

@@ -34,6 +34,7 @@ COLUMNS = (
     "failure",
     "position_error_m",
     "calibration_deg",  # each camera's correction, ";"-separated, where --calibration tool made one
+    "table_offset_mm",  # the table's height as --geometry fitted measured it (empty for the others)
 )
 #: Seconds one episode takes per worker, for the estimate printed before a suite starts: a learned
 #: controller in lockstep 8 with ONNX Runtime on 2 AMD EPYC cores (``make bench-loop``: 904 s for
@@ -104,6 +105,7 @@ def cell_rows(cell: Cell) -> list[dict]:
             "failure": r["failure"] or "",
             "position_error_m": r["position_error"],
             "calibration_deg": ";".join(f"{a:.3f}" for a in r["calibration_deg"]),
+            "table_offset_mm": "" if r["table_offset_m"] is None else f"{1000 * r['table_offset_m']:.1f}",
         }
         for r in cell.rows
     ]

@@ -219,3 +219,23 @@ def test_a_fitting_controller_measures_the_table_per_lane_and_forgets_it_per_epi
     assert a.table.measured is None
     with pytest.raises(ValueError, match="needs two views"):
         LearnedController(tiny_module(data={"mode": "mono"}), DATASET).with_geometry("fitted")
+
+
+def test_an_episode_row_records_the_measured_table_only_when_fitting():
+    from helpers import DATASET, above_cube, tiny_module
+
+    from clfnet.control.controllers import LearnedController
+    from clfnet.control.episode import EpisodeConfig, run_episode
+    from clfnet.sim.scene import Scene
+
+    config = EpisodeConfig(time_limit=0.2)  # a few control steps: the row, not the reach, is tested
+    plain = LearnedController(tiny_module(), DATASET)
+    fitted = plain.with_geometry("fitted")
+    rows = {}
+    for controller in (plain, fitted):
+        with Scene(DATASET.sim) as scene:
+            rows[controller.name] = run_episode(scene, above_cube(), controller, config, DATASET)
+    assert rows[plain.name].table_offset_m is None
+    measured = rows[fitted.name].table_offset_m
+    # Random weights see cubes everywhere: the median of their triangulated heights, kept in range.
+    assert measured == fitted.table.measured and -0.1 <= measured <= 0.3 and len(fitted.table.steps) > 1

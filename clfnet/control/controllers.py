@@ -42,6 +42,7 @@ class OracleController:
     prediction = None
     checkpoint = weights_sha256 = training_run_id = model_version = runtime = None
     calibration_deg: list[float] = []  # it corrects no camera
+    table_offset_m: float | None = None  # and measures no table
 
     def reset(self) -> None:
         """Nothing to forget: it keeps no state."""
@@ -229,6 +230,12 @@ class LearnedController:
         """Each camera's correction this episode, in degrees ([] unless it recalibrates)."""
         return [] if self.recalibration is None else self.recalibration.angles_deg
 
+    @property
+    def table_offset_m(self) -> float | None:
+        """The table's height above the config's as the pair measured it this episode (m; None
+        unless ``geometry fitted``, or before a cube was seen)."""
+        return None if self.table is None else self.table.measured
+
     def reset(self) -> None:
         if self.fusion is not None:
             self.fusion.reset()
@@ -376,6 +383,10 @@ class TeacherForced:
     def calibration_deg(self) -> list[float]:
         return self.learned.calibration_deg
 
+    @property
+    def table_offset_m(self) -> float | None:
+        return self.learned.table_offset_m
+
     def __call__(self, obs: Observation) -> tuple[float, np.ndarray]:
         return self.answer([self], [obs])[0]
 
@@ -420,6 +431,10 @@ class OpenLoopController:
     @property
     def calibration_deg(self) -> list[float]:
         return self.learned.calibration_deg
+
+    @property
+    def table_offset_m(self) -> float | None:
+        return self.learned.table_offset_m
 
     def __call__(self, obs: Observation) -> tuple[float, np.ndarray]:
         return self.answer([self], [obs])[0]

@@ -144,6 +144,7 @@ class Controller(Protocol):
     model_version: str | None  # models:/NAME/VERSION when loaded as a registered model
     runtime: str | None  # what runs its network: "eager" PyTorch, "onnxruntime" (None: no network)
     calibration_deg: list[float]  # each camera's correction so far (clfnet.control.recalibrate); [] if none
+    table_offset_m: float | None  # the table's height as measured so far (clfnet.control.table); None if not
 
     def reset(self) -> None:
         """Called as every episode starts: a controller that keeps state across steps (the fusion
@@ -200,6 +201,9 @@ class EpisodeResult:
     # A recalibrating controller's correction of each camera at the end of the reach, in degrees
     # (clfnet.control.recalibrate); empty for the others.
     calibration_deg: list[float] = field(default_factory=list)
+    # A fitting controller's measure of the table's height above the config's at the end of the
+    # reach, m (clfnet.control.table); None for the others.
+    table_offset_m: float | None = None
     # When recorded: per step theta, the true cubes, the predicted dV and cubes (to recompute the above).
     states: list[dict] = field(default_factory=list)
     frames: list[np.ndarray] = field(default_factory=list)  # left images, when recorded
@@ -316,6 +320,7 @@ def episode(
     if disturbance is not None:
         result.perturbation = disturbance.record
     result.calibration_deg = list(controller.calibration_deg)
+    result.table_offset_m = controller.table_offset_m
     if result.grasp_attempted:
         result.lift = grasp_and_lift(scene, nearest, config, record, trace.frames)
         result.grasped = result.lift >= config.lift_success
