@@ -10,6 +10,8 @@ file written before it means, and a test in ``tests/test_migrations.py``.
 
 from __future__ import annotations
 
+import copy
+
 # --- checkpoints: the ClfLitModule's hyperparameters -------------------------------------------
 #: Hyperparameters a checkpoint may lack, with what every checkpoint written before them was
 #: trained with (not today's default): (key, value, the format that lacks it).
@@ -101,7 +103,7 @@ def episode_row(row: dict, classify) -> dict:
     """An ``episodes.jsonl`` row as today's: one from before the grasp followed every stop
     (2026-12-14, dc07d96) attempted a grasp only where it reached; one from before the failure
     classes (2026-12-16, 03f98c4) gets its class from ``classify(row)``, which judges the row."""
-    out = {**{k: list(v) for k, v in EPISODE_KEYS_ADDED.items()}, "grasp_attempted": row["reached"], **row}
+    out = {**copy.deepcopy(EPISODE_KEYS_ADDED), "grasp_attempted": row["reached"], **row}
     if "failure" not in out:
         out["failure"] = classify(out)
     return out

@@ -77,6 +77,9 @@ def test_an_episode_row_of_the_first_logs_reads_as_today_s():
     assert (
         new["grasp_attempted"] is False and new["shadow_cosine"] == [] and new["failure"] == "stopped_short"
     )
+    assert new["calibration_deg"] == [] and new["table_offset_m"] is None  # it corrected and measured nothing
+    new["calibration_deg"].append(1.0)  # each row its own list, not the defaults'
+    assert migrations.episode_row(row, classify(EpisodeConfig()))["calibration_deg"] == []
     assert (
         migrations.episode_row({**row, "failure": "estimate"}, classify(EpisodeConfig()))["failure"]
         == "estimate"
