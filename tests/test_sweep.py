@@ -82,7 +82,7 @@ def test_sweep_logs_parent_and_child_runs_reports_to_the_pruner_and_resumes(tiny
     assert sum(sweep(more)["trials"].values()) == 4 and len(study_of(tmp_path).trials) == 4
     assert [t.number for t in study_of(tmp_path).trials if t.user_attrs.get("baseline")] == [0]  # not again
     # How long the trials left take: from the finished trials' mean duration, the workers side by side.
-    from clfnet.compare.estimate import sweep_estimate
+    from clfnet.sweep.workers import sweep_estimate
 
     line = sweep_estimate(load_sweep(write_sweep(tmp_path, tiny_store), {"trials": 6}), study_of(tmp_path), 2)
     assert (

@@ -1,5 +1,6 @@
-"""How long a compare's or a sweep's remaining work will take, timed before it starts: a few
-training batches and control steps of each variant, scaled by the epochs and episodes still to do."""
+"""How long a compare's remaining work will take, timed before it starts: a few training batches
+and control steps of each variant, scaled by the epochs and episodes still to do (a sweep's
+estimate, ``clfnet.sweep.workers.sweep_estimate``, times its trials with the same clocks)."""
 
 from __future__ import annotations
 
@@ -133,51 +134,4 @@ def estimate(jobs, episodes: int, episode, dataset, out: Path, workers: int) -> 
     return (
         f"compare: {trainings} training(s) and {driven} episode(s) to run, about {_duration(total)} at most"
         f" ({'; '.join(parts)})"
-    )
-
-
-def sweep_estimate(config, study, workers: int) -> str:
-    """The line ``clfnet sweep`` prints before it starts: the trials left and how long they take.
-    From the mean duration of the study's finished trials where it has some (their workers side
-    by side), else timed now: an epoch of the baseline trial's config at the sweep's budget and,
-    for the closed-loop objective, an episode at most, the trials one after another on these cores."""
-    from optuna.trial import TrialState
-
-    from clfnet.control.episode import EpisodeConfig
-    from clfnet.data.store import config_of, open_store
-    from clfnet.sweep.objective import trial_config
-    from clfnet.sweep.workers import counted_trials
-
-    left = max(config.trials - counted_trials(study), 0)
-    if not left:
-        return f"sweep {study.study_name}: its {config.trials} trials are done: reporting"
-    done = [
-        (t.datetime_complete - t.datetime_start).total_seconds()
-        for t in study.get_trials(deepcopy=False, states=(TrialState.COMPLETE, TrialState.PRUNED))
-        if t.datetime_start and t.datetime_complete
-    ]
-    if done:
-        total = float(np.mean(done)) * left / workers
-        how = f"at the mean of its {len(done)} finished trials, {_duration(float(np.mean(done)))}"
-    else:  # every rung of every trial, none pruned: at most
-        per_trial, episode = 0.0, None
-        for rung in [*range(len(config.rungs)), None]:
-            cfg, budget = trial_config(config, {}, 0, "", "", rung), config.budget(rung)
-            epoch = seconds_per_epoch(cfg)
-            per_trial += epoch * budget.max_epochs
-            if config.objective == "closed_loop_reach":
-                if episode is None:
-                    episode = seconds_per_episode(
-                        cfg, config_of(open_store(cfg.data.path)), EpisodeConfig(), 1
-                    )
-                per_trial += episode * budget.episodes
-        how = f"an epoch {_duration(epoch)} timed now" + (
-            f", an episode at most {episode:.1f} s" if episode is not None else ""
-        )
-        if config.rungs:
-            how += f"; every trial up all {len(config.rungs) + 1} rungs, none pruned"
-        total = per_trial * left
-    return (
-        f"sweep {study.study_name}: {left} of {config.trials} trials to run, about {_duration(total)} "
-        f"on {workers} worker(s) ({how})"
     )

@@ -196,13 +196,9 @@ class EpisodeResult:
     shadow_descent: list[bool] = field(default_factory=list)  # true dV . predicted dV > 0
     shadow_target_error_m: list[float] = field(default_factory=list)  # predicted target cube's position
     shadow_target_error_deg: list[float] = field(default_factory=list)  # ... and yaw (mod 90) error
-    # The world's perturbation and its draws (clfnet.control.perturb); empty at nominal.
-    perturbation: dict = field(default_factory=dict)
-    # A recalibrating controller's correction of each camera at the end of the reach, in degrees
-    # (clfnet.control.recalibrate); empty for the others.
+    perturbation: dict = field(default_factory=dict)  # the world's (clfnet.control.perturb); {} at nominal
+    # At the reach's end: cameras' corrections (deg, control.recalibrate), the table's height (m, control.table)
     calibration_deg: list[float] = field(default_factory=list)
-    # A fitting controller's measure of the table's height above the config's at the end of the
-    # reach, m (clfnet.control.table); None for the others.
     table_offset_m: float | None = None
     # When recorded: per step theta, the true cubes, the predicted dV and cubes (to recompute the above).
     states: list[dict] = field(default_factory=list)
@@ -317,8 +313,7 @@ def episode(
         trace.start_distance = float(np.linalg.norm(scene.tcp_pose()[:3, 3] - scenario.cubes[target, :3]))
     stop = yield from _reach(scene, scenario, controller, config, dataset, record, trace, disturbance)
     result, nearest = _judge(scene, scenario, stop, trace, config, dataset)
-    if disturbance is not None:
-        result.perturbation = disturbance.record
+    result.perturbation = {} if disturbance is None else disturbance.record
     result.calibration_deg = list(controller.calibration_deg)
     result.table_offset_m = controller.table_offset_m
     if result.grasp_attempted:

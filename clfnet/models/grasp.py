@@ -83,8 +83,7 @@ RAY_BOX = 3.0
 #: Where the loop's cube positions come from (``GraspRegressor.cube_poses``): the views' rays met
 #: with the plane of resting cubes and corrected by the MLP (``plane``, what the head is trained
 #: on), or the point closest to the views' refined rays, with no plane and no correction
-#: (``triangulated``: stereo's own depth, issue 36), or the plane's again at the table height
-#: the pair measures over the episode (``fitted``: :mod:`clfnet.control.table`).
+#: (``triangulated``: stereo's own depth, issue 36), or the plane at the height the pair measures (``fitted``).
 GEOMETRIES = ("plane", "triangulated", "fitted")
 #: The heights (m, about the resting plane) a triangulated cube is kept between.
 TRIANGULATED_Z = (-0.1, 0.3)
@@ -459,9 +458,7 @@ class GraspRegressor(Perceiving):
             xy = pred.xy.double()
             x = g.centre_x + g.half_x * xy[..., 0]
             y = g.centre_y + g.half_y * xy[..., 1]
-            z = torch.zeros_like(x) + g.cube_z
-            if heights is not None:
-                z = z + heights.to(z)[:, None]
+            z = torch.zeros_like(x) + g.cube_z + (0 if heights is None else heights.to(x)[:, None])
         elif positions == "triangulated":
             placed = pred.refined if pred.refined is not None else pred.keypoints
             if placed is None:

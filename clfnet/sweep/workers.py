@@ -151,6 +151,53 @@ def baseline_params(config: SweepConfig) -> dict[str, float]:
     return params
 
 
+def sweep_estimate(config, study, workers: int) -> str:
+    """The line ``clfnet sweep`` prints before it starts: the trials left and how long they take.
+    From the mean duration of the study's finished trials where it has some (their workers side
+    by side), else timed now: an epoch of the baseline trial's config at the sweep's budget and,
+    for the closed-loop objective, an episode at most, the trials one after another on these cores."""
+    import numpy as np
+    from optuna.trial import TrialState
+
+    from clfnet.compare.estimate import _duration, seconds_per_episode, seconds_per_epoch
+    from clfnet.control.episode import EpisodeConfig
+    from clfnet.data.store import config_of, open_store
+
+    left = max(config.trials - counted_trials(study), 0)
+    if not left:
+        return f"sweep {study.study_name}: its {config.trials} trials are done: reporting"
+    done = [
+        (t.datetime_complete - t.datetime_start).total_seconds()
+        for t in study.get_trials(deepcopy=False, states=(TrialState.COMPLETE, TrialState.PRUNED))
+        if t.datetime_start and t.datetime_complete
+    ]
+    if done:
+        total = float(np.mean(done)) * left / workers
+        how = f"at the mean of its {len(done)} finished trials, {_duration(float(np.mean(done)))}"
+    else:  # every rung of every trial, none pruned: at most
+        per_trial, episode = 0.0, None
+        for rung in [*range(len(config.rungs)), None]:
+            cfg, budget = trial_config(config, {}, 0, "", "", rung), config.budget(rung)
+            epoch = seconds_per_epoch(cfg)
+            per_trial += epoch * budget.max_epochs
+            if config.objective == "closed_loop_reach":
+                if episode is None:
+                    episode = seconds_per_episode(
+                        cfg, config_of(open_store(cfg.data.path)), EpisodeConfig(), 1
+                    )
+                per_trial += episode * budget.episodes
+        how = f"an epoch {_duration(epoch)} timed now" + (
+            f", an episode at most {episode:.1f} s" if episode is not None else ""
+        )
+        if config.rungs:
+            how += f"; every trial up all {len(config.rungs) + 1} rungs, none pruned"
+        total = per_trial * left
+    return (
+        f"sweep {study.study_name}: {left} of {config.trials} trials to run, about {_duration(total)} "
+        f"on {workers} worker(s) ({how})"
+    )
+
+
 def check_base_config(config: SweepConfig) -> None:
     """Every searched key is one of the base config's, of a type that takes the range's values: a
     trial at each range's low end builds, and the baseline trial is inside the space (before
@@ -194,8 +241,6 @@ def sweep(
         study.enqueue_trial(baseline_params(config), user_attrs={BASELINE_KEY: True})
     parent_run(study, config, tracking)
     if say is not None:
-        from clfnet.compare.estimate import sweep_estimate
-
         say(sweep_estimate(config, study, workers))
     if workers == 1:
         run_worker(config, storage_url, name, uri)
