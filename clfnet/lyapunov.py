@@ -151,6 +151,25 @@ def _present_mask(present, shape, device) -> torch.Tensor | None:
     return mask
 
 
+#: A cube with another's centre at least this much (m) above its own is covered (no target) where
+#: that other cube is also nearer to it horizontally than half the rise: a cube stacked on it.
+#: Cubes resting on one plane never cover each other, so every plain scene's labels are unchanged.
+COVER_MIN_RISE = 0.01
+
+
+def uncovered(cube_poses, present=None) -> torch.Tensor:
+    """The targets ``(..., n)`` bool: the present cubes no other present cube sits on (the gripper
+    cannot close on a cube from above with another on top of it; clfnet.data.offplane)."""
+    cubes = torch.as_tensor(cube_poses)
+    mask = torch.ones(cubes.shape[:-1], dtype=torch.bool, device=cubes.device)
+    if present is not None:
+        mask = mask & torch.as_tensor(present, device=cubes.device)
+    rise = cubes[..., None, :, 2] - cubes[..., :, None, 2]  # [j, i]: how far cube i is above cube j
+    apart = torch.linalg.vector_norm(cubes[..., None, :, :2] - cubes[..., :, None, :2], dim=-1)
+    on_top = (rise >= COVER_MIN_RISE) & (apart < rise / 2) & mask[..., None, :]
+    return mask & ~on_top.any(-1)
+
+
 def _compound(V_j: torch.Tensor, present) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     mask = _present_mask(present, V_j.shape, V_j.device)
     if mask is not None:
@@ -270,7 +289,9 @@ def cube_clf(
             f"cube_poses has an empty target set (shape {tuple(cubes.shape)}): give at least one"
         )
     V_cube, frame = _cube_grasp_values(H, cubes, weights)
-    V_j, V, target, margin = _compound(V_cube, present)
+    V_j, V, target, margin = _compound(
+        V_cube, uncovered(cubes, _present_mask(present, V_cube.shape, H.device))
+    )
     cube = torch.gather(cubes.expand(*V_j.shape, 7), -2, target[..., None, None].expand(*target.shape, 1, 7))
     k = torch.gather(frame.expand(V_j.shape), -1, target[..., None])[..., 0]
     G = _grasp_frame(cube[..., 0, :], k)

@@ -3,7 +3,8 @@ import pytest
 import torch
 
 from clfnet import kinematics as K
-from clfnet.sim.scene import Scene, SceneConfig, SimConfig, _convex_hull_area
+from clfnet.sim.hull import convex_hull_area
+from clfnet.sim.scene import Scene, SceneConfig, SimConfig
 
 
 @pytest.fixture(scope="module")
@@ -82,9 +83,9 @@ def test_hidden_cube_has_zero_visibility(scene):
     assert (scene.visibility(segs, cubes, present) == 0).all()
 
 
-def test_convex_hull_area():
+def testconvex_hull_area():
     square = np.array([[0, 0], [2, 0], [2, 2], [0, 2], [1, 1], [1, 0.5]], dtype=float)
-    assert _convex_hull_area(square) == pytest.approx(4.0)
+    assert convex_hull_area(square) == pytest.approx(4.0)
 
 
 def test_impossible_scene_is_refused():

@@ -9,9 +9,8 @@ An episode (SPEC §4):
    returns V and dV/dtheta; the arm is commanded ``-min(1/V, 1) dV`` (clipped) and the physics
    steps. The reach succeeds when the tool frame is within ``reach_position`` m and
    ``reach_angle_deg`` of a grasp frame of a present cube, and fails on a time-out, a collision
-   of the robot with the table (or the floor, the wall, the pedestal, itself), a joint limit, or
-   a cube knocked over.
-   The reach phase also ends when the servo has *converged* (real-robot practice, Zhuang 2019,
+   of the robot with the table (or the floor, the wall, the pedestal, a block a cube stands on,
+   itself), a joint limit, or a cube knocked over. The reach phase also ends when the servo has *converged* (real-robot practice, Zhuang 2019,
    LyRN: close the gripper when the servo settles, not when a 2 cm / 10 degree test passes):
    the commanded joint speed below ``converge_speed`` or the controller's V below
    ``converge_V`` for ``converge_dwell`` s.
@@ -53,7 +52,7 @@ from clfnet.sim.scene import Scene
 #: Joint limits of the UR5 (and of the URDF): +-2 pi on every joint.
 JOINT_LIMIT = 2 * math.pi
 #: What the robot must not hit; touching cubes is allowed (knocking one over is not).
-FORBIDDEN = ("table", "floor", "wall", "pedestal", "self")
+FORBIDDEN = ("table", "floor", "wall", "pedestal", "block", "self")
 
 
 @dataclass(frozen=True)
@@ -109,6 +108,7 @@ class Scenario:
     cubes: np.ndarray  # (3, 7)
     present: np.ndarray  # (3,) bool
     start: np.ndarray  # (6,) rad
+    blocks: np.ndarray | None = None  # (3, 2) the blocks the cubes stand on (clfnet.data.offplane)
 
 
 @dataclass
@@ -350,6 +350,7 @@ def _start(
     forgets what it saw in the last episode."""
     controller.reset()
     half_opening = dataset.sampling.half_opening
+    scene.set_blocks(scenario.cubes, scenario.blocks)
     scene.set_cubes(scenario.cubes, scenario.present)
     scene.set_joints(scenario.start, half_opening)
     scene.drive_fingers(half_opening, config.grip_force)

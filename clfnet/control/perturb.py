@@ -32,6 +32,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from clfnet.data.offplane import OffPlaneConfig
 from clfnet.sim import lab
 from clfnet.sim.scene import CUBE_COLOURS, SimConfig
 
@@ -107,6 +108,26 @@ FACTORS = {
             50,
             "the table and the cubes on it this much higher (or lower) than the config says; a table "
             "measured by hand is within 5 mm, another table 1-2 cm",
+        ),
+        Factor(
+            "blocks",
+            "mm",
+            "physical",
+            (10.0, 20.0, 40.0),
+            0,
+            100,
+            "every cube on a block of a height drawn per cube up to this (clfnet.data.offplane): cubes "
+            "on a shelf, a tray or a box, each at its own height, where the plane prior has none",
+        ),
+        Factor(
+            "stack",
+            "cubes",
+            "physical",
+            (1.0, 2.0),
+            1,
+            2,
+            "this many cubes stacked on another where the scene has two or more (2: a tower of three "
+            "where three are present); the covered cube is no target",
         ),
         Factor(
             "lighting",
@@ -232,8 +253,10 @@ class Perturbation:
         if self.factor not in FACTORS:
             raise ValueError(f"unknown factor {self.factor!r}; the factors: {', '.join(FACTORS)}")
         FACTORS[self.factor].check(self.severity)
-        if self.factor in ("table_height", "cube_size") and self.severity == 0:
+        if self.factor in ("table_height", "cube_size", "blocks") and self.severity == 0:
             raise ValueError(f"factor {self.factor}: severity 0 is the nominal world; give --factor nominal")
+        if self.factor == "stack" and self.severity != int(self.severity):
+            raise ValueError(f"factor stack: severity {self.severity:g} is not a whole number of cubes")
         if not 0 < self.push_at < 1:
             raise ValueError(f"push_at must be within (0, 1), got {self.push_at!r}")
 
@@ -264,6 +287,14 @@ class Perturbation:
         elif self.factor == "cube_size":
             s = dataclasses.replace(s, cube_size=s.cube_size * (1 + self.severity / 100))
         return dataclasses.replace(sim, scene=s)
+
+    def off_plane(self, base: OffPlaneConfig) -> OffPlaneConfig:
+        """Where the episode's cubes stand: on blocks or stacked for those factors, else ``base``."""
+        if self.factor == "blocks":
+            return OffPlaneConfig(p_block=1.0, block_mm=(0.0, float(self.severity)))
+        if self.factor == "stack":
+            return OffPlaneConfig(p_stack=1.0, stacked=int(self.severity))
+        return base
 
     def disturbance(self, seed: int, index: int) -> Disturbance:
         return Disturbance(self, self.rng(seed, index))

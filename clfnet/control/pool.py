@@ -51,8 +51,16 @@ class Episodes:
         )
 
     def _scenario(self, index: int, scene: Scene):
-        scenario = draw_scenario(self.seed, index, self.scenes, scene, self.dataset, self.config)
         p = self.perturbation
+        scenario = draw_scenario(
+            self.seed,
+            index,
+            self.scenes,
+            scene,
+            self.dataset,
+            self.config,
+            p.off_plane(self.dataset.off_plane),
+        )
         return scenario, None if p.factor == NOMINAL else p.disturbance(self.seed, index)
 
     def row(self, result) -> dict:

@@ -83,11 +83,14 @@ class Evaluation:
             raise ValueError(
                 f"render_scale {self.config.render_scale} does not divide the {cam.width}x{cam.height} cameras"
             )
-        check_reachable(self.dataset.sim.scene, self.dataset.sampling)
+        off_plane = self.perturbation.off_plane(self.dataset.off_plane)
+        off_plane.check()
+        scene_config = self.dataset.sim.scene
+        check_reachable(scene_config, self.dataset.sampling, off_plane.highest(scene_config.cube_size))
         with Scene(
             self.perturbation.world(self.dataset.sim)
         ) as scene:  # a layout that cannot be drawn fails now
-            draw_scenario(self.seed, 0, self.scenes, scene, self.dataset, self.config)
+            draw_scenario(self.seed, 0, self.scenes, scene, self.dataset, self.config, off_plane)
 
     def header(self, controller: Controller) -> dict:
         """The log's first line: what the episodes are of (a rerun with other settings is refused)."""

@@ -13,7 +13,9 @@ import math
 import numpy as np
 
 from clfnet.control.episode import EpisodeConfig, Scenario
+from clfnet.data import offplane
 from clfnet.data.config import DatasetConfig
+from clfnet.data.offplane import OffPlaneConfig
 from clfnet.data.sampling import draw_cubes, sample_rng
 from clfnet.kinematics import UR5_HOME, euler_to_matrix, nearest_ik
 from clfnet.sim.scene import Scene
@@ -23,9 +25,16 @@ _HELDOUT_STREAM, _START_STREAM = 1, 2  # dataset samples use default_rng([seed, 
 
 
 def draw_scenario(
-    seed: int, index: int, kind: str, scene: Scene, dataset: DatasetConfig, config: EpisodeConfig
+    seed: int,
+    index: int,
+    kind: str,
+    scene: Scene,
+    dataset: DatasetConfig,
+    config: EpisodeConfig,
+    off_plane: OffPlaneConfig | None = None,
 ):
-    """Scenario ``index`` of kind ``train`` or ``heldout``; leaves ``scene`` in its start state."""
+    """Scenario ``index`` of kind ``train`` or ``heldout``; leaves ``scene`` in its start state.
+    ``off_plane``: where the cubes stand off the table's plane (default: ``dataset.off_plane``)."""
     if kind not in SCENE_KINDS:
         raise ValueError(f"scenes must be one of {SCENE_KINDS}, got {kind!r}")
     layout = (
@@ -33,6 +42,10 @@ def draw_scenario(
     )
     s, sampling = scene.config.scene, dataset.sampling
     cubes, present = draw_cubes(layout, s, sampling)
+    off_plane, blocks = dataset.off_plane if off_plane is None else off_plane, None
+    if off_plane.on:
+        cubes, blocks = off_plane.draw(offplane.stream(seed, index, kind), cubes, present, s.cube_size)
+        scene.set_blocks(cubes, blocks)
     scene.set_cubes(cubes, present)
     rng = np.random.default_rng([seed, _START_STREAM, index])
     cam = scene.config.camera
@@ -60,7 +73,7 @@ def draw_scenario(
             or (uv > np.array([cam.width, cam.height]) - border).any()
         ):
             continue
-        return Scenario(index, cubes, present, theta)
+        return Scenario(index, cubes, present, theta, blocks)
     raise ValueError(
         f"no collision-free start in view found for scenario {index} in {config.start_attempts} tries: "
         f"check episode.start_height {config.start_height} and the workspace"

@@ -13,6 +13,7 @@ import math
 from dataclasses import dataclass, field
 
 from clfnet.config import build
+from clfnet.data.offplane import OffPlaneConfig
 from clfnet.data.randomize import RandomizeConfig
 from clfnet.kinematics import UR5_HOME
 from clfnet.lyapunov import DEFAULT_APPROACH_SCALE, DEFAULT_POSITION_SCALE
@@ -62,6 +63,7 @@ class DatasetConfig:
     dtheta: float = 0.05  # step of the stored ``descriptors`` (rad); training's own step is loss.dtheta
     block_size: int = 0  # samples per shard and per unit of work; 0 picks one from the resolution
     randomize: RandomizeConfig = field(default_factory=RandomizeConfig)  # off unless a range is given
+    off_plane: OffPlaneConfig = field(default_factory=OffPlaneConfig)  # cubes on blocks, stacked: off
 
     def check(self) -> None:
         if not isinstance(self.samples, int) or self.samples <= 0:
@@ -75,6 +77,7 @@ class DatasetConfig:
         self.sim.check()
         self.sampling.check()
         self.randomize.check()
+        self.off_plane.check()
 
     @property
     def clf_scales(self) -> dict[str, float]:
@@ -98,11 +101,12 @@ class DatasetConfig:
         return block
 
     def to_dict(self) -> dict:
-        """The config as plain values; ``randomize`` only where a factor is on, so that a plain
-        dataset's dict (and fingerprint) is what it was before randomisation existed."""
+        """The config as plain values; ``randomize`` and ``off_plane`` only where they are on, so
+        that a plain dataset's dict (and fingerprint) is what it was before they existed."""
         out = dataclasses.asdict(self)
-        if not self.randomize.on:
-            del out["randomize"]
+        for name in ("randomize", "off_plane"):
+            if not getattr(self, name).on:
+                del out[name]
         return out
 
     def fingerprint(self) -> str:
@@ -118,6 +122,7 @@ class DatasetConfig:
 __all__ = [
     "CameraConfig",
     "DatasetConfig",
+    "OffPlaneConfig",
     "RenderConfig",
     "SamplingConfig",
     "SceneConfig",

@@ -143,17 +143,18 @@ def make_sample(
     if randomizer is not None:
         draws = config.randomize.draw(config.seed, index, config.sim.render.light_direction)
         table_top_z = randomizer.table_top(scene, draws)
-    draw = draw_sample(config.seed, index, scene, config.sampling, table_top_z)
+    off_plane = config.off_plane if config.off_plane.on else None
+    draw = draw_sample(config.seed, index, scene, config.sampling, table_top_z, off_plane)
     if randomizer is not None:
-        randomizer.stage(scene, draws, draw.cubes, draw.present, index)
+        randomizer.stage(scene, draws, draw.cubes, draw.present, index, table_top_z)
     t1 = time.perf_counter()
     (left, seg_left), (right, seg_right) = scene.render("left"), scene.render("right")
     t2 = time.perf_counter()
     visibility = scene.visibility({"left": seg_left, "right": seg_right}, draw.cubes, draw.present)
     images = {"left": left, "right": right}
-    extra = {}
+    extra = {} if off_plane is None else {"blocks": draw.blocks}
     if randomizer is not None:
-        images, extra = randomizer.images(images, draws, index), {"randomization": draws}
+        images, extra = randomizer.images(images, draws, index), {**extra, "randomization": draws}
     timing.sample += t1 - t0
     timing.render += t2 - t1
     timing.visibility += time.perf_counter() - t2
@@ -234,7 +235,7 @@ def _worker(path, blocks, config_dict, progress, timings):
 def prepare(path: str | os.PathLike, config: DatasetConfig):
     """Open the store at ``path`` for ``config`` (resuming) or create it. Bad input raises ValueError."""
     config.check()
-    check_reachable(config.sim.scene, config.sampling)
+    check_reachable(config.sim.scene, config.sampling, config.off_plane.highest(config.sim.scene.cube_size))
     path = Path(path)
     if path.exists():
         return store_mod.open_store(path, mode="r+", expect=config)

@@ -128,8 +128,11 @@ class Randomizer:
         lab.set_table_top(scene, z)
         return z
 
-    def stage(self, scene, draws: np.ndarray, cubes: np.ndarray, present: np.ndarray, index: int) -> None:
-        """Once the sample is drawn (``cubes``, ``present``): cameras, light, shades, distractors."""
+    def stage(
+        self, scene, draws: np.ndarray, cubes: np.ndarray, present: np.ndarray, index: int, table_top_z: float
+    ) -> None:
+        """Once the sample is drawn (``cubes``, ``present``, on the table at ``table_top_z``):
+        cameras, light, shades, distractors."""
         r = row(draws)
         lab.turn_rig(
             scene, np.array([r["camera_axis_x"], r["camera_axis_y"], r["camera_axis_z"]]), r["camera_deg"]
@@ -143,13 +146,12 @@ class Randomizer:
         if (r["light_r"], r["light_g"], r["light_b"]) != (1, 1, 1):
             lab.colour_light(scene, np.clip([r["light_r"], r["light_g"], r["light_b"]], 0, None))
         lab.shade_cubes(scene, [r["shade_red"], r["shade_green"], r["shade_blue"]])
-        self._place_distractors(scene, int(r["distractors"]), cubes, present, index)
+        self._place_distractors(scene, int(r["distractors"]), cubes, present, index, table_top_z)
 
-    def _place_distractors(self, scene, count: int, cubes, present, index: int) -> None:
+    def _place_distractors(self, scene, count: int, cubes, present, index: int, z: float) -> None:
         rng = np.random.default_rng([self.seed, 8, index])
         ws = scene.config.scene
         taken = [cubes[k, :2] for k in range(len(cubes)) if present[k]]
-        z = cubes[np.flatnonzero(present)[0], 2] - ws.cube_size / 2  # the table top as drawn
         for _ in range(count):
             for _ in range(100):
                 xy = np.array([rng.uniform(*ws.workspace_x), rng.uniform(*ws.workspace_y)])

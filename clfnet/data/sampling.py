@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from clfnet.data import offplane
 from clfnet.kinematics import euler_to_matrix, nearest_ik
 from clfnet.sim.scene import PARKED_POSE, Scene
 
@@ -31,6 +32,7 @@ class Draw:
     attempts: int  # tool poses drawn, the accepted one included
     rejected_ik: int  # ... that IK could not reach
     rejected_collision: int  # ... whose configuration collided
+    blocks: np.ndarray | None = None  # (3, 2) per cube its block's height (m, 0: none) and yaw
 
 
 def sample_rng(seed: int, index: int) -> np.random.Generator:
@@ -96,13 +98,21 @@ def draw_tool_pose(rng: np.random.Generator, centre: np.ndarray, sampling) -> np
 CANDIDATES_PER_ROUND = 4
 
 
-def draw_sample(seed: int, index: int, scene: Scene, sampling, table_top_z: float | None = None) -> Draw:
+def draw_sample(
+    seed: int, index: int, scene: Scene, sampling, table_top_z: float | None = None, off_plane=None
+) -> Draw:
     """Draw sample ``index`` of the dataset with ``seed``; leaves ``scene`` in that state.
-    ``table_top_z``: where the table's top is (a randomised sample's; default the config's)."""
+    ``table_top_z``: where the table's top is (a randomised sample's; default the config's);
+    ``off_plane``: an :class:`~clfnet.data.offplane.OffPlaneConfig` that is on, or None."""
     rng = sample_rng(seed, index)
+    lift = None if off_plane is None else offplane.stream(seed, index)
     attempts = rejected_ik = rejected_collision = 0
     while True:
         cubes, present = draw_cubes(rng, scene.config.scene, sampling, table_top_z)
+        blocks = None
+        if lift is not None:
+            cubes, blocks = off_plane.draw(lift, cubes, present, scene.config.scene.cube_size)
+            scene.set_blocks(cubes, blocks)
         scene.set_cubes(cubes, present)
         tried = 0
         while tried < sampling.max_attempts:
@@ -117,13 +127,16 @@ def draw_sample(seed: int, index: int, scene: Scene, sampling, table_top_z: floa
                 if scene.collisions():
                     rejected_collision += 1
                     continue
-                return Draw(theta, cubes, present, anchor, attempts, rejected_ik, rejected_collision)
+                return Draw(theta, cubes, present, anchor, attempts, rejected_ik, rejected_collision, blocks)
 
 
-def check_reachable(scene_config, sampling, grid: int = 5) -> None:
-    """Refuse a workspace the gripper cannot reach from above (a grid over it, any of 8 yaws)."""
+def check_reachable(scene_config, sampling, rise: float = 0.0, grid: int = 5) -> None:
+    """Refuse a workspace the gripper cannot reach from above (a grid over it, any of 8 yaws), at
+    the plane of resting cubes and, where cubes stand off it, ``rise`` (m) above it."""
+    if rise > 0:
+        check_reachable(scene_config, sampling, 0.0, grid)
     unreachable = []
-    z = scene_config.table_top_z + scene_config.cube_size / 2
+    z = scene_config.table_top_z + scene_config.cube_size / 2 + rise
     for x in np.linspace(*scene_config.workspace_x, grid):
         for y in np.linspace(*scene_config.workspace_y, grid):
             for yaw in np.linspace(-math.pi, math.pi, 8, endpoint=False):
@@ -137,5 +150,6 @@ def check_reachable(scene_config, sampling, grid: int = 5) -> None:
     if unreachable:
         raise ValueError(
             f"cube workspace out of reach: the gripper cannot point down at {', '.join(unreachable)} "
-            f"(table top z = {z - scene_config.cube_size / 2} m); move or shrink scene.workspace_x/y"
+            f"(cube centres at z = {z:.3f} m{f', {rise * 1000:.0f} mm off the plane' if rise else ''}); "
+            "move or shrink scene.workspace_x/y" + (", or lower off_plane's cubes" if rise else "")
         )

@@ -79,7 +79,8 @@ SCHEMA: dict[str, Field] = {
     "done": Field("bool", "", "sample written and complete", ""),
 }
 IMAGE_FIELDS = ("left", "right")
-#: Arrays only some stores have: ``randomization`` where ``config.randomize`` is on.
+#: Arrays only some stores have: ``randomization`` where ``config.randomize`` is on, ``blocks``
+#: where ``config.off_plane`` is.
 OPTIONAL: dict[str, Field] = {
     "randomization": Field(
         "float64",
@@ -88,12 +89,20 @@ OPTIONAL: dict[str, Field] = {
         "deg, mm, 1",
         "world",
     ),
+    "blocks": Field(
+        "float64",
+        "3 2",
+        "per cube, the block it stands on: height (0: none) and yaw (clfnet.data.offplane)",
+        "m, rad",
+        "world",
+    ),
 }
 
 
 def fields_of(config: DatasetConfig) -> dict[str, Field]:
     """The arrays a store of ``config`` has: the schema's, and the optional ones it uses."""
-    return {**SCHEMA, **({"randomization": OPTIONAL["randomization"]} if config.randomize.on else {})}
+    used = {"randomization": config.randomize.on, "blocks": config.off_plane.on}
+    return {**SCHEMA, **{name: f for name, f in OPTIONAL.items() if used[name]}}
 
 
 def arrays_in(group: zarr.Group) -> list[str]:

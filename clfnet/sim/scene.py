@@ -17,6 +17,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from clfnet.sim.hull import convex_hull_area
 from clfnet.sim.quiet import c_output_silenced
 from clfnet.sim.robot import ARM_LINKS, GRIPPER, ur5_urdf
 
@@ -26,6 +27,7 @@ with c_output_silenced():  # its build time (stderr)
 
 CUBE_COLOURS = {"red": (0.85, 0.1, 0.1, 1.0), "green": (0.1, 0.7, 0.15, 1.0), "blue": (0.1, 0.2, 0.85, 1.0)}
 CUBE_NAMES = tuple(CUBE_COLOURS)
+BLOCK_COLOUR = (0.55, 0.5, 0.44, 1.0)  # a block a cube stands on (clfnet.data.offplane)
 #: Where absent cubes are parked: far below the floor, out of every view (pose x, y, z, qx, qy, qz, qw).
 PARKED_POSE = (0.0, 0.0, -10.0, 0.0, 0.0, 0.0, 1.0)
 #: The cameras of the stereo rig, and those a model of each mode sees (the one place that says so).
@@ -180,6 +182,7 @@ class Scene:
         self._build_room(self.config.scene)  # the bodies in a fixed order: pybullet's ids follow it
         self._load_robot(self.config.scene)
         self.cubes = [self._cube(rgba) for rgba in CUBE_COLOURS.values()]  # last: visibility relies on it
+        self.blocks: list[int] = []  # what cubes off the table's plane stand on (set_blocks)
         self._self_pairs = self._non_adjacent_pairs()
         self._cameras = camera_poses(self.config.scene, self.config.camera)
         self._view = {name: self._view_matrix(T) for name, T in self._cameras.items()}
@@ -302,6 +305,23 @@ class Scene:
             c.resetBasePositionAndOrientation(body, pose[:3], pose[3:])
             c.resetBaseVelocity(body, (0, 0, 0), (0, 0, 0))
 
+    def set_blocks(self, cubes, blocks) -> None:
+        """The blocks the cubes stand on: ``blocks (3, 2)`` per cube its block's height (m, 0: none)
+        and yaw, under ``cubes (3, 7)``; static boxes of the cube's footprint (the last ones
+        removed). ``blocks`` None: no block."""
+        for body in self.blocks:
+            self.client.removeBody(body)
+        self.blocks, size = [], self.config.scene.cube_size
+        for pose, (height, yaw) in zip(
+            cubes, np.zeros((len(cubes), 2)) if blocks is None else blocks, strict=True
+        ):
+            if height > 0:
+                centre = (pose[0], pose[1], pose[2] - size / 2 - height / 2)
+                body = self._box(centre, (size, size, height), BLOCK_COLOUR)
+                orientation = (0.0, 0.0, np.sin(yaw / 2), np.cos(yaw / 2))
+                self.client.resetBasePositionAndOrientation(body, centre, orientation)
+                self.blocks.append(body)
+
     def joint_angles(self) -> np.ndarray:
         """The arm's measured joint angles (rad, 6)."""
         return np.array([s[0] for s in self.client.getJointStates(self.robot, self.arm_joints)])
@@ -358,7 +378,7 @@ class Scene:
 
     # --- collision --------------------------------------------------------------------------
     def collisions(self) -> list[str]:
-        """What the robot penetrates now: 'table', 'floor', 'wall', 'pedestal', 'cube:red', 'self:a-b'.
+        """What the robot penetrates now: 'table', 'floor', 'wall', 'pedestal', 'block', 'cube:red', 'self:a-b'.
 
         One collision pass; contacts closer than 0 (penetration) count, touching does not.
         """
@@ -366,6 +386,7 @@ class Scene:
         c.performCollisionDetection()
         names = {self.table: "table", self.floor: "floor", self.wall: "wall", self.pedestal: "pedestal"}
         names.update({body: f"cube:{name}" for name, body in zip(CUBE_NAMES, self.cubes, strict=True)})
+        names.update({body: "block" for body in self.blocks})
         found = set()
         for pt in c.getContactPoints(bodyA=self.robot):
             other, link_a, link_b, distance = pt[2], pt[3], pt[4], pt[8]
@@ -422,7 +443,7 @@ class Scene:
         corners = np.array([[x, y, z] for x in (-half, half) for y in (-half, half) for z in (-half, half)])
         R = np.array(self.client.getMatrixFromQuaternion(pose[3:])).reshape(3, 3)
         uv = self.project(camera, corners @ R.T + np.asarray(pose[:3]))
-        return 0.0 if np.isnan(uv).any() else _convex_hull_area(uv)
+        return 0.0 if np.isnan(uv).any() else convex_hull_area(uv)
 
     # --- a lab that differs from its config (clfnet.control.perturb) -----------------------------
     def move_camera(self, camera: str, T: np.ndarray) -> None:
@@ -475,26 +496,3 @@ class Scene:
 
     def __exit__(self, *exc):
         self.close()
-
-
-def _convex_hull_area(points: np.ndarray) -> float:
-    """Area of the convex hull of 2-D points (Andrew's monotone chain, then the shoelace formula)."""
-    pts = sorted(map(tuple, points))
-
-    def half(seq):
-        hull = []
-        for p in seq:
-            while len(hull) >= 2:
-                (x1, y1), (x2, y2) = hull[-2], hull[-1]
-                if (x2 - x1) * (p[1] - y1) - (y2 - y1) * (p[0] - x1) > 0:
-                    break
-                hull.pop()
-            hull.append(p)
-        return hull[:-1]
-
-    hull = np.array(half(pts) + half(pts[::-1]))
-    if len(hull) < 3:
-        return 0.0
-    x, y = hull[:, 0], hull[:, 1]
-    x1, y1 = np.concatenate([x[1:], x[:1]]), np.concatenate([y[1:], y[:1]])
-    return float(abs(np.dot(x, y1) - np.dot(y, x1)) / 2)
