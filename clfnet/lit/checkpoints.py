@@ -159,13 +159,19 @@ class InterruptCheckpoint(pl.Callback):
     Written beside and renamed into place: a second signal cannot leave a half-written file. An
     error is not a stop: its state may be what went wrong, and the last epoch's checkpoint stays.
     (A tracking server that stops answering fails the logging of an epoch's metrics; the epoch's
-    ``last.ckpt`` is written before them, so the rerun trains that epoch again and logs it.)"""
+    ``last.ckpt`` is written before them, so the rerun trains that epoch again and logs it.)
+
+    A stop inside an epoch's validation (Ctrl-C during the per-sample logging, say) writes
+    nothing: Lightning resumes a state saved between validation batches as if that validation had
+    run (its loop fast-forwards to the end of validation), so the epoch's metrics would never be
+    logged (seen in tests/test_rerun.py: 13 epochs of 14 in the MLflow history). The last
+    checkpoint stays, and the rerun trains that epoch again and validates it."""
 
     def __init__(self, run_dir: Path):
         self.path = Path(run_dir) / LAST
 
     def on_exception(self, trainer, module, exception):
-        if not isinstance(exception, KeyboardInterrupt | SystemExit):
+        if not isinstance(exception, KeyboardInterrupt | SystemExit) or trainer.validating:
             return
         partial = self.path.with_name(f".{LAST}.partial")
         trainer.save_checkpoint(partial)
