@@ -10,10 +10,10 @@ An episode (SPEC §4):
    steps. The reach succeeds when the tool frame is within ``reach_position`` m and
    ``reach_angle_deg`` of a grasp frame of a present cube, and fails on a time-out, a collision
    of the robot with the table (or the floor, the wall, the pedestal, a block a cube stands on,
-   itself), a joint limit, or a cube knocked over. The reach phase also ends when the servo has *converged* (real-robot practice, Zhuang 2019,
-   LyRN: close the gripper when the servo settles, not when a 2 cm / 10 degree test passes):
-   the commanded joint speed below ``converge_speed`` or the controller's V below
-   ``converge_V`` for ``converge_dwell`` s.
+   itself), a joint limit, or a cube knocked over. The reach phase also ends when the servo has
+   *converged* (real-robot practice, Zhuang 2019, LyRN: close the gripper when the servo settles,
+   not when a 2 cm / 10 degree test passes): the commanded joint speed below ``converge_speed``
+   or the controller's V below ``converge_V`` for ``converge_dwell`` s.
 3. Grasp, unless the reach phase failed (a collision, a joint limit, a knocked cube): after a
    reach, a convergence or a time-out, the fingers close on the nearest present cube and the
    arm lifts the tool ``lift_height`` m; the grasp succeeds when that cube rose with the

@@ -87,8 +87,9 @@ class OffPlaneConfig:
         """The layout ``cubes (3, 7)`` (resting on the table, as drawn) moved off the plane, and the
         blocks ``(3, 2)``: per cube, the height (m) of the block under it (0: none) and its yaw.
 
-        The draws are made whatever their outcome (a block height for every cube, the stack's
-        draw for every layout), so one scene's draws do not shift another's."""
+        Every draw is made whatever its outcome (a block height for every cube, the stack's draw
+        for every layout), so a cube's block height does not depend on ``p_block``, ``p_stack`` or
+        which cubes are present."""
         cubes, blocks = cubes.copy(), np.zeros((len(cubes), 2))
         on_block = rng.random(len(cubes)) < self.p_block
         heights = rng.uniform(*self.block_mm, size=len(cubes)) / 1000
