@@ -74,11 +74,14 @@ def test_an_off_plane_store_puts_each_cube_on_its_block_or_its_stack(off_store, 
                     if j != k and abs(cubes[j, 2] + s.cube_size - cubes[k, 2]) < 1e-9
                 ]
                 assert below and np.allclose(cubes[below[0], :2], cubes[k, :2])
-        # the labels are the cLf of the true poses, a covered cube no target
-        r = cube_clf(torch.from_numpy(a["joints"][0]), torch.from_numpy(cubes), torch.from_numpy(present))
-        assert uncovered(torch.from_numpy(cubes), torch.from_numpy(present))[int(r.target)]
     assert on_blocks >= 3 and stacked >= 2  # both kinds drawn in 12 samples
-    covered = ~uncovered(torch.from_numpy(a["cubes"]), torch.from_numpy(a["present"])).numpy() & a["present"]
+    # the labels are the cLf of the true poses; a covered cube is no target
+    cubes, present = torch.from_numpy(a["cubes"]), torch.from_numpy(a["present"])
+    r = cube_clf(torch.from_numpy(a["joints"]), cubes, present)
+    np.testing.assert_array_equal(r.V.numpy(), a["clf"])
+    targets = uncovered(cubes, present).numpy()
+    assert targets[np.arange(len(targets)), a["target"]].all()
+    covered = ~targets & a["present"]
     assert covered.any() and np.isinf(a["clf_per_target"][covered]).all()
 
 
