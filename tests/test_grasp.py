@@ -351,7 +351,7 @@ def test_the_ray_term_asks_for_ray_points_a_keypoint_can_give():
     xy = torch.tensor([[[1.0, -1.0], [0.5, 0.2], [-1.0, 1.0]]])  # normalised: at the workspace's corners
     cubes = torch.zeros(1, 3, 7)
     cubes[..., 0], cubes[..., 1] = g.centre_x + xy[..., 0] * g.half_x, g.centre_y + xy[..., 1] * g.half_y
-    cubes[..., 6] = 1.0
+    cubes[..., 2], cubes[..., 6] = g.cube_z, 1.0  # resting
     present = torch.ones(1, 3, dtype=torch.bool)
     on_cube = RAY_BOX * torch.tanh(xy / RAY_BOX)  # what table_points gives for a keypoint on each cube
     pred = GraspPrediction(

@@ -204,3 +204,24 @@ def test_the_cli_refuses_a_block_below_the_table_in_one_line_writing_nothing(tin
     )
     assert proc.returncode == 2 and "puts a cube below the table" in one_error_line(proc)
     assert not out.exists()
+
+
+def test_training_on_an_off_plane_store_gives_each_cube_its_true_height(off_store):
+    """The grasp head places x, y and yaw; in training its cLf takes the cubes' true heights, so a
+    head that sees the true state pays nothing for raised and stacked cubes (a covered cube no
+    target), where the resting plane's height would cost it the labels."""
+    from helpers import tiny_module
+
+    config, path = off_store
+    a = store_arrays(path)
+    batch = {k: torch.from_numpy(a[k]) for k in ("joints", "cubes", "present")}
+    batch |= {"V": torch.from_numpy(a["clf"]), "dV": torch.from_numpy(a["clf_grad"]), "images": None}
+    module = tiny_module(config, model={"pool": "avg", "refine": False}, data={"perception": "true_state"})
+    terms = module._terms(batch)
+    assert terms["mse_V"].max() < 1e-8 and terms["mse_dV"].max() < 1e-6
+    rest = module.geometry.cube_z
+    raised = ((batch["cubes"][..., 2] - rest).abs() > 0.005) & batch["present"]
+    assert raised.any(-1).sum() >= 3  # the store has raised cubes to pay for
+    on_plane, _ = module(None, batch["joints"], batch["cubes"], batch["present"], mask=batch["present"])
+    wrong = (on_plane[:, 0, 0].float() - batch["V"]).abs()
+    assert wrong[raised.any(-1)].max() > 0.05

@@ -239,3 +239,23 @@ def test_an_episode_row_records_the_measured_table_only_when_fitting():
     measured = rows[fitted.name].table_offset_m
     # Random weights see cubes everywhere: the median of their triangulated heights, kept in range.
     assert measured == fitted.table.measured and -0.1 <= measured <= 0.3 and len(fitted.table.steps) > 1
+
+
+def test_the_ray_term_asks_each_keypoint_to_sit_on_its_cube_off_the_plane(gen):
+    """Each view's ray target is where a keypoint exactly on the cube's image casts onto the plane
+    (table_points of image_points): the cube's own x, y at rest, further along the line of sight raised."""
+    from clfnet.models.grasp import RAY_BOX
+    from clfnet.models.grasp_loss import ray_targets
+
+    model = grasp_regressor()
+    g = model.geometry
+    points = points_off_the_plane(gen, model)
+    cubes = torch.cat([points, torch.zeros(*points.shape[:2], 4, dtype=torch.float64)], -1)
+    on_cube = model.table_points(model.image_points(points)).float()
+    torch.testing.assert_close(ray_targets(cubes, g, 2), on_cube, atol=1e-6, rtol=0)
+    assert ray_targets(cubes, g, 1).shape == (len(points), 1, 3, 2)  # a mono head's one view
+    cubes[..., 2] = g.cube_z
+    xy = torch.stack([(cubes[..., 0] - g.centre_x) / g.half_x, (cubes[..., 1] - g.centre_y) / g.half_y], -1)
+    rest = RAY_BOX * torch.tanh(xy / RAY_BOX)
+    torch.testing.assert_close(ray_targets(cubes, g, 2), rest[:, None].expand(-1, 2, -1, -1).float())
+    assert (on_cube - rest[:, None]).abs().max() > 0.05  # raised cubes' targets moved

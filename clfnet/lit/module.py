@@ -150,14 +150,16 @@ class ClfLitModule(pl.LightningModule):
         )
 
     # --- forward and loss -----------------------------------------------------------------
-    def forward(self, images, joints: torch.Tensor, cubes=None, present=None, mask=None):
+    def forward(self, images, joints: torch.Tensor, cubes=None, present=None, mask=None, heights=None):
         """Outputs ``(B, 7, 7)`` (V-hat and dV-hat at the 7 Siamese rows) and, for the grasp head,
         its :class:`~clfnet.models.grasp.GraspPrediction` (else None).
 
         images ``(B, V, 3, H, W)`` (unused with true-state perception); joints ``(B, 6)`` rad;
         cubes ``(B, 3, 7)`` and present ``(B, 3)``: the true state, read only by true-state
         perception. mask ``(B, 3)``: the cubes the grasp head's min runs over (training: the
-        true ones); None takes its predicted presence.
+        true ones); None takes its predicted presence. heights ``(B, 3)``: the z (m) the grasp head's
+        cLf gives its cubes in place of the resting plane's (training: the true ones; the head
+        places x, y and yaw, and in the loop its geometry gives the height, issue 36).
         """
         if self.hparams.head == "thesis":
             rows = siamese_descriptors(joints.double(), self.hparams.dtheta).float()
@@ -169,6 +171,8 @@ class ClfLitModule(pl.LightningModule):
         if mask is None:
             mask = predicted_present(pred.logit)
         poses = self.model.cube_poses(pred, yaw_gradient=self.hparams.yaw_clf_gradient)
+        if heights is not None:
+            poses = torch.cat([poses[..., :2], heights.to(poses)[..., None], poses[..., 3:]], -1)
         out = siamese_clf(joints, poses, mask, self.hparams.dtheta, **self.clf_scales)
         return out, pred
 
@@ -180,6 +184,7 @@ class ClfLitModule(pl.LightningModule):
             batch["cubes"],
             batch["present"],
             mask=batch["present"] if grasp else None,
+            heights=batch["cubes"][..., 2] if grasp else None,
         )
         h = self.hparams
         terms = clf_loss(

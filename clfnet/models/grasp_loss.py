@@ -69,6 +69,22 @@ def cube_position_errors(pred: GraspPrediction, cubes: torch.Tensor, geometry: G
     return ((pred.xy.float() - xy_true.float()) * scale).norm(dim=-1)
 
 
+def ray_targets(cubes: torch.Tensor, geometry: GraspGeometry, views: int) -> torch.Tensor:
+    """Where each view's ray through each cube's true centre meets the plane of resting cube
+    centres: ``(B, views, 3, 2)``, normalised and limited as :meth:`GraspRegressor.table_points`
+    gives them, i.e. the ray point of a keypoint exactly on the cube. A resting cube's is its own
+    x, y in every view; a raised one's lies further along each camera's line of sight (issue 36),
+    so the keypoint is asked to sit on the cube in the image, wherever the cube is."""
+    g = geometry
+    c = torch.tensor(g.camera_centres[:views], dtype=torch.float64, device=cubes.device)[:, None]  # (V, 1, 3)
+    p = cubes[..., :3].double()[:, None]  # (B, 1, n, 3)
+    beyond = (g.cube_z - p[..., 2]) / (p[..., 2] - c[..., 2])  # (B, V, n): 0 for a resting cube
+    point = p[..., :2] + beyond[..., None] * (p[..., :2] - c[..., :2])
+    centre = torch.tensor([g.centre_x, g.centre_y], dtype=torch.float64, device=cubes.device)
+    half = torch.tensor([g.half_x, g.half_y], dtype=torch.float64, device=cubes.device)
+    return (RAY_BOX * torch.tanh((point - centre) / half / RAY_BOX)).float()
+
+
 def pose_loss(pred: GraspPrediction, cubes: torch.Tensor, present: torch.Tensor, geometry: GraspGeometry):
     """Per-sample direct pose term ``(B,)`` and its parts, against the store's ``cubes`` and ``present``.
 
@@ -82,9 +98,6 @@ def pose_loss(pred: GraspPrediction, cubes: torch.Tensor, present: torch.Tensor,
     and ``yaw_error_deg`` (modulo 90 degrees).
     """
     g = geometry
-    xy_true = torch.stack(
-        [(cubes[..., 0] - g.centre_x) / g.half_x, (cubes[..., 1] - g.centre_y) / g.half_y], -1
-    )
     scale = torch.tensor([g.half_x, g.half_y], device=cubes.device, dtype=torch.float32)
     error_m = cube_position_errors(pred, cubes, geometry)  # (B, 3)
     yaw_true = yaw_of(cubes[..., 3:]).float()
@@ -94,9 +107,10 @@ def pose_loss(pred: GraspPrediction, cubes: torch.Tensor, present: torch.Tensor,
     position = ((error_m / POSE_POSITION_UNIT) ** 2 * weight).sum(-1) / count
     rays, refined = torch.zeros_like(position), torch.zeros_like(position)
     if pred.rays is not None:
-        # Against the target as table_points limits it: a far cube's raw target would ask the
-        # keypoint to sit further out than any ray point can (3.5% at the workspace edge).
-        ray_true = RAY_BOX * torch.tanh(xy_true[:, None].float() / RAY_BOX)
+        # Against the target as table_points limits it (a far cube's raw target would ask the
+        # keypoint to sit further out than any ray point can, 3.5% at the workspace edge), and
+        # along each view's ray through the cube's true centre (a cube off the plane).
+        ray_true = ray_targets(cubes, g, pred.rays.shape[1])
 
         def ray_term(points):  # mean over views of the present cubes' squared error, in cube edges
             error_m = ((points.float() - ray_true) * scale).norm(dim=-1)  # (B, V, 3)
