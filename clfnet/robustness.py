@@ -34,7 +34,7 @@ COLUMNS = (
     "failure",
     "position_error_m",
     "calibration_deg",  # each camera's correction, ";"-separated, where --calibration tool made one
-    "table_offset_mm",  # the table's height as --geometry fitted measured it (empty for the others)
+    "table_offset_mm",  # the table's height as --geometry fitted or per-cube measured it (else empty)
 )
 #: Seconds one episode takes per worker, for the estimate printed before a suite starts: a learned
 #: controller in lockstep 8 with ONNX Runtime on 2 AMD EPYC cores (``make bench-loop``: 904 s for

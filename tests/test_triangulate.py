@@ -200,7 +200,7 @@ def test_the_fitted_geometry_puts_cubes_on_a_raised_table_where_they_are(gen):
     np.testing.assert_allclose(back.numpy(), points[..., :2].numpy(), atol=1e-9)
     np.testing.assert_allclose(fitted[..., 2].numpy(), points[..., 2].numpy(), atol=1e-12)
     for positions, given in (("fitted", None), ("plane", heights)):
-        with pytest.raises(ValueError, match="heights go with positions='fitted'"):
+        with pytest.raises(ValueError, match="heights go with positions in"):
             model.cube_poses(pred, positions=positions, heights=given)
 
 
@@ -230,15 +230,17 @@ def test_an_episode_row_records_the_measured_table_only_when_fitting():
 
     config = EpisodeConfig(time_limit=0.2)  # a few control steps: the row, not the reach, is tested
     plain = LearnedController(tiny_module(), DATASET)
-    fitted = plain.with_geometry("fitted")
+    fitted, per_cube = plain.with_geometry("fitted"), plain.with_geometry("per-cube")
     rows = {}
-    for controller in (plain, fitted):
+    for controller in (plain, fitted, per_cube):
         with Scene(DATASET.sim) as scene:
             rows[controller.name] = run_episode(scene, above_cube(), controller, config, DATASET)
     assert rows[plain.name].table_offset_m is None
     measured = rows[fitted.name].table_offset_m
     # Random weights see cubes everywhere: the median of their triangulated heights, kept in range.
     assert measured == fitted.table.measured and -0.1 <= measured <= 0.3 and len(fitted.table.steps) > 1
+    # per-cube records the table it measured too, and kept each cube's heights on the way
+    assert rows[per_cube.name].table_offset_m == per_cube.table.measured and per_cube.table.cubes
 
 
 def test_the_ray_term_asks_each_keypoint_to_sit_on_its_cube_off_the_plane(gen):
@@ -259,3 +261,71 @@ def test_the_ray_term_asks_each_keypoint_to_sit_on_its_cube_off_the_plane(gen):
     rest = RAY_BOX * torch.tanh(xy / RAY_BOX)
     torch.testing.assert_close(ray_targets(cubes, g, 2), rest[:, None].expand(-1, 2, -1, -1).float())
     assert (on_cube - rest[:, None]).abs().max() > 0.05  # raised cubes' targets moved
+
+
+def test_the_per_cube_fit_finds_a_cube_on_a_block_and_keeps_the_others_on_the_table(gen):
+    from clfnet.control.table import TableFit
+
+    fit = TableFit()
+    present = torch.tensor([True, True, True])
+    assert torch.equal(fit.cube_offsets(3), torch.zeros(3, dtype=torch.float64))  # nothing seen
+    for _ in range(30):  # the table 2 cm up; the blue cube on a 3 cm block on it; 5 mm of scatter
+        truth = torch.tensor([0.02, 0.02, 0.05], dtype=torch.float64)
+        fit(truth + torch.randn(3, generator=gen, dtype=torch.float64) * 0.005, present)
+    offsets = fit.cube_offsets(3)
+    assert offsets[0] == offsets[1] == fit.offset and abs(fit.offset - 0.02) < 0.003
+    assert abs(offsets[2] - 0.05) < 0.004
+    fit.reset()
+    fit(torch.tensor([0.0, 0.004, 0.04], dtype=torch.float64), present)
+    assert fit.cube_offsets(3).tolist() == [0.0, 0.0, 0.04]  # within the tolerance of the table: on it
+    fit.reset()
+    fit(torch.tensor([0.03, 0.25, 0.03], dtype=torch.float64), torch.tensor([True, False, True]))
+    assert fit.cube_offsets(3).tolist() == [0.03, 0.03, 0.03] and fit.cubes.keys() == {
+        0,
+        2,
+    }  # unseen: the table's
+
+
+def test_the_per_cube_geometry_puts_cubes_on_blocks_where_they_are(gen):
+    """Each cube on its own block (0-4 cm): the table's one fitted height misplaces them, each
+    cube's own measured height, its rays cast onto it, gives them back."""
+    from clfnet.control.table import TableFit
+    from clfnet.models.grasp import GraspPrediction, yaw_code
+
+    model = grasp_regressor()
+    g = model.geometry
+    points = random_cubes(gen, 8)[..., :3].clone()
+    points[..., 2] = g.cube_z + torch.tensor([0.0, 0.02, 0.04], dtype=torch.float64)
+    keypoints = model.image_points(points)
+    pred = GraspPrediction(
+        logit=torch.ones(8, 3),
+        xy=model.table_points(keypoints).mean(1),
+        yaw_code=yaw_code(torch.zeros(8, 3, dtype=torch.float64)),
+        keypoints=keypoints,
+    )
+    above = model.triangulate(keypoints)[..., 2] - g.cube_z
+    results = {}
+    for geometry in ("fitted", "per-cube"):
+        fits = [TableFit() for _ in range(8)]
+        table = torch.tensor([fit(above[i], torch.ones(3, dtype=torch.bool)) for i, fit in enumerate(fits)])
+        heights = torch.stack([fit.cube_offsets(3) for fit in fits]) if geometry == "per-cube" else table
+        poses = model.cube_poses(model.recast(pred, heights=heights), positions=geometry, heights=heights)
+        centre, half = torch.tensor([g.centre_x, g.centre_y]), torch.tensor([g.half_x, g.half_y])
+        xy = centre + 3 * torch.atanh((poses[..., :2] - centre) / half / 3) * half  # RAY_BOX undone
+        results[geometry] = (torch.cat([xy, poses[..., 2:3]], -1) - points).norm(dim=-1)
+    assert results["per-cube"].max() < 1e-6
+    assert results["fitted"][:, [0, 2]].min() > 0.02  # one table height: the lowest and highest cubes off
+
+
+def test_the_command_line_offers_every_geometry():
+    from helpers import DATASET, tiny_module
+
+    from clfnet.cli import build_parser
+    from clfnet.control.controllers import LearnedController
+    from clfnet.models.grasp import GEOMETRIES
+
+    for command in ("evaluate", "robustness"):
+        args = build_parser().parse_args([command, *(f"--geometry={g}" for g in GEOMETRIES)])
+        assert tuple(args.geometry) == GEOMETRIES
+    controller = LearnedController(tiny_module(), DATASET).with_geometry("per-cube")
+    assert controller.name == "learned-grasp-stereo-per-cube" and controller.table is not None

@@ -54,9 +54,11 @@ def _grasp_head_options(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--geometry",
         action="append",
-        choices=("plane", "triangulated", "fitted"),  # clfnet.models.grasp.GEOMETRIES, torch unimported
+        # clfnet.models.grasp.GEOMETRIES, spelled out: the command line does not import torch
+        choices=("plane", "triangulated", "fitted", "per-cube"),
         help="where the learned grasp head's cubes are: its views' rays met with the table plane and "
         "corrected, as trained (plane, the default), the point where the two views' rays pass "
         "closest, no plane (triangulated: stereo's depth), or the plane's at the table height the "
-        "pair measures over the episode (fitted); repeat to drive several on the same scenes",
+        "pair measures over the episode (fitted), or at each cube's own where it stands off the "
+        "table (per-cube); repeat to drive several on the same scenes",
     )

@@ -209,7 +209,8 @@ class LearnedController:
         """This controller placing its cubes by ``geometry`` (:data:`clfnet.models.grasp.GEOMETRIES`);
         the weights are shared. ``triangulated``: where the two views' refined rays pass closest,
         no table plane and no MLP correction; ``fitted``: the plane's, at the table height the
-        pair measures over each episode (:mod:`clfnet.control.table`). Both need a stereo grasp
+        pair measures over each episode (:mod:`clfnet.control.table`); ``per-cube``: the same at
+        each cube's own measured height where it stands off the table. All need a stereo grasp
         head with keypoints (issue 36)."""
         if geometry == "plane":
             return self
@@ -221,7 +222,7 @@ class LearnedController:
             raise ValueError(f"--geometry {geometry} is not built with --fusion or --calibration tool")
         other = copy.copy(self)
         other.geometry = geometry
-        other.table = TableFit() if geometry == "fitted" else None
+        other.table = TableFit() if geometry in ("fitted", "per-cube") else None
         other.name = f"{self.name}-{geometry}"
         return other
 
@@ -233,7 +234,7 @@ class LearnedController:
     @property
     def table_offset_m(self) -> float | None:
         """The table's height above the config's as the pair measured it this episode (m; None
-        unless ``geometry fitted``, or before a cube was seen)."""
+        unless it fits the table, or before a cube was seen)."""
         return None if self.table is None else self.table.measured
 
     def reset(self) -> None:
@@ -349,6 +350,8 @@ class LearnedController:
             placed = pred.refined if pred.refined is not None else pred.keypoints
             above = model.triangulate(placed.cpu())[..., 2] - model.geometry.cube_z
             heights = torch.tensor([lane.table(above[i], mask[i]) for i, lane in enumerate(lanes)])
+            if first.geometry == "per-cube":
+                heights = torch.stack([lane.table.cube_offsets(above.shape[1]) for lane in lanes])
             pred = model.recast(pred, heights=heights.to(pred.xy.device))
         poses = model.cube_poses(pred, positions=first.geometry, heights=heights).cpu()
         r = cube_clf(joints, poses, mask, **first.module.clf_scales)

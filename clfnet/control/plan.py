@@ -29,7 +29,7 @@ def learned_controllers(
     per calibration (``config``: the scene config's cameras; ``tool``: corrected over each
     episode from the tool the cameras see) and per geometry (``plane``: the table plane's rays, as
     trained; ``triangulated``: the views' rays met, no plane; ``fitted``: the plane at the height
-    the pair measures), its network run by ``runtime``."""
+    the pair measures; ``per-cube``: each cube's own), its network run by ``runtime``."""
     from clfnet.models.grasp import GEOMETRIES
 
     for name, given, known in (

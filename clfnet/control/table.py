@@ -15,6 +15,11 @@ far (a median: a cube the arm hides gives a stray keypoint now and then). The co
 rays onto the plane at that height (``GraspRegressor.recast``) unless the measured offset is within
 ``tolerance`` of zero, where the config's plane is kept: a calibrated table is then exactly the
 trained geometry, and a table off by more than the pair's error is found.
+
+One table height is wrong for cubes that stand each at its own height (on blocks, on another
+cube). ``--geometry per-cube`` keeps the same median for each cube over the steps it is seen and
+casts that cube's rays at its own height where this differs from the table's by more than the
+tolerance (:meth:`TableFit.cube_offsets`); the other cubes keep the table's.
 """
 
 from __future__ import annotations
@@ -42,13 +47,17 @@ class TableFit:
     def reset(self) -> None:
         """Forget the table: the next episode starts from the config's."""
         self.steps: list[float] = []
+        self.cubes: dict[int, list[float]] = {}  # each cube's heights over the steps it was seen
 
     def __call__(self, heights: torch.Tensor, present: torch.Tensor) -> float:
         """This step's triangulated cube heights above the config's plane ``(n,)`` (m) and which
         cubes the head sees ``(n,)`` -> the table's offset to use now (m; 0 until a cube is seen)."""
-        seen = heights.double().cpu()[present.cpu()].clamp(*TRIANGULATED_Z)
+        present = present.cpu()
+        seen = heights.double().cpu()[present].clamp(*TRIANGULATED_Z)
         if len(seen):
             self.steps.append(float(seen.quantile(0.5)))  # two cubes: their mean (median is the lower)
+        for j, height in zip(present.nonzero()[:, 0].tolist(), seen.tolist(), strict=True):
+            self.cubes.setdefault(j, []).append(height)
         return self.offset
 
     @property
@@ -61,3 +70,13 @@ class TableFit:
         """What the loop uses: the measured offset, or 0 where it is within the tolerance."""
         m = self.measured
         return 0.0 if m is None or abs(m) <= self.tolerance else m
+
+    def cube_offsets(self, n: int) -> torch.Tensor:
+        """The offsets (m) of cubes ``0..n-1`` for ``--geometry per-cube``, ``(n,)``: a cube's own
+        median height over the steps so far where it is more than ``tolerance`` from the table's
+        (:attr:`offset`), else the table's (as for a cube never seen)."""
+        table = self.offset
+        own = [statistics.median(self.cubes[j]) if j in self.cubes else table for j in range(n)]
+        return torch.tensor(
+            [h if abs(h - table) > self.tolerance else table for h in own], dtype=torch.float64
+        )

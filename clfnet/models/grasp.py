@@ -83,8 +83,11 @@ RAY_BOX = 3.0
 #: Where the loop's cube positions come from (``GraspRegressor.cube_poses``): the views' rays met
 #: with the plane of resting cubes and corrected by the MLP (``plane``, what the head is trained
 #: on), or the point closest to the views' refined rays, with no plane and no correction
-#: (``triangulated``: stereo's own depth, issue 36), or the plane at the height the pair measures (``fitted``).
-GEOMETRIES = ("plane", "triangulated", "fitted")
+#: (``triangulated``: stereo's own depth, issue 36), or the plane at the height the pair measures
+#: (``fitted``: the table's, one for every cube; ``per-cube``: each cube's own, :mod:`clfnet.control.table`).
+GEOMETRIES = ("plane", "triangulated", "fitted", "per-cube")
+#: The geometries that cast the plane's rays at measured heights (``GraspRegressor.cube_poses``).
+FITTED = ("fitted", "per-cube")
 #: The heights (m, about the resting plane) a triangulated cube is kept between.
 TRIANGULATED_Z = (-0.1, 0.3)
 
@@ -262,14 +265,15 @@ class GraspRegressor(Perceiving):
         """Keypoints ``(B, V, n, 2)`` in [-1, 1] of the network input -> where their camera rays
         meet the plane of resting cube centroids: world ``(B, V, n, 2)`` x, y in normalised workspace
         units. ``rotations (B, V, 3, 3)``: each view's rays turned by this first (a corrected
-        calibration, :meth:`recast`); ``heights (B,)``: the plane that far (m) above the config's."""
+        calibration, :meth:`recast`); ``heights (B,)``: the plane that far (m) above the config's,
+        or ``(B, n)``: each cube's own."""
         g = self.geometry
         c = self.camera_centres
         direction = self.ray_directions(keypoints)
         if rotations is not None:
             direction = torch.einsum("bvij,bvnj->bvni", rotations.double(), direction)
         descent = direction[..., 2].clamp(max=-MIN_RAY_DESCENT)
-        plane = g.cube_z if heights is None else g.cube_z + heights.double()[:, None, None]
+        plane = g.cube_z if heights is None else g.cube_z + _per_cube(heights.double())[:, None]
         t = (plane - c[None, :, None, 2]) / descent
         x = (c[None, :, None, 0] + t * direction[..., 0] - g.centre_x) / g.half_x
         y = (c[None, :, None, 1] + t * direction[..., 1] - g.centre_y) / g.half_y
@@ -299,8 +303,9 @@ class GraspRegressor(Perceiving):
         heights: torch.Tensor | None = None,
     ) -> GraspPrediction:
         """``pred`` with its table positions cast again along each view's rays turned by
-        ``rotations (B, V, 3, 3)`` and/or onto the plane ``heights (B,)`` m above the config's:
-        the views' ray points are replaced, the MLP's correction kept."""
+        ``rotations (B, V, 3, 3)`` and/or onto the plane ``heights (B,)`` m above the config's (or
+        each cube onto its own, ``(B, n)``): the views' ray points are replaced, the MLP's
+        correction kept."""
         placed = pred.refined if pred.refined is not None else pred.keypoints
         shift = self.table_points(placed, rotations, heights).mean(1) - self.table_points(placed).mean(1)
         return pred._replace(xy=(pred.xy.double() + shift).to(pred.xy.dtype))
@@ -446,19 +451,20 @@ class GraspRegressor(Perceiving):
         heights: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Predicted cube poses ``(B, 3, 7)`` float64, world frame, upright. ``positions``: the
-        geometry they come from (:data:`GEOMETRIES`); ``fitted`` needs ``heights (B,)``, the
-        table's (m above the config's), and ``pred`` already recast onto it (:meth:`recast`).
+        geometry they come from (:data:`GEOMETRIES`); the :data:`FITTED` ones need ``heights``, the
+        table's ``(B,)`` or each cube's ``(B, 3)`` (m above the config's), and ``pred`` already
+        recast onto them (:meth:`recast`).
         ``yaw_gradient=False``: no gradient flows back from the poses into the yaw code."""
         g = self.geometry
         code = pred.yaw_code if yaw_gradient else pred.yaw_code.detach()
         half_yaw = yaw_from_code(code.double()) / 2
-        if (positions == "fitted") != (heights is not None):
-            raise ValueError("cube_poses: heights go with positions='fitted', and only with it")
-        if positions in ("plane", "fitted"):
+        if (positions in FITTED) != (heights is not None):
+            raise ValueError(f"cube_poses: heights go with positions in {FITTED}, and only with them")
+        if positions in ("plane", *FITTED):
             xy = pred.xy.double()
             x = g.centre_x + g.half_x * xy[..., 0]
             y = g.centre_y + g.half_y * xy[..., 1]
-            z = torch.zeros_like(x) + g.cube_z + (0 if heights is None else heights.to(x)[:, None])
+            z = torch.zeros_like(x) + g.cube_z + (0 if heights is None else _per_cube(heights.to(x)))
         elif positions == "triangulated":
             placed = pred.refined if pred.refined is not None else pred.keypoints
             if placed is None:
@@ -475,6 +481,11 @@ class GraspRegressor(Perceiving):
             raise ValueError(f"geometry must be one of {', '.join(GEOMETRIES)}, got {positions!r}")
         zero = torch.zeros_like(x)
         return torch.stack([x, y, z, zero, zero, torch.sin(half_yaw), torch.cos(half_yaw)], -1)
+
+
+def _per_cube(heights: torch.Tensor) -> torch.Tensor:
+    """Heights ``(B,)``, one plane for every cube, or ``(B, n)``, each cube's: ``(B, 1 or n)``."""
+    return heights[:, None] if heights.dim() == 1 else heights
 
 
 def _locator(points: int) -> nn.Sequential:
