@@ -31,6 +31,7 @@ from clfnet.data.config import DatasetConfig
 from clfnet.kinematics import joint_descriptor, tcp_pose
 from clfnet.lit.checkpoints import weights_sha256
 from clfnet.lyapunov import cube_clf
+from clfnet.models.grasp import FITTED
 from clfnet.sim.scene import views_of
 
 
@@ -222,7 +223,7 @@ class LearnedController:
             raise ValueError(f"--geometry {geometry} is not built with --fusion or --calibration tool")
         other = copy.copy(self)
         other.geometry = geometry
-        other.table = TableFit() if geometry in ("fitted", "per-cube") else None
+        other.table = TableFit() if geometry in FITTED else None
         other.name = f"{self.name}-{geometry}"
         return other
 
