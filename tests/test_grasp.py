@@ -24,8 +24,9 @@ from clfnet.control.episode import EpisodeConfig, run_episode
 from clfnet.lit.loss import clf_loss
 from clfnet.lyapunov import cube_clf
 from clfnet.models.encoder import SpatialSoftmax
-from clfnet.models.grasp import GraspGeometry, yaw_code, yaw_from_code, yaw_of
+from clfnet.models.grasp import GraspGeometry
 from clfnet.models.grasp_loss import siamese_clf
+from clfnet.models.yaw import yaw_code, yaw_from_code, yaw_of
 from clfnet.sim.scene import Scene
 
 

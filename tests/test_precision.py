@@ -25,7 +25,8 @@ from clfnet.control.episode import EpisodeConfig, Observation, Prediction, run_e
 from clfnet.control.stats import paired, summarise
 from clfnet.lit.config import TrainerConfig, cpu_bf16
 from clfnet.lyapunov import cube_clf
-from clfnet.models.grasp import GLIMPSE_PIXELS, yaw_code, yaw_from_code
+from clfnet.models.grasp import GLIMPSE_PIXELS
+from clfnet.models.yaw import yaw_code, yaw_from_code
 from clfnet.sim.scene import Scene
 
 SCALE = (0.25, 0.3)  # m per normalised unit, x and y

@@ -101,7 +101,8 @@ def test_clfnet_depth_splits_the_validation_errors_along_and_across_the_line_of_
 
 
 def test_triangulated_cube_poses_put_cubes_off_the_plane_where_the_rays_meet(gen):
-    from clfnet.models.grasp import GraspPrediction, yaw_code
+    from clfnet.models.grasp import GraspPrediction
+    from clfnet.models.yaw import yaw_code
 
     model = grasp_regressor()
     points = points_off_the_plane(gen, model, n=8)
@@ -175,7 +176,8 @@ def test_the_fitted_geometry_puts_cubes_on_a_raised_table_where_they_are(gen):
     along their lines of sight; the table measured from the same keypoints' triangulation, and the
     rays cast onto it, gives them back."""
     from clfnet.control.table import TableFit
-    from clfnet.models.grasp import GraspPrediction, yaw_code
+    from clfnet.models.grasp import GraspPrediction
+    from clfnet.models.yaw import yaw_code
 
     model = grasp_regressor()
     g = model.geometry
@@ -290,7 +292,8 @@ def test_the_per_cube_geometry_puts_cubes_on_blocks_where_they_are(gen):
     """Each cube on its own block (0-4 cm): the table's one fitted height misplaces them, each
     cube's own measured height, its rays cast onto it, gives them back."""
     from clfnet.control.table import TableFit
-    from clfnet.models.grasp import GraspPrediction, yaw_code
+    from clfnet.models.grasp import GraspPrediction
+    from clfnet.models.yaw import yaw_code
 
     model = grasp_regressor()
     g = model.geometry

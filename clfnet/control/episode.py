@@ -212,7 +212,7 @@ class EpisodeResult:
 def shadow_metrics(theta, true: ClfResult, prediction: Prediction, cubes, present, scales: dict) -> dict:
     """The shadow diagnostics of one step: the true cLf ``true`` at ``theta`` against a learned
     model's prediction (and, for the grasp head, its cubes against the true ``cubes``)."""
-    from clfnet.models.grasp import yaw_error_deg, yaw_of
+    from clfnet.models.yaw import yaw_error_deg, yaw_of
 
     dV, dV_hat = true.dV.numpy(), np.asarray(prediction.dV, dtype=float)
     norm = np.linalg.norm(dV) * np.linalg.norm(dV_hat)

@@ -51,6 +51,7 @@ import torch.nn.functional as F
 from clfnet.models.config import ModelConfig
 from clfnet.models.encoder import SpatialSoftmax
 from clfnet.models.regressor import Perceiving
+from clfnet.models.yaw import yaw_code, yaw_from_code, yaw_of
 
 NUM_CUBES = 3
 OUTPUTS_PER_CUBE = 5  # presence logit, x, y, cos 4 psi, sin 4 psi (with keypoints: the first 3)
@@ -148,29 +149,6 @@ class GraspPrediction(NamedTuple):
     refined_rays: torch.Tensor | None = None
     tool_keypoints: torch.Tensor | None = None  # with ``tool_keypoint``: (B, V, 2), as ``keypoints``
     tool: torch.Tensor | None = None  # ... and refined by the tool's glimpse
-
-
-def yaw_of(quaternions: torch.Tensor) -> torch.Tensor:
-    """Yaw (rad) of cube orientations ``(..., 4)`` xyzw: the angle of the cube's x axis about world z."""
-    x, y, z, w = quaternions.unbind(-1)
-    r00, r10 = 1 - 2 * (y * y + z * z), 2 * (x * y + z * w)
-    return torch.atan2(r10, r00)
-
-
-def yaw_code(yaw: torch.Tensor) -> torch.Tensor:
-    """``(cos 4 psi, sin 4 psi)``: the same for yaws 90 degrees apart. ``(...)`` -> ``(..., 2)``."""
-    return torch.stack([torch.cos(4 * yaw), torch.sin(4 * yaw)], -1)
-
-
-def yaw_from_code(code: torch.Tensor) -> torch.Tensor:
-    """The yaw in (-45, 45] degrees with this code (any length; ``(..., 2)`` -> ``(...)``)."""
-    return torch.atan2(code[..., 1], code[..., 0]) / 4
-
-
-def yaw_error_deg(yaw: torch.Tensor, other: torch.Tensor) -> torch.Tensor:
-    """|yaw - other| in degrees modulo 90 (a cube's symmetry), in [0, 45]; both in rad."""
-    d = 4 * (yaw - other)  # in the code's angle, where the symmetry is a full turn
-    return torch.rad2deg(torch.atan2(torch.sin(d), torch.cos(d)).abs() / 4)
 
 
 class GraspRegressor(Perceiving):

@@ -8,16 +8,8 @@ import torch
 import torch.nn as nn
 
 from clfnet.lyapunov import cube_clf
-from clfnet.models.grasp import (
-    RAY_BOX,
-    TOOL_INSIDE,
-    GraspGeometry,
-    GraspPrediction,
-    yaw_code,
-    yaw_error_deg,
-    yaw_from_code,
-    yaw_of,
-)
+from clfnet.models.grasp import RAY_BOX, TOOL_INSIDE, GraspGeometry, GraspPrediction
+from clfnet.models.yaw import yaw_code, yaw_error_deg, yaw_from_code, yaw_of
 
 #: ``tool_keypoint``: the tool's image error is measured in units of this many input pixels (about
 #: a cube's width at 256 x 256, as the cubes' errors are measured in cube edges).
