@@ -216,9 +216,11 @@ def bench_train(steps: int, batch: int, out_dir: str | None) -> None:
 
 def bench_precision(steps: int, batch: int) -> None:
     """Training samples/s of ``make learn-cpu``'s grasp head (configs/learn-grasp.yaml's model:
-    stereo, keypoints and glimpses, a 256 input, the ResNet at 128) in float32 and in bf16
-    autocast, Lightning's ``bf16-mixed``, in one run: the whole training step (the exact cLf and
-    the camera geometry stay in float64 in both)."""
+    stereo, keypoints and glimpses, a 256 input, the ResNet at 128) in one run: float32 as the
+    recipe trains it (channels-last), float32 with contiguous images, float32 with the network
+    under ``torch.compile`` (issue 37: the float32 path's speed), and bf16 autocast, Lightning's
+    ``bf16-mixed``. The whole training step; the exact cLf and the camera geometry stay in float64
+    in every variant. A variant that cannot run here is reported with its error, not dropped."""
 
     from clfnet.data.config import DatasetConfig
     from clfnet.data.sampling import draw_cubes
@@ -247,14 +249,22 @@ def bench_precision(steps: int, batch: int) -> None:
     }
     data = {k: v.to(device) for k, v in data.items()}
     print(f"precision: the grasp head of configs/learn-grasp.yaml, batch {batch}, bf16 on {support}")
-    print("| precision | training samples/s | loss after the steps |")
+    print("| variant | training samples/s | loss after the steps |")
     print("|---|---|---|")
     rates = {}
-    for name, bf16 in (("32-true", False), ("bf16-mixed", True)):
+    variants = (  # name, bf16 autocast, channels-last, torch.compile of the network
+        ("32-true", False, True, False),
+        ("32-true, contiguous images", False, False, False),
+        ("32-true, torch.compile", False, True, True),
+        ("bf16-mixed", True, True, False),
+    )
+    for name, bf16, channels_last, compiled in variants:
         torch.manual_seed(0)
-        recipe = load_config("configs/learn-grasp.yaml", {"model": {"init": "none"}})
-        module = ClfLitModule.from_config(recipe, dataset).to(device)
-        module.train()
+        overrides = {"model": {"init": "none"}, "trainer": {"channels_last": channels_last}}
+        module = ClfLitModule.from_config(load_config("configs/learn-grasp.yaml", overrides), dataset)
+        module.to(device).train()
+        if compiled:
+            module.model = torch.compile(module.model)
         opt = torch.optim.Adam(module.parameters(), lr=1e-3)
         losses = []
 
@@ -268,11 +278,19 @@ def bench_precision(steps: int, batch: int) -> None:
             if device == "cuda":
                 torch.cuda.synchronize()
 
-        step()  # the first step allocates (and, in bf16, packs the weights)
+        start = time.perf_counter()
+        try:
+            step()  # the first step allocates (in bf16 packs the weights, compiled it compiles)
+        except Exception as error:  # noqa: BLE001 - a variant this machine cannot run is a finding
+            print(f"| {name} | failed: {type(error).__name__}: {str(error).splitlines()[0][:120]} | |")
+            continue
+        first = time.perf_counter() - start
         seconds = best_of(lambda step=step: [step() for _ in range(steps)], repeats=2) / steps
         rates[name] = batch / seconds
-        print(f"| {name} | {rates[name]:.1f} | {losses[-1]:.3f} |")
-    print(f"bf16-mixed vs 32-true: {rates['bf16-mixed'] / rates['32-true']:.2f}x the samples/s")
+        print(f"| {name} | {rates[name]:.1f} (first step {first:.0f} s) | {losses[-1]:.3f} |")
+    for name in rates:
+        if name != "32-true":
+            print(f"{name} vs 32-true: {rates[name] / rates['32-true']:.2f}x the samples/s")
 
 
 def _control_rate(head, pool, mode, device, dataset, episodes: int, seconds: float, folder: str) -> dict:
@@ -351,6 +369,9 @@ def main(argv=None) -> None:
     p.add_argument("--steps", type=int, default=3)
     p.add_argument("--batch", type=int, default=8)
     p.add_argument("--dir", default=None)
+    p = sub.add_parser("precision", help="the grasp head's training step only (part of train)")
+    p.add_argument("--steps", type=int, default=3)
+    p.add_argument("--batch", type=int, default=32)
     p = sub.add_parser("control")
     p.add_argument("--episodes", type=int, default=3)
     p.add_argument("--seconds", type=float, default=2.0, help="simulated seconds per episode")
@@ -385,6 +406,8 @@ def main(argv=None) -> None:
         bench_data(args.samples, args.dir)
     elif args.what == "train":
         bench_train(args.steps, args.batch, args.dir)
+    elif args.what == "precision":
+        bench_precision(args.steps, args.batch)
     elif args.what == "control":
         bench_control(args.episodes, args.seconds, args.dir)
 
