@@ -225,3 +225,32 @@ def test_training_on_an_off_plane_store_gives_each_cube_its_true_height(off_stor
     on_plane, _ = module(None, batch["joints"], batch["cubes"], batch["present"], mask=batch["present"])
     wrong = (on_plane[:, 0, 0].float() - batch["V"]).abs()
     assert wrong[raised.any(-1)].max() > 0.05
+
+
+def test_a_plain_store_trains_bit_for_bit_as_before_the_heights_were_taken(tiny_config, tiny_store):
+    """On a store whose cubes all rest on the plane, the true heights and the ray targets are
+    exactly what the grasp head trained on before off-plane scenes (the plane's height, each
+    cube's own x, y in float32 as it was computed then): the first off-plane targets differed
+    from them in the last bit only, and that alone sent a retrained recipe to other weights
+    (9f367dea -> 17c54c40, docs/results.md)."""
+    from helpers import tiny_module
+
+    from clfnet.models.grasp import RAY_BOX
+    from clfnet.models.grasp_loss import ray_targets, true_heights
+
+    a = store_arrays(tiny_store)
+    batch = {k: torch.from_numpy(a[k]) for k in ("joints", "cubes", "present")}
+    module = tiny_module(
+        tiny_config, model={"pool": "avg", "refine": False}, data={"perception": "true_state"}
+    )
+    g, cubes = module.geometry, batch["cubes"]
+    present = batch["present"]
+    assert present.sum() > 10 and torch.equal(true_heights(cubes, g)[present], cubes[..., 2][present])
+    xy = torch.stack([(cubes[..., 0] - g.centre_x) / g.half_x, (cubes[..., 1] - g.centre_y) / g.half_y], -1)
+    before = RAY_BOX * torch.tanh(xy[:, None].float() / RAY_BOX)
+    for view in ray_targets(cubes, g, 2).unbind(1):  # absent cubes' targets weigh nothing
+        assert torch.equal(view[present], before[:, 0][present])
+    args = (None, batch["joints"], cubes, batch["present"])
+    taken, _ = module(*args, mask=batch["present"], heights=true_heights(cubes, g))
+    plane, _ = module(*args, mask=batch["present"])
+    assert torch.equal(taken, plane)

@@ -61,20 +61,35 @@ def cube_position_errors(pred: GraspPrediction, cubes: torch.Tensor, geometry: G
     return ((pred.xy.float() - xy_true.float()) * scale).norm(dim=-1)
 
 
+#: How close (m) a stored cube's centre must be to the resting plane to rest on it: the store keeps
+#: float32, whose rounding at heights of about a metre is 1e-7 m.
+ON_PLANE_M = 1e-5
+
+
+def true_heights(cubes: torch.Tensor, geometry: GraspGeometry) -> torch.Tensor:
+    """The cubes' true centre heights ``(B, n)`` (m, float64) for the cLf term, a resting cube's
+    exactly the plane's (``geometry.cube_z``, not the store's float32 of it): a plain store then
+    trains bit for bit as it did before the heights were taken (issue 36)."""
+    z = cubes[..., 2].double()
+    return torch.where((z - geometry.cube_z).abs() < ON_PLANE_M, geometry.cube_z, z)
+
+
 def ray_targets(cubes: torch.Tensor, geometry: GraspGeometry, views: int) -> torch.Tensor:
     """Where each view's ray through each cube's true centre meets the plane of resting cube
     centres: ``(B, views, 3, 2)``, normalised and limited as :meth:`GraspRegressor.table_points`
     gives them, i.e. the ray point of a keypoint exactly on the cube. A resting cube's is its own
-    x, y in every view; a raised one's lies further along each camera's line of sight (issue 36),
-    so the keypoint is asked to sit on the cube in the image, wherever the cube is."""
+    x, y in every view, computed as before cubes left the plane (bit for bit); a raised one's lies
+    further along each camera's line of sight (issue 36), so the keypoint is asked to sit on the
+    cube in the image, wherever the cube is."""
     g = geometry
     c = torch.tensor(g.camera_centres[:views], dtype=torch.float64, device=cubes.device)[:, None]  # (V, 1, 3)
-    p = cubes[..., :3].double()[:, None]  # (B, 1, n, 3)
-    beyond = (g.cube_z - p[..., 2]) / (p[..., 2] - c[..., 2])  # (B, V, n): 0 for a resting cube
-    point = p[..., :2] + beyond[..., None] * (p[..., :2] - c[..., :2])
-    centre = torch.tensor([g.centre_x, g.centre_y], dtype=torch.float64, device=cubes.device)
+    z = true_heights(cubes, g)[:, None]  # (B, 1, n)
+    beyond = (g.cube_z - z) / (z - c[..., 2])  # (B, V, n): exactly 0 for a resting cube
+    shift = beyond[..., None] * (cubes[:, None, :, :2].double() - c[..., :2])  # (B, V, n, 2) m
     half = torch.tensor([g.half_x, g.half_y], dtype=torch.float64, device=cubes.device)
-    return (RAY_BOX * torch.tanh((point - centre) / half / RAY_BOX)).float()
+    xy = torch.stack([(cubes[..., 0] - g.centre_x) / g.half_x, (cubes[..., 1] - g.centre_y) / g.half_y], -1)
+    xy = xy[:, None] + (shift / half).to(xy)
+    return RAY_BOX * torch.tanh(xy.float() / RAY_BOX)
 
 
 def pose_loss(pred: GraspPrediction, cubes: torch.Tensor, present: torch.Tensor, geometry: GraspGeometry):
