@@ -214,23 +214,14 @@ def bench_train(steps: int, batch: int, out_dir: str | None) -> None:
     )
 
 
-def bench_precision(steps: int, batch: int) -> None:
-    """Training samples/s of ``make learn-cpu``'s grasp head (configs/learn-grasp.yaml's model:
-    stereo, keypoints and glimpses, a 256 input, the ResNet at 128) in one run: float32 as the
-    recipe trains it (channels-last), float32 with contiguous images, float32 with the network
-    under ``torch.compile`` (issue 37: the float32 path's speed), and bf16 autocast, Lightning's
-    ``bf16-mixed``. The whole training step; the exact cLf and the camera geometry stay in float64
-    in every variant. A variant that cannot run here is reported with its error, not dropped."""
-
+def _grasp_batch(batch: int, device: str):
+    """The default scene at 256x192 and one training batch in it: random images, drawn layouts
+    and joints, their exact cLf labels."""
     from clfnet.data.config import DatasetConfig
     from clfnet.data.sampling import draw_cubes
-    from clfnet.lit.config import cpu_bf16, load_config
-    from clfnet.lit.module import ClfLitModule
     from clfnet.lyapunov import cube_clf
     from clfnet.sim.scene import CameraConfig, SimConfig
 
-    device = "cuda" if torch.cuda.is_available() else "cpu"
-    support = "a GPU" if device == "cuda" else (cpu_bf16() or "no bf16 support: emulated")
     dataset = DatasetConfig(samples=1, sim=SimConfig(camera=CameraConfig(width=256, height=192)))
     rng = np.random.default_rng(0)
     layouts = [draw_cubes(rng, dataset.sim.scene, dataset.sampling) for _ in range(batch)]
@@ -247,7 +238,23 @@ def bench_precision(steps: int, batch: int) -> None:
         "V": r.V.float(),
         "dV": r.dV.float(),
     }
-    data = {k: v.to(device) for k, v in data.items()}
+    return dataset, {k: v.to(device) for k, v in data.items()}
+
+
+def bench_precision(steps: int, batch: int) -> None:
+    """Training samples/s of ``make learn-cpu``'s grasp head (configs/learn-grasp.yaml's model:
+    stereo, keypoints and glimpses, a 256 input, the ResNet at 128) in one run: float32 as the
+    recipe trains it (channels-last), float32 with contiguous images, float32 with the network
+    under ``torch.compile`` (issue 37: the float32 path's speed), and bf16 autocast, Lightning's
+    ``bf16-mixed``. The whole training step; the exact cLf and the camera geometry stay in float64
+    in every variant. A variant that cannot run here is reported with its error, not dropped."""
+
+    from clfnet.lit.config import cpu_bf16, load_config
+    from clfnet.lit.module import ClfLitModule
+
+    device = "cuda" if torch.cuda.is_available() else "cpu"
+    support = "a GPU" if device == "cuda" else (cpu_bf16() or "no bf16 support: emulated")
+    dataset, data = _grasp_batch(batch, device)
     print(f"precision: the grasp head of configs/learn-grasp.yaml, batch {batch}, bf16 on {support}")
     print("| variant | training samples/s | loss after the steps |")
     print("|---|---|---|")
