@@ -236,7 +236,7 @@ def test_a_plain_store_trains_bit_for_bit_as_before_the_heights_were_taken(tiny_
     from helpers import tiny_module
 
     from clfnet.models.grasp import RAY_BOX
-    from clfnet.models.grasp_loss import ray_targets, true_heights
+    from clfnet.models.grasp_loss import ray_targets
 
     a = store_arrays(tiny_store)
     batch = {k: torch.from_numpy(a[k]) for k in ("joints", "cubes", "present")}
@@ -245,12 +245,12 @@ def test_a_plain_store_trains_bit_for_bit_as_before_the_heights_were_taken(tiny_
     )
     g, cubes = module.geometry, batch["cubes"]
     present = batch["present"]
-    assert present.sum() > 10 and torch.equal(true_heights(cubes, g)[present], cubes[..., 2][present])
+    assert present.sum() > 10 and (cubes[..., 2][present] == g.cube_z).all()
     xy = torch.stack([(cubes[..., 0] - g.centre_x) / g.half_x, (cubes[..., 1] - g.centre_y) / g.half_y], -1)
     before = RAY_BOX * torch.tanh(xy[:, None].float() / RAY_BOX)
     for view in ray_targets(cubes, g, 2).unbind(1):  # absent cubes' targets weigh nothing
         assert torch.equal(view[present], before[:, 0][present])
     args = (None, batch["joints"], cubes, batch["present"])
-    taken, _ = module(*args, mask=batch["present"], heights=true_heights(cubes, g))
+    taken, _ = module(*args, mask=batch["present"], heights=cubes[..., 2])
     plane, _ = module(*args, mask=batch["present"])
     assert torch.equal(taken, plane)

@@ -24,7 +24,7 @@ from clfnet.kinematics import joint_descriptor, siamese_descriptors, tcp_pose
 from clfnet.lit.loss import clf_loss
 from clfnet.models.config import ModelConfig
 from clfnet.models.grasp import GraspGeometry, GraspRegressor
-from clfnet.models.grasp_loss import pose_loss, siamese_clf, tool_loss, true_heights
+from clfnet.models.grasp_loss import pose_loss, siamese_clf, tool_loss
 from clfnet.models.regressor import ClfRegressor
 
 #: The grasp head's extra metrics, per epoch and per validation sample.
@@ -184,7 +184,7 @@ class ClfLitModule(pl.LightningModule):
             batch["cubes"],
             batch["present"],
             mask=batch["present"] if grasp else None,
-            heights=true_heights(batch["cubes"], self.geometry) if grasp else None,
+            heights=batch["cubes"][..., 2] if grasp else None,
         )
         h = self.hparams
         terms = clf_loss(

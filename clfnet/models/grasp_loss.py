@@ -61,19 +61,6 @@ def cube_position_errors(pred: GraspPrediction, cubes: torch.Tensor, geometry: G
     return ((pred.xy.float() - xy_true.float()) * scale).norm(dim=-1)
 
 
-#: How close (m) a stored cube's centre must be to the resting plane to rest on it: the store keeps
-#: float32, whose rounding at heights of about a metre is 1e-7 m.
-ON_PLANE_M = 1e-5
-
-
-def true_heights(cubes: torch.Tensor, geometry: GraspGeometry) -> torch.Tensor:
-    """The cubes' true centre heights ``(B, n)`` (m, float64) for the cLf term, a resting cube's
-    exactly the plane's (``geometry.cube_z``, not the store's float32 of it): a plain store then
-    trains bit for bit as it did before the heights were taken (issue 36)."""
-    z = cubes[..., 2].double()
-    return torch.where((z - geometry.cube_z).abs() < ON_PLANE_M, geometry.cube_z, z)
-
-
 def ray_targets(cubes: torch.Tensor, geometry: GraspGeometry, views: int) -> torch.Tensor:
     """Where each view's ray through each cube's true centre meets the plane of resting cube
     centres: ``(B, views, 3, 2)``, normalised and limited as :meth:`GraspRegressor.table_points`
@@ -83,7 +70,7 @@ def ray_targets(cubes: torch.Tensor, geometry: GraspGeometry, views: int) -> tor
     cube in the image, wherever the cube is."""
     g = geometry
     c = torch.tensor(g.camera_centres[:views], dtype=torch.float64, device=cubes.device)[:, None]  # (V, 1, 3)
-    z = true_heights(cubes, g)[:, None]  # (B, 1, n)
+    z = cubes[:, None, :, 2].double()  # (B, 1, n): a resting cube's is exactly g.cube_z (tested)
     beyond = (g.cube_z - z) / (z - c[..., 2])  # (B, V, n): exactly 0 for a resting cube
     shift = beyond[..., None] * (cubes[:, None, :, :2].double() - c[..., :2])  # (B, V, n, 2) m
     half = torch.tensor([g.half_x, g.half_y], dtype=torch.float64, device=cubes.device)
