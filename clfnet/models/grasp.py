@@ -108,6 +108,11 @@ class GraspGeometry(NamedTuple):
     image_size: tuple = ()  # stored (width, height) in pixels
     pad_rows: int = 0  # rows the input pipeline pads at the top and the bottom (clfnet.data.augment)
 
+    def table_xy(self, cubes: torch.Tensor) -> torch.Tensor:
+        """Cube poses ``(..., 7)`` -> their x, y ``(..., 2)`` in normalised workspace units."""
+        x = (cubes[..., 0] - self.centre_x) / self.half_x
+        return torch.stack([x, (cubes[..., 1] - self.centre_y) / self.half_y], -1)
+
     @classmethod
     def from_sim(cls, sim) -> GraspGeometry:
         import numpy as np
@@ -326,11 +331,9 @@ class GraspRegressor(Perceiving):
     def encode(self, cubes: torch.Tensor, present: torch.Tensor) -> torch.Tensor:
         """The output ``(B, 15)`` that decodes to the poses ``cubes (B, 3, 7)`` and the mask ``present``."""
         g = self.geometry
-        x = (cubes[..., 0] - g.centre_x) / g.half_x
-        y = (cubes[..., 1] - g.centre_y) / g.half_y
         logit = torch.where(present, STATE_LOGIT, -STATE_LOGIT).to(cubes.dtype)
         code = yaw_code(yaw_of(cubes[..., 3:]))
-        out = torch.cat([logit[..., None], x[..., None], y[..., None], code], -1)
+        out = torch.cat([logit[..., None], g.table_xy(cubes), code], -1)
         absent = torch.tensor([-STATE_LOGIT, 0.0, 0.0, 1.0, 0.0], dtype=out.dtype, device=out.device)
         return torch.where(present[..., None], out, absent).flatten(1)
 

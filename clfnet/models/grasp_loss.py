@@ -54,9 +54,7 @@ def siamese_clf(
 def cube_position_errors(pred: GraspPrediction, cubes: torch.Tensor, geometry: GraspGeometry) -> torch.Tensor:
     """Each cube's predicted table position's distance (m) to its true one: ``(B, 3)``."""
     g = geometry
-    xy_true = torch.stack(
-        [(cubes[..., 0] - g.centre_x) / g.half_x, (cubes[..., 1] - g.centre_y) / g.half_y], -1
-    )
+    xy_true = g.table_xy(cubes)
     scale = torch.tensor([g.half_x, g.half_y], device=cubes.device, dtype=torch.float32)
     return ((pred.xy.float() - xy_true.float()) * scale).norm(dim=-1)
 
@@ -74,7 +72,7 @@ def ray_targets(cubes: torch.Tensor, geometry: GraspGeometry, views: int) -> tor
     beyond = (g.cube_z - z) / (z - c[..., 2])  # (B, V, n): exactly 0 for a resting cube
     shift = beyond[..., None] * (cubes[:, None, :, :2].double() - c[..., :2])  # (B, V, n, 2) m
     half = torch.tensor([g.half_x, g.half_y], dtype=torch.float64, device=cubes.device)
-    xy = torch.stack([(cubes[..., 0] - g.centre_x) / g.half_x, (cubes[..., 1] - g.centre_y) / g.half_y], -1)
+    xy = g.table_xy(cubes)
     xy = xy[:, None] + (shift / half).to(xy)
     return RAY_BOX * torch.tanh(xy.float() / RAY_BOX)
 
