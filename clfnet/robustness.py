@@ -18,8 +18,6 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-
 from clfnet.control.perturb import FACTORS, NOMINAL, Perturbation
 
 #: Columns of ``rows.csv``, in order.
@@ -114,8 +112,6 @@ def cell_rows(cell: Cell) -> list[dict]:
 def table(cells: list[Cell]) -> list[dict]:
     """Per cell: reach and grasp with Wilson intervals, the paired drop of each from the
     controller's nominal cell (bootstrap interval over scenes, exact McNemar p) and the failures."""
-    from clfnet.compare.stats import paired_difference
-
     nominal = {c.controller: c for c in cells if c.perturbation.factor == NOMINAL}
     out = []
     for c in cells:
@@ -132,16 +128,52 @@ def table(cells: list[Cell]) -> list[dict]:
             "failures": c.summary["failure_classes"],
         }
         for key, name in (("reached", "reach"), ("grasped", "grasp")):
-            a = np.array([[r[key] for r in c.rows]])
-            b = np.array([[r[key] for r in base.rows]])
-            d = paired_difference(a, b)
-            row[f"{name}_drop"] = {
-                "difference": d["difference"],
-                "low": d["low"],
-                "high": d["high"],
-                "p": d["p"],
-            }
+            row[f"{name}_drop"] = _paired(c.rows, base.rows, key)
         out.append(row)
+    return out
+
+
+def _paired(rows_a: list[dict], rows_b: list[dict], key: str) -> dict:
+    """``key``'s paired difference a - b over the scenes both drove (matched by scene index):
+    the bootstrap interval over scenes, the exact McNemar p and the discordant counts."""
+    from clfnet.compare.stats import paired_difference
+
+    b = {r["index"]: r[key] for r in rows_b}
+    scenes = [r["index"] for r in rows_a if r["index"] in b]
+    a = {r["index"]: r[key] for r in rows_a}
+    d = paired_difference([[a[s] for s in scenes]], [[b[s] for s in scenes]])
+    return {k: d[k] for k in ("difference", "low", "high", "p", "only_a", "only_b")}
+
+
+def between(cells: list[Cell]) -> list[dict]:
+    """Every pair of controllers but the oracle (whose own table says what the task costs), in
+    every world both drove: the later one's reach and grasp paired against the earlier one's on
+    the same scenes (b - a: open loop against closed, mono against stereo, one training against
+    another)."""
+    by = {}
+    for c in cells:
+        if c.controller != "oracle":
+            by.setdefault(c.controller, {})[c.perturbation.label] = c
+    names = list(by)
+    out = []
+    for i, a in enumerate(names):
+        for b in names[i + 1 :]:
+            for label, cb in by[b].items():
+                ca = by[a].get(label)
+                if ca is None:
+                    continue
+                out.append(
+                    {
+                        "a": a,
+                        "b": b,
+                        "factor": cb.perturbation.factor,
+                        "severity": cb.perturbation.severity,
+                        **{
+                            name: _paired(cb.rows, ca.rows, key)
+                            for key, name in (("reached", "reach"), ("grasped", "grasp"))
+                        },
+                    }
+                )
     return out
 
 
@@ -149,8 +181,11 @@ def _points(x: float) -> str:
     return f"{100 * x:+.0f}"
 
 
-def markdown(found: list[dict], episodes: int, seed: int, scenes: str) -> str:
-    """``report.md``: a table per controller, a row per factor and severity."""
+def markdown(
+    found: list[dict], episodes: int, seed: int, scenes: str, pairs: list[dict] | None = None
+) -> str:
+    """``report.md``: a table per controller, a row per factor and severity; then, given
+    :func:`between`'s ``pairs``, a table per pair of controllers."""
     lines = [
         "# Robustness",
         "",
@@ -168,8 +203,7 @@ def markdown(found: list[dict], episodes: int, seed: int, scenes: str) -> str:
             "|---|---|---|---|---|---|---|---|---|",
         ]
         for r in (r for r in found if r["controller"] == controller):
-            unit = FACTORS[r["factor"]].unit if r["factor"] in FACTORS else ""
-            cells = [r["factor"], f"{r['severity']:g} {unit}".strip() if r["factor"] != NOMINAL else ""]
+            cells = _world(r["factor"], r["severity"])
             for name in ("reach", "grasp"):
                 low, high = r[f"{name}_ci95"]
                 drop = r[f"{name}_drop"]
@@ -186,7 +220,39 @@ def markdown(found: list[dict], episodes: int, seed: int, scenes: str) -> str:
                 " / ".join(str(f.get(k, 0)) for k in ("approach", "wrong_cube", "estimate", "stopped_short"))
             )
             lines.append("| " + " | ".join(cells) + " |")
-    return "\n".join(lines) + "\n"
+    return "\n".join(lines + _between_markdown(pairs or [])) + "\n"
+
+
+def _world(factor: str, severity: float) -> list[str]:
+    unit = FACTORS[factor].unit if factor in FACTORS else ""
+    return [factor, f"{severity:g} {unit}".strip() if factor != NOMINAL else ""]
+
+
+def _between_markdown(pairs: list[dict]) -> list[str]:
+    """A table per pair of :func:`between`: the later controller's change against the earlier one."""
+    lines = []
+    for a, b in dict.fromkeys((r["a"], r["b"]) for r in pairs):
+        lines += [
+            "",
+            f"## {b} against {a}, paired",
+            "",
+            f"The same scenes in each world: {b}'s reach and grasp minus {a}'s, in points (bootstrap 95% "
+            f"interval over scenes; scenes only {b} / only {a} reached or grasped; exact McNemar p).",
+            "",
+            "| factor | severity | reach | only b / only a | p | grasp | only b / only a | p |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
+        for r in (r for r in pairs if (r["a"], r["b"]) == (a, b)):
+            cells = _world(r["factor"], r["severity"])
+            for name in ("reach", "grasp"):
+                d = r[name]
+                cells += [
+                    f"{_points(d['difference'])} ({_points(d['low'])} to {_points(d['high'])})",
+                    f"{d['only_a']} / {d['only_b']}",
+                    f"{d['p']:.2g}",
+                ]
+            lines.append("| " + " | ".join(cells) + " |")
+    return lines
 
 
 def write_rows(path: Path, cells: list[Cell]) -> None:
@@ -241,6 +307,18 @@ def _folder_name(controller) -> str:
     )
 
 
+def labels(controllers: list) -> list[str]:
+    """Each controller's name in the report: its own, or with its weights' hash where another
+    controller has the same name (two trainings of one head, ``--checkpoint A --checkpoint B``).
+    Refused: one controller given twice (the same name and weights)."""
+    names = [c.name for c in controllers]
+    out = [_folder_name(c) if names.count(c.name) > 1 else c.name for c in controllers]
+    twice = sorted({label for label in out if out.count(label) > 1})
+    if twice:
+        raise ValueError(f"{twice[0]} is given twice: drive each controller and weights once")
+    return out
+
+
 @dataclass
 class Suite:
     """``controllers`` x ``perturbations`` (nominal first) over ``episodes`` scenes of ``seed``."""
@@ -279,19 +357,20 @@ class Suite:
         """Every world's settings and that its scenes can be drawn, before anything is written."""
         if not self.controllers:
             raise ValueError("no controller to drive: give --controller")
+        labels(self.controllers)
         for p in self.perturbations:
             self.evaluation(self.controllers[0], p).check()
 
     def remaining(self) -> dict[str, int]:
         """Episodes still to drive, per controller (a cell's log holds the ones it finished)."""
         left = {}
-        for controller in self.controllers:
+        for controller, label in zip(self.controllers, labels(self.controllers), strict=True):
             n = 0
             for p in self.perturbations:
                 log = self.evaluation(controller, p).out_dir / "episodes.jsonl"
                 done = max(len(log.read_text().splitlines()) - 1, 0) if log.is_file() else 0
                 n += max(self.episodes - done, 0)
-            left[controller.name] = n
+            left[label] = n
         return left
 
     def estimate(self) -> str:
@@ -314,14 +393,14 @@ class Suite:
         the parent MLflow run and a child per cell."""
         self.check()
         cells = []
-        for controller in self.controllers:
+        for controller, label in zip(self.controllers, labels(self.controllers), strict=True):
             for p in self.perturbations:
                 result = self.evaluation(controller, p).run(controller)
-                cells.append(Cell(controller.name, p, result.summary, result.rows, result.out_dir))
+                cells.append(Cell(label, p, result.summary, result.rows, result.out_dir))
         found = table(cells)
         out = Path(self.out)
         write_rows(out / "rows.csv", cells)
-        (out / "report.md").write_text(markdown(found, self.episodes, self.seed, self.scenes))
+        (out / "report.md").write_text(markdown(found, self.episodes, self.seed, self.scenes, between(cells)))
         plot(out / "robustness.png", found)
         if uri is not None:
             log_suite(uri, cells, found, out)

@@ -96,3 +96,60 @@ def test_a_suite_writes_its_table_and_runs_and_resumes_without_driving_a_cell_tw
     assert "2 episodes left" in proc.stdout.splitlines()[0]
     assert len(cell.read_text().splitlines()) == 4
     assert {p: p.read_bytes() for p in others} == others  # the finished cells were read back
+
+
+def _cell(controller, factor, severity, reached):
+    from clfnet.control.perturb import Perturbation
+    from clfnet.robustness import Cell
+
+    rows = [{"index": i, "reached": r, "grasped": True} for i, r in enumerate(reached)]
+    return Cell(controller, Perturbation(factor, severity), {}, rows, None)
+
+
+def test_two_trainings_of_one_head_are_told_apart_and_paired_scene_by_scene():
+    from types import SimpleNamespace
+
+    from clfnet.robustness import between, labels, markdown
+
+    def head(weights):
+        return SimpleNamespace(name="learned-grasp-stereo", checkpoint="last.ckpt", weights_sha256=weights)
+
+    oracle = SimpleNamespace(name="oracle", checkpoint=None, weights_sha256=None)
+    assert labels([oracle, head("9f367dea00"), head("71ed8fdf00")]) == [
+        "oracle",
+        "learned-grasp-stereo-9f367dea",
+        "learned-grasp-stereo-71ed8fdf",
+    ]
+    assert labels([oracle, head("9f367dea00")]) == ["oracle", "learned-grasp-stereo"]
+    try:
+        labels([head("9f367dea00"), head("9f367dea00")])
+    except ValueError as e:
+        assert "learned-grasp-stereo-9f367dea is given twice" in str(e)
+    else:
+        raise AssertionError("one controller given twice was accepted")
+
+    # At nominal b reaches every scene where a reaches 0 and 1; with a camera error a keeps scene 0,
+    # b scenes 0 and 1. b's rows come in another order: the pairing is by scene, not by position.
+    cells = [
+        _cell("oracle", "nominal", 0.0, [True] * 4),
+        _cell("a", "nominal", 0.0, [True, True, False, False]),
+        _cell("a", "camera_pose", 1.0, [True, False, False, False]),
+        _cell("b", "nominal", 0.0, [True] * 4),
+        _cell("b", "camera_pose", 1.0, [True, True, False, False]),
+    ]
+    cells[4].rows.reverse()
+    pairs = between(cells)
+    assert [(r["a"], r["b"], r["factor"]) for r in pairs] == [
+        ("a", "b", "nominal"),
+        ("a", "b", "camera_pose"),
+    ]
+    assert pairs[0]["reach"]["difference"] == 0.5 and (
+        pairs[0]["reach"]["only_a"],
+        pairs[0]["reach"]["only_b"],
+    ) == (2, 0)
+    assert pairs[1]["reach"]["difference"] == 0.25
+    assert (pairs[1]["reach"]["only_a"], pairs[1]["reach"]["only_b"]) == (1, 0)
+    assert pairs[1]["grasp"]["difference"] == 0.0
+    report = markdown([], 4, 0, "heldout", pairs)
+    assert "## b against a, paired" in report
+    assert "| camera_pose | 1 deg | +25 (" in report and "| 1 / 0 |" in report
