@@ -144,9 +144,10 @@ compare: data-learn
 # make learn-cpu (CHECKPOINT) and its open-loop variant, at nominal and under every factor at its
 # default severities (clfnet robustness --list), on the same ROBUSTNESS_EPISODES held-out scenes.
 # MONO_CHECKPOINT= adds a mono grasp head (one of make compare's). The default budget, 10 scenes
-# of 56 worlds, fits 2 cores in about 2 hours (a learned episode costs about 18 s per worker here:
-# a screen, with intervals of +-30 points); the full suite is ROBUSTNESS_EPISODES=100 (about 17 h
-# on 2 cores, 2 h with WORKERS=16). Rerun to resume: a finished cell is read back.
+# of 70 worlds, takes at most about 3.6 hours on 2 cores (the estimate it prints first: a learned
+# or open-loop episode at 18 s per worker, the open loop cheaper in fact; a screen, with intervals
+# of +-30 points); the full suite is ROBUSTNESS_EPISODES=100 (ten times that on 2 cores, about
+# 4.5 h with WORKERS=16). Rerun to resume: a finished cell is read back.
 ROBUSTNESS_EPISODES ?= 10
 MONO_CHECKPOINT ?=
 robustness: $(STAMP)

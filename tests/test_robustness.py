@@ -29,6 +29,8 @@ def test_bad_input_is_refused_with_one_line_and_nothing_written(tmp_path):
         (("--factor", "table_height=0"), "severity 0 is the nominal world"),
         (("--factor", "blocks=0"), "severity 0 is the nominal world"),
         (("--factor", "stack=1.5"), "not a whole number of cubes"),
+        (("--factor", "distractors=1.5"), "not a whole number of objects"),
+        (("--factor", "distractors=0"), "outside"),
         (("--controller", "learned"), "needs --checkpoint"),
     ):
         proc = clfnet("robustness", *args, "--out", str(out), "--no-mlflow", *SHORT)

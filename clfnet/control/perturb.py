@@ -137,7 +137,38 @@ FACTORS = {
             0,
             90,
             "the light's direction turned by this angle about an axis drawn per scene (a lab lit "
-            "from another window or lamp); intensity and colour are not varied yet",
+            "from another window or lamp)",
+        ),
+        Factor(
+            "light_intensity",
+            "%",
+            "image",
+            (10.0, 20.0, 40.0),
+            0,
+            90,
+            "the light's ambient and diffuse parts brighter or dimmer by this fraction, the sign drawn "
+            "per scene: a lamp's output drifts by 10%, a lab by day or by night differs by 40",
+        ),
+        Factor(
+            "light_colour",
+            "%",
+            "image",
+            (5.0, 10.0, 25.0),
+            0,
+            50,
+            "each colour channel of the light scaled by up to this fraction, drawn per channel and "
+            "scene: one lamp's white against another's (warm or cool) differs by 10-25%",
+        ),
+        Factor(
+            "distractors",
+            "objects",
+            "image",
+            (1.0, 2.0, 4.0),
+            1,
+            8,
+            "this many seen-only objects on the table, away from the cubes: the first a box of a "
+            "colour near a present cube's (its hue turned a little), the rest cylinders and spheres "
+            "of drawn colours (a cluttered bench)",
         ),
         Factor(
             "noise",
@@ -255,8 +286,11 @@ class Perturbation:
         FACTORS[self.factor].check(self.severity)
         if self.factor in ("table_height", "cube_size", "blocks") and self.severity == 0:
             raise ValueError(f"factor {self.factor}: severity 0 is the nominal world; give --factor nominal")
-        if self.factor == "stack" and self.severity != int(self.severity):
-            raise ValueError(f"factor stack: severity {self.severity:g} is not a whole number of cubes")
+        if self.factor in ("stack", "distractors") and self.severity != int(self.severity):
+            unit = FACTORS[self.factor].unit
+            raise ValueError(
+                f"factor {self.factor}: severity {self.severity:g} is not a whole number of {unit}"
+            )
         if not 0 < self.push_at < 1:
             raise ValueError(f"push_at must be within (0, 1), got {self.push_at!r}")
 
