@@ -2,6 +2,7 @@
 
 import csv
 
+import pytest
 from cli import clfnet
 from helpers import one_error_line
 
@@ -123,12 +124,8 @@ def test_two_trainings_of_one_head_are_told_apart_and_paired_scene_by_scene():
         "learned-grasp-stereo-71ed8fdf",
     ]
     assert labels([oracle, head("9f367dea00")]) == ["oracle", "learned-grasp-stereo"]
-    try:
+    with pytest.raises(ValueError, match="learned-grasp-stereo-9f367dea is given twice"):
         labels([head("9f367dea00"), head("9f367dea00")])
-    except ValueError as e:
-        assert "learned-grasp-stereo-9f367dea is given twice" in str(e)
-    else:
-        raise AssertionError("one controller given twice was accepted")
 
     # At nominal b reaches every scene where a reaches 0 and 1; with a camera error a keeps scene 0,
     # b scenes 0 and 1. b's rows come in another order: the pairing is by scene, not by position.
