@@ -28,6 +28,8 @@ CHECKPOINT_KEYS_ADDED = (
     ("yaw_clf_gradient", False, "before 2026-12-14 (d488490)"),
     ("refine", False, "before refined keypoints, 2026-12-16 (60815bb)"),
     ("tool_keypoint", False, "before the tool keypoint, 2026-12-17"),
+    ("seen_cameras", False, "before seen-camera targets, 2026-12-22"),
+    ("tool_jitter", 1.5, "before the tool glimpse's own jitter, 2026-12-22"),
 )
 #: Hyperparameters checkpoints stored that the module no longer takes: (key, why).
 CHECKPOINT_KEYS_REMOVED = (
@@ -72,7 +74,12 @@ def state_dict(state: dict) -> dict:
 #: (section, key, value) of the training-config keys added after run names were first hashed, with
 #: the value every run had before (2026-12-16, 17133bf: model.refine): a config at that value hashes
 #: as it did then, whatever the default is now, so that a run trained before is found again.
-RUN_NAME_KEYS_ADDED = (("model", "refine", False), ("model", "tool_keypoint", False))
+RUN_NAME_KEYS_ADDED = (
+    ("model", "refine", False),
+    ("model", "tool_keypoint", False),
+    ("model", "seen_cameras", False),
+    ("model", "tool_jitter", 1.5),
+)
 
 
 def run_name_dict(config: dict) -> dict:

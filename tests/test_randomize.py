@@ -75,6 +75,38 @@ def test_a_randomised_store_is_deterministic_and_records_its_draws(randomized, t
         np.testing.assert_allclose(z, want, atol=1e-12)
 
 
+def test_a_batch_carries_the_rig_draws_and_they_give_the_cameras_the_images_were_rendered_with(
+    randomized, tiny_store
+):
+    """``model.seen_cameras``'s cameras: a randomised store's items carry ``rig`` (its draws'
+    camera columns), a plain store's do not, and ``GraspRegressor.seen_cameras`` of the draws is
+    where :mod:`clfnet.sim.lab` put the rendered cameras."""
+    import torch
+    from helpers import grasp_regressor
+
+    from clfnet.data.datamodule import ClfDataset
+    from clfnet.sim import lab
+    from clfnet.sim.scene import CAMERAS, Scene
+
+    config, path = randomized
+    draws = zarr.open_group(path, mode="r")["randomization"][:]
+    n = len(draws)
+    items = ClfDataset(path, np.arange(n), CAMERAS)
+    rig = torch.stack([items[i]["rig"] for i in range(n)])
+    np.testing.assert_array_equal(rig.numpy(), draws[:, :7])
+    assert rig.dtype == torch.float64 and "rig" not in ClfDataset(tiny_store, np.arange(2), CAMERAS)[0]
+    cameras = grasp_regressor(sim=config.sim).seen_cameras(rig)
+    with Scene(config.sim) as scene:
+        for i in range(n):
+            lab.restore(scene)
+            lab.turn_rig(scene, draws[i, :3], draws[i, 3])
+            lab.shift_rig(scene, draws[i, 4:7] / 1000)
+            for v, name in enumerate(CAMERAS):
+                T = scene.camera_pose(name)
+                np.testing.assert_allclose(cameras.rotations[i, v].numpy(), T[:3, :3], atol=1e-9)
+                np.testing.assert_allclose(cameras.centres[i, v].numpy(), T[:3, 3], atol=1e-9)
+
+
 def test_randomising_only_the_cameras_changes_the_images_and_nothing_else(tiny_config, tiny_store, tmp_path):
     """The rig turned 1 degree: the samples' layouts, tool poses and labels are the plain store's
     (the draws have their own stream); the images are not."""

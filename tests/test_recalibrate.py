@@ -9,9 +9,9 @@ from helpers import DATASET, above_cube, grasp_regressor, random_cubes, tiny_mod
 
 from clfnet.control.controllers import LearnedController
 from clfnet.control.episode import EpisodeConfig, run_episode
-from clfnet.control.recalibrate import Recalibration, rotation_matrices
+from clfnet.control.recalibrate import Recalibration
 from clfnet.data.augment import pad_rows
-from clfnet.kinematics import tcp_pose
+from clfnet.kinematics import rotation_matrices, tcp_pose
 from clfnet.models.grasp_loss import tool_loss
 from clfnet.sim.lab import rotation as _rotation
 from clfnet.sim.scene import Scene, SimConfig, camera_poses
@@ -180,3 +180,111 @@ def test_an_episode_row_records_each_cameras_correction_only_when_recalibrating(
     recalibrated = rows[f"{plain.name}-recalibrated"].calibration_deg
     assert len(recalibrated) == 2 and all(0 <= a < 180 for a in recalibrated)
     assert rows[plain.name].calibration_deg == []
+
+
+def rig_draws(*rows) -> torch.Tensor:
+    """Rig draws as a store's ``randomization`` columns give them: axis (unit), degrees, shift (mm)."""
+    out = []
+    for axis, degrees, shift_mm in rows:
+        axis = np.asarray(axis, dtype=float)
+        out.append([*(axis / np.linalg.norm(axis)), degrees, *shift_mm])
+    return torch.tensor(out, dtype=torch.float64)
+
+
+def test_seen_targets_put_the_keypoints_on_the_cubes_and_the_tools_correction_adds_the_rigs_shift_back(gen):
+    """model.seen_cameras: a sample rendered through a rig turned 1 degree (and moved) asks each
+    keypoint for where the rendered camera sees its cube; the head's position plus the rig's shift
+    is the true one; and the loop's correction from the tool seen by the same cameras supplies
+    that shift, to within a millimetre for the cube under the tool."""
+    from clfnet.models.grasp_loss import ray_targets, seen_targets
+
+    model = grasp_regressor(tool_keypoint=True)
+    g = model.geometry
+    cubes = random_cubes(gen, 4)
+    cubes[..., 2] = g.cube_z
+    # a rig as the config says: the targets of a plain sample
+    calibrated = model.seen_cameras(rig_draws(*[((0, 0, 1), 0.0, (0, 0, 0))] * 4))
+    ray_true, shift = seen_targets(model, cubes, calibrated)
+    torch.testing.assert_close(ray_true, ray_targets(cubes, g, 2), atol=1e-6, rtol=0)
+    assert shift.abs().max() < 1e-12
+    rig = rig_draws(
+        ((1, 0, 0), 1.0, (0, 0, 0)),
+        ((0.3, -1, 0.2), 1.0, (5, -3, 2)),
+        ((0, 0, 1), 0.5, (10, 0, 0)),
+        ((1, 1, 1), 1.0, (0, 0, -8)),
+    )
+    cameras = model.seen_cameras(rig)
+    ray_true, shift = seen_targets(model, cubes, cameras)
+    seen = model.image_points(cubes[..., :3], cameras)
+    assert ((seen - model.image_points(cubes[..., :3])) * 128).norm(dim=-1).min() > 1  # pixels off
+    torch.testing.assert_close(ray_true, model.table_points(seen).float())
+    half = torch.tensor([g.half_x, g.half_y], dtype=torch.float64)
+    true_xy = g.table_xy(cubes[..., :3])
+    placed = model.plane_points(seen).mean(1)
+    assert ((placed - true_xy) * half).norm(dim=-1).min() > 0.005  # the calibrated cameras miss
+    torch.testing.assert_close(placed + shift, true_xy, atol=1e-9, rtol=0)
+    # the loop: the tool 8 cm above the first cube, seen by the same cameras
+    tcp = cubes[:, 0, :3] + torch.tensor([0.0, 0.0, 0.08], dtype=torch.float64)
+    omega, inside = model.tool_rotations(model.image_points(tcp[:, None], cameras)[:, :, 0], tcp)
+    assert inside.all()
+    turned = model.plane_points(seen, rotation_matrices(omega)).mean(1) - model.plane_points(seen).mean(1)
+    assert ((turned[:, 0] - shift[:, 0]) * half).norm(dim=-1).max() < 1e-3
+
+
+def test_a_module_with_seen_cameras_trains_on_the_rendered_cameras_only_where_the_batch_has_a_rig(gen):
+    """A batch without ``rig`` (a plain store) or with a rig at zero trains as the plain head
+    does; with a rig turned, the keypoints' targets move; a head without ``seen_cameras``
+    ignores the rig."""
+    batch = {
+        "images": torch.rand(2, 2, 3, 32, 32, generator=gen),
+        "joints": torch.tensor([[0.0, -1.6, 1.6, -1.6, -1.6, 0.0]] * 2, dtype=torch.float64),
+        "cubes": random_cubes(gen, 2),
+        "present": torch.tensor([[True, True, False]] * 2),
+        "V": torch.rand(2, dtype=torch.float64),
+        "dV": torch.randn(2, 6, dtype=torch.float64),
+        "index": torch.arange(2),
+    }
+    batch["cubes"][..., 2] = DATASET.sim.scene.table_top_z + DATASET.sim.scene.cube_size / 2
+    zero = rig_draws(*[((0, 0, 1), 0.0, (0, 0, 0))] * 2)
+    turned = rig_draws(*[((1, 0, 0), 1.0, (0, 0, 0))] * 2)
+
+    def terms(module, rig=None):
+        torch.manual_seed(0)  # the glimpses' jitter
+        return module.train()._terms(batch if rig is None else {**batch, "rig": rig})
+
+    torch.manual_seed(1)
+    seen = tiny_module(model={"tool_keypoint": True, "seen_cameras": True})
+    torch.manual_seed(1)
+    plain = tiny_module(model={"tool_keypoint": True})
+    base = terms(plain)
+    for name in ("loss", "pose_rays", "pose_tool", "keypoint_error_px"):
+        torch.testing.assert_close(terms(seen, zero)[name], base[name], atol=1e-5, rtol=1e-5)
+        assert torch.equal(terms(seen)[name], base[name])
+        assert torch.equal(terms(plain, turned)[name], base[name])
+    moved = terms(seen, turned)
+    assert not torch.allclose(moved["pose_rays"], base["pose_rays"])
+    assert not torch.allclose(moved["keypoint_error_px"], base["keypoint_error_px"])
+    with pytest.raises(ValueError, match="model.seen_cameras .* needs model.tool_keypoint"):
+        tiny_module(model={"seen_cameras": True})
+
+
+def test_the_tool_glimpse_is_jittered_by_model_tool_jitter_in_training(gen):
+    """The tool's glimpse is cut around its true image point plus ``model.tool_jitter`` pixels of
+    noise: none at 0 (two draws agree), and at 4 px the refined points spread about 4 px."""
+    images = torch.rand(64, 2, 3, 64, 64, generator=gen)
+    joints = torch.tensor([[0.0, -1.6, 1.6, -1.6, -1.6, 0.0]] * 64, dtype=torch.float64)
+    tcp = tcp_pose(joints)[:, :3, 3]
+    descriptor = torch.randn(64, 72, generator=gen)
+
+    def tool(model, seed):
+        torch.manual_seed(seed)
+        with torch.no_grad():
+            return model(images, descriptor, tool=tcp).tool
+
+    exact = grasp_regressor(tool_keypoint=True, tool_jitter=0.0).train()
+    assert torch.equal(tool(exact, 0), tool(exact, 1))
+    jittered = grasp_regressor(tool_keypoint=True, tool_jitter=4.0).train()
+    spread = ((tool(jittered, 0) - tool(jittered, 1)) * 32).std().item()  # pixels, per axis
+    assert 4.0 * 0.8 < spread / math.sqrt(2) < 4.0 * 1.2
+    with pytest.raises(ValueError, match="model.tool_jitter is in input pixels"):
+        grasp_regressor(tool_keypoint=True, tool_jitter=-1.0)

@@ -21,18 +21,7 @@ from __future__ import annotations
 
 import torch
 
-
-def rotation_matrices(omega: torch.Tensor) -> torch.Tensor:
-    """Rotation vectors ``(..., 3)`` (axis times angle, rad) -> rotation matrices ``(..., 3, 3)`` (Rodrigues)."""
-    omega = omega.double()
-    angle = omega.norm(dim=-1, keepdim=True)
-    axis = omega / angle.clamp(min=1e-12)
-    x, y, z = axis.unbind(-1)
-    zero = torch.zeros_like(x)
-    K = torch.stack([zero, -z, y, z, zero, -x, -y, x, zero], -1).reshape(*omega.shape[:-1], 3, 3)
-    s, c = torch.sin(angle)[..., None], torch.cos(angle)[..., None]
-    eye = torch.eye(3, dtype=omega.dtype, device=omega.device).expand_as(K)
-    return eye + s * K + (1 - c) * K @ K
+from clfnet.kinematics import rotation_matrices
 
 
 class Recalibration:

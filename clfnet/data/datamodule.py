@@ -18,6 +18,7 @@ from torch.utils.data import DataLoader, Dataset
 
 from clfnet.data import store as store_mod
 from clfnet.data.augment import AugmentConfig, prepare_images
+from clfnet.data.randomize import COLUMNS
 from clfnet.sim.scene import views_of
 
 #: Arrays every batch carries, besides the images (name in the store -> key in the batch).
@@ -31,6 +32,13 @@ LABELS = {
     "present": "present",
     "cubes": "cubes",
 }
+#: The columns of a randomised store's ``randomization`` that a batch carries as ``rig (B, 7)``,
+#: float64: how far the rendered cameras were from the calibrated ones (``model.seen_cameras``).
+#: A store without the array gives batches without the key.
+RIG = (
+    *("camera_axis_x", "camera_axis_y", "camera_axis_z", "camera_deg"),
+    *("camera_shift_x_mm", "camera_shift_y_mm", "camera_shift_z_mm"),
+)
 
 
 class ClfDataset(Dataset):
@@ -49,6 +57,9 @@ class ClfDataset(Dataset):
             self._labels = {
                 key: store_mod.read(group[name], slice(None), self.path) for name, key in LABELS.items()
             }
+            if "randomization" in group:
+                draws = store_mod.read(group["randomization"], slice(None), self.path)
+                self._labels["rig"] = draws[:, [COLUMNS.index(c) for c in RIG]].astype(np.float64)
             self._images = {
                 v: store_mod.read(group[v], slice(None), self.path) if self.in_memory else group[v]
                 for v in self.views

@@ -24,7 +24,7 @@ from clfnet.kinematics import joint_descriptor, siamese_descriptors, tcp_pose
 from clfnet.lit.loss import clf_loss
 from clfnet.models.config import ModelConfig
 from clfnet.models.grasp import GraspGeometry, GraspRegressor
-from clfnet.models.grasp_loss import pose_loss, siamese_clf, tool_loss
+from clfnet.models.grasp_loss import pose_loss, seen_targets, siamese_clf, tool_loss
 from clfnet.models.regressor import ClfRegressor
 
 #: The grasp head's extra metrics, per epoch and per validation sample.
@@ -83,6 +83,8 @@ class ClfLitModule(pl.LightningModule):
         trunk_size: int | None,
         refine: bool,
         tool_keypoint: bool,
+        seen_cameras: bool,
+        tool_jitter: float,
         init: str,
         weights_path: str | None,
         alpha: float,
@@ -122,6 +124,8 @@ class ClfLitModule(pl.LightningModule):
             trunk_size=trunk_size,
             refine=refine,
             tool_keypoint=tool_keypoint,
+            seen_cameras=seen_cameras,
+            tool_jitter=tool_jitter,
             init=init,
             weights_path=weights_path,
         )  # checked by the network it builds (Perceiving._perceive)
@@ -150,7 +154,9 @@ class ClfLitModule(pl.LightningModule):
         )
 
     # --- forward and loss -----------------------------------------------------------------
-    def forward(self, images, joints: torch.Tensor, cubes=None, present=None, mask=None, heights=None):
+    def forward(
+        self, images, joints: torch.Tensor, cubes=None, present=None, mask=None, heights=None, seen=None
+    ):
         """Outputs ``(B, 7, 7)`` (V-hat and dV-hat at the 7 Siamese rows) and, for the grasp head,
         its :class:`~clfnet.models.grasp.GraspPrediction` (else None).
 
@@ -159,7 +165,10 @@ class ClfLitModule(pl.LightningModule):
         perception. mask ``(B, 3)``: the cubes the grasp head's min runs over (training: the
         true ones); None takes its predicted presence. heights ``(B, 3)``: the z (m) the grasp head's
         cLf gives its cubes in place of the resting plane's (training: the true ones; the head
-        places x, y and yaw, and in the loop its geometry gives the height, issue 36).
+        places x, y and yaw, and in the loop its geometry gives the height, issue 36). seen: in
+        training with ``model.seen_cameras``, the cameras the images were rendered with and the
+        rig's shift of each cube's position (:func:`~clfnet.models.grasp_loss.seen_targets`),
+        added to the head's before its cLf.
         """
         if self.hparams.head == "thesis":
             rows = siamese_descriptors(joints.double(), self.hparams.dtheta).float()
@@ -167,7 +176,12 @@ class ClfLitModule(pl.LightningModule):
         from clfnet.models.grasp import predicted_present
 
         tool = tcp_pose(joints.double())[:, :3, 3] if self.hparams.tool_keypoint and self.training else None
-        pred = self.model(images, joint_descriptor(joints.double()).float(), cubes, present, tool=tool)
+        cameras, shift = seen if seen is not None else (None, None)
+        pred = self.model(
+            images, joint_descriptor(joints.double()).float(), cubes, present, tool=tool, cameras=cameras
+        )
+        if shift is not None:
+            pred = pred._replace(xy=pred.xy + shift.to(pred.xy))
         if mask is None:
             mask = predicted_present(pred.logit)
         poses = self.model.cube_poses(pred, yaw_gradient=self.hparams.yaw_clf_gradient)
@@ -177,7 +191,15 @@ class ClfLitModule(pl.LightningModule):
         return out, pred
 
     def _terms(self, batch) -> dict:
-        grasp = self.hparams.head == "grasp"
+        h = self.hparams
+        grasp = h.head == "grasp"
+        # With model.seen_cameras, a randomised sample's targets are where its rendered cameras see
+        # the cubes and the tool; a plain sample (no rig draws) keeps the calibrated ones.
+        cameras = ray_true = seen = None
+        if grasp and h.seen_cameras and "rig" in batch:
+            cameras = self.model.seen_cameras(batch["rig"])
+            ray_true, shift = seen_targets(self.model, batch["cubes"], cameras)
+            seen = (cameras, shift)
         out, pred = self(
             batch["images"],
             batch["joints"],
@@ -185,24 +207,23 @@ class ClfLitModule(pl.LightningModule):
             batch["present"],
             mask=batch["present"] if grasp else None,
             heights=batch["cubes"][..., 2] if grasp else None,
+            seen=seen,
         )
-        h = self.hparams
         terms = clf_loss(
             out.float(), batch["V"], batch["dV"], alpha=h.alpha, beta=h.beta, gamma=h.gamma, dtheta=h.dtheta
         )
         if grasp:
-            pose = pose_loss(pred, batch["cubes"], batch["present"], self.geometry)
+            pose = pose_loss(pred, batch["cubes"], batch["present"], self.geometry, ray_true)
             terms.update(pose)
-            if pred.tool is not None:  # where the calibrated cameras see the tool (forward kinematics)
+            if pred.tool is not None:  # where the cameras see the tool (forward kinematics)
                 tcp = tcp_pose(batch["joints"].double())[:, :3, 3]
-                true = self.model.image_points(tcp[:, None])[:, :, 0]
+                true = self.model.image_points(tcp[:, None], cameras)[:, :, 0]
                 terms.update(tool_loss(pred, true, batch["images"].shape[-1]))
                 terms["pose"] = terms["pose"] + terms["pose_tool"]
             terms["loss"] = terms["loss"] + h.pose_weight * terms["pose"]
             if pred.keypoints is not None:
-                terms.update(
-                    self._keypoint_errors(pred, batch["cubes"], batch["present"], batch["images"].shape[-1])
-                )
+                size = batch["images"].shape[-1]
+                terms.update(self._keypoint_errors(pred, batch["cubes"], batch["present"], size, cameras))
         if not torch.isfinite(terms["loss"]).all():
             bad = batch["index"][~torch.isfinite(terms["loss"])].tolist()
             raise NonFiniteLoss(
@@ -211,10 +232,11 @@ class ClfLitModule(pl.LightningModule):
         return terms
 
     @torch.no_grad()
-    def _keypoint_errors(self, pred, cubes, present, size: int) -> dict:
+    def _keypoint_errors(self, pred, cubes, present, size: int, cameras=None) -> dict:
         """Per sample, the keypoints' (and the refined points') distance in input pixels to where
-        the cameras see the present cubes' centroids, averaged over the views and those cubes."""
-        true = self.model.image_points(cubes[..., :3])  # (B, V, 3, 2) in [-1, 1]
+        the cameras (the calibrated ones, or ``cameras``) see the present cubes' centroids,
+        averaged over the views and those cubes."""
+        true = self.model.image_points(cubes[..., :3], cameras)  # (B, V, 3, 2) in [-1, 1]
         weight = present.double()
         count = weight.sum(-1).clamp(min=1)
         out = {}

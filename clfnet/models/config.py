@@ -25,6 +25,15 @@ class ModelConfig:
     # trained onto where the calibrated camera sees the tool (forward kinematics), so that the loop
     # can correct a camera's calibration from the arm it sees (issue 35; LearnedController.recalibrated)
     tool_keypoint: bool = False
+    # grasp head with a tool keypoint, on a store with rig draws (data.randomize camera_*): the
+    # keypoints' targets are where each sample's *rendered* cameras see the cubes and the tool, and
+    # the position is trained as the calibrated cameras see the cubes, so that the loop's
+    # `--calibration tool` supplies the rig's error (issue 35; clfnet.models.grasp_loss.seen_targets)
+    seen_cameras: bool = False
+    # tool keypoint: in training its glimpse is cut around the tool's true image position plus this
+    # much Gaussian jitter (input pixels, per axis), so that its locator learns to undo an error of
+    # that size: the cubes' 1.5 px is their keypoints' error, the tool's keypoint is off by 3-4 px
+    tool_jitter: float = 1.5
     init: str = "auto"  # imagenet | none | auto (ImageNet weights where they are on disk, else random)
     weights_path: str | None = None
 
@@ -45,6 +54,13 @@ class ModelConfig:
             raise ValueError(
                 "model.tool_keypoint is a keypoint of the grasp head: it needs model.head grasp, "
                 "model.pool spatial_softmax and images"
+            )
+        if not (isinstance(self.tool_jitter, int | float) and self.tool_jitter >= 0):
+            raise ValueError(f"model.tool_jitter is in input pixels, 0 or more, got {self.tool_jitter!r}")
+        if self.seen_cameras and not self.tool_keypoint:
+            raise ValueError(
+                "model.seen_cameras trains the head for the loop's correction from the tool: it needs "
+                "model.tool_keypoint=true"
             )
         if self.refine and not (perception == "images" and self.pool == "spatial_softmax"):
             raise ValueError(

@@ -48,6 +48,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from clfnet.kinematics import rotation_matrices
 from clfnet.models.config import ModelConfig
 from clfnet.models.encoder import SpatialSoftmax
 from clfnet.models.regressor import Perceiving
@@ -138,6 +139,14 @@ class GraspGeometry(NamedTuple):
         )
 
 
+class Cameras(NamedTuple):
+    """Per sample, cameras other than the calibrated ones (:meth:`GraspRegressor.seen_cameras`):
+    world-from-camera ``rotations (B, V, 3, 3)`` and ``centres (B, V, 3)``, float64."""
+
+    rotations: torch.Tensor
+    centres: torch.Tensor
+
+
 class GraspPrediction(NamedTuple):
     """Raw head outputs: ``logit (B, 3)``, ``xy (B, 3, 2)`` normalised, ``yaw_code (B, 3, 2)``;
     with keypoints also ``rays (B, V, 3, 2)``: each view's ray point alone, before the views are
@@ -169,7 +178,7 @@ class GraspRegressor(Perceiving):
         self.geometry = geometry
         self.rays = perception == "images" and pool == "spatial_softmax"
         self.refine = refine
-        self.tool_keypoint = config.tool_keypoint
+        self.tool_keypoint, self.tool_jitter = config.tool_keypoint, config.tool_jitter
         # With keypoints the yaw is the glimpses' alone: the MLP gives presence and a position correction.
         self.outputs = 3 if self.rays else OUTPUTS_PER_CUBE
         self.head = nn.Sequential(
@@ -229,14 +238,31 @@ class GraspRegressor(Perceiving):
         self.register_buffer("intrinsics_inverse", inverse)
         self.register_buffer("intrinsics", torch.linalg.inv(inverse), persistent=False)  # derived
 
-    def ray_directions(self, keypoints: torch.Tensor) -> torch.Tensor:
+    def seen_cameras(self, rig: torch.Tensor) -> Cameras:
+        """The cameras a randomised sample was rendered with (issue 35, ``model.seen_cameras``):
+        ``rig (B, 7)``, the store's draws ``camera_axis_x, _y, _z, camera_deg, camera_shift_x_mm,
+        _y_mm, _z_mm`` (:data:`clfnet.data.randomize.COLUMNS`), applied to the calibrated cameras
+        as :mod:`clfnet.sim.lab` moves the rendered ones: both turned about the rig's centre, then
+        shifted. Float64."""
+        rig = rig.double()
+        turn = rotation_matrices(rig[:, :3] * torch.deg2rad(rig[:, 3:4]))  # (B, 3, 3)
+        every = torch.tensor(self.geometry.camera_centres, dtype=rig.dtype, device=rig.device)
+        centre = every.mean(0)  # the rig's: between the two cameras, whichever views the model has
+        rotations = torch.einsum("bij,vjk->bvik", turn, self.camera_rotations)
+        centres = centre + torch.einsum("bij,vj->bvi", turn, self.camera_centres - centre)
+        return Cameras(rotations, centres + rig[:, None, 4:7] / 1000)
+
+    def ray_directions(self, keypoints: torch.Tensor, cameras: Cameras | None = None) -> torch.Tensor:
         """Keypoints ``(B, V, n, 2)`` in [-1, 1] of the network input -> the world directions
-        ``(B, V, n, 3)`` of their rays from the calibrated cameras (float64, not unit length)."""
+        ``(B, V, n, 3)`` of their rays from the calibrated cameras, or from ``cameras`` (float64,
+        not unit length)."""
         g = self.geometry
         width, height = g.image_size
         u = (keypoints[..., 0].double() + 1) / 2 * width
         v = (keypoints[..., 1].double() + 1) / 2 * (height + 2 * g.pad_rows) - g.pad_rows
         pixel = torch.stack([u, v, torch.ones_like(u)], -1)
+        if cameras is not None:
+            return torch.einsum("bvij,jk,bvnk->bvni", cameras.rotations, self.intrinsics_inverse, pixel)
         return torch.einsum("vij,jk,bvnk->bvni", self.camera_rotations, self.intrinsics_inverse, pixel)
 
     def table_points(
@@ -250,17 +276,31 @@ class GraspRegressor(Perceiving):
         units. ``rotations (B, V, 3, 3)``: each view's rays turned by this first (a corrected
         calibration, :meth:`recast`); ``heights (B,)``: the plane that far (m) above the config's,
         or ``(B, n)``: each cube's own."""
+        return RAY_BOX * torch.tanh(self.plane_points(keypoints, rotations, heights) / RAY_BOX)
+
+    def plane_points(
+        self,
+        keypoints: torch.Tensor,
+        rotations: torch.Tensor | None = None,
+        heights: torch.Tensor | None = None,
+        cameras: Cameras | None = None,
+    ) -> torch.Tensor:
+        """:meth:`table_points` before the soft limit, and cast from the calibrated cameras or
+        from ``cameras``."""
         g = self.geometry
-        c = self.camera_centres
-        direction = self.ray_directions(keypoints)
+        direction = self.ray_directions(keypoints, cameras)
+        if cameras is None:
+            c = self.camera_centres[None, :, None]  # (1, V, 1, 3)
+        else:
+            c = cameras.centres[:, :, None]  # (B, V, 1, 3)
         if rotations is not None:
             direction = torch.einsum("bvij,bvnj->bvni", rotations.double(), direction)
         descent = direction[..., 2].clamp(max=-MIN_RAY_DESCENT)
         plane = g.cube_z if heights is None else g.cube_z + _per_cube(heights.double())[:, None]
-        t = (plane - c[None, :, None, 2]) / descent
-        x = (c[None, :, None, 0] + t * direction[..., 0] - g.centre_x) / g.half_x
-        y = (c[None, :, None, 1] + t * direction[..., 1] - g.centre_y) / g.half_y
-        return RAY_BOX * torch.tanh(torch.stack([x, y], -1) / RAY_BOX)
+        t = (plane - c[..., 2]) / descent
+        x = (c[..., 0] + t * direction[..., 0] - g.centre_x) / g.half_x
+        y = (c[..., 1] + t * direction[..., 1] - g.centre_y) / g.half_y
+        return torch.stack([x, y], -1)
 
     def triangulate(self, keypoints: torch.Tensor) -> torch.Tensor:
         """Keypoints ``(B, V, n, 2)`` of two or more views -> the world points ``(B, n, 3)`` closest
@@ -310,17 +350,23 @@ class GraspRegressor(Perceiving):
         inside = (self.image_points(tcp[:, None]).abs() < TOOL_INSIDE).all(-1)[:, :, 0]
         return omega, inside
 
-    def image_points(self, points: torch.Tensor) -> torch.Tensor:
-        """World points ``(B, n, 3)`` -> where each camera sees them: ``(B, V, n, 2)`` in the
-        network input's [-1, 1] (the inverse of :meth:`table_points`'s pixel mapping), clamped
-        to the image. Points behind a camera are not handled: use it for points on the table."""
+    def image_points(self, points: torch.Tensor, cameras: Cameras | None = None) -> torch.Tensor:
+        """World points ``(B, n, 3)`` -> where each calibrated camera (or each of ``cameras``) sees
+        them: ``(B, V, n, 2)`` in the network input's [-1, 1] (the inverse of :meth:`table_points`'s
+        pixel mapping), clamped to the image. Points behind a camera are not handled: use it for
+        points on the table."""
         g = self.geometry
         width, height = g.image_size
-        local = torch.einsum(
-            "bvnj,vji->bvni",
-            points.double()[:, None] - self.camera_centres[None, :, None],
-            self.camera_rotations,
-        )
+        if cameras is None:
+            local = torch.einsum(
+                "bvnj,vji->bvni",
+                points.double()[:, None] - self.camera_centres[None, :, None],
+                self.camera_rotations,
+            )
+        else:
+            local = torch.einsum(
+                "bvnj,bvji->bvni", points.double()[:, None] - cameras.centres[:, :, None], cameras.rotations
+            )
         uvw = local @ self.intrinsics.T
         u, v = uvw[..., 0] / uvw[..., 2], uvw[..., 1] / uvw[..., 2]
         normalised = torch.stack(
@@ -338,10 +384,12 @@ class GraspRegressor(Perceiving):
         return torch.where(present[..., None], out, absent).flatten(1)
 
     def forward(
-        self, images, descriptor: torch.Tensor, cubes=None, present=None, tool=None
+        self, images, descriptor: torch.Tensor, cubes=None, present=None, tool=None, cameras=None
     ) -> GraspPrediction:
         """``tool (B, 3)``: the tool point (world), in training with ``tool_keypoint`` (its glimpse is
-        then cut around where the calibrated cameras see it, as the cubes' are)."""
+        then cut around where the calibrated cameras see it, as the cubes' are). ``cameras``: in
+        training with ``seen_cameras``, the cameras the images were rendered with (the glimpses are
+        then cut where those see the cubes and the tool)."""
         feats = self.features(images, cubes, present)
         out = self.head(torch.cat([feats, descriptor.to(feats.dtype)], -1))
         if self.perception == "true_state":  # in float64, so that untrained it is the oracle to 1e-12
@@ -363,7 +411,7 @@ class GraspRegressor(Perceiving):
             # are used). An absent cube's glimpse stays at its keypoint, as in the loop, so that
             # presence cannot be read off the glimpse's position. With ``refine`` the locator
             # learns to undo the jitter: where in its glimpse the cube's centre is.
-            true = self.image_points(cubes[..., :3]).to(centres.dtype)
+            true = self.image_points(cubes[..., :3], cameras).to(centres.dtype)
             jitter = torch.randn_like(true) * (2 * GLIMPSE_JITTER_PIXELS / images.shape[-1])
             centres = torch.where(present[:, None, :, None], true + jitter, centres)
         patches = self.patches(images, centres)
@@ -384,8 +432,8 @@ class GraspRegressor(Perceiving):
         tool_keypoints = self.encoder.keypoints_of(feats, NUM_CUBES + 1)[:, :, NUM_CUBES]  # (B, V, 2)
         centre = tool_keypoints.detach()
         if self.training and tool is not None:  # teacher forcing, as for the cubes
-            true = self.image_points(tool[:, None]).to(centre.dtype)[:, :, 0]
-            centre = true + torch.randn_like(true) * (2 * GLIMPSE_JITTER_PIXELS / images.shape[-1])
+            true = self.image_points(tool[:, None], cameras).to(centre.dtype)[:, :, 0]
+            centre = true + torch.randn_like(true) * (2 * self.tool_jitter / images.shape[-1])
         patches = self.patches(images, centre[:, :, None])  # (B, V, 1, 3, P, P)
         b, v = patches.shape[:2]
         located = self.tool_locator(patches.flatten(0, 2).float()).reshape(b, v, 3)[..., :2]

@@ -8,7 +8,7 @@ import torch
 import torch.nn as nn
 
 from clfnet.lyapunov import cube_clf
-from clfnet.models.grasp import RAY_BOX, TOOL_INSIDE, GraspGeometry, GraspPrediction
+from clfnet.models.grasp import RAY_BOX, TOOL_INSIDE, Cameras, GraspGeometry, GraspPrediction, GraspRegressor
 from clfnet.models.yaw import yaw_code, yaw_error_deg, yaw_from_code, yaw_of
 
 #: ``tool_keypoint``: the tool's image error is measured in units of this many input pixels (about
@@ -77,13 +77,38 @@ def ray_targets(cubes: torch.Tensor, geometry: GraspGeometry, views: int) -> tor
     return RAY_BOX * torch.tanh(xy.float() / RAY_BOX)
 
 
-def pose_loss(pred: GraspPrediction, cubes: torch.Tensor, present: torch.Tensor, geometry: GraspGeometry):
+def seen_targets(
+    model: GraspRegressor, cubes: torch.Tensor, cameras: Cameras
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``model.seen_cameras`` (issue 35): a sample rendered by ``cameras``, not the calibrated
+    ones, asks each keypoint to sit on its cube in the image, wherever the rig put it. Returns
+    the ray targets ``(B, V, 3, 2)``, where the calibrated cameras cast the pixels at which
+    ``cameras`` see each cube's centre (as :func:`ray_targets`: a plain sample's are its own),
+    and the rig's shift ``(B, 3, 2)`` of each cube's table position (normalised): the mean over
+    the views of where ``cameras`` cast those pixels minus where the calibrated ones do. The
+    head's position plus the shift is trained onto the true one, so that the head places the
+    cubes as the calibrated cameras see them and the loop's correction of the rig from the tool
+    (``--calibration tool``, :meth:`GraspRegressor.recast`) adds the shift back."""
+    seen = model.image_points(cubes[..., :3], cameras)  # (B, V, 3, 2)
+    calibrated = model.plane_points(seen)
+    shift = (model.plane_points(seen, cameras=cameras) - calibrated).mean(1)
+    return RAY_BOX * torch.tanh(calibrated.float() / RAY_BOX), shift
+
+
+def pose_loss(
+    pred: GraspPrediction,
+    cubes: torch.Tensor,
+    present: torch.Tensor,
+    geometry: GraspGeometry,
+    ray_true: torch.Tensor | None = None,
+):
     """Per-sample direct pose term ``(B,)`` and its parts, against the store's ``cubes`` and ``present``.
 
     position: mean over present cubes of ``|xy error|^2`` in units of POSE_POSITION_UNIT (m);
     rays (with keypoints): the same for every view's ray point alone, averaged over the views, so
     that each keypoint sits on its cube's centre and the glimpse around it is centred (left to
-    the MLP's correction, the red and green keypoints sat 5 px off and the yaw was not learned);
+    the MLP's correction, the red and green keypoints sat 5 px off and the yaw was not learned),
+    against ``ray_true (B, V, 3, 2)`` where given (:func:`seen_targets`), else :func:`ray_targets`;
     refined (with ``refine``): the same for the refined points;
     yaw: mean over present cubes of the squared error of the yaw code; presence: mean BCE over
     the three cubes. Also the per-sample metrics ``position_error_m`` (mean over present cubes)
@@ -102,7 +127,8 @@ def pose_loss(pred: GraspPrediction, cubes: torch.Tensor, present: torch.Tensor,
         # Against the target as table_points limits it (a far cube's raw target would ask the
         # keypoint to sit further out than any ray point can, 3.5% at the workspace edge), and
         # along each view's ray through the cube's true centre (a cube off the plane).
-        ray_true = ray_targets(cubes, g, pred.rays.shape[1])
+        if ray_true is None:
+            ray_true = ray_targets(cubes, g, pred.rays.shape[1])
 
         def ray_term(points):  # mean over views of the present cubes' squared error, in cube edges
             error_m = ((points.float() - ray_true) * scale).norm(dim=-1)  # (B, V, 3)
