@@ -109,6 +109,56 @@ def validation_errors(config, checkpoint: str, batches: int | None = None):
     return pd.DataFrame(rows)
 
 
+@torch.no_grad()
+def tool_errors(config, checkpoint: str):
+    """Every view of the validation split of ``config`` (a ``TrainConfig``) whose camera sees the
+    tool inside the image, as one row, for a grasp head with ``model.tool_keypoint`` at
+    ``checkpoint``: the raw and refined tool points' pixel error, and the rotation vector (deg,
+    world) that the loop's correction takes from it (``GraspRegressor.tool_rotations``: at the
+    config's calibration the right one is zero). Against the cameras the sample was rendered
+    with where the store has rig draws and the head ``seen_cameras``. A ``pandas.DataFrame``."""
+    import pandas as pd
+
+    from clfnet.data.datamodule import ClfDataModule
+    from clfnet.kinematics import tcp_pose
+    from clfnet.lit.checkpoints import load_module
+    from clfnet.models.grasp import TOOL_INSIDE
+
+    module = load_module(checkpoint).eval()
+    if not module.hparams.get("tool_keypoint"):
+        raise ValueError(f"{checkpoint}: the head has no tool keypoint")
+    model = module.model
+    datamodule = ClfDataModule(config.data)
+    datamodule.setup()
+    rows = []
+    for batch in datamodule.val_dataloader():
+        batch = datamodule.on_after_batch_transfer(batch, 0)
+        _, pred = module(
+            batch["images"], batch["joints"], batch["cubes"], batch["present"], mask=batch["present"]
+        )
+        tcp = tcp_pose(batch["joints"].double())[:, :3, 3]
+        seen = "rig" in batch and module.hparams.seen_cameras
+        true = model.image_points(tcp[:, None], model.seen_cameras(batch["rig"]) if seen else None)[:, :, 0]
+        pixels = batch["images"].shape[-1] / 2
+        raw = ((pred.tool_keypoints.double() - true) * pixels).norm(dim=-1)
+        refined = ((pred.tool.double() - true) * pixels).norm(dim=-1)
+        omega = torch.rad2deg(model.tool_rotations(pred.tool, tcp)[0])
+        for b, v in zip(*np.nonzero((true.abs() < TOOL_INSIDE).all(-1).numpy()), strict=True):
+            x, y, z = omega[b, v].tolist()
+            rows.append(
+                {
+                    "sample": int(batch["index"][b]),
+                    "view": int(v),
+                    "raw_px": float(raw[b, v]),
+                    "refined_px": float(refined[b, v]),
+                    "rotation_x_deg": x,
+                    "rotation_y_deg": y,
+                    "rotation_z_deg": z,
+                }
+            )
+    return pd.DataFrame(rows)
+
+
 def along_and_across(error: torch.Tensor, sight: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
     """3D position errors ``(..., 3)`` split along the line of sight ``sight`` (from the rig to
     the cube; the stereo pair's depth, signed, m) and across it (its norm, m)."""
@@ -188,5 +238,6 @@ __all__ = [
     "rig_centre",
     "scene_views",
     "table_heights",
+    "tool_errors",
     "validation_errors",
 ]

@@ -98,6 +98,37 @@ def test_clfnet_depth_splits_the_validation_errors_along_and_across_the_line_of_
     assert run("fit", "--config", str(tmp_path / "m.yaml")).returncode == 0
     result = run("depth", "--config", str(tmp_path / "m.yaml"))
     assert result.returncode == 0 and "triangulated" not in result.stdout  # one view: nothing to triangulate
+    assert "tool keypoint" not in result.stdout
+
+
+def test_clfnet_depth_measures_the_tool_keypoint_and_the_rotation_the_loop_would_take_from_it(
+    tiny_store, tmp_path
+):
+    import yaml
+    from cli import clfnet as run
+    from helpers import tiny_train_config
+
+    from clfnet.lit.config import load_config
+    from clfnet.viewbins import tool_errors
+
+    grasp = {"init": "none", "head": "grasp", "pool": "spatial_softmax", "tool_keypoint": True}
+    cfg = tiny_train_config(
+        tiny_store, tmp_path, trainer={"max_epochs": 1, "limit_train_batches": 1}, model=grasp
+    )
+    (tmp_path / "t.yaml").write_text(yaml.safe_dump(cfg))
+    assert run("fit", "--config", str(tmp_path / "t.yaml")).returncode == 0
+    result = run("depth", "--config", str(tmp_path / "t.yaml"))
+    assert result.returncode == 0, result.stderr
+    assert "the tool keypoint in" in result.stdout and "deg per view" in result.stdout
+    checkpoint = next((tmp_path / "checkpoints").glob("*/last.ckpt"))
+    tool = tool_errors(load_config(tmp_path / "t.yaml"), str(checkpoint))
+    assert len(tool) > 0 and set(tool.view) <= {0, 1}
+    assert f"in {len(tool)} views that see it: refined {tool.refined_px.mean():.2f} px" in result.stdout
+    # the rotation is the tool's pixel error seen as an angle: the views whose tool is further
+    # off turn further (an untrained head's are all far off, so only on average)
+    angle = np.linalg.norm(tool[["rotation_x_deg", "rotation_y_deg", "rotation_z_deg"]].to_numpy(), axis=1)
+    far = tool.refined_px.to_numpy() > tool.refined_px.median()
+    assert angle[far].mean() > angle[~far].mean() > 0
 
 
 def test_triangulated_cube_poses_put_cubes_off_the_plane_where_the_rays_meet(gen):

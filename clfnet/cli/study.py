@@ -136,8 +136,8 @@ def depth_arguments(p: argparse.ArgumentParser) -> None:
 def cmd_depth(args) -> int:
     import numpy as np
 
-    from clfnet.lit.checkpoints import LAST, resolve_checkpoint, run_checkpoint_dir
-    from clfnet.viewbins import depth_table, table_heights, validation_errors
+    from clfnet.lit.checkpoints import LAST, load_module, resolve_checkpoint, run_checkpoint_dir
+    from clfnet.viewbins import depth_table, table_heights, tool_errors, validation_errors
 
     if args.config is None:
         raise ValueError("--config: the training config whose validation split (and run) to read")
@@ -169,6 +169,21 @@ def cmd_depth(args) -> int:
             f"samples' cubes), mm above the true: mean {h.mean():+.1f}, sd {h.std():.1f}, 95% within "
             f"{np.quantile(np.abs(h), 0.95):.1f} (--geometry fitted keeps the config's table within "
             f"{1000 * TABLE_TOLERANCE_M:.0f})"
+        )
+    if load_module(checkpoint).hparams.get("tool_keypoint"):
+        tool = tool_errors(config, str(checkpoint))
+        angle = np.linalg.norm(tool[[f"rotation_{a}_deg" for a in "xyz"]].to_numpy(), axis=1)
+        common = [
+            np.linalg.norm(part[[f"rotation_{a}_deg" for a in "xyz"]].mean().to_numpy())
+            for _, part in tool.groupby("view")
+        ]
+        print(
+            f"the tool keypoint in {len(tool)} views that see it: refined {tool.refined_px.mean():.2f} px "
+            f"(median {tool.refined_px.median():.2f}, 90% within {tool.refined_px.quantile(0.9):.2f}), "
+            f"raw {tool.raw_px.mean():.2f}; the rotation one view's tool gives (--calibration tool; "
+            f"0 is right): {angle.mean():.2f} deg on average, its mean over the split "
+            + " / ".join(f"{c:.2f}" for c in common)
+            + " deg per view"
         )
     return 0
 
