@@ -141,10 +141,9 @@ def test_the_tool_term_is_zero_at_the_true_points_and_ignores_views_without_the_
     assert model.encoder.keypoints.scores.weight.grad.abs().sum() > 0
 
 
-def test_a_module_with_a_tool_keypoint_trains_its_term_and_reports_its_error(gen):
-    module = tiny_module(model={"tool_keypoint": True})
-    assert "tool_error_px" in module.pose_metrics
-    batch = {
+def module_batch(gen) -> dict:
+    """A training batch of two samples for a tiny module (32 x 32 input, stereo)."""
+    return {
         "images": torch.rand(2, 2, 3, 32, 32, generator=gen),
         "joints": torch.tensor([[0.0, -1.6, 1.6, -1.6, -1.6, 0.0]] * 2, dtype=torch.float64),
         "cubes": random_cubes(gen, 2),
@@ -153,6 +152,12 @@ def test_a_module_with_a_tool_keypoint_trains_its_term_and_reports_its_error(gen
         "dV": torch.randn(2, 6, dtype=torch.float64),
         "index": torch.arange(2),
     }
+
+
+def test_a_module_with_a_tool_keypoint_trains_its_term_and_reports_its_error(gen):
+    module = tiny_module(model={"tool_keypoint": True})
+    assert "tool_error_px" in module.pose_metrics
+    batch = module_batch(gen)
     terms = module.train()._terms(batch)
     assert (terms["pose_tool"] > 0).all() and "tool_error_px" in terms
     plain = tiny_module()
@@ -235,15 +240,7 @@ def test_a_module_with_seen_cameras_trains_on_the_rendered_cameras_only_where_th
     """A batch without ``rig`` (a plain store) or with a rig at zero trains as the plain head
     does; with a rig turned, the keypoints' targets move; a head without ``seen_cameras``
     ignores the rig."""
-    batch = {
-        "images": torch.rand(2, 2, 3, 32, 32, generator=gen),
-        "joints": torch.tensor([[0.0, -1.6, 1.6, -1.6, -1.6, 0.0]] * 2, dtype=torch.float64),
-        "cubes": random_cubes(gen, 2),
-        "present": torch.tensor([[True, True, False]] * 2),
-        "V": torch.rand(2, dtype=torch.float64),
-        "dV": torch.randn(2, 6, dtype=torch.float64),
-        "index": torch.arange(2),
-    }
+    batch = module_batch(gen)
     batch["cubes"][..., 2] = DATASET.sim.scene.table_top_z + DATASET.sim.scene.cube_size / 2
     zero = rig_draws(*[((0, 0, 1), 0.0, (0, 0, 0))] * 2)
     turned = rig_draws(*[((1, 0, 0), 1.0, (0, 0, 0))] * 2)
