@@ -22,7 +22,8 @@ import zarr
 from clfnet.data.augment import AugmentConfig, prepare_images
 from clfnet.data.config import DatasetConfig
 from clfnet.models.config import ModelConfig
-from clfnet.models.grasp import GraspGeometry, GraspRegressor, yaw_code, yaw_error_deg, yaw_from_code, yaw_of
+from clfnet.models.geometry import GraspGeometry
+from clfnet.models.grasp import GraspRegressor, yaw_code, yaw_error_deg, yaw_from_code, yaw_of
 
 VALIDATION = 200
 

@@ -185,7 +185,8 @@ def grasp_regressor(mode="stereo", perception="images", sim=None, **model):
     """A ``GraspRegressor`` with random weights in the scene of ``sim`` (the default scene), its
     ``model`` keys over ``ModelConfig``'s, without refinement unless asked."""
     from clfnet.models.config import ModelConfig
-    from clfnet.models.grasp import GraspGeometry, GraspRegressor
+    from clfnet.models.geometry import GraspGeometry
+    from clfnet.models.grasp import GraspRegressor
 
     config = ModelConfig(**{"init": "none", "refine": False, **model})
     return GraspRegressor(config, mode, perception, False, GraspGeometry.from_sim(sim or SimConfig()))

@@ -24,7 +24,7 @@ from clfnet.control.episode import EpisodeConfig, run_episode
 from clfnet.lit.loss import clf_loss
 from clfnet.lyapunov import cube_clf
 from clfnet.models.encoder import SpatialSoftmax
-from clfnet.models.grasp import GraspGeometry
+from clfnet.models.geometry import GraspGeometry
 from clfnet.models.grasp_loss import siamese_clf
 from clfnet.models.yaw import yaw_code, yaw_from_code, yaw_of
 from clfnet.sim.scene import Scene
@@ -344,7 +344,8 @@ def test_a_grasp_head_with_no_pose_term_is_refused(tiny_store, tmp_path):
 def test_the_ray_term_asks_for_ray_points_a_keypoint_can_give():
     """table_points limits ray points softly (RAY_BOX tanh): the ray term's target is limited the
     same way, so a keypoint exactly on a far cube costs nothing (the raw target cost 3.5% extra)."""
-    from clfnet.models.grasp import RAY_BOX, GraspPrediction
+    from clfnet.models.geometry import RAY_BOX
+    from clfnet.models.grasp import GraspPrediction
     from clfnet.models.grasp_loss import pose_loss
     from clfnet.sim.scene import SimConfig
 

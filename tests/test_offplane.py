@@ -235,7 +235,7 @@ def test_a_plain_store_trains_bit_for_bit_as_before_the_heights_were_taken(tiny_
     (9f367dea -> 17c54c40, docs/results.md)."""
     from helpers import tiny_module
 
-    from clfnet.models.grasp import RAY_BOX
+    from clfnet.models.geometry import RAY_BOX
     from clfnet.models.grasp_loss import ray_targets
 
     a = store_arrays(tiny_store)

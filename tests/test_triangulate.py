@@ -279,7 +279,7 @@ def test_an_episode_row_records_the_measured_table_only_when_fitting():
 def test_the_ray_term_asks_each_keypoint_to_sit_on_its_cube_off_the_plane(gen):
     """Each view's ray target is where a keypoint exactly on the cube's image casts onto the plane
     (table_points of image_points): the cube's own x, y at rest, further along the line of sight raised."""
-    from clfnet.models.grasp import RAY_BOX
+    from clfnet.models.geometry import RAY_BOX
     from clfnet.models.grasp_loss import ray_targets
 
     model = grasp_regressor()
@@ -356,7 +356,7 @@ def test_the_command_line_offers_every_geometry():
 
     from clfnet.cli import build_parser
     from clfnet.control.controllers import LearnedController
-    from clfnet.models.grasp import GEOMETRIES
+    from clfnet.models.geometry import GEOMETRIES
 
     for command in ("evaluate", "robustness"):
         args = build_parser().parse_args([command, *(f"--geometry={g}" for g in GEOMETRIES)])

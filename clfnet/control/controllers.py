@@ -31,7 +31,7 @@ from clfnet.data.config import DatasetConfig
 from clfnet.kinematics import joint_descriptor, tcp_pose
 from clfnet.lit.checkpoints import weights_sha256
 from clfnet.lyapunov import cube_clf
-from clfnet.models.grasp import FITTED
+from clfnet.models.geometry import FITTED
 from clfnet.sim.scene import views_of
 
 

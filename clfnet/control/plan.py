@@ -30,7 +30,7 @@ def learned_controllers(
     episode from the tool the cameras see) and per geometry (``plane``: the table plane's rays, as
     trained; ``triangulated``: the views' rays met, no plane; ``fitted``: the plane at the height
     the pair measures; ``per-cube``: each cube's own), its network run by ``runtime``."""
-    from clfnet.models.grasp import GEOMETRIES
+    from clfnet.models.geometry import GEOMETRIES
 
     for name, given, known in (
         ("calibration", calibrations, CALIBRATIONS),

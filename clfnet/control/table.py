@@ -28,7 +28,7 @@ import statistics
 
 import torch
 
-from clfnet.models.grasp import TRIANGULATED_Z
+from clfnet.models.geometry import TRIANGULATED_Z
 
 #: How far (m) the measured table may be from the config's before the loop believes it: above
 #: the spread of a calibrated table's measured height over scenes (docs/results.md, issue 36).

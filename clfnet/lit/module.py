@@ -23,7 +23,8 @@ import torch
 from clfnet.kinematics import joint_descriptor, siamese_descriptors, tcp_pose
 from clfnet.lit.loss import clf_loss
 from clfnet.models.config import ModelConfig
-from clfnet.models.grasp import GraspGeometry, GraspRegressor
+from clfnet.models.geometry import GraspGeometry
+from clfnet.models.grasp import GraspRegressor
 from clfnet.models.grasp_loss import pose_loss, seen_targets, siamese_clf, tool_loss
 from clfnet.models.regressor import ClfRegressor
 
@@ -48,6 +49,15 @@ PER_SAMPLE = (
 
 class NonFiniteLoss(RuntimeError):
     pass
+
+
+def _check_pose_weight(pose_weight, trains_a_yaw: bool, yaw_clf_gradient: bool) -> None:
+    if not (isinstance(pose_weight, int | float) and pose_weight >= 0):
+        raise ValueError(f"loss.pose_weight must be >= 0, got {pose_weight!r}")
+    if trains_a_yaw and pose_weight == 0 and not yaw_clf_gradient:
+        raise ValueError(
+            "loss.pose_weight 0 leaves the grasp head's yaw untrained (loss.yaw_clf_gradient is off)"
+        )
 
 
 def _pose_metrics(config: ModelConfig, perception: str) -> tuple[str, ...]:
@@ -107,12 +117,7 @@ class ClfLitModule(pl.LightningModule):
         rebuilt as it was trained. ``dataset`` None: a checkpoint older than the key, whose scene
         is the default one."""
         super().__init__()
-        if not (isinstance(pose_weight, int | float) and pose_weight >= 0):
-            raise ValueError(f"loss.pose_weight must be >= 0, got {pose_weight!r}")
-        if head == "grasp" and perception == "images" and pose_weight == 0 and not yaw_clf_gradient:
-            raise ValueError(
-                "loss.pose_weight 0 leaves the grasp head's yaw untrained (loss.yaw_clf_gradient is off)"
-            )
+        _check_pose_weight(pose_weight, head == "grasp" and perception == "images", yaw_clf_gradient)
         self.save_hyperparameters()
         from clfnet.data.config import DatasetConfig
 

@@ -8,7 +8,8 @@ import torch
 import torch.nn as nn
 
 from clfnet.lyapunov import cube_clf
-from clfnet.models.grasp import RAY_BOX, TOOL_INSIDE, Cameras, GraspGeometry, GraspPrediction, GraspRegressor
+from clfnet.models.geometry import RAY_BOX, Cameras, GraspGeometry
+from clfnet.models.grasp import TOOL_INSIDE, GraspPrediction, GraspRegressor
 from clfnet.models.yaw import yaw_code, yaw_error_deg, yaw_from_code, yaw_of
 
 #: ``tool_keypoint``: the tool's image error is measured in units of this many input pixels (about
