@@ -136,6 +136,9 @@ def test_what_the_controller_is_given():
     lag = Perturbation("latency", 2).disturbance(0, 0)
     given = [lag.observe(observation(k)).theta[0] for k in range(5)]
     assert given == [0, 0, 0, 1, 2]  # two control periods old (the first while there is none)
+    # an arm held still at a calibration pose is seen as it is and is not among the delayed ones
+    assert lag.observe(observation(9), still=True).theta[0] == 9
+    assert lag.observe(observation(5)).theta[0] == 3
     encoders = Perturbation("encoder_noise", 0.01).disturbance(0, 0)
     noise = np.stack([encoders.observe(observation(0)).theta for _ in range(400)])
     assert noise.std() == pytest.approx(0.01, rel=0.1)

@@ -7,9 +7,9 @@ import pytest
 import torch
 from helpers import DATASET, above_cube, grasp_regressor, random_cubes, tiny_module
 
-from clfnet.control.controllers import LearnedController
-from clfnet.control.episode import EpisodeConfig, run_episode
-from clfnet.control.recalibrate import Recalibration
+from clfnet.control.controllers import LearnedController, OpenLoopController
+from clfnet.control.episode import EpisodeConfig, Observation, episode, run_episode
+from clfnet.control.recalibrate import HEIGHTS, POSES, HandEye, Recalibration, calibration_poses
 from clfnet.data.augment import pad_rows
 from clfnet.kinematics import rotation_matrices, tcp_pose
 from clfnet.models.grasp_loss import tool_loss
@@ -285,3 +285,90 @@ def test_the_tool_glimpse_is_jittered_by_model_tool_jitter_in_training(gen):
     assert 4.0 * 0.8 < spread / math.sqrt(2) < 4.0 * 1.2
     with pytest.raises(ValueError, match="model.tool_jitter is in input pixels"):
         grasp_regressor(tool_keypoint=True, tool_jitter=-1.0)
+
+
+def test_the_hand_eye_calibration_at_fixed_poses_recovers_the_whole_pitch_of_the_cameras():
+    """Both cameras pitched 1 degree: one tool point gives 0.85-1.0 degrees of it (the part about
+    its own ray is invisible); the rotation solved over the calibration poses gives the whole
+    degree, and the cubes' rays through it land within a millimetre of the cubes."""
+    sim = SimConfig()
+    dataset = DATASET.__class__(samples=1, sim=sim)
+    model = grasp_regressor(sim=sim)
+    g = model.geometry
+    poses = calibration_poses(dataset, EpisodeConfig())
+    assert poses.shape == (POSES, 6)
+    np.testing.assert_array_equal(poses, calibration_poses(dataset, EpisodeConfig()))  # the same every time
+    tcp = tcp_pose(torch.from_numpy(poses))[:, :3, 3]
+    above = tcp[:, 2].numpy() - sim.scene.table_top_z
+    assert HEIGHTS[0] - 1e-9 <= above.min() and above.max() <= HEIGHTS[1] + 1e-9
+    assert above.max() - above.min() > 0.15  # spread over the heights a reach passes through
+    calibrated = camera_poses(sim.scene, sim.camera)
+    assert all((np.abs(input_points(tcp.numpy(), T, sim)) < 0.95).all() for T in calibrated.values())
+    views = pitched_views(sim, 1.0)
+    seen = torch.from_numpy(
+        np.stack([input_points(tcp.numpy(), views[v], sim) for v in ("left", "right")], 1)
+    )
+    hand_eye = HandEye(2)
+    for a, b, inside in zip(*model.tool_rays(seen, tcp), strict=True):
+        hand_eye.add(a, b, inside)
+    np.testing.assert_allclose(hand_eye.angles_deg, [1.0, 1.0], atol=1e-6)
+    for name, R in zip(("left", "right"), hand_eye.rotations, strict=True):  # the pitch itself
+        turn = views[name][:3, :3] @ calibrated[name][:3, :3].T  # what turned the calibrated camera
+        np.testing.assert_allclose(R.numpy(), turn, atol=1e-9)
+    cubes = random_cubes(torch.Generator().manual_seed(3), 6)[..., :3].numpy()
+    cubes[..., 2] = g.cube_z
+    on_table = torch.from_numpy(np.stack([input_points(cubes, views[v], sim) for v in ("left", "right")], 1))
+    points = model.plane_points(on_table, hand_eye.rotations.expand(6, 2, 3, 3))
+    x = g.centre_x + g.half_x * points[..., 0].numpy()
+    y = g.centre_y + g.half_y * points[..., 1].numpy()
+    assert np.hypot(x - cubes[:, None, :, 0], y - cubes[:, None, :, 1]).max() < 1e-6
+
+
+def test_a_view_that_saw_the_tool_at_too_few_poses_keeps_the_configs_calibration():
+    hand_eye = HandEye(2)
+    turn = rotation_matrices(torch.tensor([0.0, 0.02, 0.01]))
+    rays = torch.nn.functional.normalize(
+        torch.randn(5, 3, generator=torch.Generator().manual_seed(0)), dim=-1
+    )
+    for k, a in enumerate(rays):
+        hand_eye.add(a.expand(2, 3), (turn @ a.double()).expand(2, 3), torch.tensor([True, k < 2]))
+    torch.testing.assert_close(hand_eye.rotations[0], turn)
+    torch.testing.assert_close(hand_eye.rotations[1], torch.eye(3, dtype=torch.float64))
+    hand_eye.reset()
+    assert hand_eye.angles_deg == [0.0, 0.0]
+
+
+def test_a_hand_eye_episode_looks_at_the_poses_first_then_reaches_from_the_start():
+    """The episode shows the controller its calibration poses (the arm put there, marked
+    calibrating), then puts the arm back at the scenario's start for the reach; the row records
+    each camera's correction and the calibration's seconds. An open-loop controller does not count
+    the calibration as its look."""
+    controller = LearnedController(tiny_module(model={"tool_keypoint": True}), DATASET).recalibrated(
+        "hand-eye"
+    )
+    assert controller.name.endswith("-hand-eye") and controller.calibration_poses.shape == (POSES, 6)
+    scenario, config = above_cube(), EpisodeConfig(time_limit=0.1)
+    with Scene(DATASET.sim) as scene:
+        steps = episode(scene, scenario, controller, config, DATASET)
+        seen, obs = [], next(steps)
+        try:
+            while True:
+                seen.append(obs)
+                V, dV = controller(obs)
+                obs = steps.send((V, dV, 0.0))
+        except StopIteration as done:
+            result = done.value
+    calibrating = [o for o in seen if o.calibrating]
+    assert len(calibrating) == POSES and all(o.calibrating for o in seen[:POSES])
+    np.testing.assert_allclose(
+        np.stack([o.theta for o in calibrating]), controller.calibration_poses, atol=1e-6
+    )
+    np.testing.assert_allclose(seen[POSES].theta, scenario.start, atol=1e-6)
+    assert len(result.calibration_deg) == 2 and result.timing["calibration"] > 0
+    open_loop = OpenLoopController(controller, frames=1)
+    image = next(iter(calibrating[0].images.values()))
+    looks = {v: image for v in controller.views}
+    open_loop.answer([open_loop], [Observation(scenario.start, looks, None, None, calibrating=True)])
+    assert open_loop.seen == 0 and open_loop.views == controller.views
+    open_loop.answer([open_loop], [Observation(scenario.start, looks, None, None)])
+    assert open_loop.seen == 1 and open_loop.views == ()

@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from clfnet.control.episode import Observation, Prediction
-from clfnet.control.recalibrate import Recalibration
+from clfnet.control.recalibrate import HandEye, Recalibration, calibration_poses
 from clfnet.control.table import TableFit
 from clfnet.data.augment import AugmentConfig, prepare_images
 from clfnet.data.config import DatasetConfig
@@ -43,6 +43,7 @@ class OracleController:
     prediction = None
     checkpoint = weights_sha256 = training_run_id = model_version = runtime = None
     calibration_deg: list[float] = []  # it corrects no camera
+    calibration_poses = None  # and asks to see no calibration pose
     table_offset_m: float | None = None  # and measures no table
 
     def reset(self) -> None:
@@ -173,7 +174,8 @@ class LearnedController:
             self.module.model = OnnxRuntimeNetwork(module.model, self.head, views, self.augment.size)
         self.prediction: Prediction | None = None
         self.fusion: CubeFusion | None = None
-        self.recalibration: Recalibration | None = None
+        self.recalibration: Recalibration | HandEye | None = None
+        self.calibration_poses: np.ndarray | None = None  # (K, 6) with a hand-eye calibration
         self.geometry = "plane"  # where its cubes' positions come from (clfnet.models.grasp.GEOMETRIES)
         self.table: TableFit | None = None  # the table's height measured over each episode (fitted)
 
@@ -192,18 +194,25 @@ class LearnedController:
             other.name = f"{self.name}-fused"
         return other
 
-    def recalibrated(self) -> LearnedController:
-        """This controller correcting each camera's calibration from the tool it sees, over each
-        episode (:mod:`clfnet.control.recalibrate`); the weights are shared. Only a grasp head
+    def recalibrated(self, calibration: str = "tool") -> LearnedController:
+        """This controller correcting each camera's calibration from the tool it sees: ``tool``,
+        over each episode's steps (:class:`~clfnet.control.recalibrate.Recalibration`);
+        ``hand-eye``, once before each episode from the arm held at fixed poses
+        (:class:`~clfnet.control.recalibrate.HandEye`). The weights are shared. Only a grasp head
         trained with ``model.tool_keypoint`` finds the tool."""
         if not self.module.hparams.get("tool_keypoint"):
             raise ValueError(
-                f"--calibration tool needs a grasp head trained with model.tool_keypoint=true "
+                f"--calibration {calibration} needs a grasp head trained with model.tool_keypoint=true "
                 f"(configs/learn-grasp-tool.yaml); {self.name} has no tool keypoint"
             )
         other = copy.copy(self)
-        other.recalibration = Recalibration(len(self.views))
-        other.name = f"{self.name}-recalibrated"
+        if calibration == "tool":
+            other.recalibration = Recalibration(len(self.views))
+            other.name = f"{self.name}-recalibrated"
+        else:  # the poses are drawn in the scene it was trained for: its calibrated cameras see them
+            other.recalibration = HandEye(len(self.views))
+            other.calibration_poses = calibration_poses(self.dataset or DatasetConfig(samples=1))
+            other.name = f"{self.name}-hand-eye"
         return other
 
     def with_geometry(self, geometry: str) -> LearnedController:
@@ -293,7 +302,7 @@ class LearnedController:
             if self.fusion is not None:
                 lane.fusion = CubeFusion(self.fusion.config, tuple(self.fusion.scale.tolist()))
             if self.recalibration is not None:
-                lane.recalibration = Recalibration(self.recalibration.views)
+                lane.recalibration = type(self.recalibration)(self.recalibration.views)
             if self.table is not None:
                 lane.table = TableFit(self.table.tolerance)
         return lanes
@@ -335,8 +344,8 @@ class LearnedController:
         descriptor = joint_descriptor(joints).float().to(first.device)
         pred = model(x, descriptor, cubes, present)
         if first.recalibration is not None:  # each lane's cameras as its episode has corrected them
-            omega, inside = model.tool_rotations(pred.tool.cpu(), tcp_pose(joints)[:, :3, 3])
-            rotations = torch.stack([lane.recalibration(omega[i], inside[i]) for i, lane in enumerate(lanes)])
+            tcp = tcp_pose(joints)[:, :3, 3]
+            rotations = _corrections(lanes, observations, model, pred.tool.cpu(), tcp)
             pred = model.recast(pred, rotations.to(pred.xy.device))
         if first.fusion is not None:  # each lane's fused cubes instead of this step's
             fused = [
@@ -363,6 +372,20 @@ class LearnedController:
         return [(lane.prediction.V, lane.prediction.dV) for lane in lanes]
 
 
+def _corrections(lanes: list[LearnedController], observations, model, tool, tcp) -> torch.Tensor:
+    """Each lane's camera corrections ``(B, V, 3, 3)`` this step from the refined tool keypoints
+    ``tool`` and the true tool points ``tcp``: over the episode's steps so far, or (hand-eye) from
+    its calibration poses, which add to it when they are observed."""
+    if lanes[0].calibration_poses is None:
+        omega, inside = model.tool_rotations(tool, tcp)
+        return torch.stack([lane.recalibration(omega[i], inside[i]) for i, lane in enumerate(lanes)])
+    seen, true, inside = model.tool_rays(tool, tcp)
+    for i, (lane, obs) in enumerate(zip(lanes, observations, strict=True)):
+        if obs.calibrating:
+            lane.recalibration.add(seen[i], true[i], inside[i])
+    return torch.stack([lane.recalibration.rotations for lane in lanes])
+
+
 class TeacherForced:
     """The oracle drives; ``learned`` predicts at every step (``prediction``) and is not followed."""
 
@@ -386,6 +409,10 @@ class TeacherForced:
     @property
     def calibration_deg(self) -> list[float]:
         return self.learned.calibration_deg
+
+    @property
+    def calibration_poses(self) -> np.ndarray | None:
+        return self.learned.calibration_poses
 
     @property
     def table_offset_m(self) -> float | None:
@@ -437,6 +464,10 @@ class OpenLoopController:
         return self.learned.calibration_deg
 
     @property
+    def calibration_poses(self) -> np.ndarray | None:
+        return self.learned.calibration_poses
+
+    @property
     def table_offset_m(self) -> float | None:
         return self.learned.table_offset_m
 
@@ -448,11 +479,15 @@ class OpenLoopController:
 
     @staticmethod
     def answer(lanes: list[OpenLoopController], observations) -> list[tuple[float, np.ndarray]]:
-        looking = [i for i, lane in enumerate(lanes) if lane.seen < lane.frames]
+        calibrating = [obs.calibrating for obs in observations]  # a calibration pose is not a look
+        looking = [i for i, lane in enumerate(lanes) if lane.seen < lane.frames or calibrating[i]]
         if looking:
             LearnedController.answer([lanes[i].learned for i in looking], [observations[i] for i in looking])
         answers = []
         for i, (lane, obs) in enumerate(zip(lanes, observations, strict=True)):
+            if calibrating[i]:
+                answers.append((0.0, np.zeros(6)))
+                continue
             if i in looking:
                 lane.seen += 1
                 lane.prediction = lane.learned.prediction  # the estimate it keeps from here on

@@ -4,6 +4,8 @@ An episode (SPEC §4):
 
 1. A *scenario* drawn from ``(seed, index)``: the cube layout and a start configuration of the
    arm, collision-free and with the tool point in view of both cameras.
+   A controller with a hand-eye calibration (``calibration_poses``) is first shown the arm held
+   at each of its poses (:mod:`clfnet.control.recalibrate`), then the arm is put back at the start.
 2. Reach: every control period (default 1/30 s of simulated time) the controller sees the
    observation (the stereo pair, the joint angles; the oracle also the true cube poses) and
    returns V and dV/dtheta; the arm is commanded ``-min(1/V, 1) dV`` (clipped) and the physics
@@ -43,16 +45,11 @@ from typing import Protocol
 import numpy as np
 import torch
 
-from clfnet.control.failures import failed, failure_class
+from clfnet.control.failures import failed, failure_class, physical_failure
 from clfnet.control.lift import grasp_and_lift
 from clfnet.data.config import DatasetConfig
 from clfnet.lyapunov import ClfResult, cube_clf, grasp_frames, velocity_command
 from clfnet.sim.scene import Scene
-
-#: Joint limits of the UR5 (and of the URDF): +-2 pi on every joint.
-JOINT_LIMIT = 2 * math.pi
-#: What the robot must not hit; touching cubes is allowed (knocking one over is not).
-FORBIDDEN = ("table", "floor", "wall", "pedestal", "block", "self")
 
 
 @dataclass(frozen=True)
@@ -119,6 +116,9 @@ class Observation:
     images: dict[str, np.ndarray]  # camera name -> (H, W, 3) uint8, the cameras the controller asked for
     cubes: np.ndarray
     present: np.ndarray
+    calibrating: bool = (
+        False  # the arm held at a hand-eye calibration pose, not reaching (its answer is unused)
+    )
 
 
 @dataclass
@@ -145,6 +145,7 @@ class Controller(Protocol):
     runtime: str | None  # what runs its network: "eager" PyTorch, "onnxruntime" (None: no network)
     calibration_deg: list[float]  # each camera's correction so far (clfnet.control.recalibrate); [] if none
     table_offset_m: float | None  # the table's height as measured so far (clfnet.control.table); None if not
+    calibration_poses: np.ndarray | None  # (K, 6): where it asks to see the arm before each episode
 
     def reset(self) -> None:
         """Called as every episode starts: a controller that keeps state across steps (the fusion
@@ -241,25 +242,6 @@ def grasp_errors(H: np.ndarray, cubes: np.ndarray, present: np.ndarray) -> tuple
     return position, angle
 
 
-def _tilt_deg(quaternion) -> float:
-    """Angle (deg) between a cube's z axis and the vertical."""
-    x, y, _, _ = quaternion
-    return math.degrees(math.acos(max(-1.0, min(1.0, 1 - 2 * (x * x + y * y)))))
-
-
-def _failure(scene: Scene, theta: np.ndarray, cubes: np.ndarray, present: np.ndarray, config) -> str | None:
-    hits = [h for h in scene.collisions() if h.split(":")[0] in FORBIDDEN]
-    if hits:
-        return f"collision:{hits[0].split(':')[0]}"
-    if (np.abs(theta) > JOINT_LIMIT).any():
-        return "joint_limit"
-    top = scene.config.scene.table_top_z
-    for pose, here in zip(cubes, present, strict=True):
-        if here and (_tilt_deg(pose[3:]) > config.tilt_limit_deg or pose[2] < top):
-            return "cube_knocked"
-    return None
-
-
 @dataclass
 class _Trace:
     """What the reach phase records, step by step (the fields of :class:`EpisodeResult` it fills)."""
@@ -311,6 +293,8 @@ def episode(
         target = int(cube_clf(scenario.start, scenario.cubes, scenario.present, **dataset.clf_scales).target)
         disturbance.stage(scene, target, scenario.present, config)
         trace.start_distance = float(np.linalg.norm(scene.tcp_pose()[:3, 3] - scenario.cubes[target, :3]))
+    if controller.calibration_poses is not None:
+        yield from _calibrate(scene, scenario, controller, config, dataset, trace, disturbance)
     stop = yield from _reach(scene, scenario, controller, config, dataset, record, trace, disturbance)
     result, nearest = _judge(scene, scenario, stop, trace, config, dataset)
     result.perturbation = {} if disturbance is None else disturbance.record
@@ -354,6 +338,22 @@ def _start(
     scene.set_cubes(scenario.cubes, scenario.present)
     scene.set_joints(scenario.start, half_opening)
     scene.drive_fingers(half_opening, config.grip_force)
+
+
+def _calibrate(
+    scene, scenario, controller, config: EpisodeConfig, dataset, trace: _Trace, disturbance
+) -> Generator[Observation, Answer, None]:
+    """A hand-eye calibration before the reach (:class:`clfnet.control.recalibrate.HandEye`): the
+    arm held at each of the controller's calibration poses and seen there (no physics steps),
+    then put back at the scenario's start."""
+    t0 = time.perf_counter()
+    for theta in controller.calibration_poses:
+        scene.set_joints(theta, dataset.sampling.half_opening)
+        images = {name: scene.image(name, config.render_scale) for name in controller.views}
+        obs = Observation(theta, images, scene.cube_poses(), scenario.present, calibrating=True)
+        yield obs if disturbance is None else disturbance.observe(obs, still=True)
+    scene.set_joints(scenario.start, dataset.sampling.half_opening)
+    trace.timing["calibration"] = time.perf_counter() - t0
 
 
 def _reach(
@@ -402,7 +402,7 @@ def _stop_test(
     close = (position <= config.reach_position) & (angle <= config.reach_angle_deg)
     if close.any():
         return _Stop("reached", step, int(np.flatnonzero(close)[0]))
-    failure = _failure(scene, theta, cubes, present, config)
+    failure = physical_failure(scene, theta, cubes, present, config)
     if failure is not None or step == steps:
         return _Stop(failure or "timeout", step)
     if settled:

@@ -5,6 +5,12 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+
+#: Joint limits of the UR5 (and of the URDF): +-2 pi on every joint.
+JOINT_LIMIT = 2 * math.pi
+#: What the robot must not hit; touching cubes is allowed (knocking one over is not).
+FORBIDDEN = ("table", "floor", "wall", "pedestal", "block", "self")
 FAILED = ("collision", "joint_limit", "cube_knocked")
 #: Why a reach failed, in the order they are tested (``failure_class``).
 FAILURE_CLASSES = ("approach", "wrong_cube", "estimate", "stopped_short")
@@ -42,3 +48,23 @@ def failure_class(
     if final_error_m > config.reach_position or final_error_deg > config.reach_angle_deg:
         return "estimate"
     return "stopped_short"
+
+
+def _tilt_deg(quaternion) -> float:
+    """Angle (deg) between a cube's z axis and the vertical."""
+    x, y, _, _ = quaternion
+    return math.degrees(math.acos(max(-1.0, min(1.0, 1 - 2 * (x * x + y * y)))))
+
+
+def physical_failure(scene, theta: np.ndarray, cubes: np.ndarray, present: np.ndarray, config) -> str | None:
+    """Whether the robot hit what it must not, passed a joint limit or knocked a present cube over."""
+    hits = [h for h in scene.collisions() if h.split(":")[0] in FORBIDDEN]
+    if hits:
+        return f"collision:{hits[0].split(':')[0]}"
+    if (np.abs(theta) > JOINT_LIMIT).any():
+        return "joint_limit"
+    top = scene.config.scene.table_top_z
+    for pose, here in zip(cubes, present, strict=True):
+        if here and (_tilt_deg(pose[3:]) > config.tilt_limit_deg or pose[2] < top):
+            return "cube_knocked"
+    return None

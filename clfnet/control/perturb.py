@@ -458,9 +458,13 @@ class Disturbance:
         )
         self._moves_left -= 1
 
-    def observe(self, obs):
-        """What the controller is given for the true observation ``obs``."""
+    def observe(self, obs, still: bool = False):
+        """What the controller is given for the true observation ``obs``; ``still``: of an arm held
+        at rest (a calibration pose), which a latency does not change and which is kept out of
+        the delayed observations."""
         f, s = self.p.factor, self.p.severity
+        if f == "latency" and still:
+            return obs
         if f == "latency":
             self._history.append(obs)
             while len(self._history) > int(s) + 1:

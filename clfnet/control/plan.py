@@ -11,8 +11,9 @@ from clfnet.control.controllers import FusionConfig, LearnedController, OracleCo
 from clfnet.control.episode import Controller
 from clfnet.data.config import DatasetConfig
 
-#: Where a learned controller's cameras are: as the scene config says, or corrected from the tool.
-CALIBRATIONS = ("config", "tool")
+#: Where a learned controller's cameras are: as the scene config says, or corrected from the tool
+#: it sees while reaching, or once before each episode at fixed arm poses.
+CALIBRATIONS = ("config", "tool", "hand-eye")
 
 
 def learned_controllers(
@@ -27,7 +28,8 @@ def learned_controllers(
 ) -> list[LearnedController]:
     """Each checkpoint (a path, ``latest``, a training config or ``models:/...``) once per fusion,
     per calibration (``config``: the scene config's cameras; ``tool``: corrected over each
-    episode from the tool the cameras see) and per geometry (``plane``: the table plane's rays, as
+    episode from the tool the cameras see; ``hand-eye``: corrected before each episode from the
+    tool seen at fixed arm poses) and per geometry (``plane``: the table plane's rays, as
     trained; ``triangulated``: the views' rays met, no plane; ``fitted``: the plane at the height
     the pair measures; ``per-cube``: each cube's own), its network run by ``runtime``."""
     from clfnet.models.geometry import GEOMETRIES
@@ -46,7 +48,7 @@ def learned_controllers(
             for calibration in calibrations:
                 for geometry in geometries:
                     c = model.fused(f)
-                    c = c.recalibrated() if calibration == "tool" else c
+                    c = c if calibration == "config" else c.recalibrated(calibration)
                     out.append(c.with_geometry(geometry))
     return out
 

@@ -61,7 +61,7 @@ def draw_scenario(
             s.table_top_z + rng.uniform(*config.start_height),
         )
         theta = nearest_ik(H[None], UR5_HOME)[0]
-        if theta is None or not _upright(theta, config):
+        if theta is None or not upright(theta, config):
             continue
         scene.set_joints(theta, sampling.half_opening)
         if scene.collisions():
@@ -80,7 +80,7 @@ def draw_scenario(
     )
 
 
-def _upright(theta: np.ndarray, config: EpisodeConfig) -> bool:
+def upright(theta: np.ndarray, config: EpisodeConfig) -> bool:
     """The posture of the home pose: upper arm above the horizontal, elbow bent up (not nearly straight)."""
     shoulder = (theta[1] + math.pi) % (2 * math.pi) - math.pi
     return -math.pi < shoulder < 0 and config.start_elbow[0] <= theta[2] <= config.start_elbow[1]

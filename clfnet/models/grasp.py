@@ -269,22 +269,26 @@ class GraspRegressor(Perceiving):
         shift = self.table_points(placed, rotations, heights).mean(1) - self.table_points(placed).mean(1)
         return pred._replace(xy=(pred.xy.double() + shift).to(pred.xy.dtype))
 
-    def tool_rotations(self, tool: torch.Tensor, tcp: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Per view, the rotation (a rotation vector, rad, world frame) that takes the ray of the
-        tool the camera sees (``tool (B, V, 2)``, the refined tool keypoints) to the ray towards
-        where forward kinematics puts it (``tcp (B, 3)``, world): ``(B, V, 3)``, and whether the
-        calibrated camera sees the tool inside the image ``(B, V)`` (elsewhere the keypoint is not
-        trained and the rotation means nothing)."""
+    def tool_rays(
+        self, tool: torch.Tensor, tcp: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Per view, the unit ray of the tool the camera sees (``tool (B, V, 2)``, the refined tool
+        keypoints) and the unit ray towards where forward kinematics puts it (``tcp (B, 3)``,
+        world), both ``(B, V, 3)`` in the world frame from the calibrated camera, and whether that
+        camera sees the tool inside the image ``(B, V)`` (elsewhere the keypoint is not trained)."""
         seen = self.ray_directions(tool[:, :, None])[:, :, 0]
         expected = tcp.double()[:, None] - self.camera_centres[None]
-        a = seen / seen.norm(dim=-1, keepdim=True)
-        b = expected / expected.norm(dim=-1, keepdim=True)
+        inside = (self.image_points(tcp[:, None]).abs() < TOOL_INSIDE).all(-1)[:, :, 0]
+        return seen / seen.norm(dim=-1, keepdim=True), expected / expected.norm(dim=-1, keepdim=True), inside
+
+    def tool_rotations(self, tool: torch.Tensor, tcp: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per view, the rotation (a rotation vector, rad, world frame) that takes the seen tool's
+        ray to the true one (:meth:`tool_rays`): ``(B, V, 3)``, and where it means something ``(B, V)``."""
+        a, b, inside = self.tool_rays(tool, tcp)
         cross = torch.linalg.cross(a, b)
         sine = cross.norm(dim=-1, keepdim=True)
         angle = torch.atan2(sine, (a * b).sum(-1, keepdim=True))
-        omega = cross / sine.clamp(min=1e-12) * angle
-        inside = (self.image_points(tcp[:, None]).abs() < TOOL_INSIDE).all(-1)[:, :, 0]
-        return omega, inside
+        return cross / sine.clamp(min=1e-12) * angle, inside
 
     def image_points(self, points: torch.Tensor, cameras: Cameras | None = None) -> torch.Tensor:
         """World points ``(B, n, 3)`` -> where each calibrated camera (or each of ``cameras``) sees

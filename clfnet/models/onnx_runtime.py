@@ -98,6 +98,9 @@ class OnnxRuntimeNetwork(torch.nn.Module):
     def tool_rotations(self, tool, tcp):
         return self.net.tool_rotations(tool, tcp)
 
+    def tool_rays(self, tool, tcp):
+        return self.net.tool_rays(tool, tcp)
+
     def session(self):
         threads = torch.get_num_threads()
         if self._session is None or self._session_threads != threads:
