@@ -116,9 +116,7 @@ class Observation:
     images: dict[str, np.ndarray]  # camera name -> (H, W, 3) uint8, the cameras the controller asked for
     cubes: np.ndarray
     present: np.ndarray
-    calibrating: bool = (
-        False  # the arm held at a hand-eye calibration pose, not reaching (its answer is unused)
-    )
+    calibrating: bool = False  # the arm held at a hand-eye calibration pose (its answer is unused)
 
 
 @dataclass

@@ -31,17 +31,17 @@ import numpy as np
 import torch
 
 from clfnet.control.episode import EpisodeConfig
-from clfnet.control.scenes import upright
+from clfnet.control.scenes import draw_tool_pose, upright
 from clfnet.data.config import DatasetConfig
-from clfnet.kinematics import UR5_HOME, euler_to_matrix, nearest_ik, rotation_matrices
+from clfnet.kinematics import UR5_HOME, nearest_ik, rotation_matrices
 from clfnet.sim.scene import camera_poses
 
 #: How many arm poses the hand-eye calibration looks at, and the heights (m above the table) of
 #: their tool: from just above the cubes, where a reach ends, to the highest start.
 POSES = 16
 HEIGHTS = (0.08, 0.40)
-#: A view that saw the tool at fewer poses than this keeps the config's calibration (two rays
-#: leave the turn about their plane's normal to the noise).
+#: A view that saw the tool at fewer poses than this keeps the config's calibration (fewer rays
+#: leave its rotation to one or two noisy keypoints, or undetermined about a single ray).
 MIN_POSES = 3
 _POSE_STREAM = 7  # the poses' own random stream of a seed (the scenes use 1 and 2)
 
@@ -137,15 +137,7 @@ def calibration_poses(
     rng = np.random.default_rng([seed, _POSE_STREAM])
     out = []
     for _ in range(200 * count):
-        H = np.eye(4)
-        H[:3, :3] = euler_to_matrix(
-            rng.uniform(*sampling.roll), rng.uniform(*sampling.pitch), rng.uniform(*sampling.yaw)
-        )
-        H[:3, 3] = (
-            rng.uniform(*scene.workspace_x),
-            rng.uniform(*scene.workspace_y),
-            scene.table_top_z + rng.uniform(*HEIGHTS),
-        )
+        H = draw_tool_pose(rng, scene, sampling, HEIGHTS)
         theta = nearest_ik(H[None], UR5_HOME)[0]
         if theta is None or not upright(theta, config):
             continue

@@ -51,15 +51,7 @@ def draw_scenario(
     cam = scene.config.camera
     border = config.start_border * np.array([cam.width, cam.height])
     for _ in range(config.start_attempts):
-        H = np.eye(4)
-        H[:3, :3] = euler_to_matrix(
-            rng.uniform(*sampling.roll), rng.uniform(*sampling.pitch), rng.uniform(*sampling.yaw)
-        )
-        H[:3, 3] = (
-            rng.uniform(*s.workspace_x),
-            rng.uniform(*s.workspace_y),
-            s.table_top_z + rng.uniform(*config.start_height),
-        )
+        H = draw_tool_pose(rng, s, sampling, config.start_height)
         theta = nearest_ik(H[None], UR5_HOME)[0]
         if theta is None or not upright(theta, config):
             continue
@@ -78,6 +70,21 @@ def draw_scenario(
         f"no collision-free start in view found for scenario {index} in {config.start_attempts} tries: "
         f"check episode.start_height {config.start_height} and the workspace"
     )
+
+
+def draw_tool_pose(rng: np.random.Generator, s, sampling, heights: tuple[float, float]) -> np.ndarray:
+    """A tool pose ``(4, 4)`` over the workspace of the scene config ``s``, ``heights`` m above its
+    table, turned as the dataset's ``sampling`` turns the samples' tool."""
+    H = np.eye(4)
+    H[:3, :3] = euler_to_matrix(
+        rng.uniform(*sampling.roll), rng.uniform(*sampling.pitch), rng.uniform(*sampling.yaw)
+    )
+    H[:3, 3] = (
+        rng.uniform(*s.workspace_x),
+        rng.uniform(*s.workspace_y),
+        s.table_top_z + rng.uniform(*heights),
+    )
+    return H
 
 
 def upright(theta: np.ndarray, config: EpisodeConfig) -> bool:
