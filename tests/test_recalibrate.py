@@ -372,3 +372,26 @@ def test_a_hand_eye_episode_looks_at_the_poses_first_then_reaches_from_the_start
     assert open_loop.seen == 0 and open_loop.views == controller.views
     open_loop.answer([open_loop], [Observation(scenario.start, looks, None, None)])
     assert open_loop.seen == 1 and open_loop.views == ()
+
+
+def test_the_twin_reference_is_taken_off_and_kept_by_every_lane():
+    """hand-eye-twin: rays that a rotation R turns onto the true ones, with the twin's own
+    calibration Q, give R Q^T; the controller's reference is a rotation of each view, measured
+    once and shared by its lanes."""
+    R = rotation_matrices(torch.tensor([0.0, 0.02, 0.01]))
+    Q = rotation_matrices(torch.tensor([0.01, 0.0, -0.005]))
+    hand_eye = HandEye(1, Q[None])
+    rays = torch.nn.functional.normalize(
+        torch.randn(6, 3, generator=torch.Generator().manual_seed(1)), dim=-1
+    )
+    for a in rays.double():
+        hand_eye.add(a[None], (R @ a)[None], torch.tensor([True]))
+    torch.testing.assert_close(hand_eye.rotations[0], R @ Q.T)
+    torch.testing.assert_close(hand_eye.fresh().reference, hand_eye.reference)
+    module = tiny_module(model={"tool_keypoint": True})
+    twin = LearnedController(module, DATASET).recalibrated("hand-eye-twin")
+    assert twin.name.endswith("-hand-eye-twin")
+    reference = twin.recalibration.reference
+    assert reference.shape == (2, 3, 3)
+    torch.testing.assert_close(reference @ reference.mT, torch.eye(3, dtype=torch.float64).expand(2, 3, 3))
+    assert all(lane.recalibration.reference is reference for lane in twin.lanes(2))

@@ -212,8 +212,25 @@ class LearnedController:
         else:  # the poses are drawn in the scene it was trained for: its calibrated cameras see them
             other.recalibration = HandEye(len(self.views))
             other.calibration_poses = calibration_poses(self.dataset or DatasetConfig(samples=1))
-            other.name = f"{self.name}-hand-eye"
+            other.name = f"{self.name}-{calibration}"
+        if calibration == "hand-eye-twin":
+            other.recalibration = HandEye(len(self.views), other._twin_calibration())
         return other
+
+    def _twin_calibration(self) -> torch.Tensor:
+        """This hand-eye controller's calibration ``(V, 3, 3)`` in the simulated twin of its
+        training scene, where the cameras are exactly where its config says (no cubes on the
+        table; full-resolution renders, as an episode's by default): what it turns there is the
+        head's own bias at its poses."""
+        from clfnet.sim.scene import Scene
+
+        lane, dataset = self.lanes(1)[0], self.dataset or DatasetConfig(samples=1)
+        with Scene(dataset.sim) as scene:
+            for theta in self.calibration_poses:
+                scene.set_joints(theta, dataset.sampling.half_opening)
+                images = {name: scene.image(name) for name in self.views}
+                lane(Observation(theta, images, scene.cube_poses(), np.zeros(3, bool), calibrating=True))
+        return lane.recalibration.rotations
 
     def with_geometry(self, geometry: str) -> LearnedController:
         """This controller placing its cubes by ``geometry`` (:data:`clfnet.models.grasp.GEOMETRIES`);
@@ -302,7 +319,7 @@ class LearnedController:
             if self.fusion is not None:
                 lane.fusion = CubeFusion(self.fusion.config, tuple(self.fusion.scale.tolist()))
             if self.recalibration is not None:
-                lane.recalibration = type(self.recalibration)(self.recalibration.views)
+                lane.recalibration = self.recalibration.fresh()
             if self.table is not None:
                 lane.table = TableFit(self.table.tolerance)
         return lanes

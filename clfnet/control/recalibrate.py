@@ -23,6 +23,9 @@ view at each, and each camera's rotation is solved once, over all of them, as th
 best turns the seen rays onto the true ones (Kabsch's least squares: all three angles, since the
 rays fan out), then kept for the whole episode. One point's correction follows the tool
 keypoint's error at the pose the arm happens to be in; the solution over many poses averages it.
+What it cannot average is the head's own bias at those poses; ``--calibration hand-eye-twin``
+measures it once, in the simulated twin of the calibrated cameras, and takes the episode's
+correction relative to the twin's (``HandEye(reference=...)``).
 """
 
 from __future__ import annotations
@@ -53,6 +56,10 @@ class Recalibration:
         self.views = views
         self.reset()
 
+    def fresh(self) -> Recalibration:
+        """A new correction (for another lane)."""
+        return Recalibration(self.views)
+
     def reset(self) -> None:
         """Forget the correction: the next episode starts from the config's calibration."""
         self.total = torch.zeros(self.views, 3, dtype=torch.float64)
@@ -78,9 +85,17 @@ class HandEye:
     seen and true rays are added at each calibration pose (:meth:`add`), and :attr:`rotations` is
     the correction they give, applied to the cubes' rays for the rest of the episode."""
 
-    def __init__(self, views: int):
-        self.views = views
+    def __init__(self, views: int, reference: torch.Tensor | None = None):
+        """``reference (V, 3, 3)``: the same calibration in the simulated twin of the calibrated
+        cameras (:meth:`clfnet.control.controllers.LearnedController.recalibrated`,
+        ``hand-eye-twin``), whose rotation is the head's own bias at these poses: the correction
+        is then taken relative to it."""
+        self.views, self.reference = views, reference
         self.reset()
+
+    def fresh(self) -> HandEye:
+        """A new calibration with the same reference (for another lane)."""
+        return HandEye(self.views, self.reference)
 
     def reset(self) -> None:
         """Forget the calibration: the next episode calibrates again."""
@@ -102,7 +117,7 @@ class HandEye:
     def rotations(self) -> torch.Tensor:
         """Per view, the rotation ``(V, 3, 3)`` that best turns the seen rays onto the true ones
         (Kabsch: from the SVD of their correlation, a proper rotation); the identity for a view
-        that saw the tool at fewer than :data:`MIN_POSES` poses."""
+        that saw the tool at fewer than :data:`MIN_POSES` poses; after the reference's is undone."""
         if self._rotations is None:
             U, _, Vh = torch.linalg.svd(self.correlation)
             R = Vh.mT @ U.mT
@@ -111,6 +126,8 @@ class HandEye:
             R = Vh.mT @ torch.diag_embed(flip) @ U.mT
             identity = torch.eye(3, dtype=torch.float64).expand_as(R)
             self._rotations = torch.where((self.count >= MIN_POSES)[:, None, None], R, identity)
+            if self.reference is not None:
+                self._rotations = self._rotations @ self.reference.mT
         return self._rotations
 
     @property
