@@ -4,8 +4,9 @@ for all of them, give the outcomes of the one-at-a-time loop on the same scenes.
 import pytest
 from helpers import DATASET, oracle, tiny_module
 
-from clfnet.control.controllers import FusionConfig, LearnedController, TeacherForced
+from clfnet.control.controllers import LearnedController, TeacherForced
 from clfnet.control.episode import EpisodeConfig
+from clfnet.control.fusion import FusionConfig
 from clfnet.control.runner import Evaluation
 
 #: Long enough for the oracle to reach some of the scenes (a random network reaches none).

@@ -20,8 +20,9 @@ from helpers import (
     tiny_train_config,
 )
 
-from clfnet.control.controllers import CubeFusion, FusionConfig, LearnedController, OracleController
+from clfnet.control.controllers import LearnedController, OracleController
 from clfnet.control.episode import EpisodeConfig, Observation, Prediction, run_episode
+from clfnet.control.fusion import CubeFusion, FusionConfig
 from clfnet.control.stats import paired, summarise
 from clfnet.lit.config import TrainerConfig, cpu_bf16
 from clfnet.lyapunov import cube_clf

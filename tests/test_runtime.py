@@ -7,8 +7,9 @@ import numpy as np
 import pytest
 from helpers import DATASET, tiny_module
 
-from clfnet.control.controllers import FusionConfig, LearnedController
+from clfnet.control.controllers import LearnedController
 from clfnet.control.episode import EpisodeConfig, Observation
+from clfnet.control.fusion import FusionConfig
 from clfnet.control.runner import Evaluation
 
 #: The grasp head with a tool keypoint runs recalibrated (its tool and placing points come out of ONNX

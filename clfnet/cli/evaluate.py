@@ -140,7 +140,7 @@ def _learned(args, names: list[str]) -> list:
     """The learned controllers ``--checkpoint`` names, once per ``--fusion``; none without
     ``--controller learned`` or ``teacher``."""
     from clfnet.control import plan
-    from clfnet.control.controllers import FusionConfig
+    from clfnet.control.fusion import FusionConfig
 
     fusion = FusionConfig() if args.fusion_gate is None else FusionConfig(gate_m=args.fusion_gate)
     fusion.check()

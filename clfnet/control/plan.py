@@ -7,8 +7,9 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from clfnet.control.controllers import FusionConfig, LearnedController, OracleController, TeacherForced
+from clfnet.control.controllers import LearnedController, OracleController, TeacherForced
 from clfnet.control.episode import Controller
+from clfnet.control.fusion import FusionConfig
 from clfnet.data.config import DatasetConfig
 
 #: Where a learned controller's cameras are: as the scene config says, or corrected from the tool
