@@ -34,7 +34,7 @@ import numpy as np
 import torch
 
 from clfnet.control.episode import EpisodeConfig
-from clfnet.control.scenes import draw_tool_pose, upright
+from clfnet.control.scenes import draw_tool_pose, in_view, upright
 from clfnet.data.config import DatasetConfig
 from clfnet.kinematics import UR5_HOME, nearest_ik, rotation_matrices
 from clfnet.sim.scene import camera_poses
@@ -149,8 +149,6 @@ def calibration_poses(
     sim, sampling = dataset.sim, dataset.sampling
     scene, cam = sim.scene, sim.camera
     cameras = camera_poses(scene, cam).values()
-    size = np.array([cam.width, cam.height])
-    border = config.start_border * size
     rng = np.random.default_rng([seed, _POSE_STREAM])
     out = []
     for _ in range(200 * count):
@@ -158,9 +156,10 @@ def calibration_poses(
         theta = nearest_ik(H[None], UR5_HOME)[0]
         if theta is None or not upright(theta, config):
             continue
-        local = [(H[:3, 3] - T[:3, 3]) @ T[:3, :3] for T in cameras]
-        uv = np.array([(cam.intrinsics() @ p)[:2] / p[2] for p in local])
-        if all(p[2] > cam.near for p in local) and (uv > border).all() and (uv < size - border).all():
+        local = np.array([(H[:3, 3] - T[:3, 3]) @ T[:3, :3] for T in cameras])  # as Scene.project
+        uv = (local @ cam.intrinsics().T)[:, :2] / local[:, 2:]
+        uv[local[:, 2] <= cam.near] = np.nan
+        if in_view(uv, cam, config.start_border):
             out.append(theta)
             if len(out) == count:
                 return np.stack(out)

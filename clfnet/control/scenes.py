@@ -48,8 +48,6 @@ def draw_scenario(
         scene.set_blocks(cubes, blocks)
     scene.set_cubes(cubes, present)
     rng = np.random.default_rng([seed, _START_STREAM, index])
-    cam = scene.config.camera
-    border = config.start_border * np.array([cam.width, cam.height])
     for _ in range(config.start_attempts):
         H = draw_tool_pose(rng, s, sampling, config.start_height)
         theta = nearest_ik(H[None], UR5_HOME)[0]
@@ -59,11 +57,7 @@ def draw_scenario(
         if scene.collisions():
             continue
         uv = np.concatenate([scene.project(name, H[None, :3, 3]) for name in ("left", "right")])
-        if (
-            np.isnan(uv).any()
-            or (uv < border).any()
-            or (uv > np.array([cam.width, cam.height]) - border).any()
-        ):
+        if not in_view(uv, scene.config.camera, config.start_border):
             continue
         return Scenario(index, cubes, present, theta, blocks)
     raise ValueError(
@@ -85,6 +79,13 @@ def draw_tool_pose(rng: np.random.Generator, s, sampling, heights: tuple[float, 
         s.table_top_z + rng.uniform(*heights),
     )
     return H
+
+
+def in_view(uv: np.ndarray, cam, border: float) -> bool:
+    """Whether pixels ``uv (n, 2)`` (NaN behind a camera) all lie inside the camera ``cam``'s
+    image by ``border`` of its size."""
+    size = np.array([cam.width, cam.height])
+    return not np.isnan(uv).any() and (uv >= border * size).all() and (uv <= size - border * size).all()
 
 
 def upright(theta: np.ndarray, config: EpisodeConfig) -> bool:
