@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from clfnet.control.episode import Observation, Prediction
+from clfnet.control.episode import Observation, Prediction, calibration_looks
 from clfnet.control.fusion import CubeFusion, FusionConfig
 from clfnet.control.recalibrate import HandEye, Recalibration, calibration_poses
 from clfnet.control.table import TableFit
@@ -159,10 +159,8 @@ class LearnedController:
 
         lane, dataset = self.lanes(1)[0], self.dataset or DatasetConfig(samples=1)
         with Scene(dataset.sim) as scene:
-            for theta in self.calibration_poses:
-                scene.set_joints(theta, dataset.sampling.half_opening)
-                images = {name: scene.image(name) for name in self.views}
-                lane(Observation(theta, images, scene.cube_poses(), np.zeros(3, bool), calibrating=True))
+            for obs in calibration_looks(scene, self, np.zeros(3, bool), dataset.sampling.half_opening):
+                lane(obs)
         return lane.recalibration.rotations
 
     def with_geometry(self, geometry: str) -> LearnedController:

@@ -36,19 +36,18 @@ The scenes (step 1) are drawn by :mod:`clfnet.control.scenes`.
 
 from __future__ import annotations
 
-import math
 import time
-from collections.abc import Generator
+from collections.abc import Generator, Iterator
 from dataclasses import dataclass, field, fields
 from typing import Protocol
 
 import numpy as np
 import torch
 
-from clfnet.control.failures import failed, failure_class, physical_failure
+from clfnet.control.failures import failed, failure_class, grasp_errors, physical_failure, shadow_metrics
 from clfnet.control.lift import grasp_and_lift
 from clfnet.data.config import DatasetConfig
-from clfnet.lyapunov import ClfResult, cube_clf, grasp_frames, velocity_command
+from clfnet.lyapunov import ClfResult, cube_clf, velocity_command
 from clfnet.sim.scene import Scene
 
 
@@ -208,38 +207,6 @@ class EpisodeResult:
         return {f.name: getattr(self, f.name) for f in fields(self) if f.name != "frames"}
 
 
-def shadow_metrics(theta, true: ClfResult, prediction: Prediction, cubes, present, scales: dict) -> dict:
-    """The shadow diagnostics of one step: the true cLf ``true`` at ``theta`` against a learned
-    model's prediction (and, for the grasp head, its cubes against the true ``cubes``)."""
-    from clfnet.models.yaw import yaw_error_deg, yaw_of
-
-    dV, dV_hat = true.dV.numpy(), np.asarray(prediction.dV, dtype=float)
-    norm = np.linalg.norm(dV) * np.linalg.norm(dV_hat)
-    out = {
-        "cosine": float(dV @ dV_hat / norm) if norm > 0 else 0.0,
-        "descent": bool(dV @ dV_hat > 0),
-    }
-    if prediction.cubes is not None:
-        target = int(cube_clf(theta, prediction.cubes, prediction.present, **scales).target)
-        if present[target]:
-            out["target_error_m"] = float(np.linalg.norm(prediction.cubes[target, :3] - cubes[target, :3]))
-            yaws = yaw_of(torch.as_tensor(np.stack([prediction.cubes[target, 3:], cubes[target, 3:]])))
-            out["target_error_deg"] = float(yaw_error_deg(yaws[0], yaws[1]))
-        else:  # it heads for a cube that is not there
-            out["target_error_m"], out["target_error_deg"] = math.inf, math.inf
-    return out
-
-
-def grasp_errors(H: np.ndarray, cubes: np.ndarray, present: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per cube, the tool's distance (m) to its centroid and the angle (deg) to its nearest grasp frame."""
-    G = grasp_frames(torch.from_numpy(cubes)).numpy()  # (3, 4, 4, 4)
-    position = np.linalg.norm(cubes[:, :3] - H[:3, 3], axis=-1)
-    cos = (np.einsum("ij,ckij->ck", H[:3, :3], G[..., :3, :3]) - 1) / 2  # trace(R_H^T R_G)
-    angle = np.degrees(np.arccos(np.clip(cos, -1, 1))).min(-1)
-    position[~present], angle[~present] = np.inf, np.inf
-    return position, angle
-
-
 @dataclass
 class _Trace:
     """What the reach phase records, step by step (the fields of :class:`EpisodeResult` it fills)."""
@@ -345,13 +312,24 @@ def _calibrate(
     arm held at each of the controller's calibration poses and seen there (no physics steps),
     then put back at the scenario's start."""
     t0 = time.perf_counter()
-    for theta in controller.calibration_poses:
-        scene.set_joints(theta, dataset.sampling.half_opening)
-        images = {name: scene.image(name, config.render_scale) for name in controller.views}
-        obs = Observation(theta, images, scene.cube_poses(), scenario.present, calibrating=True)
+    looks = calibration_looks(
+        scene, controller, scenario.present, dataset.sampling.half_opening, config.render_scale
+    )
+    for obs in looks:
         yield obs if disturbance is None else disturbance.observe(obs, still=True)
     scene.set_joints(scenario.start, dataset.sampling.half_opening)
     trace.timing["calibration"] = time.perf_counter() - t0
+
+
+def calibration_looks(
+    scene, controller: Controller, present, half_opening: float, render_scale: int = 1
+) -> Iterator[Observation]:
+    """The arm held at each of ``controller``'s calibration poses and seen there by its views (no
+    physics steps): the looks of a hand-eye calibration, marked ``calibrating``."""
+    for theta in controller.calibration_poses:
+        scene.set_joints(theta, half_opening)
+        images = {name: scene.image(name, render_scale) for name in controller.views}
+        yield Observation(theta, images, scene.cube_poses(), present, calibrating=True)
 
 
 def _reach(

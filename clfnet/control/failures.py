@@ -1,11 +1,15 @@
 """How a reach phase ended, and why one that did not reach failed (the failure classes every
-evaluation reports)."""
+evaluation reports): the tool's errors to the cubes, the physical failures, and the shadow
+diagnostics of a learned controller's prediction against the true state."""
 
 from __future__ import annotations
 
 import math
 
 import numpy as np
+import torch
+
+from clfnet.lyapunov import ClfResult, cube_clf, grasp_frames
 
 #: Joint limits of the UR5 (and of the URDF): +-2 pi on every joint.
 JOINT_LIMIT = 2 * math.pi
@@ -68,3 +72,36 @@ def physical_failure(scene, theta: np.ndarray, cubes: np.ndarray, present: np.nd
         if here and (_tilt_deg(pose[3:]) > config.tilt_limit_deg or pose[2] < top):
             return "cube_knocked"
     return None
+
+
+def shadow_metrics(theta, true: ClfResult, prediction, cubes, present, scales: dict) -> dict:
+    """The shadow diagnostics of one step: the true cLf ``true`` at ``theta`` against a learned
+    model's ``prediction`` (a :class:`clfnet.control.episode.Prediction`; for the grasp head, its
+    cubes against the true ``cubes`` too)."""
+    from clfnet.models.yaw import yaw_error_deg, yaw_of
+
+    dV, dV_hat = true.dV.numpy(), np.asarray(prediction.dV, dtype=float)
+    norm = np.linalg.norm(dV) * np.linalg.norm(dV_hat)
+    out = {
+        "cosine": float(dV @ dV_hat / norm) if norm > 0 else 0.0,
+        "descent": bool(dV @ dV_hat > 0),
+    }
+    if prediction.cubes is not None:
+        target = int(cube_clf(theta, prediction.cubes, prediction.present, **scales).target)
+        if present[target]:
+            out["target_error_m"] = float(np.linalg.norm(prediction.cubes[target, :3] - cubes[target, :3]))
+            yaws = yaw_of(torch.as_tensor(np.stack([prediction.cubes[target, 3:], cubes[target, 3:]])))
+            out["target_error_deg"] = float(yaw_error_deg(yaws[0], yaws[1]))
+        else:  # it heads for a cube that is not there
+            out["target_error_m"], out["target_error_deg"] = math.inf, math.inf
+    return out
+
+
+def grasp_errors(H: np.ndarray, cubes: np.ndarray, present: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per cube, the tool's distance (m) to its centroid and the angle (deg) to its nearest grasp frame."""
+    G = grasp_frames(torch.from_numpy(cubes)).numpy()  # (3, 4, 4, 4)
+    position = np.linalg.norm(cubes[:, :3] - H[:3, 3], axis=-1)
+    cos = (np.einsum("ij,ckij->ck", H[:3, :3], G[..., :3, :3]) - 1) / 2  # trace(R_H^T R_G)
+    angle = np.degrees(np.arccos(np.clip(cos, -1, 1))).min(-1)
+    position[~present], angle[~present] = np.inf, np.inf
+    return position, angle

@@ -156,9 +156,7 @@ def calibration_poses(
         theta = nearest_ik(H[None], UR5_HOME)[0]
         if theta is None or not upright(theta, config):
             continue
-        local = np.array([(H[:3, 3] - T[:3, 3]) @ T[:3, :3] for T in cameras])  # as Scene.project
-        uv = (local @ cam.intrinsics().T)[:, :2] / local[:, 2:]
-        uv[local[:, 2] <= cam.near] = np.nan
+        uv = np.concatenate([cam.project(T, H[None, :3, 3]) for T in cameras])
         if in_view(uv, cam, config.start_border):
             out.append(theta)
             if len(out) == count:

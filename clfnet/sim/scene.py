@@ -106,14 +106,18 @@ class CameraConfig:
         if x > -0.2:
             raise ValueError(f"camera distance {self.distance} m puts it at the robot")
 
-    @property
-    def centre(self) -> np.ndarray:
-        return np.array([-self.distance, self.lateral, 0.0])  # z is filled in by Scene
-
     def intrinsics(self) -> np.ndarray:
         """Pinhole matrix K (pixels; u right, v down, origin at the top-left pixel corner)."""
         f = (self.height / 2) / math.tan(math.radians(self.fov_deg) / 2)
         return np.array([[f, 0, self.width / 2], [0, f, self.height / 2], [0, 0, 1.0]])
+
+    def project(self, pose: np.ndarray, points) -> np.ndarray:
+        """Pixel coordinates ``(n, 2)`` (u right, v down) of world points ``(n, 3)`` seen by this camera
+        at the world-from-camera ``pose`` (4 x 4); NaN behind it."""
+        local = (np.asarray(points, dtype=float) - pose[:3, 3]) @ pose[:3, :3]
+        uv = (local @ self.intrinsics().T)[:, :2] / local[:, 2:]
+        uv[local[:, 2] <= self.near] = np.nan
+        return uv
 
 
 @dataclass(frozen=True)
@@ -463,11 +467,7 @@ class Scene:
 
     def project(self, camera: str, points) -> np.ndarray:
         """Pixel coordinates ``(n, 2)`` (u right, v down) of world points ``(n, 3)``; NaN behind the camera."""
-        T = self._cameras[camera]
-        local = (np.asarray(points, dtype=float) - T[:3, 3]) @ T[:3, :3]
-        uv = (local @ self.config.camera.intrinsics().T)[:, :2] / local[:, 2:]
-        uv[local[:, 2] <= self.config.camera.near] = np.nan
-        return uv
+        return self.config.camera.project(self._cameras[camera], points)
 
     def visibility(self, segmentation: dict[str, np.ndarray], poses, present) -> np.ndarray:
         """Per cube and camera, the fraction of the cube's silhouette seen: ``(3, len(cameras))``.
