@@ -102,6 +102,7 @@ EPISODE_KEYS_ADDED = {
     "shadow_target_error_m": [],
     "shadow_target_error_deg": [],
     "calibration_deg": [],
+    "calibration_focal": [],
     "table_offset_m": None,
 }
 

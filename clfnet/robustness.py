@@ -32,6 +32,7 @@ COLUMNS = (
     "failure",
     "position_error_m",
     "calibration_deg",  # each camera's correction, ";"-separated, where --calibration tool made one
+    "calibration_focal",  # each camera's fitted focal ratio, ";"-separated (hand-eye-focal)
     "table_offset_mm",  # the table's height as --geometry fitted or per-cube measured it (else empty)
 )
 #: Seconds one episode takes per worker, for the estimate printed before a suite starts: a learned
@@ -103,6 +104,7 @@ def cell_rows(cell: Cell) -> list[dict]:
             "failure": r["failure"] or "",
             "position_error_m": r["position_error"],
             "calibration_deg": ";".join(f"{a:.3f}" for a in r["calibration_deg"]),
+            "calibration_focal": ";".join(f"{s:.4f}" for s in r["calibration_focal"]),
             "table_offset_mm": "" if r["table_offset_m"] is None else f"{1000 * r['table_offset_m']:.1f}",
         }
         for r in cell.rows

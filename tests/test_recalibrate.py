@@ -17,11 +17,13 @@ from clfnet.sim.lab import rotation as _rotation
 from clfnet.sim.scene import Scene, SimConfig, camera_poses
 
 
-def input_points(points: np.ndarray, T: np.ndarray, sim: SimConfig) -> np.ndarray:
-    """World points ``(..., 3)`` seen by a camera at pose ``T`` -> the network input's [-1, 1]."""
+def input_points(points: np.ndarray, T: np.ndarray, sim: SimConfig, focal: float = 1.0) -> np.ndarray:
+    """World points ``(..., 3)`` seen by a camera at pose ``T`` (its focal length ``focal`` times
+    the config's) -> the network input's [-1, 1]."""
     cam = sim.camera
+    K = cam.intrinsics() @ np.diag([focal, focal, 1.0])  # the principal point stays
     local = (points - T[:3, 3]) @ T[:3, :3]
-    uv = (local @ cam.intrinsics().T)[..., :2] / local[..., 2:]
+    uv = (local @ K.T)[..., :2] / local[..., 2:]
     pad = pad_rows(cam.height)
     return np.stack([uv[..., 0] / cam.width * 2 - 1, (uv[..., 1] + pad) / (cam.height + 2 * pad) * 2 - 1], -1)
 
@@ -101,11 +103,11 @@ def test_recast_replaces_the_ray_points_and_keeps_the_mlps_correction(gen):
 
 def test_the_running_correction_counts_only_steps_that_see_the_tool():
     r = Recalibration(2)
-    torch.testing.assert_close(
-        r(torch.zeros(2, 3), torch.tensor([False, False])), torch.eye(3, dtype=torch.float64).expand(2, 3, 3)
-    )
+    r(torch.zeros(2, 3), torch.tensor([False, False]))
+    torch.testing.assert_close(r.corrections, torch.eye(3, dtype=torch.float64).expand(2, 3, 3))
     r(torch.tensor([[0.0, 0.02, 0.0], [0.0, 0.0, 5.0]]), torch.tensor([True, False]))
-    out = r(torch.tensor([[0.0, 0.04, 0.0], [0.0, 0.0, 0.01]]), torch.tensor([True, True]))
+    r(torch.tensor([[0.0, 0.04, 0.0], [0.0, 0.0, 0.01]]), torch.tensor([True, True]))
+    out = r.corrections
     torch.testing.assert_close(out[0], rotation_matrices(torch.tensor([0.0, 0.03, 0.0])))
     torch.testing.assert_close(out[1], rotation_matrices(torch.tensor([0.0, 0.0, 0.01])))
     np.testing.assert_allclose(r.angles_deg, [math.degrees(0.03), math.degrees(0.01)])
@@ -312,16 +314,54 @@ def test_the_hand_eye_calibration_at_fixed_poses_recovers_the_whole_pitch_of_the
     for a, b, inside in zip(*model.tool_rays(seen, tcp), strict=True):
         hand_eye.add(a, b, inside)
     np.testing.assert_allclose(hand_eye.angles_deg, [1.0, 1.0], atol=1e-6)
-    for name, R in zip(("left", "right"), hand_eye.rotations, strict=True):  # the pitch itself
+    for name, R in zip(("left", "right"), hand_eye.corrections, strict=True):  # the pitch itself
         turn = views[name][:3, :3] @ calibrated[name][:3, :3].T  # what turned the calibrated camera
         np.testing.assert_allclose(R.numpy(), turn, atol=1e-9)
     cubes = random_cubes(torch.Generator().manual_seed(3), 6)[..., :3].numpy()
     cubes[..., 2] = g.cube_z
     on_table = torch.from_numpy(np.stack([input_points(cubes, views[v], sim) for v in ("left", "right")], 1))
-    points = model.plane_points(on_table, hand_eye.rotations.expand(6, 2, 3, 3))
+    points = model.plane_points(on_table, hand_eye.corrections.expand(6, 2, 3, 3))
     x = g.centre_x + g.half_x * points[..., 0].numpy()
     y = g.centre_y + g.half_y * points[..., 1].numpy()
     assert np.hypot(x - cubes[:, None, :, 0], y - cubes[:, None, :, 1]).max() < 1e-6
+
+
+def test_hand_eye_focal_recovers_a_focal_length_that_no_rotation_undoes():
+    """Both cameras' focal lengths 4% longer than the config's and the rig pitched 1 degree: the
+    rotation alone leaves the cubes centimetres off at the image's edges; fitted with the focal
+    ratio it recovers 1.04 and the degree, and the cubes' rays land within a micrometre."""
+    sim = SimConfig()
+    dataset = DATASET.__class__(samples=1, sim=sim)
+    model = grasp_regressor(sim=sim)
+    g = model.geometry
+    tcp = tcp_pose(torch.from_numpy(calibration_poses(dataset, EpisodeConfig())))[:, :3, 3]
+    views = pitched_views(sim, 1.0)
+    seen = torch.from_numpy(
+        np.stack([input_points(tcp.numpy(), views[v], sim, focal=1.04) for v in ("left", "right")], 1)
+    )
+    calibrated = camera_poses(sim.scene, sim.camera)
+    cameras = torch.from_numpy(np.stack([calibrated[v][:3, :3] for v in ("left", "right")]))
+    rotation_only, focal = HandEye(2), HandEye(2, cameras=cameras)
+    for a, b, inside in zip(*model.tool_rays(seen, tcp), strict=True):
+        rotation_only.add(a, b, inside)
+        focal.add(a, b, inside)
+    np.testing.assert_allclose(focal.focal_ratios, [1.04, 1.04], atol=1e-9)
+    np.testing.assert_allclose(focal.angles_deg, [1.0, 1.0], atol=1e-6)
+    assert rotation_only.focal_ratios == [1.0, 1.0]
+    cubes = random_cubes(torch.Generator().manual_seed(3), 6)[..., :3].numpy()
+    cubes[..., 2] = g.cube_z
+    on_table = torch.from_numpy(
+        np.stack([input_points(cubes, views[v], sim, focal=1.04) for v in ("left", "right")], 1)
+    )
+
+    def error_m(hand_eye: HandEye) -> np.ndarray:
+        points = model.plane_points(on_table, hand_eye.corrections.expand(6, 2, 3, 3))
+        x = g.centre_x + g.half_x * points[..., 0].numpy()
+        y = g.centre_y + g.half_y * points[..., 1].numpy()
+        return np.hypot(x - cubes[:, None, :, 0], y - cubes[:, None, :, 1])
+
+    assert error_m(focal).max() < 1e-6
+    assert error_m(rotation_only).max() > 0.01
 
 
 def test_a_view_that_saw_the_tool_at_too_few_poses_keeps_the_configs_calibration():
@@ -332,8 +372,8 @@ def test_a_view_that_saw_the_tool_at_too_few_poses_keeps_the_configs_calibration
     )
     for k, a in enumerate(rays):
         hand_eye.add(a.expand(2, 3), (turn @ a.double()).expand(2, 3), torch.tensor([True, k < 2]))
-    torch.testing.assert_close(hand_eye.rotations[0], turn)
-    torch.testing.assert_close(hand_eye.rotations[1], torch.eye(3, dtype=torch.float64))
+    torch.testing.assert_close(hand_eye.corrections[0], turn)
+    torch.testing.assert_close(hand_eye.corrections[1], torch.eye(3, dtype=torch.float64))
     hand_eye.reset()
     assert hand_eye.angles_deg == [0.0, 0.0]
 
@@ -341,12 +381,12 @@ def test_a_view_that_saw_the_tool_at_too_few_poses_keeps_the_configs_calibration
 def test_a_hand_eye_episode_looks_at_the_poses_first_then_reaches_from_the_start():
     """The episode shows the controller its calibration poses (the arm put there, marked
     calibrating), then puts the arm back at the scenario's start for the reach; the row records
-    each camera's correction and the calibration's seconds. An open-loop controller does not count
+    each camera's correction, its fitted focal ratio and the calibration's seconds. An open-loop controller does not count
     the calibration as its look."""
-    controller = LearnedController(tiny_module(model={"tool_keypoint": True}), DATASET).recalibrated(
-        "hand-eye"
-    )
-    assert controller.name.endswith("-hand-eye") and controller.calibration_poses.shape == (POSES, 6)
+    learned = LearnedController(tiny_module(model={"tool_keypoint": True}), DATASET)
+    assert learned.recalibrated("hand-eye").calibration_focal == []  # the focal length is not fitted
+    controller = learned.recalibrated("hand-eye-focal")
+    assert controller.name.endswith("-hand-eye-focal") and controller.calibration_poses.shape == (POSES, 6)
     scenario, config = above_cube(), EpisodeConfig(time_limit=0.1)
     with Scene(DATASET.sim) as scene:
         steps = episode(scene, scenario, controller, config, DATASET)
@@ -365,6 +405,7 @@ def test_a_hand_eye_episode_looks_at_the_poses_first_then_reaches_from_the_start
     )
     np.testing.assert_allclose(seen[POSES].theta, scenario.start, atol=1e-6)
     assert len(result.calibration_deg) == 2 and result.timing["calibration"] > 0
+    assert len(result.calibration_focal) == 2 and all(0.6 <= s <= 1.6 for s in result.calibration_focal)
     open_loop = OpenLoopController(controller, frames=1)
     image = next(iter(calibrating[0].images.values()))
     looks = {v: image for v in controller.views}
@@ -386,7 +427,7 @@ def test_the_twin_reference_is_taken_off_and_kept_by_every_lane():
     )
     for a in rays.double():
         hand_eye.add(a[None], (R @ a)[None], torch.tensor([True]))
-    torch.testing.assert_close(hand_eye.rotations[0], R @ Q.T)
+    torch.testing.assert_close(hand_eye.corrections[0], R @ Q.T)
     torch.testing.assert_close(hand_eye.fresh().reference, hand_eye.reference)
     module = tiny_module(model={"tool_keypoint": True})
     twin = LearnedController(module, DATASET).recalibrated("hand-eye-twin")

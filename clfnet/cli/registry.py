@@ -46,12 +46,18 @@ def _grasp_head_options(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--calibration",
         action="append",
-        choices=("config", "tool", "hand-eye", "hand-eye-twin"),  # clfnet.control.plan.CALIBRATIONS
+        choices=(
+            "config",
+            "tool",
+            "hand-eye",
+            "hand-eye-twin",
+            "hand-eye-focal",
+        ),  # clfnet.control.plan.CALIBRATIONS
         help="the learned grasp head's cameras: as the scene config says (config, the default), "
         "corrected over each episode from where it sees the tool (tool), or once before each "
         "episode from the tool seen at 16 fixed arm poses (hand-eye), relative to the same "
         "calibration in the simulated twin of the calibrated cameras (hand-eye-twin: the head's "
-        "own bias taken off); all but config need a head trained with model.tool_keypoint; "
+        "own bias taken off), or with each camera's focal length fitted too (hand-eye-focal); all but config need a head trained with model.tool_keypoint; "
         "repeat to drive several on the same scenes",
     )
     p.add_argument(

@@ -42,6 +42,7 @@ class OracleController:
     prediction = None
     checkpoint = weights_sha256 = training_run_id = model_version = runtime = None
     calibration_deg: list[float] = []  # it corrects no camera
+    calibration_focal: list[float] = []  # nor fits a focal length
     calibration_poses = None  # and asks to see no calibration pose
     table_offset_m: float | None = None  # and measures no table
 
@@ -131,7 +132,8 @@ class LearnedController:
         """This controller correcting each camera's calibration from the tool it sees: ``tool``,
         over each episode's steps (:class:`~clfnet.control.recalibrate.Recalibration`);
         ``hand-eye``, once before each episode from the arm held at fixed poses
-        (:class:`~clfnet.control.recalibrate.HandEye`). The weights are shared. Only a grasp head
+        (:class:`~clfnet.control.recalibrate.HandEye`), ``hand-eye-twin`` relative to the same in
+        the twin, ``hand-eye-focal`` with each camera's focal length fitted too. The weights are shared. Only a grasp head
         trained with ``model.tool_keypoint`` finds the tool."""
         if not self.module.hparams.get("tool_keypoint"):
             raise ValueError(
@@ -143,7 +145,9 @@ class LearnedController:
             other.recalibration = Recalibration(len(self.views))
             other.name = f"{self.name}-recalibrated"
         else:  # the poses are drawn in the scene it was trained for: its calibrated cameras see them
-            other.recalibration = HandEye(len(self.views))
+            rotations = torch.tensor(self.module.model.geometry.camera_rotations[: len(self.views)])
+            cameras = rotations.reshape(-1, 3, 3).double() if calibration == "hand-eye-focal" else None
+            other.recalibration = HandEye(len(self.views), cameras=cameras)
             other.calibration_poses = calibration_poses(self.dataset or DatasetConfig(samples=1))
             other.name = f"{self.name}-{calibration}"
         if calibration == "hand-eye-twin":
@@ -161,7 +165,7 @@ class LearnedController:
         with Scene(dataset.sim) as scene:
             for obs in calibration_looks(scene, self, np.zeros(3, bool), dataset.sampling.half_opening):
                 lane(obs)
-        return lane.recalibration.rotations
+        return lane.recalibration.corrections
 
     def with_geometry(self, geometry: str) -> LearnedController:
         """This controller placing its cubes by ``geometry`` (:data:`clfnet.models.grasp.GEOMETRIES`);
@@ -188,6 +192,12 @@ class LearnedController:
     def calibration_deg(self) -> list[float]:
         """Each camera's correction this episode, in degrees ([] unless it recalibrates)."""
         return [] if self.recalibration is None else self.recalibration.angles_deg
+
+    @property
+    def calibration_focal(self) -> list[float]:
+        """Each camera's fitted focal length over the config's ([] unless ``hand-eye-focal``)."""
+        fitted = isinstance(self.recalibration, HandEye) and self.recalibration.cameras is not None
+        return self.recalibration.focal_ratios if fitted else []
 
     @property
     def table_offset_m(self) -> float | None:
@@ -293,8 +303,8 @@ class LearnedController:
         pred = model(x, descriptor, cubes, present)
         if first.recalibration is not None:  # each lane's cameras as its episode has corrected them
             tcp = tcp_pose(joints)[:, :3, 3]
-            rotations = _corrections(lanes, observations, model, pred.tool.cpu(), tcp)
-            pred = model.recast(pred, rotations.to(pred.xy.device))
+            corrections = _corrections(lanes, observations, model, pred.tool.cpu(), tcp)
+            pred = model.recast(pred, corrections.to(pred.xy.device))
         if first.fusion is not None:  # each lane's fused cubes instead of this step's
             fused = [
                 lane.fusion(pred.xy[i].cpu(), pred.yaw_code[i].cpu(), pred.logit[i].cpu())
@@ -326,12 +336,14 @@ def _corrections(lanes: list[LearnedController], observations, model, tool, tcp)
     its calibration poses, which add to it when they are observed."""
     if lanes[0].calibration_poses is None:
         omega, inside = model.tool_rotations(tool, tcp)
-        return torch.stack([lane.recalibration(omega[i], inside[i]) for i, lane in enumerate(lanes)])
-    seen, true, inside = model.tool_rays(tool, tcp)
-    for i, (lane, obs) in enumerate(zip(lanes, observations, strict=True)):
-        if obs.calibrating:
-            lane.recalibration.add(seen[i], true[i], inside[i])
-    return torch.stack([lane.recalibration.rotations for lane in lanes])
+        for i, lane in enumerate(lanes):
+            lane.recalibration(omega[i], inside[i])
+    else:
+        seen, true, inside = model.tool_rays(tool, tcp)
+        for i, (lane, obs) in enumerate(zip(lanes, observations, strict=True)):
+            if obs.calibrating:
+                lane.recalibration.add(seen[i], true[i], inside[i])
+    return torch.stack([lane.recalibration.corrections for lane in lanes])
 
 
 class TeacherForced:
@@ -357,6 +369,10 @@ class TeacherForced:
     @property
     def calibration_deg(self) -> list[float]:
         return self.learned.calibration_deg
+
+    @property
+    def calibration_focal(self) -> list[float]:
+        return self.learned.calibration_focal
 
     @property
     def calibration_poses(self) -> np.ndarray | None:
@@ -410,6 +426,10 @@ class OpenLoopController:
     @property
     def calibration_deg(self) -> list[float]:
         return self.learned.calibration_deg
+
+    @property
+    def calibration_focal(self) -> list[float]:
+        return self.learned.calibration_focal
 
     @property
     def calibration_poses(self) -> np.ndarray | None:

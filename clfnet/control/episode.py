@@ -141,6 +141,7 @@ class Controller(Protocol):
     model_version: str | None  # models:/NAME/VERSION when loaded as a registered model
     runtime: str | None  # what runs its network: "eager" PyTorch, "onnxruntime" (None: no network)
     calibration_deg: list[float]  # each camera's correction so far (clfnet.control.recalibrate); [] if none
+    calibration_focal: list[float]  # each camera's fitted focal length over the config's; [] if none
     table_offset_m: float | None  # the table's height as measured so far (clfnet.control.table); None if not
     calibration_poses: np.ndarray | None  # (K, 6): where it asks to see the arm before each episode
 
@@ -195,8 +196,10 @@ class EpisodeResult:
     shadow_target_error_m: list[float] = field(default_factory=list)  # predicted target cube's position
     shadow_target_error_deg: list[float] = field(default_factory=list)  # ... and yaw (mod 90) error
     perturbation: dict = field(default_factory=dict)  # the world's (clfnet.control.perturb); {} at nominal
-    # At the reach's end: cameras' corrections (deg, control.recalibrate), the table's height (m, control.table)
+    # At the reach's end: cameras' corrections (deg, and focal ratios: control.recalibrate), the table's
+    # height (m, control.table)
     calibration_deg: list[float] = field(default_factory=list)
+    calibration_focal: list[float] = field(default_factory=list)
     table_offset_m: float | None = None
     # When recorded: per step theta, the true cubes, the predicted dV and cubes (to recompute the above).
     states: list[dict] = field(default_factory=list)
@@ -264,6 +267,7 @@ def episode(
     result, nearest = _judge(scene, scenario, stop, trace, config, dataset)
     result.perturbation = {} if disturbance is None else disturbance.record
     result.calibration_deg = list(controller.calibration_deg)
+    result.calibration_focal = list(controller.calibration_focal)
     result.table_offset_m = controller.table_offset_m
     if result.grasp_attempted:
         result.lift = grasp_and_lift(scene, nearest, config, record, trace.frames)

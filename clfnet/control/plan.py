@@ -14,8 +14,9 @@ from clfnet.data.config import DatasetConfig
 
 #: Where a learned controller's cameras are: as the scene config says, or corrected from the tool
 #: it sees while reaching, or once before each episode at fixed arm poses (relative to the same
-#: calibration in the simulated twin of the calibrated cameras: hand-eye-twin).
-CALIBRATIONS = ("config", "tool", "hand-eye", "hand-eye-twin")
+#: calibration in the simulated twin of the calibrated cameras: hand-eye-twin; each camera's focal
+#: length fitted too: hand-eye-focal).
+CALIBRATIONS = ("config", "tool", "hand-eye", "hand-eye-twin", "hand-eye-focal")
 
 
 def learned_controllers(
@@ -31,7 +32,8 @@ def learned_controllers(
     """Each checkpoint (a path, ``latest``, a training config or ``models:/...``) once per fusion,
     per calibration (``config``: the scene config's cameras; ``tool``: corrected over each
     episode from the tool the cameras see; ``hand-eye``: corrected before each episode from the
-    tool seen at fixed arm poses; ``hand-eye-twin``: the same relative to the twin's) and per geometry (``plane``: the table plane's rays, as
+    tool seen at fixed arm poses; ``hand-eye-twin``: the same relative to the twin's;
+    ``hand-eye-focal``: the rotation and the focal length) and per geometry (``plane``: the table plane's rays, as
     trained; ``triangulated``: the views' rays met, no plane; ``fitted``: the plane at the height
     the pair measures; ``per-cube``: each cube's own), its network run by ``runtime``."""
     from clfnet.models.geometry import GEOMETRIES

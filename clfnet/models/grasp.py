@@ -204,20 +204,20 @@ class GraspRegressor(Perceiving):
     def table_points(
         self,
         keypoints: torch.Tensor,
-        rotations: torch.Tensor | None = None,
+        corrections: torch.Tensor | None = None,
         heights: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Keypoints ``(B, V, n, 2)`` in [-1, 1] of the network input -> where their camera rays
         meet the plane of resting cube centroids: world ``(B, V, n, 2)`` x, y in normalised workspace
-        units. ``rotations (B, V, 3, 3)``: each view's rays turned by this first (a corrected
-        calibration, :meth:`recast`); ``heights (B,)``: the plane that far (m) above the config's,
+        units. ``corrections (B, V, 3, 3)``: each view's ray directions mapped by this first (a
+        corrected calibration, :meth:`recast`: a rotation, with a focal ratio a linear map); ``heights (B,)``: the plane that far (m) above the config's,
         or ``(B, n)``: each cube's own."""
-        return RAY_BOX * torch.tanh(self.plane_points(keypoints, rotations, heights) / RAY_BOX)
+        return RAY_BOX * torch.tanh(self.plane_points(keypoints, corrections, heights) / RAY_BOX)
 
     def plane_points(
         self,
         keypoints: torch.Tensor,
-        rotations: torch.Tensor | None = None,
+        corrections: torch.Tensor | None = None,
         heights: torch.Tensor | None = None,
         cameras: Cameras | None = None,
     ) -> torch.Tensor:
@@ -229,8 +229,8 @@ class GraspRegressor(Perceiving):
             c = self.camera_centres[None, :, None]  # (1, V, 1, 3)
         else:
             c = cameras.centres[:, :, None]  # (B, V, 1, 3)
-        if rotations is not None:
-            direction = torch.einsum("bvij,bvnj->bvni", rotations.double(), direction)
+        if corrections is not None:
+            direction = torch.einsum("bvij,bvnj->bvni", corrections.double(), direction)
         descent = direction[..., 2].clamp(max=-MIN_RAY_DESCENT)
         plane = g.cube_z if heights is None else g.cube_z + _per_cube(heights.double())[:, None]
         t = (plane - c[..., 2]) / descent
@@ -258,15 +258,15 @@ class GraspRegressor(Perceiving):
     def recast(
         self,
         pred: GraspPrediction,
-        rotations: torch.Tensor | None = None,
+        corrections: torch.Tensor | None = None,
         heights: torch.Tensor | None = None,
     ) -> GraspPrediction:
-        """``pred`` with its table positions cast again along each view's rays turned by
-        ``rotations (B, V, 3, 3)`` and/or onto the plane ``heights (B,)`` m above the config's (or
+        """``pred`` with its table positions cast again along each view's rays mapped by
+        ``corrections (B, V, 3, 3)`` and/or onto the plane ``heights (B,)`` m above the config's (or
         each cube onto its own, ``(B, n)``): the views' ray points are replaced, the MLP's
         correction kept."""
         placed = pred.refined if pred.refined is not None else pred.keypoints
-        shift = self.table_points(placed, rotations, heights).mean(1) - self.table_points(placed).mean(1)
+        shift = self.table_points(placed, corrections, heights).mean(1) - self.table_points(placed).mean(1)
         return pred._replace(xy=(pred.xy.double() + shift).to(pred.xy.dtype))
 
     def tool_rays(

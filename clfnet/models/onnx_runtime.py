@@ -89,8 +89,8 @@ class OnnxRuntimeNetwork(torch.nn.Module):
     def cube_poses(self, pred, **kwargs):
         return self.net.cube_poses(pred, **kwargs)
 
-    def recast(self, pred, rotations=None, heights=None):
-        return self.net.recast(pred, rotations, heights)
+    def recast(self, pred, corrections=None, heights=None):
+        return self.net.recast(pred, corrections, heights)
 
     def triangulate(self, keypoints):
         return self.net.triangulate(keypoints)
