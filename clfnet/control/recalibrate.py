@@ -30,8 +30,9 @@ length that differs from the config's (it scales every ray's slope from the opti
 cubes near the image's edges move most); ``--calibration hand-eye-focal`` fits each camera's focal
 ratio with its rotation (``HandEye(cameras=...)``: a search over the ratio, Kabsch at each), and
 the cubes' ray directions are then mapped by the rotation after the stretch the ratio makes.
-A shift of the rig is left to the rotation: at these distances (1.4-1.8 m) the poses see one as
-nearly a rotation.
+A shift of the rig is not fitted: seen from 1.4-1.8 m, poses 8-40 cm apart in height tell a
+shift of a centimetre from a rotation only by the spread of their depths, and the rotation takes
+up what they cannot tell.
 """
 
 from __future__ import annotations
