@@ -163,7 +163,7 @@ robustness: $(STAMP)
 robustness-tool: data-learn
 	$(PY) -m clfnet fit --config configs/learn-grasp-tool.yaml --set trainer.progress_bar=false
 	$(PY) -m clfnet robustness --controller learned --checkpoint configs/learn-grasp-tool.yaml \
-		--calibration config --calibration tool --calibration hand-eye \
+		--calibration config --calibration tool --calibration hand-eye --calibration hand-eye-focal \
 		--factor camera_pose --factor camera_one --factor focal \
 		--episodes $(ROBUSTNESS_EPISODES) --workers $(WORKERS) --lockstep 8 --runtime onnxruntime \
 		--out runs/robustness-tool --quiet
