@@ -145,8 +145,10 @@ class LearnedController:
             other.recalibration = Recalibration(len(self.views))
             other.name = f"{self.name}-recalibrated"
         else:  # the poses are drawn in the scene it was trained for: its calibrated cameras see them
-            rotations = torch.tensor(self.module.model.geometry.camera_rotations[: len(self.views)])
-            cameras = rotations.reshape(-1, 3, 3).double() if calibration == "hand-eye-focal" else None
+            cameras = None
+            if calibration == "hand-eye-focal":  # the calibrated cameras' world-from-camera rotations
+                rotations = self.module.model.geometry.camera_rotations[: len(self.views)]
+                cameras = torch.tensor(rotations, dtype=torch.float64).reshape(-1, 3, 3)
             other.recalibration = HandEye(len(self.views), cameras=cameras)
             other.calibration_poses = calibration_poses(self.dataset or DatasetConfig(samples=1))
             other.name = f"{self.name}-{calibration}"
@@ -343,7 +345,15 @@ def _corrections(lanes: list[LearnedController], observations, model, tool, tcp)
         for i, (lane, obs) in enumerate(zip(lanes, observations, strict=True)):
             if obs.calibrating:
                 lane.recalibration.add(seen[i], true[i], inside[i])
-    return torch.stack([lane.recalibration.corrections for lane in lanes])
+    # The answer to a calibration look moves nothing, so a hand-eye calibration is solved once, at
+    # the reach's first step, not after every pose (hand-eye-focal's search takes about 70 ms).
+    identity = torch.eye(3, dtype=torch.float64).expand(len(lanes[0].views), 3, 3)
+    return torch.stack(
+        [
+            identity if obs.calibrating else lane.recalibration.corrections
+            for lane, obs in zip(lanes, observations, strict=True)
+        ]
+    )
 
 
 class TeacherForced:
