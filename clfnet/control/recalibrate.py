@@ -212,11 +212,20 @@ def _focal_ratios(seen: torch.Tensor, true: torch.Tensor, cameras: torch.Tensor)
     best = costs.argmin(1)
     step = grid[1] - grid[0]
     a, b = (grid[best] - step).clamp(min=low), (grid[best] + step).clamp(max=high)
-    golden = (math.sqrt(5) - 1) / 2
+    golden = (math.sqrt(5) - 1) / 2  # each step keeps one of its two probes: one cost a step
+    c, d = b - golden * (b - a), a + golden * (b - a)
+    fc, fd = cost(c), cost(d)
     for _ in range(60):
-        c, d = b - golden * (b - a), a + golden * (b - a)
-        left = cost(c) < cost(d)
+        left = fc < fd  # the minimum is in [a, d]: d becomes c's, a new c; else in [c, b]
         a, b = torch.where(left, a, c), torch.where(left, d, b)
+        probe = torch.where(left, b - golden * (b - a), a + golden * (b - a))
+        f = cost(probe)
+        c, d, fc, fd = (
+            torch.where(left, probe, d),
+            torch.where(left, c, probe),
+            torch.where(left, f, fd),
+            torch.where(left, fc, f),
+        )
     return ((a + b) / 2).exp()
 
 
