@@ -30,6 +30,7 @@ CHECKPOINT_KEYS_ADDED = (
     ("tool_keypoint", False, "before the tool keypoint, 2026-12-17"),
     ("seen_cameras", False, "before seen-camera targets, 2026-12-22"),
     ("tool_jitter", 1.5, "before the tool glimpse's own jitter, 2026-12-22"),
+    ("schedule", "plateau", "before the cosine schedule, 2026-12-23"),
 )
 #: Hyperparameters checkpoints stored that the module no longer takes: (key, why).
 CHECKPOINT_KEYS_REMOVED = (
@@ -79,6 +80,7 @@ RUN_NAME_KEYS_ADDED = (
     ("model", "tool_keypoint", False),
     ("model", "seen_cameras", False),
     ("model", "tool_jitter", 1.5),
+    ("optim", "schedule", "plateau"),
 )
 
 

@@ -241,6 +241,20 @@ def run_fit(cfg, tmp_path, env=None, timeout=120):
     return result, time.time() - start
 
 
+def test_the_cosine_schedule_falls_from_lr_to_zero_over_the_fits_steps(tiny_store, tmp_path, monkeypatch):
+    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
+    overrides = tiny_train_config(tiny_store, tmp_path, optim={"lr": 1e-3, "schedule": "cosine"})
+    cfg = load_config(overrides=overrides)
+    plateau = load_config(overrides=tiny_train_config(tiny_store, tmp_path, optim={"lr": 1e-3}))
+    assert cfg.run_name() != plateau.run_name()  # another schedule is another run
+    result = fit(cfg)
+    # 7 training samples in batches of 4: 2 steps an epoch, 4 in the fit; each epoch's first lr
+    lrs = [m.value for m in mlflow_client(tmp_path).get_metric_history(result.run_id, "lr-Adam")]
+    assert lrs == pytest.approx([1e-3, 0.5e-3], rel=1e-6)
+    state = torch.load(result.last_checkpoint, weights_only=False)["lr_schedulers"][0]
+    assert state["T_max"] == 4 and state["_last_lr"] == pytest.approx([0.0], abs=1e-12)
+
+
 def test_bad_training_inputs_fail_clearly(tiny_store, tmp_path):
     root = tmp_path / "runs"
     env = {"MLFLOW_TRACKING_URI": ""}
@@ -249,6 +263,7 @@ def test_bad_training_inputs_fail_clearly(tiny_store, tmp_path):
         (tiny_train_config(tiny_store, root, data={"val_fraction": 0.0}), "validation split is empty"),
         (tiny_train_config(tiny_store, root, data={"mode": "both"}), "mode must be"),
         (tiny_train_config(tiny_store, root, trainer={"max_epoch": 1}), "unknown key"),
+        (tiny_train_config(tiny_store, root, optim={"schedule": "linear"}), "optim.schedule must be one of"),
     ]
     for cfg, message in cases:
         result, _ = run_fit(cfg, tmp_path, env)

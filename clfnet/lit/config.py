@@ -34,6 +34,9 @@ class LossConfig:
 @dataclass
 class OptimConfig:
     lr: float = 5e-4
+    # plateau: ReduceLROnPlateau on val/loss (plateau_factor after plateau_patience epochs without
+    # a better one); cosine: from lr down to 0 over the fit's max_epochs, every step.
+    schedule: str = "plateau"
     plateau_factor: float = 0.5
     plateau_patience: int = 5
 

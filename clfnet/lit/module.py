@@ -51,7 +51,13 @@ class NonFiniteLoss(RuntimeError):
     pass
 
 
-def _check_pose_weight(pose_weight, trains_a_yaw: bool, yaw_clf_gradient: bool) -> None:
+#: The learning-rate schedules (``optim.schedule``).
+SCHEDULES = ("plateau", "cosine")
+
+
+def _check_training(pose_weight, trains_a_yaw: bool, yaw_clf_gradient: bool, schedule: str) -> None:
+    if schedule not in SCHEDULES:
+        raise ValueError(f"optim.schedule must be one of {', '.join(SCHEDULES)}, got {schedule!r}")
     if not (isinstance(pose_weight, int | float) and pose_weight >= 0):
         raise ValueError(f"loss.pose_weight must be >= 0, got {pose_weight!r}")
     if trains_a_yaw and pose_weight == 0 and not yaw_clf_gradient:
@@ -104,6 +110,7 @@ class ClfLitModule(pl.LightningModule):
         pose_weight: float,
         yaw_clf_gradient: bool,
         lr: float,
+        schedule: str,
         plateau_factor: float,
         plateau_patience: int,
         plateau_monitor: str,
@@ -117,7 +124,7 @@ class ClfLitModule(pl.LightningModule):
         rebuilt as it was trained. ``dataset`` None: a checkpoint older than the key, whose scene
         is the default one."""
         super().__init__()
-        _check_pose_weight(pose_weight, head == "grasp" and perception == "images", yaw_clf_gradient)
+        _check_training(pose_weight, head == "grasp" and perception == "images", yaw_clf_gradient, schedule)
         self.save_hyperparameters()
         from clfnet.data.config import DatasetConfig
 
@@ -279,6 +286,10 @@ class ClfLitModule(pl.LightningModule):
     def configure_optimizers(self):
         h = self.hparams
         optimizer = torch.optim.Adam(self.parameters(), lr=h.lr)
+        if h.schedule == "cosine":  # to 0 at the fit's last step (max_epochs x batches per epoch)
+            steps = max(int(self.trainer.estimated_stepping_batches), 1)
+            cosine = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=steps)
+            return {"optimizer": optimizer, "lr_scheduler": {"scheduler": cosine, "interval": "step"}}
         scheduler = torch.optim.lr_scheduler.ReduceLROnPlateau(
             optimizer, mode="min", factor=h.plateau_factor, patience=h.plateau_patience
         )
