@@ -4,7 +4,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: setup test test-fast lint demo data data-cpu data-learn train train-cpu evaluate overfit ui bench-labels bench-data bench-train bench-control bench-inference bench-render bench-loop robustness robustness-tool sweep sweep-ui server compare learn-cpu learn-thesis
+.PHONY: setup test test-fast lint demo data data-cpu data-learn train train-cpu evaluate overfit ui bench-labels bench-data bench-train bench-control bench-inference bench-render bench-loop robustness robustness-tool sweep sweep-recipe sweep-ui server compare learn-cpu learn-thesis
 
 # The default dataset: the thesis's size (140,000 training + 10,000 validation samples).
 SAMPLES ?= 150000
@@ -130,6 +130,11 @@ CLOSED_LOOP   ?=
 sweep: data-cpu
 	$(PY) -m clfnet sweep --config sweeps/default.yaml --workers $(SWEEP_WORKERS) \
 		$(if $(CLOSED_LOOP),--closed-loop $(CLOSED_LOOP))
+
+# The search whose top rung is make learn-cpu's recipe at its own budget, trial 0 the recipe
+# (sweeps/recipe.yaml: successive halving on the closed-loop reach; about 10 h on 2 cores).
+sweep-recipe: data-learn
+	$(PY) -m clfnet sweep --config sweeps/recipe.yaml --workers $(SWEEP_WORKERS)
 
 # Stereo against mono for the grasp head on data/learn.zarr (made first if missing): the same data,
 # budget and seeds, the same 100 held-out scenes, compared scene by scene (about 2.5 h on 2 cores; it

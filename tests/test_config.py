@@ -115,6 +115,12 @@ def test_the_configs_a_user_trains_by_name_build_the_grasp_head_and_the_thesis_c
     sweep = load_sweep(ROOT / "sweeps/default.yaml")
     assert load_config(ROOT / sweep.base_config).model.head == "grasp"  # the sweep tunes the head that servos
     assert set(sweep.space) >= {"loss.alpha", "loss.beta", "loss.gamma", "loss.dtheta", "optim.lr"}
+    # make sweep-recipe's top rung is make learn-cpu's recipe at its own budget, trial 0 its values
+    recipe = load_sweep(ROOT / "sweeps/recipe.yaml")
+    base = load_config(ROOT / recipe.base_config)
+    assert recipe.base_config == "configs/learn-grasp.yaml" and recipe.baseline and recipe.rungs
+    assert (recipe.budget().max_epochs, recipe.budget().limit_train) == (base.trainer.max_epochs, None)
+    assert base.data.limit_train is None and recipe.space == sweep.space
 
 
 BAD_INPUTS = [
