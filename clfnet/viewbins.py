@@ -55,24 +55,28 @@ def label_bins(left, right, distance, edges=None) -> dict[str, np.ndarray]:
 
 
 @torch.no_grad()
-def validation_errors(config, checkpoint: str, batches: int | None = None):
-    """Every present cube of the validation split of ``config`` (a ``TrainConfig``) as one row: its
-    sample, cube, position error (m) of the grasp head at ``checkpoint``, seen fraction per view and
-    distance from the rig. A ``pandas.DataFrame``; ``batches`` limits the batches read."""
+def validation_tables(config, checkpoint: str, batches: int | None = None) -> dict:
+    """One pass of the grasp head at ``checkpoint`` over the validation split of ``config`` (a
+    ``TrainConfig``): ``"cubes"``, every present cube as one row (its sample, cube, position error
+    (m), seen fraction per view, distance from the rig, and the error split along and across the
+    line of sight per geometry); and, for a head with ``model.tool_keypoint``, ``"tool"``: every
+    view whose camera sees the tool inside the image as one row (the raw and refined tool points'
+    pixel error, and the rotation vector (deg, world) that the loop's correction takes from it:
+    ``GraspRegressor.tool_rotations``; at the config's calibration the right one is zero).
+    ``pandas.DataFrame`` s; ``batches`` limits the batches read."""
     import pandas as pd
 
     from clfnet.data.datamodule import ClfDataModule
     from clfnet.lit.checkpoints import load_module
-    from clfnet.models.grasp_loss import cube_position_errors
 
     module = load_module(checkpoint).eval()
     if module.hparams.head != "grasp":
         raise ValueError(f"{checkpoint}: the {module.hparams.head} head places no cubes to bin")
-    data = config.data
-    datamodule = ClfDataModule(data)
+    tool = bool(module.hparams.get("tool_keypoint"))
+    datamodule = ClfDataModule(config.data)
     datamodule.setup()
     centre = torch.as_tensor(rig_centre(datamodule.dataset_config), dtype=torch.float64)
-    rows = []
+    rows: dict[str, list] = {"cubes": [], "tool": []}
     for k, batch in enumerate(datamodule.val_dataloader()):
         if batches is not None and k >= batches:
             break
@@ -80,83 +84,87 @@ def validation_errors(config, checkpoint: str, batches: int | None = None):
         _, pred = module(
             batch["images"], batch["joints"], batch["cubes"], batch["present"], mask=batch["present"]
         )
-        error = cube_position_errors(pred, batch["cubes"], module.geometry).numpy()  # (B, 3)
-        vis = batch["visibility"].reshape(-1, 3, 2).numpy()
-        true = batch["cubes"][..., :3].double()
-        distance = (true - centre).norm(dim=-1).numpy()
-        present = batch["present"].numpy()
-        split = {"plane": along_and_across(module.model.cube_poses(pred)[..., :3] - true, true - centre)}
-        height = None
-        if pred.keypoints is not None and pred.keypoints.shape[1] == 2:  # stereo keypoints: triangulate them
-            placed = pred.refined if pred.refined is not None else pred.keypoints
-            triangulated = module.model.triangulate(placed)
-            split["triangulated"] = along_and_across(triangulated - true, true - centre)
-            height = (triangulated[..., 2] - true[..., 2]).numpy()
-        for b, c in zip(*np.nonzero(present), strict=True):
-            row = {
-                "sample": int(batch["index"][b]),
-                "cube": int(c),
-                "error_m": float(error[b, c]),
-                "seen_left": float(vis[b, c, 0]),
-                "seen_right": float(vis[b, c, 1]),
-                "distance_m": float(distance[b, c]),
-            }
-            for name, (along, across) in split.items():
-                row[f"{name}_along_m"], row[f"{name}_across_m"] = float(along[b, c]), float(across[b, c])
-            if height is not None:
-                row["triangulated_height_m"] = float(height[b, c])
-            rows.append(row)
-    return pd.DataFrame(rows)
+        rows["cubes"] += _cube_rows(module, batch, pred, centre)
+        if tool:
+            rows["tool"] += _tool_rows(module, batch, pred)
+    return {name: pd.DataFrame(r) for name, r in rows.items() if name == "cubes" or tool}
 
 
-@torch.no_grad()
+def validation_errors(config, checkpoint: str, batches: int | None = None):
+    """:func:`validation_tables`' present cubes alone."""
+    return validation_tables(config, checkpoint, batches)["cubes"]
+
+
 def tool_errors(config, checkpoint: str):
-    """Every view of the validation split of ``config`` (a ``TrainConfig``) whose camera sees the
-    tool inside the image, as one row, for a grasp head with ``model.tool_keypoint`` at
-    ``checkpoint``: the raw and refined tool points' pixel error, and the rotation vector (deg,
-    world) that the loop's correction takes from it (``GraspRegressor.tool_rotations``: at the
-    config's calibration the right one is zero). Against the cameras the sample was rendered
-    with where the store has rig draws and the head ``seen_cameras``. A ``pandas.DataFrame``."""
-    import pandas as pd
-
-    from clfnet.data.datamodule import ClfDataModule
-    from clfnet.kinematics import tcp_pose
+    """:func:`validation_tables`' views of the tool, for a head with ``model.tool_keypoint``."""
     from clfnet.lit.checkpoints import load_module
+
+    if not load_module(checkpoint).hparams.get("tool_keypoint"):
+        raise ValueError(f"{checkpoint}: the head has no tool keypoint")
+    return validation_tables(config, checkpoint)["tool"]
+
+
+def _cube_rows(module, batch, pred, centre) -> list[dict]:
+    from clfnet.models.grasp_loss import cube_position_errors
+
+    error = cube_position_errors(pred, batch["cubes"], module.geometry).numpy()  # (B, 3)
+    vis = batch["visibility"].reshape(-1, 3, 2).numpy()
+    true = batch["cubes"][..., :3].double()
+    distance = (true - centre).norm(dim=-1).numpy()
+    split = {"plane": along_and_across(module.model.cube_poses(pred)[..., :3] - true, true - centre)}
+    height = None
+    if pred.keypoints is not None and pred.keypoints.shape[1] == 2:  # stereo keypoints: triangulate them
+        placed = pred.refined if pred.refined is not None else pred.keypoints
+        triangulated = module.model.triangulate(placed)
+        split["triangulated"] = along_and_across(triangulated - true, true - centre)
+        height = (triangulated[..., 2] - true[..., 2]).numpy()
+    rows = []
+    for b, c in zip(*np.nonzero(batch["present"].numpy()), strict=True):
+        row = {
+            "sample": int(batch["index"][b]),
+            "cube": int(c),
+            "error_m": float(error[b, c]),
+            "seen_left": float(vis[b, c, 0]),
+            "seen_right": float(vis[b, c, 1]),
+            "distance_m": float(distance[b, c]),
+        }
+        for name, (along, across) in split.items():
+            row[f"{name}_along_m"], row[f"{name}_across_m"] = float(along[b, c]), float(across[b, c])
+        if height is not None:
+            row["triangulated_height_m"] = float(height[b, c])
+        rows.append(row)
+    return rows
+
+
+def _tool_rows(module, batch, pred) -> list[dict]:
+    """Against the cameras the sample was rendered with where the store has rig draws and the
+    head ``seen_cameras``."""
+    from clfnet.kinematics import tcp_pose
     from clfnet.models.grasp import TOOL_INSIDE
 
-    module = load_module(checkpoint).eval()
-    if not module.hparams.get("tool_keypoint"):
-        raise ValueError(f"{checkpoint}: the head has no tool keypoint")
     model = module.model
-    datamodule = ClfDataModule(config.data)
-    datamodule.setup()
+    tcp = tcp_pose(batch["joints"].double())[:, :3, 3]
+    seen = "rig" in batch and module.hparams.seen_cameras
+    true = model.image_points(tcp[:, None], model.seen_cameras(batch["rig"]) if seen else None)[:, :, 0]
+    pixels = batch["images"].shape[-1] / 2
+    raw = ((pred.tool_keypoints.double() - true) * pixels).norm(dim=-1)
+    refined = ((pred.tool.double() - true) * pixels).norm(dim=-1)
+    omega = torch.rad2deg(model.tool_rotations(pred.tool, tcp)[0])
     rows = []
-    for batch in datamodule.val_dataloader():
-        batch = datamodule.on_after_batch_transfer(batch, 0)
-        _, pred = module(
-            batch["images"], batch["joints"], batch["cubes"], batch["present"], mask=batch["present"]
+    for b, v in zip(*np.nonzero((true.abs() < TOOL_INSIDE).all(-1).numpy()), strict=True):
+        x, y, z = omega[b, v].tolist()
+        rows.append(
+            {
+                "sample": int(batch["index"][b]),
+                "view": int(v),
+                "raw_px": float(raw[b, v]),
+                "refined_px": float(refined[b, v]),
+                "rotation_x_deg": x,
+                "rotation_y_deg": y,
+                "rotation_z_deg": z,
+            }
         )
-        tcp = tcp_pose(batch["joints"].double())[:, :3, 3]
-        seen = "rig" in batch and module.hparams.seen_cameras
-        true = model.image_points(tcp[:, None], model.seen_cameras(batch["rig"]) if seen else None)[:, :, 0]
-        pixels = batch["images"].shape[-1] / 2
-        raw = ((pred.tool_keypoints.double() - true) * pixels).norm(dim=-1)
-        refined = ((pred.tool.double() - true) * pixels).norm(dim=-1)
-        omega = torch.rad2deg(model.tool_rotations(pred.tool, tcp)[0])
-        for b, v in zip(*np.nonzero((true.abs() < TOOL_INSIDE).all(-1).numpy()), strict=True):
-            x, y, z = omega[b, v].tolist()
-            rows.append(
-                {
-                    "sample": int(batch["index"][b]),
-                    "view": int(v),
-                    "raw_px": float(raw[b, v]),
-                    "refined_px": float(refined[b, v]),
-                    "rotation_x_deg": x,
-                    "rotation_y_deg": y,
-                    "rotation_z_deg": z,
-                }
-            )
-    return pd.DataFrame(rows)
+    return rows
 
 
 def along_and_across(error: torch.Tensor, sight: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:

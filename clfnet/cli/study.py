@@ -136,8 +136,8 @@ def depth_arguments(p: argparse.ArgumentParser) -> None:
 def cmd_depth(args) -> int:
     import numpy as np
 
-    from clfnet.lit.checkpoints import LAST, load_module, resolve_checkpoint, run_checkpoint_dir
-    from clfnet.viewbins import depth_table, table_heights, tool_errors, validation_errors
+    from clfnet.lit.checkpoints import LAST, resolve_checkpoint, run_checkpoint_dir
+    from clfnet.viewbins import depth_table, table_heights, validation_tables
 
     if args.config is None:
         raise ValueError("--config: the training config whose validation split (and run) to read")
@@ -145,7 +145,8 @@ def cmd_depth(args) -> int:
     checkpoint = resolve_checkpoint(args.checkpoint) if args.checkpoint else run_checkpoint_dir(config) / LAST
     if not Path(checkpoint).is_file():
         raise ValueError(f"{checkpoint}: no checkpoint; train it first (clfnet fit --config {args.config})")
-    errors = validation_errors(config, str(checkpoint))
+    tables = validation_tables(config, str(checkpoint))  # one pass over the split
+    errors = tables["cubes"]
     if args.out:
         errors.to_csv(args.out, index=False)
     rows = depth_table(errors)
@@ -170,8 +171,8 @@ def cmd_depth(args) -> int:
             f"{np.quantile(np.abs(h), 0.95):.1f} (--geometry fitted keeps the config's table within "
             f"{1000 * TABLE_TOLERANCE_M:.0f})"
         )
-    if load_module(checkpoint).hparams.get("tool_keypoint"):
-        tool = tool_errors(config, str(checkpoint))
+    if "tool" in tables:
+        tool = tables["tool"]
         angle = np.linalg.norm(tool[[f"rotation_{a}_deg" for a in "xyz"]].to_numpy(), axis=1)
         common = [
             np.linalg.norm(part[[f"rotation_{a}_deg" for a in "xyz"]].mean().to_numpy())
