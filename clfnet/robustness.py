@@ -18,6 +18,7 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
+from clfnet.control.failures import ESTIMATE_MISSES, FAILURE_CLASSES
 from clfnet.control.perturb import FACTORS, NOMINAL, Perturbation
 
 #: Columns of ``rows.csv``, in order.
@@ -128,6 +129,7 @@ def table(cells: list[Cell]) -> list[dict]:
             "grasp": c.summary["grasp_rate"],
             "grasp_ci95": c.summary["grasp_ci95"],
             "failures": c.summary["failure_classes"],
+            "estimate_misses": c.summary["estimate_misses"],
         }
         for key, name in (("reached", "reach"), ("grasped", "grasp")):
             row[f"{name}_drop"] = _paired(c.rows, base.rows, key)
@@ -201,7 +203,7 @@ def markdown(
             "",
             f"## {controller}",
             "",
-            "| factor | severity | reach | change | p | grasp | change | p | unreached: approach / wrong cube / estimate / stopped short |",
+            "| factor | severity | reach | change | p | grasp | change | p | unreached: approach / wrong cube / estimate (position, angle, both) / stopped short |",
             "|---|---|---|---|---|---|---|---|---|",
         ]
         for r in (r for r in found if r["controller"] == controller):
@@ -217,10 +219,9 @@ def markdown(
                         f"{_points(drop['difference'])} ({_points(drop['low'])} to {_points(drop['high'])})"
                     )
                     cells.append(f"{drop['p']:.2g}")
-            f = r["failures"]
-            cells.append(
-                " / ".join(str(f.get(k, 0)) for k in ("approach", "wrong_cube", "estimate", "stopped_short"))
-            )
+            f, e = r["failures"], r["estimate_misses"]
+            f = {**f, "estimate": f"{f['estimate']} ({', '.join(str(e[k]) for k in ESTIMATE_MISSES)})"}
+            cells.append(" / ".join(str(f[k]) for k in FAILURE_CLASSES))
             lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines + _between_markdown(pairs or [])) + "\n"
 

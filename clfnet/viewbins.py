@@ -58,8 +58,8 @@ def label_bins(left, right, distance, edges=None) -> dict[str, np.ndarray]:
 def validation_tables(config, checkpoint: str, batches: int | None = None) -> dict:
     """One pass of the grasp head at ``checkpoint`` over the validation split of ``config`` (a
     ``TrainConfig``): ``"cubes"``, every present cube as one row (its sample, cube, position error
-    (m), seen fraction per view, distance from the rig, and the error split along and across the
-    line of sight per geometry); and, for a head with ``model.tool_keypoint``, ``"tool"``: every
+    (m), true yaw and yaw error (deg, modulo 90), seen fraction per view, distance from the rig,
+    and the error split along and across the line of sight per geometry); and, for a head with ``model.tool_keypoint``, ``"tool"``: every
     view whose camera sees the tool inside the image as one row (the raw and refined tool points'
     pixel error, and the rotation vector (deg, world) that the loop's correction takes from it:
     ``GraspRegressor.tool_rotations``; at the config's calibration the right one is zero).
@@ -106,8 +106,12 @@ def tool_errors(config, checkpoint: str):
 
 def _cube_rows(module, batch, pred, centre) -> list[dict]:
     from clfnet.models.grasp_loss import cube_position_errors
+    from clfnet.models.yaw import yaw_code, yaw_error_deg, yaw_from_code, yaw_of
 
     error = cube_position_errors(pred, batch["cubes"], module.geometry).numpy()  # (B, 3)
+    yaw = yaw_from_code(yaw_code(yaw_of(batch["cubes"][..., 3:].double())))  # the true, in (-45, 45]
+    yaw_error = yaw_error_deg(yaw_from_code(pred.yaw_code.double()), yaw).numpy()
+    yaw = torch.rad2deg(yaw).numpy()
     vis = batch["visibility"].reshape(-1, 3, 2).numpy()
     true = batch["cubes"][..., :3].double()
     distance = (true - centre).norm(dim=-1).numpy()
@@ -124,6 +128,8 @@ def _cube_rows(module, batch, pred, centre) -> list[dict]:
             "sample": int(batch["index"][b]),
             "cube": int(c),
             "error_m": float(error[b, c]),
+            "yaw_deg": float(yaw[b, c]),
+            "yaw_error_deg": float(yaw_error[b, c]),
             "seen_left": float(vis[b, c, 0]),
             "seen_right": float(vis[b, c, 1]),
             "distance_m": float(distance[b, c]),

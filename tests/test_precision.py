@@ -162,17 +162,22 @@ def test_a_bad_fusion_gate_on_the_command_line_is_one_line_and_writes_nothing(ti
 
 class EstimatingOracle(OracleController):
     """Follows the exact cLf of the cubes it 'estimates': the true ones moved by ``offset`` (m),
-    with the presence ``present`` (default the true one); ``gain`` scales the gradient it returns
-    (0: the arm stands still). Carries the estimate as a learned model's ``prediction``."""
+    and turned by ``turn_deg`` about the vertical, with the presence ``present`` (default the true
+    one); ``gain`` scales the gradient it returns (0: the arm stands still). Carries the estimate as
+    a learned model's ``prediction``."""
 
-    def __init__(self, offset=(0.0, 0.0, 0.0), present=None, gain=1.0):
+    def __init__(self, offset=(0.0, 0.0, 0.0), present=None, gain=1.0, turn_deg=0.0):
         super().__init__(**DATASET.clf_scales)
         self.offset, self.present, self.gain = np.asarray(offset), present, gain
+        self.turn = math.radians(turn_deg)
         self.prediction = None
 
     def __call__(self, obs):
         cubes = obs.cubes.copy()
         cubes[:, :3] += self.offset
+        s, c = math.sin(self.turn / 2), math.cos(self.turn / 2)  # (0, 0, s, c) times each xyzw
+        x, y, z, w = cubes[:, 3:].T.copy()
+        cubes[:, 3:] = np.stack([c * x - s * y, c * y + s * x, c * z + s * w, c * w - s * z], -1)
         present = obs.present if self.present is None else np.asarray(self.present)
         if self.present is not None:
             cubes[~obs.present] = obs.cubes[obs.present][0] + [0.12, 0.0, 0, 0, 0, 0, 0]  # a phantom
@@ -185,15 +190,16 @@ def test_why_an_episode_failed_equals_what_its_logged_states_say():
     config = EpisodeConfig(time_limit=3.0)
     knocked = above_cube()
     knocked.cubes[0, 3:] = [math.sin(math.pi / 8), 0, 0, math.cos(math.pi / 8)]  # tilted 45 degrees
-    cases = {
-        "reached": (above_cube(), EstimatingOracle()),
-        "estimate": (above_cube(), EstimatingOracle(offset=(0.0, 0.03, 0.0))),  # settles 3 cm off
-        "stopped_short": (above_cube(), EstimatingOracle(gain=0.0)),  # a right estimate, no motion
-        "wrong_cube": (above_cube(), EstimatingOracle(present=[False, True, False])),
-        "approach": (knocked, EstimatingOracle()),
-    }
+    cases = [
+        ("reached", above_cube(), EstimatingOracle()),
+        ("estimate", above_cube(), EstimatingOracle(offset=(0.0, 0.03, 0.0))),  # settles 3 cm off
+        ("stopped_short", above_cube(), EstimatingOracle(gain=0.0)),  # a right estimate, no motion
+        ("wrong_cube", above_cube(), EstimatingOracle(present=[False, True, False])),
+        ("approach", knocked, EstimatingOracle()),
+        ("estimate", above_cube(), EstimatingOracle(turn_deg=20.0)),  # on the cube, turned 20 degrees
+    ]
     rows = []
-    for expected, (scenario, controller) in cases.items():
+    for expected, scenario, controller in cases:
         with Scene(DATASET.sim) as scene:
             r = run_episode(scene, scenario, controller, config, DATASET, record=True)
         rows.append(r.summary())
@@ -211,17 +217,23 @@ def test_why_an_episode_failed_equals_what_its_logged_states_say():
             else math.inf
         )
         assert r.shadow_target_error_m[-1] == pytest.approx(error, abs=1e-12)
-        assert (error > config.reach_position) == (expected in ("estimate", "wrong_cube"))
+        off = expected == "wrong_cube" or (expected == "estimate" and not controller.turn)
+        assert (error > config.reach_position) == off
     summary = summarise(rows, config)
-    assert summary["failure_classes"] == {"approach": 1, "wrong_cube": 1, "estimate": 1, "stopped_short": 1}
+    assert summary["failure_classes"] == {"approach": 1, "wrong_cube": 1, "estimate": 2, "stopped_short": 1}
     assert [u["failure"] for u in summary["unreached"]] == [
         "estimate",
         "stopped_short",
         "wrong_cube",
         "approach",
+        "estimate",
     ]
-    estimate = summary["unreached"][0]
+    estimate, turned = summary["unreached"][0], summary["unreached"][-1]
     assert estimate["final_estimate_error_m"] == pytest.approx(0.03, abs=1e-3)
+    # the turned estimate is on the cube and 20 degrees off it: the reach test's angle alone
+    assert turned["final_estimate_error_m"] < 1e-6
+    assert turned["final_estimate_error_deg"] == pytest.approx(20.0, abs=1e-6)
+    assert summary["estimate_misses"] == {"position": 1, "angle": 1, "both": 0}
 
 
 def test_the_oracles_failures_are_classed_without_an_estimate():
@@ -314,6 +326,7 @@ def test_the_refined_grasp_head_is_evaluated_with_and_without_fusion_on_the_same
         )
     assert "paired, reached: learned-grasp-stereo only" in result.stdout
     assert "why not reached: approach / wrong cube / estimate / stopped short" in result.stdout
+    assert "estimate misses, the bound broken: position / angle / both" in result.stdout
 
 
 def test_a_precision_lightning_does_not_name_is_refused_before_anything_is_written(tiny_store, tmp_path):

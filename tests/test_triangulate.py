@@ -88,6 +88,14 @@ def test_clfnet_depth_splits_the_validation_errors_along_and_across_the_line_of_
     np.testing.assert_allclose(split, errors.error_m, atol=1e-4)
     assert np.isfinite(errors.triangulated_along_m).all()
     assert "the table's height from one image's triangulated cubes" in result.stdout
+    # each cube's yaw is the store's, modulo the cube's 90 degrees; its error modulo them too
+    from clfnet.data.store import open_store
+    from clfnet.models.yaw import yaw_of
+
+    quaternions = torch.as_tensor(open_store(tiny_store)["cubes"][:][errors["sample"], errors["cube"], 3:])
+    stored = np.rad2deg(yaw_of(quaternions).numpy())
+    np.testing.assert_allclose((stored - errors.yaw_deg + 45) % 90 - 45, 0, atol=1e-4)
+    assert (errors.yaw_deg.abs() <= 45).all() and errors.yaw_error_deg.between(0, 45).all()
     # The triangulated height error is the z part of the triangulated error, along or across.
     assert (
         errors.triangulated_height_m.abs()

@@ -18,6 +18,8 @@ FORBIDDEN = ("table", "floor", "wall", "pedestal", "block", "self")
 FAILED = ("collision", "joint_limit", "cube_knocked")
 #: Why a reach failed, in the order they are tested (``failure_class``).
 FAILURE_CLASSES = ("approach", "wrong_cube", "estimate", "stopped_short")
+#: Which of the reach test's two bounds an ``estimate`` miss's last estimate broke (``estimate_miss``).
+ESTIMATE_MISSES = ("position", "angle", "both")
 
 
 def failed(outcome: str) -> bool:
@@ -52,6 +54,15 @@ def failure_class(
     if final_error_m > config.reach_position or final_error_deg > config.reach_angle_deg:
         return "estimate"
     return "stopped_short"
+
+
+def estimate_miss(final_error_m: float, final_error_deg: float, config) -> str:
+    """Which bound of the reach test an ``estimate`` miss's last estimate of its target cube broke
+    (the errors as :func:`failure_class` takes them): ``reach_position`` alone (``position``),
+    ``reach_angle_deg`` alone (``angle``: the cube's yaw, the position within the test), or both."""
+    far = final_error_m > config.reach_position
+    turned = final_error_deg > config.reach_angle_deg
+    return "both" if far and turned else "position" if far else "angle"
 
 
 def _tilt_deg(quaternion) -> float:

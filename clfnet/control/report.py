@@ -30,6 +30,11 @@ EVALUATE_ROWS = (
         "failure_classes",
         "{0[approach]} / {0[wrong_cube]} / {0[estimate]} / {0[stopped_short]}",
     ),
+    (
+        "estimate misses, the bound broken: position / angle / both",
+        "estimate_misses",
+        "{0[position]} / {0[angle]} / {0[both]}",
+    ),
     ("grasps attempted", "grasp_attempts", "{}"),
     ("shadow: cos(predicted dV, true dV), mean", "shadow_cosine_mean", "{:.3f}"),
     ("shadow: steps the prediction descends", "shadow_descent_fraction", "{:.1%}"),

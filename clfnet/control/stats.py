@@ -10,7 +10,7 @@ import math
 import numpy as np
 
 from clfnet.control.episode import EpisodeConfig
-from clfnet.control.failures import FAILURE_CLASSES, failure_class
+from clfnet.control.failures import ESTIMATE_MISSES, FAILURE_CLASSES, estimate_miss, failure_class
 
 
 def wilson(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
@@ -98,7 +98,13 @@ def _failure_summary(rows: list[dict], config: EpisodeConfig) -> dict:
             }
         )
     counts = {c: sum(u["failure"] == c for u in unreached) for c in FAILURE_CLASSES}
-    return {"failure_classes": counts, "unreached": unreached}
+    misses = [
+        estimate_miss(u["final_estimate_error_m"], u["final_estimate_error_deg"], config)
+        for u in unreached
+        if u["failure"] == "estimate"
+    ]
+    split = {k: misses.count(k) for k in ESTIMATE_MISSES}
+    return {"failure_classes": counts, "estimate_misses": split, "unreached": unreached}
 
 
 def last_estimate_errors(row: dict) -> tuple[float | None, float | None]:
