@@ -76,7 +76,9 @@ def test_a_suite_writes_its_table_and_runs_and_resumes_without_driving_a_cell_tw
     report = (out / "report.md").read_text()
     assert "| camera_pose | 1 deg |" in report and "| push | 5 cm |" in report
     # the unreached by class, the estimate misses by the bound they broke: the oracle has no estimate
-    cells = [line for line in report.splitlines() if line.startswith(("| nominal", "| camera_pose", "| push"))]
+    cells = [
+        line for line in report.splitlines() if line.startswith(("| nominal", "| camera_pose", "| push"))
+    ]
     assert len(cells) == 3 and all(re.search(r"\| \d+ / \d+ / 0 \(0, 0, 0\) / \d+ \|$", c) for c in cells)
     assert (out / "robustness.png").stat().st_size > 0
 
