@@ -31,6 +31,7 @@ CHECKPOINT_KEYS_ADDED = (
     ("seen_cameras", False, "before seen-camera targets, 2026-12-22"),
     ("tool_jitter", 1.5, "before the tool glimpse's own jitter, 2026-12-22"),
     ("schedule", "plateau", "before the cosine schedule, 2026-12-23"),
+    ("glimpse_grid", 1, "before the glimpse grid, 2026-12-24"),
 )
 #: Hyperparameters checkpoints stored that the module no longer takes: (key, why).
 CHECKPOINT_KEYS_REMOVED = (
@@ -81,6 +82,7 @@ RUN_NAME_KEYS_ADDED = (
     ("model", "seen_cameras", False),
     ("model", "tool_jitter", 1.5),
     ("optim", "schedule", "plateau"),
+    ("model", "glimpse_grid", 1),
 )
 
 

@@ -328,6 +328,36 @@ def test_glimpses_are_cut_at_the_true_cubes_in_training_and_train_the_yaw_only(g
     assert model.head[-1].weight.grad is None
 
 
+def test_a_glimpse_grid_pools_each_patch_into_cells_whose_mean_is_the_one_average(gen):
+    """``model.glimpse_grid`` 3 keeps where in the patch its features are: the same patch network
+    pooled to 3x3 cells instead of one average (the 6x6 map's 2x2 blocks, so the cells' mean is
+    the average), and the glimpse MLP reads every cell of every view; its yaw trains the patches."""
+    from clfnet.models.config import ModelConfig
+    from clfnet.models.grasp import GLIMPSE_CHANNELS, GLIMPSE_PIXELS
+    from clfnet.models.grasp_loss import pose_loss
+
+    one = grasp_regressor(pool="spatial_softmax").eval()
+    grid = grasp_regressor(pool="spatial_softmax", glimpse_grid=3).eval()
+    grid.patch_net[:-2].load_state_dict(one.patch_net[:-2].state_dict())
+    patches = torch.randn(5, 3, GLIMPSE_PIXELS, GLIMPSE_PIXELS, generator=gen)
+    with torch.no_grad():
+        cells = grid.patch_net(patches).reshape(5, GLIMPSE_CHANNELS, 9)
+        torch.testing.assert_close(cells.mean(-1), one.patch_net(patches))
+        assert not torch.allclose(cells, cells.mean(-1, keepdim=True).expand_as(cells))
+    assert grid.glimpse[0].in_features == 2 * GLIMPSE_CHANNELS * 9 + 3
+
+    images = torch.randn(2, 2, 3, 64, 64, generator=gen)
+    cubes, present = random_cubes(gen, 2), torch.tensor([[True, True, False]] * 2)
+    pred = grid.train()(images, torch.randn(2, 72, generator=gen), cubes, present)
+    pose_loss(pred, cubes, present, grid.geometry)["pose_yaw"].mean().backward()
+    assert grid.patch_net[0].weight.grad.abs().sum() > 0
+    for bad in (0, 7, 2.5):
+        with pytest.raises(ValueError, match="model.glimpse_grid is a number of cells a side"):
+            grasp_regressor(pool="spatial_softmax", glimpse_grid=bad)
+    with pytest.raises(ValueError, match="model.glimpse_grid pools the grasp head's cube glimpses"):
+        ModelConfig(head="thesis", pool="avg", refine=False, glimpse_grid=3).check()
+
+
 def test_a_grasp_head_with_no_pose_term_is_refused(tiny_store, tmp_path):
     cfg = tiny_train_config(
         tiny_store,

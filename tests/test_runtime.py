@@ -19,6 +19,7 @@ HEADS = {
     "grasp-triangulated": {},
     "grasp-fitted": {},
     "grasp-tool": {"tool_keypoint": True},
+    "grasp-grid": {"glimpse_grid": 3},
     "thesis": {"head": "thesis", "refine": False},
 }
 

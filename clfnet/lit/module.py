@@ -101,6 +101,7 @@ class ClfLitModule(pl.LightningModule):
         tool_keypoint: bool,
         seen_cameras: bool,
         tool_jitter: float,
+        glimpse_grid: int,
         init: str,
         weights_path: str | None,
         alpha: float,
@@ -130,17 +131,8 @@ class ClfLitModule(pl.LightningModule):
 
         scene = DatasetConfig.from_dict(dataset) if dataset else DatasetConfig(samples=1)
         self.clf_scales = scene.clf_scales
-        config = ModelConfig(
-            head=head,
-            pool=pool,
-            trunk_size=trunk_size,
-            refine=refine,
-            tool_keypoint=tool_keypoint,
-            seen_cameras=seen_cameras,
-            tool_jitter=tool_jitter,
-            init=init,
-            weights_path=weights_path,
-        )  # checked by the network it builds (Perceiving._perceive)
+        # the model's keys, as stored; checked by the network it builds (Perceiving._perceive)
+        config = ModelConfig(**{f.name: self.hparams[f.name] for f in dataclasses.fields(ModelConfig)})
         if head == "thesis":
             self.model = ClfRegressor(config, mode, perception, channels_last)
         else:

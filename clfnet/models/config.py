@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 HEADS = ("thesis", "grasp")
 POOLS = ("avg", "spatial_softmax")
+GLIMPSE_GRID_MAX = 6  # the side of a glimpse's last feature map (24 input pixels, two stride-2 convs)
 
 
 @dataclass
@@ -34,6 +35,10 @@ class ModelConfig:
     # much Gaussian jitter (input pixels, per axis), so that its locator learns to undo an error of
     # that size: the cubes' 1.5 px is their keypoints' error, the tool's keypoint is off by 3-4 px
     tool_jitter: float = 1.5
+    # grasp head with keypoints: each cube glimpse's features are pooled to this many cells a side
+    # (1: one average over the patch; 3: a 3x3 grid, so the yaw MLP sees where in the patch the
+    # edges turn; issue 37: most of the recipe's estimate misses are the yaw's)
+    glimpse_grid: int = 1
     init: str = "auto"  # imagenet | none | auto (ImageNet weights where they are on disk, else random)
     weights_path: str | None = None
 
@@ -61,6 +66,18 @@ class ModelConfig:
             raise ValueError(
                 "model.seen_cameras trains the head for the loop's correction from the tool: it needs "
                 "model.tool_keypoint=true"
+            )
+        if not (isinstance(self.glimpse_grid, int) and 1 <= self.glimpse_grid <= GLIMPSE_GRID_MAX):
+            raise ValueError(
+                f"model.glimpse_grid is a number of cells a side, 1 to {GLIMPSE_GRID_MAX} (a glimpse's "
+                f"feature map is 6x6), got {self.glimpse_grid!r}"
+            )
+        if self.glimpse_grid > 1 and not (
+            self.head == "grasp" and perception == "images" and self.pool == "spatial_softmax"
+        ):
+            raise ValueError(
+                "model.glimpse_grid pools the grasp head's cube glimpses: it needs model.head grasp, "
+                "model.pool spatial_softmax and images"
             )
         if self.refine and not (perception == "images" and self.pool == "spatial_softmax"):
             raise ValueError(

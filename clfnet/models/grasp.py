@@ -128,7 +128,7 @@ class GraspRegressor(Perceiving):
             nn.init.zeros_(self.head[-1].weight)
             nn.init.zeros_(self.head[-1].bias)
         if self.rays:
-            self._build_glimpses(refine)
+            self._build_glimpses(refine, config.glimpse_grid)
             if self.tool_keypoint:  # the tool's own locator: its glimpse looks nothing like a cube's
                 self.tool_locator = _locator(1)
             self._register_cameras(geometry)
@@ -137,9 +137,10 @@ class GraspRegressor(Perceiving):
                 rows[:, 1:3].zero_()
                 self.head[-1].bias.view(NUM_CUBES, self.outputs)[:, 1:3].zero_()
 
-    def _build_glimpses(self, refine: bool) -> None:
-        """Per cube: its patch in every view and which cube it is -> presence and yaw code; with
-        ``refine``, a score map of the patch at full resolution -> where the cube's centre is."""
+    def _build_glimpses(self, refine: bool, grid: int) -> None:
+        """Per cube: its patch in every view and which cube it is -> presence and yaw code (the
+        patch's features pooled to ``grid`` x ``grid`` cells); with ``refine``, a score map of the
+        patch at full resolution -> where the cube's centre is."""
         self.patch_net = nn.Sequential(
             nn.Conv2d(3, 32, 3, padding=1),
             nn.BatchNorm2d(32),
@@ -150,11 +151,11 @@ class GraspRegressor(Perceiving):
             nn.Conv2d(64, GLIMPSE_CHANNELS, 3, stride=2, padding=1),
             nn.BatchNorm2d(GLIMPSE_CHANNELS),
             nn.ReLU(),
-            nn.AdaptiveAvgPool2d(1),
+            nn.AdaptiveAvgPool2d(grid),
             nn.Flatten(),
         )
         self.glimpse = nn.Sequential(
-            nn.Linear(self.views * GLIMPSE_CHANNELS + NUM_CUBES, GLIMPSE_HIDDEN),
+            nn.Linear(self.views * GLIMPSE_CHANNELS * grid * grid + NUM_CUBES, GLIMPSE_HIDDEN),
             nn.ReLU(),
             nn.Linear(GLIMPSE_HIDDEN, GLIMPSE_HIDDEN),
             nn.ReLU(),
