@@ -57,13 +57,15 @@ def label_bins(left, right, distance, edges=None) -> dict[str, np.ndarray]:
 @torch.no_grad()
 def validation_tables(config, checkpoint: str, batches: int | None = None) -> dict:
     """One pass of the grasp head at ``checkpoint`` over the validation split of ``config`` (a
-    ``TrainConfig``): ``"cubes"``, every present cube as one row (its sample, cube, position error
-    (m), true yaw and yaw error (deg, modulo 90), seen fraction per view, distance from the rig,
-    and the error split along and across the line of sight per geometry); and, for a head with ``model.tool_keypoint``, ``"tool"``: every
-    view whose camera sees the tool inside the image as one row (the raw and refined tool points'
-    pixel error, and the rotation vector (deg, world) that the loop's correction takes from it:
-    ``GraspRegressor.tool_rotations``; at the config's calibration the right one is zero).
-    ``pandas.DataFrame`` s; ``batches`` limits the batches read."""
+    ``TrainConfig``), as ``pandas.DataFrame`` s; ``batches`` limits the batches read:
+
+    - ``"cubes"``: every present cube as one row: its sample, cube, position error (m), true yaw
+      and yaw error (deg, modulo 90), seen fraction per view, distance from the rig, and the error
+      split along and across the line of sight per geometry;
+    - ``"tool"``, for a head with ``model.tool_keypoint``: every view whose camera sees the tool
+      inside the image as one row: the raw and refined tool points' pixel error, and the rotation
+      vector (deg, world) that the loop's correction takes from it
+      (``GraspRegressor.tool_rotations``; at the config's calibration the right one is zero)."""
     import pandas as pd
 
     from clfnet.data.datamodule import ClfDataModule
@@ -93,15 +95,6 @@ def validation_tables(config, checkpoint: str, batches: int | None = None) -> di
 def validation_errors(config, checkpoint: str, batches: int | None = None):
     """:func:`validation_tables`' present cubes alone."""
     return validation_tables(config, checkpoint, batches)["cubes"]
-
-
-def tool_errors(config, checkpoint: str):
-    """:func:`validation_tables`' views of the tool, for a head with ``model.tool_keypoint``."""
-    from clfnet.lit.checkpoints import load_module
-
-    if not load_module(checkpoint).hparams.get("tool_keypoint"):
-        raise ValueError(f"{checkpoint}: the head has no tool keypoint")
-    return validation_tables(config, checkpoint)["tool"]
 
 
 def _cube_rows(module, batch, pred, centre) -> list[dict]:
@@ -252,6 +245,6 @@ __all__ = [
     "rig_centre",
     "scene_views",
     "table_heights",
-    "tool_errors",
+    "validation_tables",
     "validation_errors",
 ]

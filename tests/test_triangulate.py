@@ -117,7 +117,7 @@ def test_clfnet_depth_measures_the_tool_keypoint_and_the_rotation_the_loop_would
     from helpers import tiny_train_config
 
     from clfnet.lit.config import load_config
-    from clfnet.viewbins import tool_errors
+    from clfnet.viewbins import validation_tables
 
     grasp = {"init": "none", "head": "grasp", "pool": "spatial_softmax", "tool_keypoint": True}
     cfg = tiny_train_config(
@@ -129,7 +129,7 @@ def test_clfnet_depth_measures_the_tool_keypoint_and_the_rotation_the_loop_would
     assert result.returncode == 0, result.stderr
     assert "the tool keypoint in" in result.stdout and "deg per view" in result.stdout
     checkpoint = next((tmp_path / "checkpoints").glob("*/last.ckpt"))
-    tool = tool_errors(load_config(tmp_path / "t.yaml"), str(checkpoint))
+    tool = validation_tables(load_config(tmp_path / "t.yaml"), str(checkpoint))["tool"]
     assert len(tool) > 0 and set(tool.view) <= {0, 1}
     assert f"in {len(tool)} views that see it: refined {tool.refined_px.mean():.2f} px" in result.stdout
     # the rotation is the tool's pixel error seen as an angle: the views whose tool is further

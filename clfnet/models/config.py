@@ -70,7 +70,7 @@ class ModelConfig:
         if not (isinstance(self.glimpse_grid, int) and 1 <= self.glimpse_grid <= GLIMPSE_GRID_MAX):
             raise ValueError(
                 f"model.glimpse_grid is a number of cells a side, 1 to {GLIMPSE_GRID_MAX} (a glimpse's "
-                f"feature map is 6x6), got {self.glimpse_grid!r}"
+                f"feature map is {GLIMPSE_GRID_MAX}x{GLIMPSE_GRID_MAX}), got {self.glimpse_grid!r}"
             )
         if self.glimpse_grid > 1 and not (
             self.head == "grasp" and perception == "images" and self.pool == "spatial_softmax"
