@@ -10,6 +10,9 @@ STAMP  := $(VENV)/.installed
 SAMPLES ?= 150000
 WORKERS ?= $(shell nproc)
 DATA    ?= data/default.zarr
+# make learn-cpu's grasp head: the recipe on this CPU (make robustness's default controller, the
+# top rung of make sweep-recipe).
+RECIPE  ?= configs/learn-grasp-tool.yaml
 
 setup: $(STAMP)
 
@@ -59,7 +62,7 @@ bench-render: $(STAMP)
 # A trained controller's 100 held-out episodes run one at a time (the reference), in lockstep, with
 # ONNX Runtime and at render scale 2, side by side on the same scenes (about 25 minutes on 2 cores).
 # CHECKPOINT as clfnet evaluate's --checkpoint (default: make learn-cpu's grasp head).
-CHECKPOINT ?= configs/learn-grasp.yaml
+CHECKPOINT ?= $(RECIPE)
 bench-loop: $(STAMP)
 	$(PY) -m clfnet.bench loop --checkpoint $(CHECKPOINT) --workers $(WORKERS)
 
@@ -96,16 +99,18 @@ evaluate: $(STAMP)
 	$(PY) -m clfnet evaluate --controller oracle --controller learned --checkpoint latest --episodes $(EPISODES) \
 		--workers $(WORKERS)
 
-# The learned controller on this CPU (issues 11, 37): 10,000 samples, the grasp head (refined
-# keypoints, bf16 where the CPU has it: issue 22), then 100 held-out episodes beside the oracle.
+# The learned controller on this CPU (issues 11, 35, 37): 10,000 samples, the grasp head (refined
+# keypoints, bf16 where the CPU has it: issue 22) with a tool keypoint, which lets the loop
+# correct the cameras' calibration from the arm it sees (issue 35), then 100 held-out episodes
+# beside the oracle. RECIPE=configs/learn-grasp.yaml is the head without the tool keypoint.
 # make learn-thesis: the thesis head with images and with the true cube poses (the reproduction,
 # about half of the old recipe's time, answering nothing new), driven on the same scenes.
 # Rerun: an interrupted step resumes, a finished one is reported. Figures in the README.
 LEARN_EPISODES ?= 100
 learn-cpu: data-learn
-	$(PY) -m clfnet fit --config configs/learn-grasp.yaml --set trainer.progress_bar=false
+	$(PY) -m clfnet fit --config $(RECIPE) --set trainer.progress_bar=false
 	$(PY) -m clfnet evaluate --controller oracle --controller learned --episodes $(LEARN_EPISODES) --record 3 --workers $(WORKERS) \
-		--checkpoint configs/learn-grasp.yaml --out runs/learn-cpu/evaluate
+		--checkpoint $(RECIPE) --out runs/learn-cpu/evaluate
 
 learn-thesis: data-learn
 	$(PY) -m clfnet fit --config configs/learn-thesis.yaml --set trainer.progress_bar=false
@@ -161,13 +166,13 @@ robustness: $(STAMP)
 		--episodes $(ROBUSTNESS_EPISODES) --workers $(WORKERS) --lockstep 8 --runtime onnxruntime \
 		--out runs/robustness --quiet
 
-# The design that uses the arm (issue 35): make learn-cpu's grasp head with a tool keypoint
-# (configs/learn-grasp-tool.yaml; trained first unless it is, about 35 min alone on 2 cores),
-# driven with the scene config's calibration and with each camera's calibration corrected from
+# The design that uses the arm (issue 35): make learn-cpu's grasp head, which has a tool keypoint
+# (RECIPE; trained first unless it is, about 40 min alone on 2 cores in float32), driven with
+# the scene config's calibration and with each camera's calibration corrected from
 # the tool it sees, at nominal and under the camera factors, on the same ROBUSTNESS_EPISODES scenes.
 robustness-tool: data-learn
-	$(PY) -m clfnet fit --config configs/learn-grasp-tool.yaml --set trainer.progress_bar=false
-	$(PY) -m clfnet robustness --controller learned --checkpoint configs/learn-grasp-tool.yaml \
+	$(PY) -m clfnet fit --config $(RECIPE) --set trainer.progress_bar=false
+	$(PY) -m clfnet robustness --controller learned --checkpoint $(RECIPE) \
 		--calibration config --calibration tool --calibration hand-eye --calibration hand-eye-focal \
 		--factor camera_pose --factor camera_one --factor focal \
 		--episodes $(ROBUSTNESS_EPISODES) --workers $(WORKERS) --lockstep 8 --runtime onnxruntime \

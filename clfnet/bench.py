@@ -242,12 +242,13 @@ def _grasp_batch(batch: int, device: str):
 
 
 def bench_precision(steps: int, batch: int) -> None:
-    """Training samples/s of ``make learn-cpu``'s grasp head (configs/learn-grasp.yaml's model:
-    stereo, keypoints and glimpses, a 256 input, the ResNet at 128) in one run: float32 as the
-    recipe trains it (channels-last), float32 with contiguous images, float32 with the network
-    under ``torch.compile`` (issue 37: the float32 path's speed), and bf16 autocast, Lightning's
-    ``bf16-mixed``. The whole training step; the exact cLf and the camera geometry stay in float64
-    in every variant. A variant that cannot run here is reported with its error, not dropped."""
+    """Training samples/s of the grasp head of configs/learn-grasp.yaml (``make learn-cpu``'s
+    without its tool keypoint: stereo, keypoints and glimpses, a 256 input, the ResNet at 128) in
+    one run: float32 as the recipe trains it (channels-last), float32 with contiguous images,
+    float32 with the network under ``torch.compile`` (issue 37: the float32 path's speed), and bf16
+    autocast, Lightning's ``bf16-mixed``. The whole training step; the exact cLf and the camera
+    geometry stay in float64 in every variant. A variant that cannot run here is reported with its
+    error, not dropped."""
 
     from clfnet.lit.config import cpu_bf16, load_config
     from clfnet.lit.module import ClfLitModule
@@ -384,7 +385,7 @@ def main(argv=None) -> None:
     p.add_argument("--seconds", type=float, default=2.0, help="simulated seconds per episode")
     p.add_argument("--dir", default=None)
     p = sub.add_parser("loop")
-    p.add_argument("--checkpoint", default="configs/learn-grasp.yaml", help="as clfnet evaluate's")
+    p.add_argument("--checkpoint", default="configs/learn-grasp-tool.yaml", help="as clfnet evaluate's")
     p.add_argument("--episodes", type=int, default=100)
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--dir", default="runs/bench-loop", help="where each run's evaluations are kept")

@@ -1,5 +1,5 @@
 # `make sweep-recipe`: a search that can beat `make learn-cpu` (issue 37). Its top rung is the
-# recipe itself, configs/learn-grasp.yaml at its own budget (3 epochs on all 9,500 training samples
+# recipe itself, configs/learn-grasp-tool.yaml (the Makefile's RECIPE) at its own budget (3 epochs on all 9,500 training samples
 # of data/learn.zarr), and trial 0 is the recipe's own values, so the study's best is never worse
 # than the recipe at the recipe's budget. Successive halving (Optuna's SuccessiveHalvingPruner,
 # reduction factor 3) lets a trial climb only while its reach is in the best third of those that
@@ -10,7 +10,7 @@
 # about 27 x 8 + 9 x 22 + 3 x 63 min, 10 h: a study for a GPU or a night (`clfnet sweep` says its
 # own estimate before it starts, every trial up every rung: at most).
 study: clfnet-grasp-recipe
-base_config: configs/learn-grasp.yaml
+base_config: configs/learn-grasp-tool.yaml
 objective: closed_loop_reach
 pruner: halving
 reduction_factor: 3

@@ -118,7 +118,8 @@ def test_the_configs_a_user_trains_by_name_build_the_grasp_head_and_the_thesis_c
     # make sweep-recipe's top rung is make learn-cpu's recipe at its own budget, trial 0 its values
     recipe = load_sweep(ROOT / "sweeps/recipe.yaml")
     base = load_config(ROOT / recipe.base_config)
-    assert recipe.base_config == "configs/learn-grasp.yaml" and recipe.baseline and recipe.rungs
+    make_recipe = re.search(r"^RECIPE\s*\?=\s*(\S+)", (ROOT / "Makefile").read_text(), re.M)[1]
+    assert recipe.base_config == make_recipe and recipe.baseline and recipe.rungs
     assert (recipe.budget().max_epochs, recipe.budget().limit_train) == (base.trainer.max_epochs, None)
     assert base.data.limit_train is None and recipe.space == sweep.space
 
@@ -225,6 +226,11 @@ def test_every_recipe_states_only_what_it_changes_from_what_it_inherits():
 LEARN_CPU_FINGERPRINTS = {
     ("learn-grasp", None): "4a70e61ce7ab",
     ("learn-grasp", "amx_bf16"): "2bcc0dff9ad7",
+    (
+        "learn-grasp-tool",
+        None,
+    ): "1a11b17de2cc",  # make learn-cpu's since issue 37 (run grasp-stereo-fe84c2af0b)
+    ("learn-grasp-tool", "amx_bf16"): "daa5030d609d",
     ("learn-thesis", None): "f89782821cb5",
     ("learn-thesis-state", None): "429f6a8b27e1",
     ("cpu", None): "bf53ae2961c4",
