@@ -167,7 +167,7 @@ robustness: $(STAMP)
 		--out runs/robustness --quiet
 
 # The design that uses the arm (issue 35): make learn-cpu's grasp head, which has a tool keypoint
-# (RECIPE; trained first unless it is, about 40 min alone on 2 cores in float32), driven with
+# (RECIPE; trained first unless it is, about 45 min alone on 2 cores in float32), driven with
 # the scene config's calibration and with each camera's calibration corrected from
 # the tool it sees, at nominal and under the camera factors, on the same ROBUSTNESS_EPISODES scenes.
 robustness-tool: data-learn

@@ -1,14 +1,15 @@
 # `make sweep-recipe`: a search that can beat `make learn-cpu` (issue 37). Its top rung is the
-# recipe itself, configs/learn-grasp-tool.yaml (the Makefile's RECIPE) at its own budget (3 epochs on all 9,500 training samples
-# of data/learn.zarr), and trial 0 is the recipe's own values, so the study's best is never worse
-# than the recipe at the recipe's budget. Successive halving (Optuna's SuccessiveHalvingPruner,
-# reduction factor 3) lets a trial climb only while its reach is in the best third of those that
-# reached the rung: each rung trains the trial afresh at its budget and drives the held-out scenes
-# of seed 2 (never the reports' seeds 0 and 1). Per trial on a 2-core AMD EPYC in float32 (an
-# epoch of all the samples about 900 s; an episode about 10 s on one worker): rung 0 about 8 min,
-# rung 1 about 22 min, the top about 63 min; 27 trials, 9 reaching rung 1 and 3 the top, are
-# about 27 x 8 + 9 x 22 + 3 x 63 min, 10 h: a study for a GPU or a night (`clfnet sweep` says its
-# own estimate before it starts, every trial up every rung: at most).
+# recipe itself, configs/learn-grasp-tool.yaml (the Makefile's RECIPE) at its own budget (3 epochs
+# on all 9,500 training samples of data/learn.zarr), and trial 0 is the recipe's own values, so the
+# study's best is never worse than the recipe at the recipe's budget. Successive halving (Optuna's
+# SuccessiveHalvingPruner, reduction factor 3) lets a trial climb only while its reach is in the
+# best third of those that reached the rung: each rung trains the trial afresh at its budget and
+# drives the held-out scenes of seed 2 (never the reports' seeds 0, 1 and 3). Per trial on a 2-core
+# AMD EPYC in float32 (an epoch of all the samples about 900 s; an episode about 10 s on one
+# worker): rung 0 about 8 min, rung 1 about 22 min, the top about 63 min; 27 trials, 9 reaching
+# rung 1 and 3 the top, are about 27 x 8 + 9 x 22 + 3 x 63 min, 10 h: a study for a GPU or a night
+# (`clfnet sweep` says its own estimate before it starts, every trial up every rung: at most).
+# Not run yet: docs/results.md, "What 200 paired scenes can detect", says why at this budget.
 study: clfnet-grasp-recipe
 base_config: configs/learn-grasp-tool.yaml
 objective: closed_loop_reach
