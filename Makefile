@@ -168,8 +168,8 @@ robustness: $(STAMP)
 
 # The design that uses the arm (issue 35): make learn-cpu's grasp head, which has a tool keypoint
 # (RECIPE; trained first unless it is, about 45 min alone on 2 cores in float32), driven with
-# the scene config's calibration and with each camera's calibration corrected from
-# the tool it sees, at nominal and under the camera factors, on the same ROBUSTNESS_EPISODES scenes.
+# the scene config's calibration and with each camera's calibration corrected from the tool it
+# sees, at nominal and under the camera factors, on the same ROBUSTNESS_EPISODES scenes.
 robustness-tool: data-learn
 	$(PY) -m clfnet fit --config $(RECIPE) --set trainer.progress_bar=false
 	$(PY) -m clfnet robustness --controller learned --checkpoint $(RECIPE) \

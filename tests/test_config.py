@@ -226,10 +226,8 @@ def test_every_recipe_states_only_what_it_changes_from_what_it_inherits():
 LEARN_CPU_FINGERPRINTS = {
     ("learn-grasp", None): "4a70e61ce7ab",
     ("learn-grasp", "amx_bf16"): "2bcc0dff9ad7",
-    (
-        "learn-grasp-tool",
-        None,
-    ): "1a11b17de2cc",  # make learn-cpu's since issue 37 (run grasp-stereo-fe84c2af0b)
+    # make learn-cpu's recipe since issue 37 (the Makefile's RECIPE; run grasp-stereo-fe84c2af0b)
+    ("learn-grasp-tool", None): "1a11b17de2cc",
     ("learn-grasp-tool", "amx_bf16"): "daa5030d609d",
     ("learn-thesis", None): "f89782821cb5",
     ("learn-thesis-state", None): "429f6a8b27e1",
