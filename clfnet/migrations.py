@@ -32,6 +32,7 @@ CHECKPOINT_KEYS_ADDED = (
     ("tool_jitter", 1.5, "before the tool glimpse's own jitter, 2026-12-22"),
     ("schedule", "plateau", "before the cosine schedule, 2026-12-23"),
     ("glimpse_grid", 1, "before the glimpse grid, 2026-12-24"),
+    ("glimpse_pixels", 24, "before the glimpse's own size, 2026-12-24"),
 )
 #: Hyperparameters checkpoints stored that the module no longer takes: (key, why).
 CHECKPOINT_KEYS_REMOVED = (
@@ -83,6 +84,7 @@ RUN_NAME_KEYS_ADDED = (
     ("model", "tool_jitter", 1.5),
     ("optim", "schedule", "plateau"),
     ("model", "glimpse_grid", 1),
+    ("model", "glimpse_pixels", 24),
 )
 
 

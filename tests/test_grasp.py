@@ -354,8 +354,52 @@ def test_a_glimpse_grid_pools_each_patch_into_cells_whose_mean_is_the_one_averag
     for bad in (0, 7, 2.5):
         with pytest.raises(ValueError, match="model.glimpse_grid is a number of cells a side"):
             grasp_regressor(pool="spatial_softmax", glimpse_grid=bad)
-    with pytest.raises(ValueError, match="model.glimpse_grid pools the grasp head's cube glimpses"):
+    with pytest.raises(ValueError, match="model.glimpse_grid and model.glimpse_pixels shape the grasp head"):
         ModelConfig(head="thesis", pool="avg", refine=False, glimpse_grid=3).check()
+
+
+def test_a_larger_glimpse_on_a_larger_input_cuts_the_same_field_at_its_finer_pixels(gen):
+    """``model.glimpse_pixels`` 48 on a 128-pixel input covers the image a 24-pixel glimpse covers
+    on a 64-pixel one (a ramp image reads back each patch pixel's coordinate), its training jitter
+    and its locator's reach scale with it, and its grid may be as fine as its 12x12 feature map."""
+    from clfnet.models.config import ModelConfig
+    from clfnet.models.grasp import GLIMPSE_JITTER_PIXELS
+    from clfnet.models.grasp_loss import pose_loss
+
+    centres = torch.tensor([[[[0.1, -0.2], [0.0, 0.0], [-0.3, 0.25]]] * 2])  # (1, 2 views, 3, 2)
+    spans = {}
+    for pixels, size in ((24, 64), (48, 128)):
+        model = grasp_regressor(pool="spatial_softmax", glimpse_pixels=pixels).eval()
+        ramp = (torch.arange(size) + 0.5) / size * 2 - 1  # each pixel centre's x in [-1, 1]
+        images = ramp.expand(1, 2, 3, size, size)
+        patch = model.patches(images, centres)[0, 0, :, 0]  # (3 cubes, P, P): x of each patch pixel
+        assert patch.shape == (3, pixels, pixels)
+        spans[pixels] = patch[:, 0, -1] - patch[:, 0, 0]  # each patch's width in [-1, 1] units
+        torch.testing.assert_close(
+            patch[..., 1:] - patch[..., :-1], torch.full_like(patch[..., 1:], 2 / size)
+        )
+    torch.testing.assert_close(spans[48], spans[24], atol=2 / 128, rtol=0)
+
+    model = grasp_regressor(pool="spatial_softmax", glimpse_pixels=48, glimpse_grid=12)
+    seen = []
+    cut = model.patches
+    model.patches = lambda images, c: seen.append(c) or cut(images, c)
+    images = torch.randn(64, 2, 3, 128, 128, generator=gen)
+    cubes, present = random_cubes(gen, 64), torch.ones(64, 3, dtype=torch.bool)
+    pred = model.train()(images, torch.randn(64, 72, generator=gen), cubes, present)
+    error = (seen[0] - model.image_points(cubes[..., :3]).float()) * (128 / 2)  # input pixels
+    # the jitter's spread doubles with the glimpse: 3 px per axis on this input (1.5 at 24 px)
+    assert 1.5 * GLIMPSE_JITTER_PIXELS < error.std() < 2.5 * GLIMPSE_JITTER_PIXELS
+    pose_loss(pred, cubes, present, model.geometry)["pose_yaw"].mean().backward()
+    assert model.patch_net[0].weight.grad.abs().sum() > 0
+    assert model.glimpse[0].in_features == 2 * 64 * 12 * 12 + 3
+    for bad in (6, 26, 0, 24.0):
+        with pytest.raises(ValueError, match="model.glimpse_pixels is a patch side, a multiple of 4"):
+            grasp_regressor(pool="spatial_softmax", glimpse_pixels=bad)
+    with pytest.raises(ValueError, match="1 to 6 \\(a 24-pixel glimpse's feature map is 6x6\\)"):
+        grasp_regressor(pool="spatial_softmax", glimpse_grid=12)
+    with pytest.raises(ValueError, match="model.glimpse_grid and model.glimpse_pixels shape the grasp head"):
+        ModelConfig(head="thesis", pool="avg", refine=False, glimpse_pixels=48).check()
 
 
 def test_a_grasp_head_with_no_pose_term_is_refused(tiny_store, tmp_path):

@@ -20,6 +20,7 @@ HEADS = {
     "grasp-fitted": {},
     "grasp-tool": {"tool_keypoint": True},
     "grasp-grid": {"glimpse_grid": 3},
+    "grasp-glimpse-32": {"glimpse_pixels": 32},
     "thesis": {"head": "thesis", "refine": False},
 }
 

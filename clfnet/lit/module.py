@@ -102,6 +102,7 @@ class ClfLitModule(pl.LightningModule):
         seen_cameras: bool,
         tool_jitter: float,
         glimpse_grid: int,
+        glimpse_pixels: int,
         init: str,
         weights_path: str | None,
         alpha: float,

@@ -11,7 +11,9 @@ from dataclasses import dataclass
 
 HEADS = ("thesis", "grasp")
 POOLS = ("avg", "spatial_softmax")
-GLIMPSE_GRID_MAX = 6  # the side of a glimpse's last feature map (24 input pixels, two stride-2 convs)
+#: The side of the patch cut around each cube's keypoint (``model.glimpse_pixels``'s default), in
+#: input pixels: about three cube widths of a far cube at the 256-pixel input.
+GLIMPSE_PIXELS = 24
 
 
 @dataclass
@@ -39,6 +41,11 @@ class ModelConfig:
     # (1: one average over the patch; 3: a 3x3 grid, so the yaw MLP sees where in the patch the
     # edges turn; issue 37: most of the recipe's estimate misses are the yaw's)
     glimpse_grid: int = 1
+    # grasp head with keypoints: the side of each glimpse (input pixels, a multiple of 4: two
+    # stride-2 convs make its feature map a quarter of it). The patch covers glimpse_pixels / the
+    # input's side of the image: a larger input (data.augment_config.size) needs a larger glimpse
+    # for the same field, at its finer pixels (issue 37: a far cube is about 8 pixels wide at 256)
+    glimpse_pixels: int = GLIMPSE_PIXELS
     init: str = "auto"  # imagenet | none | auto (ImageNet weights where they are on disk, else random)
     weights_path: str | None = None
 
@@ -67,17 +74,21 @@ class ModelConfig:
                 "model.seen_cameras trains the head for the loop's correction from the tool: it needs "
                 "model.tool_keypoint=true"
             )
-        if not (isinstance(self.glimpse_grid, int) and 1 <= self.glimpse_grid <= GLIMPSE_GRID_MAX):
+        pixels = self.glimpse_pixels
+        if not (isinstance(pixels, int) and pixels >= 8 and pixels % 4 == 0):
+            raise ValueError(f"model.glimpse_pixels is a patch side, a multiple of 4 from 8, got {pixels!r}")
+        side = pixels // 4  # the side of a glimpse's last feature map
+        if not (isinstance(self.glimpse_grid, int) and 1 <= self.glimpse_grid <= side):
             raise ValueError(
-                f"model.glimpse_grid is a number of cells a side, 1 to {GLIMPSE_GRID_MAX} (a glimpse's "
-                f"feature map is {GLIMPSE_GRID_MAX}x{GLIMPSE_GRID_MAX}), got {self.glimpse_grid!r}"
+                f"model.glimpse_grid is a number of cells a side, 1 to {side} (a {pixels}-pixel "
+                f"glimpse's feature map is {side}x{side}), got {self.glimpse_grid!r}"
             )
-        if self.glimpse_grid > 1 and not (
+        if (self.glimpse_grid > 1 or pixels != GLIMPSE_PIXELS) and not (
             self.head == "grasp" and perception == "images" and self.pool == "spatial_softmax"
         ):
             raise ValueError(
-                "model.glimpse_grid pools the grasp head's cube glimpses: it needs model.head grasp, "
-                "model.pool spatial_softmax and images"
+                "model.glimpse_grid and model.glimpse_pixels shape the grasp head's cube glimpses: "
+                "they need model.head grasp, model.pool spatial_softmax and images"
             )
         if self.refine and not (perception == "images" and self.pool == "spatial_softmax"):
             raise ValueError(

@@ -24,7 +24,7 @@ about 2 cm of table depth at 160x120, so this matters: an MLP would have to lear
 With ``pool="avg"`` there are no keypoints and the MLP predicts the position itself.
 A cube's yaw and presence are local questions (which way do its faces turn, is it there at
 all), and a cube is only 4-8 pixels wide, so with keypoints the head also looks *at* each
-cube: a ``GLIMPSE_PIXELS``-wide patch of the full-size input around the cube's keypoint in
+cube: a ``model.glimpse_pixels``-wide patch of the full-size input around the cube's keypoint in
 every view (the ResNet itself may see a downsampled copy, ``trunk_size``) goes through a small
 CNN shared by the cubes and the views, and an MLP turns the patches' features into the yaw code
 and a correction of the presence logit.
@@ -49,7 +49,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from clfnet.kinematics import rotation_matrices
-from clfnet.models.config import ModelConfig
+from clfnet.models.config import GLIMPSE_PIXELS, ModelConfig
 from clfnet.models.encoder import SpatialSoftmax
 from clfnet.models.geometry import (
     FITTED,
@@ -68,12 +68,13 @@ OUTPUTS_PER_CUBE = 5  # presence logit, x, y, cos 4 psi, sin 4 psi (with keypoin
 HIDDEN = (512, 512)
 #: The presence logit the true-state encoding gives a present (+) or absent (-) cube.
 STATE_LOGIT = 10.0
-GLIMPSE_PIXELS = 24  # side of the patch cut around each cube's keypoint, in input pixels
 GLIMPSE_CHANNELS = 64
 GLIMPSE_HIDDEN = 128
 #: In training, a present cube's glimpses are cut around its true image position plus this much
-#: Gaussian jitter (input pixels, per axis: about the keypoints' median error, 1.6 px at 256 x 256);
-#: see GraspRegressor.forward.
+#: Gaussian jitter (input pixels, per axis: about the keypoints' median error, 1.6 px at 256 x 256)
+#: for a ``GLIMPSE_PIXELS`` glimpse; a larger ``model.glimpse_pixels`` (a larger input) scales it
+#: with the glimpse, as the keypoints' error in input pixels scales with the input. See
+#: GraspRegressor.forward.
 GLIMPSE_JITTER_PIXELS = 1.5
 #: ``refine``: the glimpse's own soft-argmax (SpatialSoftmax over a full-resolution score map of
 #: the patch) moves each keypoint to where in its glimpse the cube's centre is.
@@ -115,6 +116,7 @@ class GraspRegressor(Perceiving):
         self.rays = perception == "images" and pool == "spatial_softmax"
         self.refine = refine
         self.tool_keypoint, self.tool_jitter = config.tool_keypoint, config.tool_jitter
+        self.glimpse_pixels = config.glimpse_pixels
         # With keypoints the yaw is the glimpses' alone: the MLP gives presence and a position correction.
         self.outputs = 3 if self.rays else OUTPUTS_PER_CUBE
         self.head = nn.Sequential(
@@ -353,14 +355,15 @@ class GraspRegressor(Perceiving):
             # presence cannot be read off the glimpse's position. With ``refine`` the locator
             # learns to undo the jitter: where in its glimpse the cube's centre is.
             true = self.image_points(cubes[..., :3], cameras).to(centres.dtype)
-            jitter = torch.randn_like(true) * (2 * GLIMPSE_JITTER_PIXELS / images.shape[-1])
+            jitter_pixels = GLIMPSE_JITTER_PIXELS * self.glimpse_pixels / GLIMPSE_PIXELS
+            jitter = torch.randn_like(true) * (2 * jitter_pixels / images.shape[-1])
             centres = torch.where(present[:, None, :, None], true + jitter, centres)
         patches = self.patches(images, centres)
         local = self.glimpse(self.glimpse_features(patches))  # (B, 3, 3)
         refined = refined_rays = None
         placed = rays
         if self.refine:
-            refined = centres + self.locate(patches) * (GLIMPSE_PIXELS / images.shape[-1])
+            refined = centres + self.locate(patches) * (self.glimpse_pixels / images.shape[-1])
             refined_rays = placed = self.table_points(refined)
         # The views' ray points, averaged, plus the MLP's correction; in float32 at least (a bf16
         # sum would round the position to about 1 mm).
@@ -378,24 +381,24 @@ class GraspRegressor(Perceiving):
         patches = self.patches(images, centre[:, :, None])  # (B, V, 1, 3, P, P)
         b, v = patches.shape[:2]
         located = self.tool_locator(patches.flatten(0, 2).float()).reshape(b, v, 3)[..., :2]
-        refined_tool = centre + located * (GLIMPSE_PIXELS / images.shape[-1])
+        refined_tool = centre + located * (self.glimpse_pixels / images.shape[-1])
         return pred._replace(tool_keypoints=tool_keypoints, tool=refined_tool)
 
     def patches(self, images: torch.Tensor, centres: torch.Tensor) -> torch.Tensor:
-        """Per view and cube, the ``GLIMPSE_PIXELS``-wide patch of the full-size input around its
+        """Per view and cube, the ``model.glimpse_pixels``-wide patch of the full-size input around its
         centre: images ``(B, V, 3, S, S)``, centres ``(B, V, 3, 2)`` in [-1, 1] -> ``(B, V, 3, 3, P, P)``."""
         b, v, n, _ = centres.shape
-        size = images.shape[-1]
-        step = torch.arange(GLIMPSE_PIXELS, device=images.device, dtype=images.dtype)
-        offsets = (step - (GLIMPSE_PIXELS - 1) / 2) * (2 / size)  # pixel spacing in [-1, 1] units
+        size, side = images.shape[-1], self.glimpse_pixels
+        step = torch.arange(side, device=images.device, dtype=images.dtype)
+        offsets = (step - (side - 1) / 2) * (2 / size)  # pixel spacing in [-1, 1] units
         grid_y, grid_x = torch.meshgrid(offsets, offsets, indexing="ij")
         grid = centres.reshape(b * v, n, 1, 1, 2).to(images.dtype) + torch.stack([grid_x, grid_y], -1)
-        grid = grid.reshape(b * v, n * GLIMPSE_PIXELS, GLIMPSE_PIXELS, 2)  # (B V, n P, P, 2)
+        grid = grid.reshape(b * v, n * side, side, 2)  # (B V, n P, P, 2)
         patches = F.grid_sample(
             images.flatten(0, 1), grid, mode="bilinear", padding_mode="zeros", align_corners=False
         )  # (B V, 3, n P, P)
-        patches = patches.reshape(b * v, 3, n, GLIMPSE_PIXELS, GLIMPSE_PIXELS).transpose(1, 2)
-        return patches.reshape(b, v, n, 3, GLIMPSE_PIXELS, GLIMPSE_PIXELS)
+        patches = patches.reshape(b * v, 3, n, side, side).transpose(1, 2)
+        return patches.reshape(b, v, n, 3, side, side)
 
     def glimpse_features(self, patches: torch.Tensor) -> torch.Tensor:
         """Per cube, the features of its patch in each view and its one-hot identity: ``(B, 3, V C + 3)``."""
