@@ -385,7 +385,9 @@ def main(argv=None) -> None:
     p.add_argument("--seconds", type=float, default=2.0, help="simulated seconds per episode")
     p.add_argument("--dir", default=None)
     p = sub.add_parser("loop")
-    p.add_argument("--checkpoint", default="configs/learn-grasp-tool.yaml", help="as clfnet evaluate's")
+    p.add_argument(
+        "--checkpoint", required=True, help="as clfnet evaluate's (make bench-loop: the Makefile's RECIPE)"
+    )
     p.add_argument("--episodes", type=int, default=100)
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--dir", default="runs/bench-loop", help="where each run's evaluations are kept")
