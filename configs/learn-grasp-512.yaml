@@ -4,7 +4,7 @@
 # 48-pixel glimpses (model.glimpse_pixels), so that each glimpse covers the image the recipe's
 # 24 pixels cover at 256 at twice its resolution. The ResNet still sees the input at 128, so
 # only the glimpses (presence, yaw, the refined centres) see the finer pixels. Issue 37: the
-# recipe's estimate misses are the yaw's tail, and a far cube is about 8 pixels wide at 256.
+# recipe's estimate misses are the yaw's tail, and a cube is 5-7 pixels wide at 256.
 # tool_jitter is in input pixels: twice the recipe's 1.5 (the cubes' jitter scales by itself).
 base: learn-grasp-tool.yaml
 data:

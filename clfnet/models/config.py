@@ -44,7 +44,7 @@ class ModelConfig:
     # grasp head with keypoints: the side of each glimpse (input pixels, a multiple of 4: two
     # stride-2 convs make its feature map a quarter of it). The patch covers glimpse_pixels / the
     # input's side of the image: a larger input (data.augment_config.size) needs a larger glimpse
-    # for the same field, at its finer pixels (issue 37: a far cube is about 8 pixels wide at 256)
+    # for the same field, at its finer pixels (issue 37: a cube is 5-7 pixels wide at 256)
     glimpse_pixels: int = GLIMPSE_PIXELS
     init: str = "auto"  # imagenet | none | auto (ImageNet weights where they are on disk, else random)
     weights_path: str | None = None
