@@ -361,7 +361,7 @@ def test_a_glimpse_grid_pools_each_patch_into_cells_whose_mean_is_the_one_averag
 def test_a_larger_glimpse_on_a_larger_input_cuts_the_same_field_at_its_finer_pixels(gen):
     """``model.glimpse_pixels`` 48 on a 128-pixel input covers the image a 24-pixel glimpse covers
     on a 64-pixel one (a ramp image reads back each patch pixel's coordinate), its training jitter
-    and its locator's reach scale with it, and its grid may be as fine as its 12x12 feature map."""
+    scales with it, and its grid may be as fine as its 12x12 feature map."""
     from clfnet.models.config import ModelConfig
     from clfnet.models.grasp import GLIMPSE_JITTER_PIXELS
     from clfnet.models.grasp_loss import pose_loss

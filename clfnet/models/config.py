@@ -12,7 +12,7 @@ from dataclasses import dataclass
 HEADS = ("thesis", "grasp")
 POOLS = ("avg", "spatial_softmax")
 #: The side of the patch cut around each cube's keypoint (``model.glimpse_pixels``'s default), in
-#: input pixels: about three cube widths of a far cube at the 256-pixel input.
+#: input pixels: about five widths of a far cube (4.7 px) at the 256-pixel input.
 GLIMPSE_PIXELS = 24
 
 
