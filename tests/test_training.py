@@ -14,7 +14,7 @@ import zarr
 from cli import clfnet
 from helpers import data_config, thesis_regressor, tiny_train_config
 
-from clfnet.data.augment import AugmentConfig, prepare_images
+from clfnet.data.augment import AugmentConfig, photometric, prepare_images
 from clfnet.data.datamodule import ClfDataModule
 from clfnet.lit.checkpoints import load_module
 from clfnet.lit.config import load_config
@@ -94,6 +94,43 @@ def test_augmentation_is_batched_and_shared_by_the_stereo_pair():
     black = -torch.tensor([0.485, 0.456, 0.406]) / torch.tensor([0.229, 0.224, 0.225])
     torch.testing.assert_close(val1[0, 0, :, 0, 16], black)  # the padded top row
     assert not torch.allclose(val1[0, 0, :, 16, 16], black)
+
+
+def test_the_colour_jitter_is_its_four_clamped_steps_pixel_by_pixel():
+    rgb_to_yiq = np.array([[0.299, 0.587, 0.114], [0.596, -0.274, -0.322], [0.211, -0.523, 0.312]])
+
+    def reference(image, brightness, contrast, saturation, turn):
+        """One image ``(3, H, W)``, pixel by pixel, as SPEC §8's four steps read."""
+        luma = rgb_to_yiq[0]
+        x = np.clip(image * brightness, 0, 1)
+        mean_grey = np.mean([luma @ x[:, i, j] for i in range(x.shape[1]) for j in range(x.shape[2])])
+        x = np.clip(mean_grey + contrast * (x - mean_grey), 0, 1)
+        out = np.empty_like(x)
+        c, s = np.cos(2 * np.pi * turn), np.sin(2 * np.pi * turn)
+        for i in range(x.shape[1]):
+            for j in range(x.shape[2]):
+                grey = luma @ x[:, i, j]
+                pixel = np.clip(grey + saturation * (x[:, i, j] - grey), 0, 1)
+                y, a, b = rgb_to_yiq @ pixel
+                out[:, i, j] = np.linalg.solve(rgb_to_yiq, [y, c * a - s * b, s * a + c * b])
+        return np.clip(out, 0, 1)
+
+    images = torch.rand(3, 3, 5, 4, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    factors = [
+        torch.tensor(f, dtype=torch.float64) for f in ([1.6, 0.9, 1.0], [1.1, 0.5, 1.0], [0.9, 1.4, 0.0])
+    ]
+    turns = torch.tensor([0.08, -0.3, 0.25], dtype=torch.float64)
+    before = images.clone()
+    jittered = photometric(images, *factors, turns)
+    torch.testing.assert_close(images, before)  # the input is not written
+    for k in range(3):
+        expected = reference(images[k].numpy(), *(float(f[k]) for f in factors), float(turns[k]))
+        np.testing.assert_allclose(jittered[k].numpy(), expected, atol=1e-12)
+    grey = jittered[2]  # saturation 0: every channel is the pixel's grey
+    torch.testing.assert_close(grey[0], grey[1])
+    torch.testing.assert_close(grey[1], grey[2])
+    whole_turn = photometric(images, *(torch.ones(3, dtype=torch.float64) for _ in range(3)), torch.ones(3))
+    torch.testing.assert_close(whole_turn, images)
 
 
 def test_batches_trace_back_to_their_samples(tiny_store):

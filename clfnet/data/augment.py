@@ -70,33 +70,46 @@ def geometry(images: torch.Tensor, size: int, angle: torch.Tensor, scale: torch.
     return F.grid_sample(images, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
 
 
-def _grey(x: torch.Tensor) -> torch.Tensor:
-    return (0.299 * x[:, 0] + 0.587 * x[:, 1] + 0.114 * x[:, 2])[:, None]
+#: Rec. 601 luma of linear RGB, and RGB to YIQ (whose first row it is): the grey and the hue.
+LUMA = (0.299, 0.587, 0.114)
+TO_YIQ = (LUMA, (0.596, -0.274, -0.322), (0.211, -0.523, 0.312))
 
 
-def _hue_shift(x: torch.Tensor, turn: torch.Tensor) -> torch.Tensor:
-    """Rotate the chroma plane (YIQ) by ``turn`` of a full circle: a hue shift keeping luma."""
-    to_yiq = torch.tensor(
-        [[0.299, 0.587, 0.114], [0.596, -0.274, -0.322], [0.211, -0.523, 0.312]],
-        dtype=x.dtype,
-        device=x.device,
-    )
-    yiq = torch.einsum("ij,njhw->nihw", to_yiq, x)
-    a = 2 * math.pi * turn[:, None, None]
-    c, s = torch.cos(a), torch.sin(a)
-    i, q = yiq[:, 1], yiq[:, 2]
-    yiq = torch.stack([yiq[:, 0], c * i - s * q, s * i + c * q], 1)
-    return torch.einsum("ij,njhw->nihw", torch.linalg.inv(to_yiq), yiq)
+def hue_matrices(turn: torch.Tensor, dtype=torch.float32) -> torch.Tensor:
+    """``(N, 3, 3)`` RGB matrices that rotate the chroma plane (I, Q of YIQ) by ``turn`` of a
+    full circle each: a hue shift keeping luma."""
+    to_yiq = torch.tensor(TO_YIQ, dtype=torch.float64, device=turn.device)
+    angle = 2 * math.pi * turn.double()
+    rotation = torch.zeros(len(turn), 3, 3, dtype=torch.float64, device=turn.device)
+    rotation[:, 0, 0] = 1
+    rotation[:, 1, 1], rotation[:, 1, 2] = torch.cos(angle), -torch.sin(angle)
+    rotation[:, 2, 1], rotation[:, 2, 2] = torch.sin(angle), torch.cos(angle)
+    return (torch.linalg.inv(to_yiq) @ rotation @ to_yiq).to(dtype)
 
 
 def photometric(x, brightness, contrast, saturation, hue) -> torch.Tensor:
-    """Colour jitter of ``(N, 3, H, W)`` in [0, 1] with per-image factors ``(N,)``."""
-    x = (x * brightness[:, None, None, None]).clamp(0, 1)
-    mean = _grey(x).mean((2, 3), keepdim=True)
-    x = (mean + contrast[:, None, None, None] * (x - mean)).clamp(0, 1)
-    grey = _grey(x)
-    x = (grey + saturation[:, None, None, None] * (x - grey)).clamp(0, 1)
-    return _hue_shift(x, hue).clamp(0, 1)
+    """Colour jitter of ``(N, 3, H, W)`` in [0, 1] with per-image factors ``(N,)``, clamped to
+    [0, 1] after each of its four steps: brightness scales; contrast and saturation blend with
+    the image's mean grey and each pixel's grey; the hue turns the chroma plane.
+
+    Each step is one pass over the pixels, in place on the first step's copy (``x`` is left as
+    it is), and the hue one 3x3 matrix per image: the jitter of a 512 input would otherwise
+    cost a training step as much as the network does on two cores."""
+    n, _, h, w = x.shape
+    luma = torch.tensor(LUMA, dtype=x.dtype, device=x.device)
+
+    def per_image(factor):
+        return factor.to(x.dtype)[:, None, None, None]
+
+    x = (x * per_image(brightness)).clamp_(0, 1)
+    mean_grey = (x.mean((2, 3)) @ luma)[:, None, None, None]
+    c = per_image(contrast)
+    x = x.mul_(c).add_((1 - c) * mean_grey).clamp_(0, 1)
+    s = per_image(saturation)
+    grey = torch.einsum("c,nchw->nhw", luma, x)[:, None]
+    x = x.mul_(s).add_(grey.mul_(1 - s)).clamp_(0, 1)
+    turned = torch.bmm(hue_matrices(hue, x.dtype), x.reshape(n, 3, h * w))
+    return turned.reshape(n, 3, h, w).clamp_(0, 1)
 
 
 def normalise(x: torch.Tensor) -> torch.Tensor:
