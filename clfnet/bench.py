@@ -299,6 +299,24 @@ def bench_precision(steps: int, batch: int) -> None:
     for name in rates:
         if name != "32-true":
             print(f"{name} vs 32-true: {rates[name] / rates['32-true']:.2f}x the samples/s")
+    _augment_rate(batch, device, rates.get("32-true"))
+
+
+def _augment_rate(batch: int, device: str, step_rate: float | None) -> None:
+    """Samples/s of the training augmentation (``prepare_images``, in the training process before
+    each step) of stereo pairs stored at 256x192 and at 512x384 (configs/learn-grasp-512.yaml),
+    and its share of the recipe's step at 256."""
+    from clfnet.data.augment import AugmentConfig, prepare_images
+
+    gen = torch.Generator().manual_seed(0)
+    for width, height in ((256, 192), (512, 384)):
+        images = torch.randint(0, 256, (batch, 2, height, width, 3), dtype=torch.uint8, generator=gen)
+        config = AugmentConfig(size=width)
+        seconds = best_of(lambda images=images, config=config: prepare_images(images, config, True, gen), 3)
+        line = f"augmentation at {width}x{height} -> {width}: {batch / seconds:.0f} samples/s"
+        if width == 256 and step_rate:
+            line += f" ({seconds / (seconds + batch / step_rate):.0%} of an augmented 32-true step)"
+        print(line)
 
 
 def _control_rate(head, pool, mode, device, dataset, episodes: int, seconds: float, folder: str) -> dict:

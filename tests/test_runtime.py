@@ -5,6 +5,7 @@ import pickle
 
 import numpy as np
 import pytest
+import torch
 from helpers import DATASET, tiny_module
 
 from clfnet.control.controllers import LearnedController
@@ -48,6 +49,9 @@ def relative(a, b):
 
 @pytest.mark.parametrize("head", HEADS)
 def test_onnx_runtime_gives_eager_pytorchs_answers(head):
+    # Seeded weights: the thesis head's dV is a difference quotient of its Siamese rows, whose
+    # float32 error some random draws amplify past 1e-4 (2 of 21 unseeded runs failed on one day).
+    torch.manual_seed(0)
     module = tiny_module(model=HEADS[head])
     eager = LearnedController(module, DATASET)
     ort = LearnedController(module, DATASET, runtime="onnxruntime")

@@ -14,7 +14,7 @@ import zarr
 from cli import clfnet
 from helpers import data_config, thesis_regressor, tiny_train_config
 
-from clfnet.data.augment import AugmentConfig, photometric, prepare_images
+from clfnet.data.augment import AugmentConfig, affine_grid, photometric, prepare_images
 from clfnet.data.datamodule import ClfDataModule
 from clfnet.lit.checkpoints import load_module
 from clfnet.lit.config import load_config
@@ -94,6 +94,12 @@ def test_augmentation_is_batched_and_shared_by_the_stereo_pair():
     black = -torch.tensor([0.485, 0.456, 0.406]) / torch.tensor([0.229, 0.224, 0.225])
     torch.testing.assert_close(val1[0, 0, :, 0, 16], black)  # the padded top row
     assert not torch.allclose(val1[0, 0, :, 16, 16], black)
+
+
+def test_the_augmentation_s_sampling_grid_is_torch_s_affine_grid():
+    theta = torch.randn(5, 2, 3, generator=torch.Generator().manual_seed(0))
+    expected = torch.nn.functional.affine_grid(theta, (5, 3, 7, 7), align_corners=False)
+    torch.testing.assert_close(affine_grid(theta, 7), expected)
 
 
 def test_the_colour_jitter_is_its_four_clamped_steps_pixel_by_pixel():

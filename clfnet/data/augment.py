@@ -66,8 +66,19 @@ def geometry(images: torch.Tensor, size: int, angle: torch.Tensor, scale: torch.
     theta[:, 0, 1] = -sin * stretch / aspect
     theta[:, 1, 0] = sin * aspect
     theta[:, 1, 1] = cos * stretch
-    grid = F.affine_grid(theta, (n, 3, size, size), align_corners=False)
-    return F.grid_sample(images, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+    return F.grid_sample(
+        images, affine_grid(theta, size), mode="bilinear", padding_mode="zeros", align_corners=False
+    )
+
+
+def affine_grid(theta: torch.Tensor, size: int) -> torch.Tensor:
+    """``F.affine_grid(theta, (N, C, size, size), align_corners=False)``, as the sum of one term
+    along x and one along y: a third of its time on the CPU, where it multiplies every pixel's
+    coordinates by a 3x2 matrix."""
+    line = (torch.arange(size, dtype=theta.dtype, device=theta.device) * 2 + 1) / size - 1
+    along_x = (theta[:, :, 0, None] * line).transpose(1, 2)  # (N, size, 2)
+    along_y = (theta[:, :, 1, None] * line + theta[:, :, 2, None]).transpose(1, 2)
+    return along_x[:, None] + along_y[:, :, None]
 
 
 #: Rec. 601 luma of linear RGB, and RGB to YIQ (whose first row it is): the grey and the hue.
@@ -87,6 +98,13 @@ def hue_matrices(turn: torch.Tensor, dtype=torch.float32) -> torch.Tensor:
     return (torch.linalg.inv(to_yiq) @ rotation @ to_yiq).to(dtype)
 
 
+def _grey(x: torch.Tensor) -> torch.Tensor:
+    """The luma ``(N, 1, H, W)`` of ``(N, 3, H, W)``, in three passes (an einsum over the channels
+    is four times slower on the CPU)."""
+    grey = x[:, :1] * LUMA[0]
+    return grey.add_(x[:, 1:2], alpha=LUMA[1]).add_(x[:, 2:], alpha=LUMA[2])
+
+
 def photometric(x, brightness, contrast, saturation, hue) -> torch.Tensor:
     """Colour jitter of ``(N, 3, H, W)`` in [0, 1] with per-image factors ``(N,)``, clamped to
     [0, 1] after each of its four steps: brightness scales; contrast and saturation blend with
@@ -96,17 +114,16 @@ def photometric(x, brightness, contrast, saturation, hue) -> torch.Tensor:
     it is), and the hue one 3x3 matrix per image: the jitter of a 512 input would otherwise
     cost a training step as much as the network does on two cores."""
     n, _, h, w = x.shape
-    luma = torch.tensor(LUMA, dtype=x.dtype, device=x.device)
 
     def per_image(factor):
         return factor.to(x.dtype)[:, None, None, None]
 
     x = (x * per_image(brightness)).clamp_(0, 1)
-    mean_grey = (x.mean((2, 3)) @ luma)[:, None, None, None]
+    mean_grey = (x.mean((2, 3)) @ torch.tensor(LUMA, dtype=x.dtype, device=x.device))[:, None, None, None]
     c = per_image(contrast)
     x = x.mul_(c).add_((1 - c) * mean_grey).clamp_(0, 1)
     s = per_image(saturation)
-    grey = torch.einsum("c,nchw->nhw", luma, x)[:, None]
+    grey = _grey(x)
     x = x.mul_(s).add_(grey.mul_(1 - s)).clamp_(0, 1)
     turned = torch.bmm(hue_matrices(hue, x.dtype), x.reshape(n, 3, h * w))
     return turned.reshape(n, 3, h, w).clamp_(0, 1)
@@ -115,7 +132,7 @@ def photometric(x, brightness, contrast, saturation, hue) -> torch.Tensor:
 def normalise(x: torch.Tensor) -> torch.Tensor:
     mean = torch.tensor(IMAGENET_MEAN, dtype=x.dtype, device=x.device)[:, None, None]
     std = torch.tensor(IMAGENET_STD, dtype=x.dtype, device=x.device)[:, None, None]
-    return (x - mean) / std
+    return (x - mean).div_(std)
 
 
 def prepare_images(
@@ -127,7 +144,7 @@ def prepare_images(
     """
     b, v, h, w, _ = images.shape
     dev = images.device
-    x = images.permute(0, 1, 4, 2, 3).reshape(b * v, 3, h, w).float() / 255
+    x = images.permute(0, 1, 4, 2, 3).float().div_(255).reshape(b * v, 3, h, w)
     if not train:
         ones = torch.ones(b * v, device=dev)
         return normalise(geometry(x, config.size, ones * 0, ones)).reshape(b, v, 3, config.size, config.size)
