@@ -111,8 +111,8 @@ def photometric(x, brightness, contrast, saturation, hue) -> torch.Tensor:
     the image's mean grey and each pixel's grey; the hue turns the chroma plane.
 
     Each step is one pass over the pixels, in place on the first step's copy (``x`` is left as
-    it is), and the hue one 3x3 matrix per image: the jitter of a 512 input would otherwise
-    cost a training step as much as the network does on two cores."""
+    it is), and the hue one 3x3 matrix per image: written as four steps of temporaries, the
+    augmentation of a 512 input cost as much as its training step on two cores."""
     n, _, h, w = x.shape
 
     def per_image(factor):
