@@ -110,6 +110,7 @@ EPISODE_KEYS_ADDED = {
     "calibration_deg": [],
     "calibration_focal": [],
     "table_offset_m": None,
+    "barrier_steps": 0,
 }
 
 
@@ -126,9 +127,11 @@ def episode_row(row: dict, classify) -> dict:
 def episodes_header(header: dict) -> dict:
     """An ``episodes.jsonl`` header from before the weights' hash (2026-12-14, 7d184de) lacks the
     key: right for a controller without weights (the oracle), so it reads as None. One from before
-    ``EpisodeConfig.render_scale`` (2026-12-17) rendered the cameras' full resolution: 1."""
+    ``EpisodeConfig.render_scale`` (2026-12-17) rendered the cameras' full resolution: 1; one from
+    before the table's barrier (2026-12-24) had none: ``table_barrier`` 0 (its margin unused)."""
     header = {"weights_sha256": None, **header}
-    return {**header, "episode": {"render_scale": 1, **header["episode"]}}
+    before = {"render_scale": 1, "table_barrier": 0.0, "table_margin": 0.005}
+    return {**header, "episode": {**before, **header["episode"]}}
 
 
 # --- registered model versions -----------------------------------------------------------------

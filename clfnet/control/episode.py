@@ -44,6 +44,7 @@ from typing import Protocol
 import numpy as np
 import torch
 
+from clfnet.control.barrier import guard
 from clfnet.control.failures import failed, failure_class, grasp_errors, physical_failure, shadow_metrics
 from clfnet.control.lift import grasp_and_lift
 from clfnet.data.config import DatasetConfig
@@ -81,6 +82,11 @@ class EpisodeConfig:
     # repeated up to it: render_scale**2 times fewer pixels for TinyRenderer to shade (its cost
     # goes with them), not the same images (``make bench-render``); 1 renders them exactly.
     render_scale: int = 1
+    # The table's barrier (clfnet.control.barrier): the gripper may approach the table at most at
+    # table_barrier times its clearance per second (1/s), the clearance less table_margin (m);
+    # 0 turns it off (SPEC §4's plain gradient, every figure before 2026-12-24).
+    table_barrier: float = 0.0
+    table_margin: float = 0.005
 
     def check(self) -> None:
         if not (self.control_period > 0 and self.physics_substeps >= 1 and self.time_limit > 0):
@@ -93,6 +99,8 @@ class EpisodeConfig:
             raise ValueError("converge_speed and converge_V must be >= 0")
         if not (isinstance(self.render_scale, int) and self.render_scale >= 1):
             raise ValueError(f"render_scale must be a positive integer, got {self.render_scale!r}")
+        if not (self.table_barrier >= 0 and self.table_margin >= 0):
+            raise ValueError("table_barrier (1/s) and table_margin (m) must be >= 0")
         lo, hi = self.start_height
         if not 0 < lo <= hi:
             raise ValueError(f"start_height {self.start_height} must be a positive range")
@@ -201,6 +209,7 @@ class EpisodeResult:
     calibration_deg: list[float] = field(default_factory=list)
     calibration_focal: list[float] = field(default_factory=list)
     table_offset_m: float | None = None
+    barrier_steps: int = 0  # control steps whose command the table's barrier changed
     # When recorded: per step theta, the true cubes, the predicted dV and cubes (to recompute the above).
     states: list[dict] = field(default_factory=list)
     frames: list[np.ndarray] = field(default_factory=list)  # left images, when recorded
@@ -225,6 +234,7 @@ class _Trace:
         default_factory=lambda: {"render": 0.0, "inference": 0.0, "physics": 0.0}
     )
     start_distance: float = 0.0  # m from the tool to the target at the start (a push's reference)
+    barrier_steps: int = 0
 
 
 @dataclass
@@ -416,6 +426,10 @@ def _control_step(
         trace.frames.append(images["left"] if "left" in images else scene.image("left", config.render_scale))
     trace.V_pred.append(float(V))
     velocity = velocity_command(torch.tensor(max(float(V), 0.0)), torch.as_tensor(dV), config.max_speed)
+    if config.table_barrier > 0:  # off the table the controller believes in: its measured offset
+        table = dataset.sim.scene.table_top_z + (controller.table_offset_m or 0.0)
+        velocity, changed = guard(velocity, theta, table, dataset.sampling.half_opening, config)
+        trace.barrier_steps += changed
     prediction = controller.prediction
     if prediction is not None:
         for key, value in shadow_metrics(theta, true, prediction, cubes, present, dataset.clf_scales).items():
@@ -474,6 +488,7 @@ def _judge(
         shadow_descent=trace.shadow["descent"],
         shadow_target_error_m=trace.shadow["target_error_m"],
         shadow_target_error_deg=trace.shadow["target_error_deg"],
+        barrier_steps=trace.barrier_steps,
         states=trace.states,
         frames=trace.frames,
     )
