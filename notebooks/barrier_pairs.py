@@ -1,0 +1,87 @@
+"""Two evaluations of one controller on the same scenes, without and with the table's barrier
+(issue 37, ``EpisodeConfig.table_barrier``), paired scene by scene over seeds.
+
+Per seed: reach and grasp of each, the episodes the barrier acted in (``barrier_steps``), those it
+did not act in that end as the plain ones did, and the scenes whose result changed; pooled over
+the seeds: both rates and the paired change with its interval and exact McNemar p.
+
+    .venv/bin/python notebooks/barrier_pairs.py \\
+        'runs/robustness-epochs-s{s}/learned-grasp-stereo-9f367dea' \\
+        'runs/robustness-toolb20-s{s}/learned-grasp-stereo-9f367dea' 0,1,3
+
+Each argument is a pattern with ``{s}`` for the seed: an ``episodes.jsonl`` (``clfnet
+evaluate``'s) or a ``clfnet robustness`` cell's folder (its ``nominal/episodes.jsonl``).
+"""
+
+import argparse
+import collections
+import json
+
+import numpy as np
+
+from clfnet.compare.stats import paired_difference
+from clfnet.control.stats import wilson
+
+
+def rows(path: str) -> dict[int, dict]:
+    """An evaluation's episodes by scene index."""
+    path = path if path.endswith(".jsonl") else path + "/nominal/episodes.jsonl"
+    with open(path) as f:
+        return {row["index"]: row for row in map(json.loads, list(f)[1:])}
+
+
+def one_seed(plain: dict, guarded: dict) -> tuple[list[int], str]:
+    """The scenes both hold, and the seed's line of figures."""
+    common = sorted(set(plain) & set(guarded))
+    if any(plain[i]["V"][0] != guarded[i]["V"][0] for i in common):
+        raise SystemExit("the two evaluations are not of the same scenes (their first true V differ)")
+    acted = [i for i in common if guarded[i].get("barrier_steps", 0) > 0]
+    alone = [i for i in common if i not in acted]
+    same = sum(plain[i]["outcome"] == guarded[i]["outcome"] for i in alone)
+    changed = [
+        (i, plain[i]["outcome"], guarded[i]["outcome"])
+        for i in acted
+        if (plain[i]["reached"], plain[i]["grasped"]) != (guarded[i]["reached"], guarded[i]["grasped"])
+    ]
+
+    def count(r, key):
+        return sum(bool(r[i][key]) for i in common)
+
+    def misses(r):
+        return dict(collections.Counter(r[i]["outcome"] for i in common if not r[i]["grasped"]))
+
+    line = (
+        f"{len(common)} scenes; reach {count(plain, 'reached')} -> {count(guarded, 'reached')}, grasp "
+        f"{count(plain, 'grasped')} -> {count(guarded, 'grasped')}; the barrier acted in {len(acted)}, "
+        f"{same} of the other {len(alone)} ended as the plain ones\n"
+        f"  not grasped: plain {misses(plain)}, barrier {misses(guarded)}\n  changed: {changed}"
+    )
+    return common, line
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("plain", help="the evaluation without the barrier, a pattern with {s}")
+    p.add_argument("barrier", help="the evaluation with it, a pattern with {s}")
+    p.add_argument("seeds", help="comma-separated seeds, for example 0,1,3")
+    args = p.parse_args()
+    pooled = {"reached": ([], []), "grasped": ([], [])}
+    for seed in (int(s) for s in args.seeds.split(",")):
+        plain, guarded = rows(args.plain.format(s=seed)), rows(args.barrier.format(s=seed))
+        common, line = one_seed(plain, guarded)
+        print(f"seed {seed}: {line}")
+        for key, (a, b) in pooled.items():
+            a.extend(bool(plain[i][key]) for i in common)
+            b.extend(bool(guarded[i][key]) for i in common)
+    for key, (a, b) in pooled.items():
+        n, d = len(a), paired_difference(np.array(a)[None], np.array(b)[None])
+        lo, hi = wilson(sum(b), n)
+        print(
+            f"{key}: plain {100 * sum(a) / n:.1f}%, barrier {100 * sum(b) / n:.1f}% ({100 * lo:.1f}-{100 * hi:.1f}) "
+            f"of {n}; change {-100 * d['difference']:+.1f} points ({-100 * d['high']:+.1f} to "
+            f"{-100 * d['low']:+.1f}), {d['only_b']} scenes to {d['only_a']}, exact McNemar p = {d['p']:.2g}"
+        )
+
+
+if __name__ == "__main__":
+    main()
