@@ -10,7 +10,9 @@ Critical Systems", IEEE TAC 2017): with ``h(theta)`` the gripper's clearance abo
 a margin, a command ``u`` (rad/s) is kept where ``dh/dtheta . u >= -rate h`` and otherwise
 projected onto that half-space, the least change in the joint velocities' Euclidean norm (the
 one-constraint QP's closed form). ``h`` falls at most geometrically, at ``rate`` per second,
-so it stays positive; where ``h`` is not falling the command is the gradient's, unchanged.
+so it stays positive; where ``h`` is not falling the command is the gradient's, unchanged. In
+control steps of 1/30 s a rate of 20/s still lets the clearance fall by two thirds a step, so it
+acts on plunges, not on a learned head's quick dips near the cube (docs/results.md).
 
 ``h`` is a smooth minimum (a soft-min over ``SOFTMIN_M``) of the heights of points on the
 gripper: the corners of both fingers' boxes at the reach's opening and two rings on the palm's
