@@ -58,7 +58,7 @@ def test_the_filter_keeps_a_safe_command_and_moves_an_unsafe_one_least():
 def test_the_barrier_turns_the_oracle_s_table_collision_into_a_reach_and_leaves_other_episodes_alone():
     # Held-out scene 1 of seed 1: the oracle's turn towards the grasp frame sweeps the fingers
     # into the table within a few steps (docs/results.md); scene 0 never comes near it.
-    plain, guarded = EpisodeConfig(), EpisodeConfig(table_barrier=20.0)
+    plain, guarded = EpisodeConfig(table_barrier=0.0), EpisodeConfig()
     results = {}
     with Scene(DATASET.sim) as scene:
         for index in (0, 1):

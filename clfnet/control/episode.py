@@ -84,9 +84,9 @@ class EpisodeConfig:
     render_scale: int = 1
     # The table's barrier (clfnet.control.barrier): the gripper may approach the table at most at
     # table_barrier times its clearance per second (1/s), the clearance less table_margin (m);
-    # 0 turns it off (SPEC §4's plain gradient, every figure before 2026-12-24). 20 is the measured
-    # setting (docs/results.md): 5 also clips a learned head's own dives near the cube.
-    table_barrier: float = 0.0
+    # 0 turns it off (SPEC §4's plain gradient, every figure before 2026-12-24). 20, the default,
+    # is the measured setting (docs/results.md): 5 also clips a learned head's own dives near the cube.
+    table_barrier: float = 20.0
     table_margin: float = 0.005
 
     def check(self) -> None:
