@@ -1,6 +1,6 @@
 """A trained controller as something anyone can load and call: its network exported with
-``torch.export`` (the image preparation, the network, the exact cLf and the velocity command in
-one graph, batch size free) and wrapped as an MLflow pyfunc model (:mod:`clfnet.pyfunc_model`),
+``torch.export`` (the image preparation, the network, the exact cLf and the velocity command
+through the table's barrier, in one graph, batch size free) and wrapped as an MLflow pyfunc model (:mod:`clfnet.pyfunc_model`),
 which ``mlflow.pyfunc.load_model`` loads and ``mlflow models serve`` serves without clfnet.
 
 A head that sees the true state (``perception: true_state``) reads the simulator's cube poses,
@@ -15,6 +15,7 @@ from pathlib import Path
 
 import torch
 
+from clfnet.control.barrier import TableBarrier
 from clfnet.control.episode import EpisodeConfig
 from clfnet.data.augment import AugmentConfig, prepare_images
 from clfnet.kinematics import joint_descriptor, siamese_descriptors
@@ -24,8 +25,8 @@ from clfnet.sim.scene import views_of
 CODE = Path(__file__).with_name("pyfunc_model.py")
 GRASP_OUTPUTS = ("V", "dV", "velocity", "cubes", "present")
 THESIS_OUTPUTS = ("V", "dV", "velocity")
-#: The velocity command's joint-speed limit (rad/s): the closed loop's.
-MAX_SPEED = EpisodeConfig.max_speed
+#: The closed loop's episode settings: the velocity command's speed limit and the table's barrier.
+EPISODE = EpisodeConfig()
 
 
 class NotExportable(ValueError):
@@ -35,10 +36,11 @@ class NotExportable(ValueError):
 class ControllerNetwork(torch.nn.Module):
     """uint8 images ``(N, V, H, W, 3)`` as the cameras give them and joints ``(N, 6)`` (rad) ->
     V ``(N,)``, dV ``(N, 6)``, the velocity command ``(N, 6)`` and, for the grasp head, the
-    predicted cube poses ``(N, 3, 7)`` and presence ``(N, 3)``: what ``LearnedController`` computes
-    at a step, for a batch."""
+    predicted cube poses ``(N, 3, 7)`` and presence ``(N, 3)``: what the closed loop computes at a
+    step, for a batch. The command is the loop's: through the table's barrier (the default
+    ``EpisodeConfig``'s, at ``dataset``'s table) where it is on."""
 
-    def __init__(self, module):
+    def __init__(self, module, dataset):
         super().__init__()
         hp = module.hparams
         if hp["perception"] != "images":
@@ -49,6 +51,11 @@ class ControllerNetwork(torch.nn.Module):
         self.net, self.head, self.dtheta = module.model, hp["head"], hp["dtheta"]
         self.augment = AugmentConfig(size=int(hp["image_size"]))
         self.clf_scales = module.clf_scales
+        self.barrier = barrier_of(dataset)
+
+    def command(self, V: torch.Tensor, dV: torch.Tensor, joints: torch.Tensor) -> torch.Tensor:
+        velocity = velocity_command(V.clamp(min=0), dV, EPISODE.max_speed)
+        return velocity if self.barrier is None else self.barrier(velocity, joints)[0]
 
     def forward(self, images: torch.Tensor, joints: torch.Tensor):
         from clfnet.models.grasp import predicted_present
@@ -58,28 +65,47 @@ class ControllerNetwork(torch.nn.Module):
         if self.head == "thesis":
             out = self.net(x, siamese_descriptors(joints, self.dtheta).float())[:, 0].double()
             V, dV = out[:, 0], out[:, 1:]
-            return V, dV, velocity_command(V.clamp(min=0), dV, MAX_SPEED)
+            return V, dV, self.command(V, dV, joints)
         pred = self.net(x, joint_descriptor(joints).float())
         present = predicted_present(pred.logit)
         cubes = self.net.cube_poses(pred)
         r = cube_clf(joints, cubes, present, **self.clf_scales)
-        return r.V, r.dV, velocity_command(r.V.clamp(min=0), r.dV, MAX_SPEED), cubes, present
+        return r.V, r.dV, self.command(r.V, r.dV, joints), cubes, present
+
+
+def barrier_of(dataset) -> TableBarrier | None:
+    """The closed loop's default barrier at ``dataset``'s table, or None where it is off."""
+    if EPISODE.table_barrier <= 0:
+        return None
+    return TableBarrier(
+        dataset.sim.scene.table_top_z,
+        dataset.sampling.half_opening,
+        EPISODE.table_barrier,
+        EPISODE.table_margin,
+        EPISODE.max_speed,
+    )
 
 
 def spec_of(module, dataset) -> dict:
-    """What the pyfunc model's inputs and outputs are: the views, the image size, the outputs."""
+    """What the pyfunc model's inputs and outputs are: the views, the image size, the outputs, and
+    the barrier its velocity passed (rate 1/s, margin and table height m; rate 0: none)."""
     cam = dataset.sim.camera
     outputs = GRASP_OUTPUTS if module.hparams["head"] == "grasp" else THESIS_OUTPUTS
     return {
         "views": list(views_of(module.hparams["mode"])),
         "image_hw": [cam.height, cam.width],
         "outputs": list(outputs),
+        "table_barrier": {
+            "rate": EPISODE.table_barrier,
+            "margin": EPISODE.table_margin,
+            "table_top_z": dataset.sim.scene.table_top_z,
+        },
     }
 
 
 def export_program(module, dataset):
     """The ``torch.export`` program of ``module``'s controller network, batch size dynamic."""
-    network = ControllerNetwork(module.eval()).eval()
+    network = ControllerNetwork(module.eval(), dataset).eval()
     spec = spec_of(module, dataset)
     height, width = spec["image_hw"]
     example = (

@@ -1,7 +1,9 @@
 """The MLflow pyfunc model of a clfnet controller, as MLflow loads it: this file is copied into the
 model (MLflow's "models from code") and imports nothing of clfnet. Its network is the exported
 program of :mod:`clfnet.export` (``torch.export``): the image preparation, the network, the
-exact cLf of the predicted cubes (grasp head) and the velocity command, in one graph.
+exact cLf of the predicted cubes (grasp head) and the velocity command, in one graph. The command
+is the closed loop's: through the table's control barrier at the trained scene's table
+(``spec.json``'s ``table_barrier``: its rate, margin and table height).
 
 ``predict({"left": uint8 (N, H, W, 3), "right": ... (stereo only), "joints": float (N, 6)})``
 returns ``{"V": (N,), "dV": (N, 6), "velocity": (N, 6)}`` and, for the grasp head,

@@ -2,10 +2,10 @@
 the least change that keeps the clearance, and in the loop it turns the oracle's table
 collisions into reaches without touching an episode it never acts in."""
 
-import numpy as np
+import torch
 from helpers import DATASET, oracle
 
-from clfnet.control.barrier import clearance, filter_velocity, gripper_points
+from clfnet.control.barrier import TableBarrier, clearance, filter_velocity, gripper_points
 from clfnet.control.episode import EpisodeConfig, run_episode
 from clfnet.control.scenes import draw_scenario
 from clfnet.sim.scene import Scene
@@ -22,7 +22,7 @@ def test_the_barrier_s_fingertips_are_where_pybullet_puts_the_fingers():
         c = scene.client
         for index in range(6):
             start = draw_scenario(1, index, "heldout", scene, DATASET, EpisodeConfig()).start
-            h, _ = clearance(start, points, TABLE, margin=0.0)
+            h, _ = clearance(torch.as_tensor(start), points, TABLE, margin=0.0)
             c.performCollisionDetection()
             gaps = [
                 min(pt[8] for pt in c.getClosestPoints(scene.robot, scene.table, 1.0, linkIndexA=j))
@@ -33,26 +33,47 @@ def test_the_barrier_s_fingertips_are_where_pybullet_puts_the_fingers():
 
 
 def test_the_filter_keeps_a_safe_command_and_moves_an_unsafe_one_least():
-    theta = np.array([0.28, -1.2, 1.8, -2.44, -2.11, 0.23])  # held-out scene 1 of seed 1's start
+    theta = torch.tensor([0.28, -1.2, 1.8, -2.44, -2.11, 0.23], dtype=torch.float64)  # seed 1, scene 1
     points, rate, margin = gripper_points(HALF_OPENING), 5.0, 0.005
     h, dh = clearance(theta, points, TABLE, margin)
     assert h > 0.05
-    for i in range(6):  # dh is h's gradient
-        step = np.zeros(6)
+    for i in range(6):  # the closed-form dh is h's gradient
+        step = torch.zeros(6, dtype=torch.float64)
         step[i] = 1e-6
         up, _ = clearance(theta + step, points, TABLE, margin)
         down, _ = clearance(theta - step, points, TABLE, margin)
-        assert abs((up - down) / 2e-6 - dh[i]) < 1e-5
-    rising = 0.3 * dh / np.linalg.norm(dh)
-    same, changed = filter_velocity(rising, theta, points, TABLE, margin, rate)
-    assert not changed and same is rising
-    diving = -3 * rate * h * dh / (dh @ dh) + np.array([0.1, 0.0, -0.2, 0.0, 0.3, 0.0])
+        assert abs(float(up - down) / 2e-6 - float(dh[i])) < 1e-5
+    rising = 0.3 * dh / dh.norm()
+    same, changed = filter_velocity(rising, h, dh, rate)
+    assert not changed and torch.equal(same, rising)
+    diving = -3 * rate * h * dh / (dh @ dh) + torch.tensor(
+        [0.1, 0.0, -0.2, 0.0, 0.3, 0.0], dtype=torch.float64
+    )
     assert dh @ diving < -rate * h  # faster towards the table than the barrier allows
-    safe, changed = filter_velocity(diving, theta, points, TABLE, margin, rate)
+    safe, changed = filter_velocity(diving, h, dh, rate)
     assert changed
-    assert abs(dh @ safe + rate * h) < 1e-9  # on the barrier's boundary, not beyond it
+    assert abs(float(dh @ safe + rate * h)) < 1e-9  # on the barrier's boundary, not beyond it
     moved = safe - diving  # along dh: no change the constraint did not ask for
-    assert np.linalg.norm(moved - (moved @ dh) / (dh @ dh) * dh) < 1e-12
+    assert (moved - (moved @ dh) / (dh @ dh) * dh).norm() < 1e-12
+
+
+def test_the_exported_barrier_filters_a_batch_as_the_loop_filters_each_command():
+    # What the served controller's graph computes (clfnet.export) against the loop's one at a time.
+    gen = torch.Generator().manual_seed(0)
+    theta = torch.tensor([0.28, -1.2, 1.8, -2.44, -2.11, 0.23], dtype=torch.float64)
+    theta = theta + 0.3 * torch.randn(16, 6, generator=gen, dtype=torch.float64)
+    velocity = torch.randn(16, 6, generator=gen, dtype=torch.float64)
+    barrier = TableBarrier(TABLE, HALF_OPENING, 20.0, 0.005, max_speed=1.0)
+    batch = torch.export.Dim("batch", min=1, max=64)
+    program = torch.export.export(barrier, (velocity, theta), dynamic_shapes=({0: batch}, {0: batch}))
+    got, changed = program.module()(velocity, theta)
+    assert 0 < int(changed.sum()) < 16  # some commands dive at the table, some do not
+    for k in range(16):
+        one, acted = barrier(velocity[k : k + 1], theta[k : k + 1])
+        assert bool(acted) == bool(changed[k])
+        torch.testing.assert_close(got[k], one[0], rtol=0, atol=1e-12)
+        assert float(got[k].abs().max()) <= 1.0
+        assert torch.equal(got[k], velocity[k].clamp(-1, 1)) != bool(acted)
 
 
 def test_the_barrier_turns_the_oracle_s_table_collision_into_a_reach_and_leaves_other_episodes_alone():

@@ -66,19 +66,25 @@ def observation_batch(n=3, seed=0):
 
 
 def checkpoint_answers(checkpoint, batch) -> dict:
-    """What the checkpoint's controller computes for each observation, one at a time (the loop's path)."""
+    """What the checkpoint's controller computes for each observation, one at a time (the loop's
+    path: the command through the table's barrier of the default episode)."""
+    from clfnet.control.barrier import guard
     from clfnet.control.controllers import LearnedController
-    from clfnet.control.episode import Observation
+    from clfnet.control.episode import EpisodeConfig, Observation
     from clfnet.lyapunov import velocity_command
 
     controller = LearnedController.load(checkpoint)
+    table, opening = controller.dataset.sim.scene.table_top_z, controller.dataset.sampling.half_opening
     out = {"V": [], "dV": [], "velocity": [], "cubes": [], "present": []}
     for k in range(len(batch["joints"])):
         images = {"left": batch["left"][k], "right": batch["right"][k]}
         V, dV = controller(Observation(batch["joints"][k], images, None, None))
         out["V"].append(V)
         out["dV"].append(dV)
-        out["velocity"].append(velocity_command(torch.tensor(V), torch.as_tensor(dV)).numpy())
+        velocity = velocity_command(torch.tensor(max(V, 0.0)), torch.as_tensor(dV))
+        out["velocity"].append(
+            guard(velocity, batch["joints"][k], table, opening, EpisodeConfig())[0].numpy()
+        )
         out["cubes"].append(controller.prediction.cubes)
         out["present"].append(controller.prediction.present)
     return {k: np.asarray(v) for k, v in out.items()}
@@ -95,14 +101,15 @@ def assert_answers_alike(got: dict, want: dict):
 def test_the_exported_network_answers_as_the_checkpoint(registered):
     """The network that is exported (eager here; the exported graph itself answers through the
     pyfunc model, below) computes, for a batch, what the loop's controller computes one at a time."""
+    from clfnet.control.controllers import LearnedController
     from clfnet.export import ControllerNetwork
-    from clfnet.lit.checkpoints import load_module
 
     batch = observation_batch()
-    module = load_module(registered["checkpoint"]).eval()
+    controller = LearnedController.load(registered["checkpoint"])
     images = torch.from_numpy(np.stack([batch["left"], batch["right"]], 1))
     with torch.no_grad():
-        outputs = ControllerNetwork(module)(images, torch.from_numpy(batch["joints"]))
+        network = ControllerNetwork(controller.module.eval(), controller.dataset)
+        outputs = network(images, torch.from_numpy(batch["joints"]))
     got = dict(zip(("V", "dV", "velocity", "cubes", "present"), (t.numpy() for t in outputs), strict=True))
     assert_answers_alike(got, checkpoint_answers(registered["checkpoint"], batch))
 

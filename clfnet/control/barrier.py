@@ -57,38 +57,71 @@ def gripper_points(half_opening: float) -> torch.Tensor:
     return torch.tensor(points, dtype=torch.float64)
 
 
-def clearance(theta, points: torch.Tensor, table_top_z: float, margin: float) -> tuple[float, np.ndarray]:
+def clearance(
+    theta: torch.Tensor, points: torch.Tensor, table_top_z: float, margin: float
+) -> tuple[torch.Tensor, torch.Tensor]:
     """``h``: the soft-min height of ``points`` (flange frame) above ``table_top_z``, less
-    ``margin`` (m), at joint angles ``theta`` (6,); and its gradient ``dh/dtheta`` (6,)."""
-    theta = torch.as_tensor(np.asarray(theta, dtype=np.float64)).requires_grad_(True)
-    flange = joint_poses(theta)[5]
-    z = flange[2, :3] @ points.T + flange[2, 3]
-    h = -SOFTMIN_M * torch.logsumexp(-z / SOFTMIN_M, dim=0) - table_top_z - margin
-    h.backward()
-    return float(h.detach()), theta.grad.numpy()
+    ``margin`` (m), at joint angles ``theta`` ``(..., 6)`` float64; ``(...,)``. And its gradient
+    ``dh/dtheta`` ``(..., 6)``, in closed form: joint ``j`` turns the points about the z axis of
+    DH frame ``j - 1`` (the base's for the first), so a point ``p`` rises by ``(a_j x (p - o_j))_z``
+    per radian, and ``h``'s gradient is the soft-min's weights over the points' rises. No autograd,
+    so the exported controller (:mod:`clfnet.export`) computes it in its graph."""
+    frames = joint_poses(theta)  # (..., 6, 4, 4)
+    flange = frames[..., 5, :, :]
+    p = flange[..., :3, :3] @ points.T.to(theta) + flange[..., :3, 3:]  # (..., 3, P)
+    z = p[..., 2, :]
+    h = -SOFTMIN_M * torch.logsumexp(-z / SOFTMIN_M, dim=-1) - table_top_z - margin
+    weights = torch.softmax(-z / SOFTMIN_M, dim=-1)  # d h / d z_p
+    base = torch.zeros_like(frames[..., :1, :3, :])  # frame 0: axis z, origin 0
+    base[..., 0, 2, 2] = 1.0
+    axes_origins = torch.cat([base, frames[..., :5, :3, :]], dim=-3)  # (..., 6, 3, 4)
+    a, o = axes_origins[..., :, 2], axes_origins[..., :, 3]  # (..., 6, 3)
+    rise = a[..., 0, None] * (p[..., None, 1, :] - o[..., 1, None]) - a[..., 1, None] * (
+        p[..., None, 0, :] - o[..., 0, None]
+    )  # (..., 6, P)
+    return h, (rise * weights[..., None, :]).sum(-1)
 
 
 def filter_velocity(
-    u: np.ndarray, theta, points: torch.Tensor, table_top_z: float, margin: float, rate: float
-) -> tuple[np.ndarray, bool]:
-    """The command ``u`` (rad/s) made safe for the table: unchanged where ``dh . u >= -rate h``,
-    else its projection onto that half-space. Returns the command and whether it changed."""
-    h, dh = clearance(theta, points, table_top_z, margin)
-    short = -rate * h - float(dh @ u)  # how much faster h falls than the barrier allows
-    norm = float(dh @ dh)
-    if short <= 0 or norm == 0:
-        return u, False
-    return u + (short / norm) * dh, True
+    u: torch.Tensor, h: torch.Tensor, dh: torch.Tensor, rate: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The commands ``u`` ``(..., 6)`` (rad/s) made safe for the table of clearance ``h`` ``(...,)``
+    and gradient ``dh`` ``(..., 6)``: unchanged where ``dh . u >= -rate h``, else projected onto
+    that half-space. Returns the commands and where they changed ``(...,)``."""
+    short = -rate * h - (dh * u).sum(-1)  # how much faster h falls than the barrier allows
+    norm = (dh * dh).sum(-1)
+    changed = (short > 0) & (norm > 0)
+    moved = u + (short / norm.clamp(min=torch.finfo(norm.dtype).tiny))[..., None] * dh
+    return torch.where(changed[..., None], moved, u), changed
+
+
+class TableBarrier(torch.nn.Module):
+    """The barrier as the loop applies it, for a batch: joint velocities ``(N, 6)`` and joint
+    angles ``(N, 6)`` (rad) -> the velocities through :func:`filter_velocity`, clipped again to
+    ``max_speed``, and where the barrier changed them ``(N,)``. One module for the closed loop
+    (:func:`guard`) and the exported controller."""
+
+    def __init__(self, table_top_z: float, half_opening: float, rate: float, margin: float, max_speed: float):
+        super().__init__()
+        self.register_buffer("points", gripper_points(half_opening).clone(), persistent=False)
+        self.table_top_z, self.rate, self.margin, self.max_speed = table_top_z, rate, margin, max_speed
+
+    def forward(self, velocity: torch.Tensor, theta: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        theta = theta.double()
+        h, dh = clearance(theta, self.points, self.table_top_z, self.margin)
+        u, changed = filter_velocity(velocity.double(), h, dh, self.rate)
+        return u.to(velocity.dtype).clamp(-self.max_speed, self.max_speed), changed
 
 
 def guard(
     velocity: torch.Tensor, theta, table_top_z: float, half_opening: float, config
 ) -> tuple[torch.Tensor, bool]:
-    """An episode's commanded joint velocity through :func:`filter_velocity` with the barrier of
-    ``config`` (an :class:`~clfnet.control.episode.EpisodeConfig`: ``table_barrier``, ``table_margin``)
-    and clipped again to its ``max_speed``; and whether the barrier changed it."""
-    points = gripper_points(half_opening)
-    u, changed = filter_velocity(
-        velocity.double().numpy(), theta, points, table_top_z, config.table_margin, config.table_barrier
+    """An episode's commanded joint velocity ``(6,)`` through the :class:`TableBarrier` of
+    ``config`` (an :class:`~clfnet.control.episode.EpisodeConfig`: ``table_barrier``,
+    ``table_margin``, ``max_speed``); and whether the barrier changed it."""
+    barrier = TableBarrier(
+        table_top_z, half_opening, config.table_barrier, config.table_margin, config.max_speed
     )
-    return torch.from_numpy(u).to(velocity.dtype).clamp(-config.max_speed, config.max_speed), changed
+    theta = torch.as_tensor(np.asarray(theta, dtype=np.float64))
+    u, changed = barrier(velocity[None], theta[None])
+    return u[0], bool(changed[0])
