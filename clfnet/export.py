@@ -1,7 +1,8 @@
 """A trained controller as something anyone can load and call: its network exported with
 ``torch.export`` (the image preparation, the network, the exact cLf and the velocity command
-through the table's barrier, in one graph, batch size free) and wrapped as an MLflow pyfunc model (:mod:`clfnet.pyfunc_model`),
-which ``mlflow.pyfunc.load_model`` loads and ``mlflow models serve`` serves without clfnet.
+through the table's barrier, in one graph, batch size free) and wrapped as an MLflow pyfunc
+model (:mod:`clfnet.pyfunc_model`), which ``mlflow.pyfunc.load_model`` loads and ``mlflow models
+serve`` serves without clfnet.
 
 A head that sees the true state (``perception: true_state``) reads the simulator's cube poses,
 which no camera gives: it is not exported (:class:`NotExportable`).

@@ -1,5 +1,6 @@
 """Two evaluations of one controller on the same scenes, without and with the table's barrier
-(issue 37, ``EpisodeConfig.table_barrier``), paired scene by scene over seeds.
+(issue 37, ``EpisodeConfig.table_barrier``), paired scene by scene over seeds; or of any two
+controllers on the same scenes (``--names`` says what to call them).
 
 Per seed: reach and grasp of each, the episodes the barrier acted in (``barrier_steps``), those it
 did not act in that end as the plain ones did, and the scenes whose result changed; pooled over
@@ -8,6 +9,9 @@ the seeds: both rates and the paired change with its interval and exact McNemar 
     .venv/bin/python notebooks/barrier_pairs.py \\
         'runs/robustness-epochs-s{s}/learned-grasp-stereo-9f367dea' \\
         'runs/robustness-toolb20-s{s}/learned-grasp-stereo-9f367dea' 0,1,3
+    .venv/bin/python notebooks/barrier_pairs.py --names tool,grid \
+        'runs/robustness-gridb-s{s}/learned-grasp-stereo-4ffca8a1' \
+        'runs/robustness-gridb-s{s}/learned-grasp-stereo-17464aec' 0,1,3
 
 Each argument is a pattern with ``{s}`` for the seed: an ``episodes.jsonl`` (``clfnet
 evaluate``'s) or a ``clfnet robustness`` cell's folder (its ``nominal/episodes.jsonl``).
@@ -40,7 +44,7 @@ def one_seed(plain: dict, guarded: dict) -> tuple[list[int], str]:
     same = sum(plain[i]["outcome"] == guarded[i]["outcome"] for i in alone)
     changed = [
         (i, plain[i]["outcome"], guarded[i]["outcome"])
-        for i in acted
+        for i in common
         if (plain[i]["reached"], plain[i]["grasped"]) != (guarded[i]["reached"], guarded[i]["grasped"])
     ]
 
@@ -64,7 +68,9 @@ def main() -> None:
     p.add_argument("plain", help="the evaluation without the barrier, a pattern with {s}")
     p.add_argument("barrier", help="the evaluation with it, a pattern with {s}")
     p.add_argument("seeds", help="comma-separated seeds, for example 0,1,3")
+    p.add_argument("--names", default="plain,barrier", help="what to call the two, comma-separated")
     args = p.parse_args()
+    first, second = args.names.split(",")
     pooled = {"reached": ([], []), "grasped": ([], [])}
     for seed in (int(s) for s in args.seeds.split(",")):
         plain, guarded = rows(args.plain.format(s=seed)), rows(args.barrier.format(s=seed))
@@ -77,7 +83,7 @@ def main() -> None:
         n, d = len(a), paired_difference(np.array(a)[None], np.array(b)[None])
         lo, hi = wilson(sum(b), n)
         print(
-            f"{key}: plain {100 * sum(a) / n:.1f}%, barrier {100 * sum(b) / n:.1f}% ({100 * lo:.1f}-{100 * hi:.1f}) "
+            f"{key}: {first} {100 * sum(a) / n:.1f}%, {second} {100 * sum(b) / n:.1f}% ({100 * lo:.1f}-{100 * hi:.1f}) "
             f"of {n}; change {-100 * d['difference']:+.1f} points ({-100 * d['high']:+.1f} to "
             f"{-100 * d['low']:+.1f}), {d['only_b']} scenes to {d['only_a']}, exact McNemar p = {d['p']:.2g}"
         )
