@@ -78,13 +78,7 @@ def barrier_of(dataset) -> TableBarrier | None:
     """The closed loop's default barrier at ``dataset``'s table, or None where it is off."""
     if EPISODE.table_barrier <= 0:
         return None
-    return TableBarrier(
-        dataset.sim.scene.table_top_z,
-        dataset.sampling.half_opening,
-        EPISODE.table_barrier,
-        EPISODE.table_margin,
-        EPISODE.max_speed,
-    )
+    return TableBarrier.of(EPISODE, dataset.sim.scene.table_top_z, dataset.sampling.half_opening)
 
 
 def spec_of(module, dataset) -> dict:

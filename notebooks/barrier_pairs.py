@@ -9,8 +9,8 @@ the seeds: both rates and the paired change with its interval and exact McNemar 
     .venv/bin/python notebooks/barrier_pairs.py \\
         'runs/robustness-epochs-s{s}/learned-grasp-stereo-9f367dea' \\
         'runs/robustness-toolb20-s{s}/learned-grasp-stereo-9f367dea' 0,1,3
-    .venv/bin/python notebooks/barrier_pairs.py --names tool,grid \
-        'runs/robustness-gridb-s{s}/learned-grasp-stereo-4ffca8a1' \
+    .venv/bin/python notebooks/barrier_pairs.py --names tool,grid \\
+        'runs/robustness-gridb-s{s}/learned-grasp-stereo-4ffca8a1' \\
         'runs/robustness-gridb-s{s}/learned-grasp-stereo-17464aec' 0,1,3
 
 Each argument is a pattern with ``{s}`` for the seed: an ``episodes.jsonl`` (``clfnet
@@ -34,8 +34,8 @@ def rows(path: str) -> dict[int, dict]:
         return {row["index"]: row for row in map(json.loads, list(f)[1:])}
 
 
-def one_seed(plain: dict, guarded: dict) -> tuple[list[int], str]:
-    """The scenes both hold, and the seed's line of figures."""
+def one_seed(plain: dict, guarded: dict, names: tuple[str, str]) -> tuple[list[int], str]:
+    """The scenes both hold, and the seed's line of figures (the two called ``names``)."""
     common = sorted(set(plain) & set(guarded))
     if any(plain[i]["V"][0] != guarded[i]["V"][0] for i in common):
         raise SystemExit("the two evaluations are not of the same scenes (their first true V differ)")
@@ -57,8 +57,8 @@ def one_seed(plain: dict, guarded: dict) -> tuple[list[int], str]:
     line = (
         f"{len(common)} scenes; reach {count(plain, 'reached')} -> {count(guarded, 'reached')}, grasp "
         f"{count(plain, 'grasped')} -> {count(guarded, 'grasped')}; the barrier acted in {len(acted)}, "
-        f"{same} of the other {len(alone)} ended as the plain ones\n"
-        f"  not grasped: plain {misses(plain)}, barrier {misses(guarded)}\n  changed: {changed}"
+        f"{same} of the other {len(alone)} ended as the {names[0]} ones\n"
+        f"  not grasped: {names[0]} {misses(plain)}, {names[1]} {misses(guarded)}\n  changed: {changed}"
     )
     return common, line
 
@@ -74,7 +74,7 @@ def main() -> None:
     pooled = {"reached": ([], []), "grasped": ([], [])}
     for seed in (int(s) for s in args.seeds.split(",")):
         plain, guarded = rows(args.plain.format(s=seed)), rows(args.barrier.format(s=seed))
-        common, line = one_seed(plain, guarded)
+        common, line = one_seed(plain, guarded, (first, second))
         print(f"seed {seed}: {line}")
         for key, (a, b) in pooled.items():
             a.extend(bool(plain[i][key]) for i in common)

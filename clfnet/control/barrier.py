@@ -106,6 +106,12 @@ class TableBarrier(torch.nn.Module):
         self.register_buffer("points", gripper_points(half_opening).clone(), persistent=False)
         self.table_top_z, self.rate, self.margin, self.max_speed = table_top_z, rate, margin, max_speed
 
+    @classmethod
+    def of(cls, config, table_top_z: float, half_opening: float) -> TableBarrier:
+        """The barrier of ``config`` (an :class:`~clfnet.control.episode.EpisodeConfig`:
+        ``table_barrier``, ``table_margin``, ``max_speed``) at a table and gripper opening."""
+        return cls(table_top_z, half_opening, config.table_barrier, config.table_margin, config.max_speed)
+
     def forward(self, velocity: torch.Tensor, theta: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         theta = theta.double()
         h, dh = clearance(theta, self.points, self.table_top_z, self.margin)
@@ -119,9 +125,7 @@ def guard(
     """An episode's commanded joint velocity ``(6,)`` through the :class:`TableBarrier` of
     ``config`` (an :class:`~clfnet.control.episode.EpisodeConfig`: ``table_barrier``,
     ``table_margin``, ``max_speed``); and whether the barrier changed it."""
-    barrier = TableBarrier(
-        table_top_z, half_opening, config.table_barrier, config.table_margin, config.max_speed
-    )
+    barrier = TableBarrier.of(config, table_top_z, half_opening)
     theta = torch.as_tensor(np.asarray(theta, dtype=np.float64))
     u, changed = barrier(velocity[None], theta[None])
     return u[0], bool(changed[0])
