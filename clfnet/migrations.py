@@ -85,6 +85,7 @@ RUN_NAME_KEYS_ADDED = (
     ("optim", "schedule", "plateau"),
     ("model", "glimpse_grid", 1),
     ("model", "glimpse_pixels", 24),
+    ("trainer", "ema_decay", None),
 )
 
 

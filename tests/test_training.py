@@ -6,6 +6,7 @@ import subprocess
 import sys
 import time
 
+import lightning.pytorch as pl
 import numpy as np
 import pandas as pd
 import pytest
@@ -16,6 +17,7 @@ from helpers import data_config, thesis_regressor, tiny_train_config
 
 from clfnet.data.augment import AugmentConfig, affine_grid, photometric, prepare_images
 from clfnet.data.datamodule import ClfDataModule
+from clfnet.lit.averaging import ema_weight
 from clfnet.lit.checkpoints import load_module
 from clfnet.lit.config import load_config
 from clfnet.lit.loss import clf_loss
@@ -298,6 +300,41 @@ def test_the_cosine_schedule_falls_from_lr_to_zero_over_the_fits_steps(tiny_stor
     assert state["T_max"] == 4 and state["_last_lr"] == pytest.approx([0.0], abs=1e-12)
 
 
+class _Weights(pl.Callback):
+    """A parameter and a batch-norm buffer of the module after every optimizer step."""
+
+    def __init__(self, names):
+        self.names, self.steps = names, []
+
+    def on_train_batch_end(self, trainer, module, outputs, batch, batch_idx):
+        state = module.state_dict()
+        self.steps.append({name: state[name].detach().clone() for name in self.names})
+
+
+def test_the_weights_moving_average_is_what_the_checkpoint_holds(tiny_store, tmp_path, monkeypatch):
+    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
+    cfg = load_config(overrides=tiny_train_config(tiny_store, tmp_path, trainer={"ema_decay": 0.6}))
+    plain = load_config(overrides=tiny_train_config(tiny_store, tmp_path))
+    assert cfg.run_name() != plain.run_name()  # an average is another run; without one, the old name
+    assert plain.fingerprint() == load_config(overrides=tiny_train_config(tiny_store, tmp_path)).fingerprint()
+    names = ["model.head.0.weight", "model.encoder.backbone.bn1.running_mean"]
+    weights = _Weights(names)
+    result = fit(cfg, extra_callbacks=[weights])
+    assert len(weights.steps) == 4  # 7 training samples in batches of 4, two epochs
+    # the plain mean of the first steps, then the EMA's 1 - decay = 0.4 once the window of 2.5 is full
+    assert [ema_weight(0.6, n) for n in (1, 2, 3)] == pytest.approx([0.5, 0.4, 0.4])
+    checkpoint = torch.load(result.last_checkpoint, weights_only=True)
+    for name in names:
+        expected = weights.steps[0][name]
+        for n, step in enumerate(weights.steps[1:], start=1):
+            expected = expected + (step[name] - expected) * ema_weight(0.6, n)
+        assert torch.allclose(checkpoint["state_dict"][name], expected, atol=1e-6), name
+        assert torch.equal(checkpoint["current_model_state"][name], weights.steps[-1][name])
+        assert not torch.allclose(expected, weights.steps[-1][name], atol=1e-6)  # the average is not the last
+    loaded = load_module(result.last_checkpoint)  # what clfnet evaluate and the export read
+    assert torch.allclose(loaded.state_dict()[names[0]], checkpoint["state_dict"][names[0]])
+
+
 def test_bad_training_inputs_fail_clearly(tiny_store, tmp_path):
     root = tmp_path / "runs"
     env = {"MLFLOW_TRACKING_URI": ""}
@@ -307,6 +344,10 @@ def test_bad_training_inputs_fail_clearly(tiny_store, tmp_path):
         (tiny_train_config(tiny_store, root, data={"mode": "both"}), "mode must be"),
         (tiny_train_config(tiny_store, root, trainer={"max_epoch": 1}), "unknown key"),
         (tiny_train_config(tiny_store, root, optim={"schedule": "linear"}), "optim.schedule must be one of"),
+        (
+            tiny_train_config(tiny_store, root, trainer={"ema_decay": 1.0}),
+            "trainer.ema_decay must be between",
+        ),
     ]
     for cfg, message in cases:
         result, _ = run_fit(cfg, tmp_path, env)

@@ -69,6 +69,10 @@ class TrainerConfig:
     limit_train_batches: float | int | None = None
     limit_val_batches: float | int | None = None
     progress_bar: bool = True
+    # None: the fit's last weights are its model. A decay in (0, 1): an exponential moving average
+    # of the weights over about 1 / (1 - decay) steps (clfnet.lit.averaging), which validation,
+    # the checkpoints and so the loop and the export use.
+    ema_decay: float | None = None
 
     def uses_gpu(self) -> bool:
         import torch
@@ -100,6 +104,12 @@ class TrainerConfig:
                 "AVX512-BF16 in /proc/cpuinfo), where bf16 runs slower than float32: use 32-true or auto"
             )
         return self.precision
+
+    def checked_ema_decay(self) -> float | None:
+        """``ema_decay``, refused unless None or strictly between 0 and 1."""
+        if self.ema_decay is not None and not 0.0 < self.ema_decay < 1.0:
+            raise ValueError(f"trainer.ema_decay must be between 0 and 1 (or null), got {self.ema_decay}")
+        return self.ema_decay
 
 
 @dataclass

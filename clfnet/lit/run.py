@@ -31,6 +31,7 @@ import lightning.pytorch as pl
 
 from clfnet.data.datamodule import ClfDataModule
 from clfnet.data.store import StoreError
+from clfnet.lit.averaging import WeightEMA
 from clfnet.lit.checkpoints import (
     LAST,
     InterruptCheckpoint,
@@ -184,6 +185,7 @@ def fit(config: TrainConfig, extra_callbacks: list | None = None) -> FitResult:
     pl.seed_everything(config.trainer.seed, workers=True, verbose=False)
     module = build_module(config, datamodule)  # checks the model config: nothing is written before
     config.trainer.resolved_precision(config.trainer.uses_gpu(), say=first_process())  # and the precision
+    config.trainer.checked_ema_decay()
     check_tracking(tracking_uri(config))  # a server that does not answer: refused before anything is written
     with exclusive(run_dir / ".lock", f"run {run_dir.name}") if first_process() else contextlib.nullcontext():
         return _train(config, datamodule, module, run_dir, record, resume, extra_callbacks)
@@ -203,8 +205,11 @@ def _train(
     checkpoints = checkpoint_callbacks(run_dir, bool(config.overfit))
     best = None if config.overfit else checkpoints[0]
     overfit = [OverfitCheck(config.overfit.factor)] if config.overfit else []
+    decay = config.trainer.checked_ema_decay()
+    averaging = [WeightEMA(decay)] if decay is not None else []
     lifecycle = RunLifecycle(config, datamodule, run_dir, uri, resume, best)
     callbacks = [
+        *averaging,  # first: every other callback's validation and checkpoints see the average
         *checkpoints,
         InterruptCheckpoint(run_dir),
         PerSampleTables(config.run.top_k),
