@@ -314,9 +314,8 @@ class _Weights(pl.Callback):
 def test_the_weights_moving_average_is_what_the_checkpoint_holds(tiny_store, tmp_path, monkeypatch):
     monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
     cfg = load_config(overrides=tiny_train_config(tiny_store, tmp_path, trainer={"ema_decay": 0.6}))
-    plain = load_config(overrides=tiny_train_config(tiny_store, tmp_path))
-    assert cfg.run_name() != plain.run_name()  # an average is another run; without one, the old name
-    assert plain.fingerprint() == load_config(overrides=tiny_train_config(tiny_store, tmp_path)).fingerprint()
+    assert cfg.run_name() != load_config(overrides=tiny_train_config(tiny_store, tmp_path)).run_name()
+    cfg.run.name = "ema"  # named, so that asking for a third epoch below continues it
     names = ["model.head.0.weight", "model.encoder.backbone.bn1.running_mean"]
     weights = _Weights(names)
     result = fit(cfg, extra_callbacks=[weights])
@@ -333,6 +332,19 @@ def test_the_weights_moving_average_is_what_the_checkpoint_holds(tiny_store, tmp
         assert not torch.allclose(expected, weights.steps[-1][name], atol=1e-6)  # the average is not the last
     loaded = load_module(result.last_checkpoint)  # what clfnet evaluate and the export read
     assert torch.allclose(loaded.state_dict()[names[0]], checkpoint["state_dict"][names[0]])
+    # A fit continued to a third epoch continues the average (from the trained weights) too
+    more = tiny_train_config(
+        tiny_store, tmp_path, trainer={"ema_decay": 0.6, "max_epochs": 3}, run={"name": "ema"}
+    )
+    weights.steps.clear()
+    fit(load_config(overrides=more), extra_callbacks=[weights])
+    continued = torch.load(result.last_checkpoint, weights_only=True)
+    assert len(weights.steps) == 2, len(weights.steps)
+    assert int(continued["averaging_state"]["n_averaged"]) == 6
+    expected = checkpoint["state_dict"][names[0]]
+    for step in weights.steps:
+        expected = expected + (step[names[0]] - expected) * 0.4
+    assert torch.allclose(continued["state_dict"][names[0]], expected, atol=1e-6)
 
 
 def test_bad_training_inputs_fail_clearly(tiny_store, tmp_path):
