@@ -1,6 +1,7 @@
 """Two evaluations of one controller on the same scenes, without and with the table's barrier
 (issue 37, ``EpisodeConfig.table_barrier``), paired scene by scene over seeds; or of any two
-controllers on the same scenes (``--names`` says what to call them).
+controllers on the same scenes (``--names`` says what to call them), each trained once or
+several times.
 
 Per seed: reach and grasp of each, the episodes the barrier acted in (``barrier_steps``), those it
 did not act in that end as the plain ones did, and the scenes whose result changed; pooled over
@@ -14,7 +15,15 @@ the seeds: both rates and the paired change with its interval and exact McNemar 
         'runs/robustness-gridb-s{s}/learned-grasp-stereo-17464aec' 0,1,3
 
 Each argument is a pattern with ``{s}`` for the seed: an ``episodes.jsonl`` (``clfnet
-evaluate``'s) or a ``clfnet robustness`` cell's folder (its ``nominal/episodes.jsonl``).
+evaluate``'s) or a ``clfnet robustness`` cell's folder (its ``nominal/episodes.jsonl``). Several
+trainings of each (another ``trainer.seed``) are comma-separated patterns, in the same order on
+both sides: each pair of trainings gets its own lines, and the pooled change is over scenes x
+trainings as ``clfnet compare`` pools its training seeds (the interval over scenes, McNemar over
+the scene x training pairs):
+
+    .venv/bin/python notebooks/barrier_pairs.py --names plain,ema \
+        'runs/robustness-gridb-s{s}/learned-grasp-stereo-4ffca8a1,runs/robustness-gridb-s{s}/learned-grasp-stereo-964eadaf' \
+        'runs/robustness-gridb-s{s}/learned-grasp-stereo-EMA0,runs/robustness-gridb-s{s}/learned-grasp-stereo-EMA1' 0,1
 """
 
 import argparse
@@ -65,25 +74,30 @@ def one_seed(plain: dict, guarded: dict, names: tuple[str, str]) -> tuple[list[i
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("plain", help="the evaluation without the barrier, a pattern with {s}")
-    p.add_argument("barrier", help="the evaluation with it, a pattern with {s}")
+    p.add_argument("plain", help="the first evaluation, a pattern with {s} (trainings comma-separated)")
+    p.add_argument("barrier", help="the second, the same way")
     p.add_argument("seeds", help="comma-separated seeds, for example 0,1,3")
     p.add_argument("--names", default="plain,barrier", help="what to call the two, comma-separated")
     args = p.parse_args()
     first, second = args.names.split(",")
-    pooled = {"reached": ([], []), "grasped": ([], [])}
+    pairs = list(zip(args.plain.split(","), args.barrier.split(","), strict=True))
+    pooled = {key: ([[] for _ in pairs], [[] for _ in pairs]) for key in ("reached", "grasped")}
     for seed in (int(s) for s in args.seeds.split(",")):
-        plain, guarded = rows(args.plain.format(s=seed)), rows(args.barrier.format(s=seed))
-        common, line = one_seed(plain, guarded, (first, second))
-        print(f"seed {seed}: {line}")
-        for key, (a, b) in pooled.items():
-            a.extend(bool(plain[i][key]) for i in common)
-            b.extend(bool(guarded[i][key]) for i in common)
+        trainings = [(rows(a.format(s=seed)), rows(b.format(s=seed))) for a, b in pairs]
+        scenes = set.intersection(*(set(a) & set(b) for a, b in trainings))
+        for t, (plain, guarded) in enumerate(trainings):
+            plain, guarded = ({i: r[i] for i in scenes} for r in (plain, guarded))
+            common, line = one_seed(plain, guarded, (first, second))
+            print(f"seed {seed}{f', training {t}' if len(pairs) > 1 else ''}: {line}")
+            for key, (a, b) in pooled.items():
+                a[t].extend(bool(plain[i][key]) for i in common)
+                b[t].extend(bool(guarded[i][key]) for i in common)
     for key, (a, b) in pooled.items():
-        n, d = len(a), paired_difference(np.array(a)[None], np.array(b)[None])
-        lo, hi = wilson(sum(b), n)
+        d = paired_difference(np.array(a), np.array(b))
+        n, hits = d["pairs"], int(np.array(b).sum())
+        lo, hi = wilson(hits, n)
         print(
-            f"{key}: {first} {100 * sum(a) / n:.1f}%, {second} {100 * sum(b) / n:.1f}% ({100 * lo:.1f}-{100 * hi:.1f}) "
+            f"{key}: {first} {100 * d['a']:.1f}%, {second} {100 * d['b']:.1f}% ({100 * lo:.1f}-{100 * hi:.1f}) "
             f"of {n}; change {-100 * d['difference']:+.1f} points ({-100 * d['high']:+.1f} to "
             f"{-100 * d['low']:+.1f}), {d['only_b']} scenes to {d['only_a']}, exact McNemar p = {d['p']:.2g}"
         )

@@ -185,6 +185,37 @@ def test_the_summary_counts_grasps_after_every_kind_of_stop():
     assert [u["index"] for u in summary["unreached"]] == [2, 3]
 
 
+def test_the_yaw_seen_from_afar_is_held_while_the_tool_is_near():
+    import torch
+
+    from clfnet.control.fusion import YawHold
+    from clfnet.models.yaw import yaw_from_code
+
+    def code(*degrees):  # the yaw code (cos 4 psi, sin 4 psi) of each cube's yaw
+        angles = torch.deg2rad(torch.tensor(degrees, dtype=torch.float64)) * 4
+        return torch.stack([angles.cos(), angles.sin()], dim=-1)
+
+    def yaws(c):
+        return torch.rad2deg(yaw_from_code(c)).tolist()
+
+    hold = YawHold(far_m=0.15)
+    far, near = torch.tensor([0.5, 0.5, 0.05]), torch.tensor([0.05, 0.5, 0.05])
+    assert yaws(hold(code(10.0, 30.0, 5.0), far)) == pytest.approx([10.0, 30.0, 5.0])
+    # from afar, the mean; cube 2, never seen from afar (its distance is near), this step's own
+    assert yaws(hold(code(20.0, 40.0, 7.0), far)) == pytest.approx([15.0, 35.0, 7.0])
+    hold.reset()
+    hold(code(10.0, 40.0, 5.0), far)
+    hold(code(20.0, -40.0, 5.0), far)  # 40 and -40 are 10 degrees apart: a circular mean, 45
+    assert abs(yaws(hold.code)[1]) == pytest.approx(45.0)
+    # the tool near cube 0: its estimate of 40 degrees is not taken, the far ones are kept
+    assert yaws(hold(code(40.0, -40.0, 30.0), near))[0] == pytest.approx(15.0)
+    assert yaws(hold(code(40.0, -40.0, 31.0), near))[2] == pytest.approx(31.0)
+    hold.reset()
+    assert yaws(hold(code(40.0, 1.0, 2.0), near)) == pytest.approx([40.0, 1.0, 2.0])
+    with pytest.raises(ValueError, match="positive distance"):
+        YawHold(far_m=-0.1)
+
+
 def test_wilson_interval():
     lo, hi = wilson(5, 10)
     assert lo == pytest.approx(0.2366, abs=1e-4) and hi == pytest.approx(0.7634, abs=1e-4)
@@ -234,6 +265,14 @@ def test_bad_evaluation_inputs_fail_clearly(tiny_checkpoint, tmp_path):
         (["--controller", "learned"], "needs --checkpoint"),
         (["--episodes", "0"], "at least 1"),
         (["--set", "time_limt=3"], "unknown key"),
+        (
+            ["--controller", "learned", "--checkpoint", tiny_checkpoint.last_checkpoint, "--yaw", "far"],
+            "--yaw far needs a grasp head",
+        ),
+        (
+            ["--controller", "learned", "--checkpoint", tiny_checkpoint.last_checkpoint, "--yaw-far", "0.2"],
+            "--yaw-far goes with --yaw far",
+        ),
     ]
     junk = tmp_path / "junk.ckpt"
     junk.write_bytes(b"not a checkpoint")

@@ -110,7 +110,7 @@ def cmd_evaluate(args) -> int:
     versions = {  # --alias: the registered versions of the learned controllers, found before any episode
         id(c): plan.registered_version(c, uri)
         for c, _ in controllers
-        if args.alias is not None and isinstance(c, LearnedController) and c.fusion is None
+        if args.alias is not None and isinstance(c, LearnedController) and c.fusion is c.yaw_hold is None
     }
     results = []
     for controller, tag in controllers:
@@ -164,6 +164,8 @@ def _learned(args, names: list[str]) -> list:
         args.runtime,
         list(dict.fromkeys(args.calibration or ["config"])),
         list(dict.fromkeys(args.geometry or ["plane"])),
+        list(dict.fromkeys(args.yaw or ["step"])),
+        args.yaw_far,
     )
 
 

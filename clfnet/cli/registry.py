@@ -71,3 +71,17 @@ def _grasp_head_options(p: argparse.ArgumentParser) -> None:
         "pair measures over the episode (fitted), or at each cube's own where it stands off the "
         "table (per-cube); repeat to drive several on the same scenes",
     )
+    p.add_argument(
+        "--yaw",
+        action="append",
+        choices=("step", "far"),  # clfnet.control.plan.YAWS
+        help="the learned grasp head's yaw of each cube: this step's estimate (step, the default) or "
+        "the mean of its estimates while the tool was far from the cube (far: the yaw seen from afar, "
+        "before the gripper enters the cube's glimpses); repeat to drive both on the same scenes",
+    )
+    p.add_argument(
+        "--yaw-far",
+        type=float,
+        metavar="M",
+        help="with --yaw far: how far the tool must be from a cube for its yaw estimate to count (m, default 0.15)",
+    )

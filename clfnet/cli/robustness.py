@@ -89,6 +89,8 @@ def cmd_robustness(args) -> int:
             args.runtime,
             list(dict.fromkeys(args.calibration or ["config"])),
             list(dict.fromkeys(args.geometry or ["plane"])),
+            list(dict.fromkeys(args.yaw or ["step"])),
+            args.yaw_far,
         )
         if args.checkpoint
         else []

@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from clfnet.control.episode import Observation, Prediction, calibration_looks
-from clfnet.control.fusion import CubeFusion, FusionConfig
+from clfnet.control.fusion import CubeFusion, FusionConfig, YawHold, hold_yaws
 from clfnet.control.recalibrate import HandEye, Recalibration, calibration_poses
 from clfnet.control.table import TableFit
 from clfnet.data.augment import AugmentConfig, prepare_images
@@ -108,6 +108,7 @@ class LearnedController:
             self.module.model = OnnxRuntimeNetwork(module.model, self.head, views, self.augment.size)
         self.prediction: Prediction | None = None
         self.fusion: CubeFusion | None = None
+        self.yaw_hold: YawHold | None = None  # each cube's yaw as seen from afar (holding_yaw)
         self.recalibration: Recalibration | HandEye | None = None
         self.calibration_poses: np.ndarray | None = None  # (K, 6) with a hand-eye calibration
         self.geometry = "plane"  # where its cubes' positions come from (clfnet.models.grasp.GEOMETRIES)
@@ -126,6 +127,21 @@ class LearnedController:
             g = self.module.model.geometry
             other.fusion = CubeFusion(config, (g.half_x, g.half_y))
             other.name = f"{self.name}-fused"
+        return other
+
+    def holding_yaw(self, yaw: str, far_m: float | None = None) -> LearnedController:
+        """This controller with each cube's yaw this step's (``step``) or held from the steps when
+        the tool was far from it (``far``, :class:`~clfnet.control.fusion.YawHold`; ``far_m`` its
+        distance). The weights are shared. Only a grasp head with images estimates a yaw."""
+        if yaw == "step":
+            return self
+        if yaw != "far":
+            raise ValueError(f"--yaw must be step or far, got {yaw!r}")
+        if self.head != "grasp" or self.perception != "images":
+            raise ValueError(f"--yaw far needs a grasp head that sees images; {self.name} estimates no yaw")
+        other = copy.copy(self)
+        other.yaw_hold = YawHold() if far_m is None else YawHold(far_m)
+        other.name = f"{self.name}-far-yaw"
         return other
 
     def recalibrated(self, calibration: str = "tool") -> LearnedController:
@@ -208,8 +224,9 @@ class LearnedController:
         return None if self.table is None else self.table.measured
 
     def reset(self) -> None:
-        if self.fusion is not None:
-            self.fusion.reset()
+        for pooled in (self.fusion, self.yaw_hold):
+            if pooled is not None:
+                pooled.reset()
         if self.recalibration is not None:
             self.recalibration.reset()
         if self.table is not None:
@@ -261,6 +278,8 @@ class LearnedController:
             lane.prediction = None
             if self.fusion is not None:
                 lane.fusion = CubeFusion(self.fusion.config, tuple(self.fusion.scale.tolist()))
+            if self.yaw_hold is not None:
+                lane.yaw_hold = YawHold(self.yaw_hold.far_m)
             if self.recalibration is not None:
                 lane.recalibration = self.recalibration.fresh()
             if self.table is not None:
@@ -314,6 +333,8 @@ class LearnedController:
             ]
             xy, code, logit = (torch.stack(parts) for parts in zip(*fused, strict=True))
             pred = GraspPrediction(logit, xy, code)
+        if first.yaw_hold is not None:
+            pred = hold_yaws([lane.yaw_hold for lane in lanes], pred, model, joints)
         mask = predicted_present(pred.logit).cpu()
         heights = None
         if first.table is not None:  # each lane's table as its episode has measured it

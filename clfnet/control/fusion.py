@@ -78,3 +78,49 @@ class CubeFusion:
         self.count = self.count * keep + counted
         self.outliers = torch.where(fresh, torch.zeros_like(self.outliers), self.outliers)
         return self.xy / self.weight[:, None], self.code, self.logit / self.count
+
+
+#: m: how far the tool must be from a cube for ``YawHold`` to take that step's estimate of its yaw.
+FAR_M = 0.15
+
+
+class YawHold:
+    """Each cube's yaw as the head saw it from afar: the circular mean of its yaw codes estimated
+    while the tool was at least ``far_m`` from the cube's estimated centre; until the first such
+    estimate, this step's. Measured (docs/results.md, "The yaw from afar"): a grasp head's yaw
+    error grows as the gripper nears the cube and enters its glimpses, so the steps that decide
+    the reach are the ones whose yaw is worst. The position stays this step's (the arm keeps
+    looking where the cube is); the yaw is trusted not to turn until the cube is grasped, which
+    a push (a slide) keeps."""
+
+    def __init__(self, far_m: float = FAR_M):
+        if not (isinstance(far_m, int | float) and math.isfinite(far_m) and far_m > 0):
+            raise ValueError(f"the yaw hold's distance must be a positive distance in metres, got {far_m!r}")
+        self.far_m = far_m
+        self.reset()
+
+    def reset(self) -> None:
+        self.code = None  # per cube, the sum of the unit codes seen from afar
+
+    def __call__(self, code: torch.Tensor, distance: torch.Tensor) -> torch.Tensor:
+        """One step's yaw codes ``(3, 2)`` and the tool's distance to each cube ``(3,)`` (m) -> the
+        codes to use (float64)."""
+        code = code.double()
+        unit = code / code.norm(dim=-1, keepdim=True).clamp(min=1e-12)
+        far = (distance.double() >= self.far_m)[:, None]
+        seen = unit * far
+        self.code = seen if self.code is None else self.code + seen
+        return torch.where(self.code.norm(dim=-1, keepdim=True) > 1e-9, self.code, code)
+
+
+def hold_yaws(holds: list[YawHold], pred, model, joints: torch.Tensor):
+    """``pred`` (a grasp head's batch, one row per lane) with each lane's held yaw codes; the
+    distances are from the tool centre point (forward kinematics of ``joints``) to each cube as
+    the table plane places it."""
+    from clfnet.kinematics import tcp_pose
+
+    tool = tcp_pose(joints)[:, :3, 3]
+    cubes = model.cube_poses(pred).cpu()[..., :3]
+    distance = (cubes - tool[:, None]).norm(dim=-1)
+    code = torch.stack([hold(pred.yaw_code[i].cpu(), distance[i]) for i, hold in enumerate(holds)])
+    return pred._replace(yaw_code=code.to(pred.yaw_code))

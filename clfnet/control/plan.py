@@ -5,6 +5,7 @@ refused here, with one line, before anything is written."""
 from __future__ import annotations
 
 import argparse
+import itertools
 from pathlib import Path
 
 from clfnet.control.controllers import LearnedController, OracleController, TeacherForced
@@ -17,6 +18,8 @@ from clfnet.data.config import DatasetConfig
 #: calibration in the simulated twin of the calibrated cameras: hand-eye-twin; each camera's focal
 #: length fitted too: hand-eye-focal).
 CALIBRATIONS = ("config", "tool", "hand-eye", "hand-eye-twin", "hand-eye-focal")
+#: Where a learned grasp head's yaw comes from: this step's estimate, or held from afar.
+YAWS = ("step", "far")
 
 
 def learned_controllers(
@@ -28,6 +31,8 @@ def learned_controllers(
     runtime: str = "eager",
     calibrations: list[str] = ("config",),
     geometries: list[str] = ("plane",),
+    yaws: list[str] = ("step",),
+    yaw_far_m: float | None = None,
 ) -> list[LearnedController]:
     """Each checkpoint (a path, ``latest``, a training config or ``models:/...``) once per fusion,
     per calibration (``config``: the scene config's cameras; ``tool``: corrected over each
@@ -35,25 +40,30 @@ def learned_controllers(
     tool seen at fixed arm poses; ``hand-eye-twin``: the same relative to the twin's;
     ``hand-eye-focal``: the rotation and the focal length) and per geometry (``plane``: the table plane's rays, as
     trained; ``triangulated``: the views' rays met, no plane; ``fitted``: the plane at the height
-    the pair measures; ``per-cube``: each cube's own), its network run by ``runtime``."""
+    the pair measures; ``per-cube``: each cube's own) and per yaw (``step``: this step's estimate;
+    ``far``: held from the steps when the tool was at least ``yaw_far_m`` from the cube), its
+    network run by ``runtime``."""
     from clfnet.models.geometry import GEOMETRIES
 
     for name, given, known in (
         ("calibration", calibrations, CALIBRATIONS),
         ("geometry", geometries, GEOMETRIES),
+        ("yaw", yaws, YAWS),
     ):
         for value in given:
             if value not in known:
                 raise ValueError(f"--{name} must be one of {', '.join(known)}, got {value!r}")
+    if yaw_far_m is not None and "far" not in yaws:
+        raise ValueError("--yaw-far goes with --yaw far")
     models = [LearnedController.from_spec(s, tracking_uri, device, mode, runtime) for s in specs]
     out = []
     for model in models:
         for f in fusions:
             for calibration in calibrations:
-                for geometry in geometries:
+                for geometry, yaw in itertools.product(geometries, yaws):
                     c = model.fused(f)
                     c = c if calibration == "config" else c.recalibrated(calibration)
-                    out.append(c.with_geometry(geometry))
+                    out.append(c.with_geometry(geometry).holding_yaw(yaw, yaw_far_m))
     return out
 
 
