@@ -410,6 +410,45 @@ def test_an_evaluation_killed_mid_run_resumes_to_the_same_episodes(tmp_path):
     assert _rows(log(tmp_path / "killed").parent) == _rows(log(tmp_path / "whole").parent)
 
 
+def _children(pid: int) -> set[int]:
+    """The processes whose parent is ``pid`` (from /proc)."""
+    import pathlib
+
+    out = set()
+    for stat in pathlib.Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:  # ended while read
+            continue
+        if int(fields[1]) == pid:
+            out.add(int(stat.parent.name))
+    return out
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("lockstep", [1, 2])
+def test_a_terminated_evaluation_stops_its_workers(tmp_path, lockstep):
+    import os
+    import signal
+    import time
+
+    args = "evaluate --controller oracle --episodes 12 --record 0 --no-mlflow --quiet --workers 2"
+    proc = start(*args.split(), "--lockstep", str(lockstep), "--out", tmp_path / "out")
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and not next((tmp_path / "out").glob("*/episodes.jsonl"), None):
+        time.sleep(0.1)
+    time.sleep(3)  # the workers have started their episodes
+    workers = _children(proc.pid) - {proc.pid}
+    assert len(workers) >= 2, workers  # the two workers (and multiprocessing's resource tracker)
+    os.kill(proc.pid, signal.SIGTERM)
+    assert proc.wait(timeout=60) == 130
+    deadline = time.monotonic() + 20
+    while time.monotonic() < deadline and any(os.path.exists(f"/proc/{pid}") for pid in workers):
+        time.sleep(0.1)
+    alive = [pid for pid in workers if os.path.exists(f"/proc/{pid}")]
+    assert not alive, f"workers {alive} outlived their evaluation"
+
+
 def test_evaluating_rewritten_weights_under_the_same_path_is_refused(tiny_checkpoint, tmp_path):
     import shutil
 

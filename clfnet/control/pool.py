@@ -10,6 +10,7 @@ import multiprocessing
 import os
 import queue
 import signal
+import threading
 import traceback
 from pathlib import Path
 
@@ -107,6 +108,19 @@ def rows_as_they_finish(episodes: Episodes, todo: list[int], workers: int, locks
     if workers <= 1:
         yield from lockstep_rows(episodes, iter(todo), lockstep) if lockstep > 1 else map(episodes, todo)
         return
+    # A `kill` of this process alone (SIGTERM, a scheduler's) stops its workers too, as Ctrl-C
+    # does: by default it would end this process at once and leave them driving the rest of the
+    # episodes, orphaned, for nobody (seen: two workers for 10 minutes after their parent).
+    main = threading.current_thread() is threading.main_thread()  # only there can it be set
+    previous = signal.signal(signal.SIGTERM, signal.default_int_handler) if main else None
+    try:
+        yield from _pooled_rows(episodes, todo, workers, lockstep)
+    finally:
+        if main:
+            signal.signal(signal.SIGTERM, previous)
+
+
+def _pooled_rows(episodes: Episodes, todo: list[int], workers: int, lockstep: int):
     ctx = multiprocessing.get_context("spawn")  # as the generator's and the sweep's workers
     if lockstep == 1:
         with ctx.Pool(workers, _start_worker, (episodes, _threads(workers))) as pool:
