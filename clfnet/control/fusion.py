@@ -87,9 +87,10 @@ FAR_M = 0.15
 class YawHold:
     """Each cube's yaw as the head saw it from afar: the circular mean of its yaw codes estimated
     while the tool was at least ``far_m`` from the cube's estimated centre; until the first such
-    estimate, this step's. Measured (docs/results.md, "The yaw from afar"): a grasp head's yaw
+    estimate, this step's. Measured (docs/results.md, "The yaw from afar"): the glimpse grid's yaw
     error grows as the gripper nears the cube and enters its glimpses, so the steps that decide
-    the reach are the ones whose yaw is worst. The position stays this step's (the arm keeps
+    the reach are the ones whose yaw is worst; the tool recipe's is as bad from afar, and the hold
+    cost it 10 points of reach. The position stays this step's (the arm keeps
     looking where the cube is); the yaw is trusted not to turn until the cube is grasped, which
     a push (a slide) keeps."""
 
