@@ -35,7 +35,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 2
     if "current_model_state" not in ckpt:
-        print(f"error: {args.checkpoint} holds no moving average (trained without trainer.ema_decay)", file=sys.stderr)
+        print(
+            f"error: {args.checkpoint} holds no moving average (trained without trainer.ema_decay)",
+            file=sys.stderr,
+        )
         return 2
     if out.exists():
         print(f"error: {out} exists; name another file", file=sys.stderr)
@@ -46,7 +49,9 @@ def main(argv: list[str] | None = None) -> int:
     partial = out.with_name(f".{out.name}.partial")
     torch.save(ckpt, partial)
     os.replace(partial, out)
-    print(f"average {weights_sha256(averaged)[:8]}  trained {weights_sha256(ckpt['state_dict'])[:8]} -> {out}")
+    print(
+        f"average {weights_sha256(averaged)[:8]}  trained {weights_sha256(ckpt['state_dict'])[:8]} -> {out}"
+    )
     return 0
 
 
