@@ -21,8 +21,8 @@ both sides: each pair of trainings gets its own lines, and the pooled change is 
 trainings as ``clfnet compare`` pools its training seeds (the interval over scenes, McNemar over
 the scene x training pairs):
 
-    .venv/bin/python notebooks/barrier_pairs.py --names plain,ema \
-        'runs/robustness-gridb-s{s}/learned-grasp-stereo-4ffca8a1,runs/robustness-gridb-s{s}/learned-grasp-stereo-964eadaf' \
+    .venv/bin/python notebooks/barrier_pairs.py --names plain,ema \\
+        'runs/robustness-gridb-s{s}/learned-grasp-stereo-4ffca8a1,runs/robustness-gridb-s{s}/learned-grasp-stereo-964eadaf' \\
         'runs/robustness-gridb-s{s}/learned-grasp-stereo-EMA0,runs/robustness-gridb-s{s}/learned-grasp-stereo-EMA1' 0,1
 """
 
