@@ -90,7 +90,8 @@ class YawHold:
     estimate, this step's. Measured (docs/results.md, "The yaw from afar"): the glimpse grid's yaw
     error grows as the gripper nears the cube and enters its glimpses, so the steps that decide
     the reach are the ones whose yaw is worst; the tool recipe's is as bad from afar, and the hold
-    cost it 10 points of reach. The position stays this step's (the arm keeps
+    cost it 10 points of reach; on the grid it traded yaw misses for position misses (-1.3
+    points of 300 scenes, p = 0.52). The position stays this step's (the arm keeps
     looking where the cube is); the yaw is trusted not to turn until the cube is grasped, which
     a push (a slide) keeps."""
 
