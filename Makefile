@@ -4,7 +4,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: setup test test-fast lint demo data data-cpu data-learn train train-cpu evaluate overfit ui bench-labels bench-data bench-train bench-control bench-inference bench-render bench-loop robustness robustness-tool sweep sweep-recipe sweep-ui server compare learn-cpu learn-thesis
+.PHONY: setup test test-fast lint demo data data-cpu data-learn data-learn512 train train-cpu evaluate overfit ui bench-labels bench-data bench-train bench-control bench-inference bench-render bench-loop robustness robustness-tool sweep sweep-recipe sweep-ui server compare learn-cpu learn-thesis
 
 # The default dataset: the thesis's size (140,000 training + 10,000 validation samples).
 SAMPLES ?= 150000
@@ -13,6 +13,9 @@ DATA    ?= data/default.zarr
 # make learn-cpu's grasp head: the recipe on this CPU (make robustness's default controller, the
 # top rung of make sweep-recipe).
 RECIPE  ?= configs/learn-grasp-tool.yaml
+# The target that makes the recipe's store: data-learn (256x192), or data-learn512 for
+# configs/learn-grasp-512.yaml.
+LEARN_DATA ?= data-learn
 
 setup: $(STAMP)
 
@@ -82,6 +85,11 @@ data-learn: $(STAMP)
 	mkdir -p data
 	$(PY) -m clfnet generate --out data/learn.zarr --samples 10000 --seed 0 --width 256 --height 192 --workers $(WORKERS) --quiet
 
+# The same 10,000 samples rendered at 512x384, for configs/learn-grasp-512.yaml.
+data-learn512: $(STAMP)
+	mkdir -p data
+	$(PY) -m clfnet generate --out data/learn512.zarr --samples 10000 --seed 0 --width 512 --height 384 --workers $(WORKERS) --quiet
+
 # Train configs/default.yaml (the grasp head, for a GPU) on the default dataset (rerun to resume);
 # MODE=mono for one camera; CONFIG=configs/thesis.yaml for the thesis's head (the reproduction).
 MODE   ?= stereo
@@ -102,12 +110,13 @@ evaluate: $(STAMP)
 # The learned controller on this CPU (issues 11, 35, 37): 10,000 samples, the grasp head (refined
 # keypoints, bf16 where the CPU has it: issue 22) with a tool keypoint, which lets the loop
 # correct the cameras' calibration from the arm it sees (issue 35), then 100 held-out episodes
-# beside the oracle. RECIPE=configs/learn-grasp.yaml is the head without the tool keypoint.
+# beside the oracle. RECIPE=configs/learn-grasp.yaml is the head without the tool keypoint;
+# RECIPE=configs/learn-grasp-512.yaml LEARN_DATA=data-learn512 the recipe at twice the pixels.
 # make learn-thesis: the thesis head with images and with the true cube poses (the reproduction,
 # about half of the old recipe's time, answering nothing new), driven on the same scenes.
 # Rerun: an interrupted step resumes, a finished one is reported. Figures in the README.
 LEARN_EPISODES ?= 100
-learn-cpu: data-learn
+learn-cpu: $(LEARN_DATA)
 	$(PY) -m clfnet fit --config $(RECIPE) --set trainer.progress_bar=false
 	$(PY) -m clfnet evaluate --controller oracle --controller learned --episodes $(LEARN_EPISODES) --record 3 --workers $(WORKERS) \
 		--checkpoint $(RECIPE) --out runs/learn-cpu/evaluate
