@@ -112,6 +112,9 @@ EPISODE_KEYS_ADDED = {
     "calibration_focal": [],
     "table_offset_m": None,
     "barrier_steps": 0,
+    "settle": None,  # before the settle after a reach (2026-12-25): the fingers closed at the reach
+    "settle_steps": 0,
+    "close_offset_m": None,
 }
 
 
@@ -129,9 +132,10 @@ def episodes_header(header: dict) -> dict:
     """An ``episodes.jsonl`` header from before the weights' hash (2026-12-14, 7d184de) lacks the
     key: right for a controller without weights (the oracle), so it reads as None. One from before
     ``EpisodeConfig.render_scale`` (2026-12-17) rendered the cameras' full resolution: 1; one from
-    before the table's barrier (2026-12-24) had none: ``table_barrier`` 0 (its margin unused)."""
+    before the table's barrier (2026-12-24) had none: ``table_barrier`` 0 (its margin unused); one
+    from before the settle (2026-12-25) closed the fingers at the reach: ``settle_time`` 0."""
     header = {"weights_sha256": None, **header}
-    before = {"render_scale": 1, "table_barrier": 0.0, "table_margin": 0.005}
+    before = {"render_scale": 1, "table_barrier": 0.0, "table_margin": 0.005, "settle_time": 0.0}
     return {**header, "episode": {**before, **header["episode"]}}
 
 

@@ -42,6 +42,32 @@ def test_a_timeout_far_above_the_cube_grasps_air_and_the_cube_stays():
     np.testing.assert_allclose(cube_after[:3], scenario.cubes[0, :3], atol=1e-3)
 
 
+def test_the_settle_closes_the_fingers_deeper_and_the_reach_is_judged_where_it_first_passed():
+    # At the first step inside the test the oracle's tool is still about 2 cm above the cube's
+    # centre (the approach axis is closed last, SPEC §3): the settle servos on before the close.
+    results = {}
+    for settle in (0.0, 2.0):
+        with Scene(DATASET.sim) as scene:
+            results[settle] = run_episode(
+                scene, above_cube(), oracle(), EpisodeConfig(settle_time=settle), DATASET
+            )
+    at_reach, settled = results[0.0], results[2.0]
+    assert at_reach.outcome == settled.outcome == "reached" and at_reach.grasped and settled.grasped
+    assert (at_reach.time_to_reach, at_reach.steps, at_reach.position_error) == (
+        settled.time_to_reach,
+        settled.steps,
+        settled.position_error,
+    )
+    assert at_reach.settle is None and at_reach.settle_steps == 0
+    assert settled.settle in ("converged", "settled") and 0 < settled.settle_steps <= 60
+    assert settled.V[: settled.steps + 1] == at_reach.V  # the same reach, then the settle's own steps
+    assert len(settled.V) == settled.steps + settled.settle_steps + 1
+    # without a settle the fingers close where the reach test passed
+    assert abs(np.linalg.norm(at_reach.close_offset_m) - at_reach.position_error) < 1e-9
+    assert at_reach.close_offset_m[2] > 0.01  # the cube's centre below the fingertips
+    assert settled.close_offset_m[2] < at_reach.close_offset_m[2] - 0.005
+
+
 def test_failures_are_recorded_by_kind():
     config = EpisodeConfig()
     into_table = above_cube(height=-0.04, tilt=0.0)
@@ -265,6 +291,7 @@ def test_bad_evaluation_inputs_fail_clearly(tiny_checkpoint, tmp_path):
         (["--controller", "learned"], "needs --checkpoint"),
         (["--episodes", "0"], "at least 1"),
         (["--set", "time_limt=3"], "unknown key"),
+        (["--set", "settle_time=-1"], "settle_time must be >= 0"),
         (
             ["--controller", "learned", "--checkpoint", tiny_checkpoint.last_checkpoint, "--yaw", "far"],
             "--yaw far needs a grasp head",

@@ -87,6 +87,12 @@ def test_an_episode_row_of_the_first_logs_reads_as_today_s():
     assert migrations.episodes_header({"controller": "oracle", "episode": {"time_limit": 5.0}}) == {
         "controller": "oracle",
         "weights_sha256": None,
-        # rendered at full resolution then, with no barrier on the table
-        "episode": {"render_scale": 1, "table_barrier": 0.0, "table_margin": 0.005, "time_limit": 5.0},
+        # rendered at full resolution then, with no barrier on the table, no settle after a reach
+        "episode": {
+            "render_scale": 1,
+            "table_barrier": 0.0,
+            "table_margin": 0.005,
+            "settle_time": 0.0,
+            "time_limit": 5.0,
+        },
     }

@@ -88,6 +88,11 @@ class EpisodeConfig:
     # is the measured setting (docs/results.md): 5 also clips a learned head's own dives near the cube.
     table_barrier: float = 20.0
     table_margin: float = 0.005
+    # The settle (real-robot practice, as the convergence stop): after a reach the servo goes on
+    # until it converges (the test above) or for at most settle_time s, and only then do the
+    # fingers close; the reach is judged where it first passed the test. 0: the fingers close at
+    # the first step inside the test (every figure before 2026-12-25).
+    settle_time: float = 0.0
 
     def check(self) -> None:
         if not (self.control_period > 0 and self.physics_substeps >= 1 and self.time_limit > 0):
@@ -102,6 +107,8 @@ class EpisodeConfig:
             raise ValueError(f"render_scale must be a positive integer, got {self.render_scale!r}")
         if not (self.table_barrier >= 0 and self.table_margin >= 0):
             raise ValueError("table_barrier (1/s) and table_margin (m) must be >= 0")
+        if not self.settle_time >= 0:
+            raise ValueError(f"settle_time must be >= 0 s, got {self.settle_time!r}")
         lo, hi = self.start_height
         if not 0 < lo <= hi:
             raise ValueError(f"start_height {self.start_height} must be a positive range")
@@ -194,9 +201,16 @@ class EpisodeResult:
     steps: int
     decreasing_steps: int  # control steps in which the true V fell
     lift: float | None  # m the reached cube rose
+    # The settle after a reach (``EpisodeConfig.settle_time``): how it ended ("converged", "settled"
+    # at its time limit, or a failure as above, after which nothing is grasped) and its steps.
+    settle: str | None = None
+    settle_steps: int = 0
+    # Where the grasped cube's centroid was in the tool frame when the fingers closed (m: x across
+    # the fingers, y along their closing, z along the approach, positive below the fingertips).
+    close_offset_m: list[float] | None = None
     # Why a reach failed, from the true state (None when it reached): see ``failure_class``.
     failure: str | None = None
-    V: list[float] = field(default_factory=list)  # true V at every control step
+    V: list[float] = field(default_factory=list)  # true V at every control step (the settle's too)
     V_pred: list[float] = field(default_factory=list)  # the controller's V
     timing: dict[str, float] = field(default_factory=dict)  # s in total: render, inference, physics
     # Shadow diagnostics of a learned model, per control step (empty for the oracle):
@@ -280,10 +294,22 @@ def episode(
     result.calibration_deg = list(controller.calibration_deg)
     result.calibration_focal = list(controller.calibration_focal)
     result.table_offset_m = controller.table_offset_m
+    if result.reached and config.settle_time > 0:
+        settle = yield from _reach(
+            scene, scenario, controller, config, dataset, record, trace, disturbance, settle=True
+        )
+        result.settle, result.settle_steps = settle.outcome, settle.step
+        result.grasp_attempted = not failed(settle.outcome)
     if result.grasp_attempted:
+        result.close_offset_m = close_offset(scene.tcp_pose(), scene.cube_poses()[nearest])
         result.lift = grasp_and_lift(scene, nearest, config, record, trace.frames)
         result.grasped = result.lift >= config.lift_success
     return result
+
+
+def close_offset(tcp: np.ndarray, cube: np.ndarray) -> list[float]:
+    """The cube's centroid in the tool frame ``tcp`` (4x4), m."""
+    return (tcp[:3, :3].T @ (cube[:3] - tcp[:3, 3])).tolist()
 
 
 def run_episode(
@@ -348,11 +374,21 @@ def calibration_looks(
 
 
 def _reach(
-    scene, scenario, controller, config: EpisodeConfig, dataset, record: bool, trace: _Trace, disturbance
+    scene,
+    scenario,
+    controller,
+    config: EpisodeConfig,
+    dataset,
+    record: bool,
+    trace: _Trace,
+    disturbance,
+    settle: bool = False,
 ) -> Generator[Observation, Answer, _Stop]:
     """The servo loop: the stop test, then one control step, every control period (a disturbance
-    moves the cube first)."""
-    steps = int(round(config.time_limit / config.control_period))
+    moves the cube first). ``settle``: the loop after a reach, which the reach test does not end
+    and ``settle_time`` does."""
+    seconds = config.settle_time if settle else config.time_limit
+    steps = int(round(seconds / config.control_period))
     dwell = int(round(config.converge_dwell / config.control_period)) if config.converge_dwell > 0 else 0
     settled = 0  # consecutive steps below the convergence thresholds
     for step in range(steps + 1):
@@ -360,9 +396,10 @@ def _reach(
             disturbance.move(scene, scene.tcp_pose()[:3, 3], trace.start_distance)
         theta, cubes = scene.joint_angles(), scene.cube_poses()
         true = cube_clf(theta, cubes, scenario.present, **dataset.clf_scales)
-        trace.V.append(float(true.V))
+        if not (settle and step == 0):  # the reach's last step is the settle's first
+            trace.V.append(float(true.V))
         stop = _stop_test(
-            scene, theta, cubes, scenario.present, config, step, steps, dwell and settled >= dwell
+            scene, theta, cubes, scenario.present, config, step, steps, dwell and settled >= dwell, settle
         )
         if stop is not None:
             return stop
@@ -385,17 +422,18 @@ def _reach(
 
 
 def _stop_test(
-    scene, theta, cubes, present, config: EpisodeConfig, step: int, steps: int, settled: bool
+    scene, theta, cubes, present, config: EpisodeConfig, step: int, steps: int, settled: bool, settle: bool
 ) -> _Stop | None:
-    """Whether the reach phase ends at this step: reached (checked first), a failure, the time
-    limit, or converged."""
-    position, angle = grasp_errors(scene.tcp_pose(), cubes, present)
-    close = (position <= config.reach_position) & (angle <= config.reach_angle_deg)
-    if close.any():
-        return _Stop("reached", step, int(np.flatnonzero(close)[0]))
+    """Whether the reach phase (``settle``: the settle after it) ends at this step: reached
+    (checked first; not in the settle), a failure, the time limit, or converged."""
+    if not settle:
+        position, angle = grasp_errors(scene.tcp_pose(), cubes, present)
+        close = (position <= config.reach_position) & (angle <= config.reach_angle_deg)
+        if close.any():
+            return _Stop("reached", step, int(np.flatnonzero(close)[0]))
     failure = physical_failure(scene, theta, cubes, present, config)
     if failure is not None or step == steps:
-        return _Stop(failure or "timeout", step)
+        return _Stop(failure or ("settled" if settle else "timeout"), step)
     if settled:
         return _Stop("converged", step)
     return None
