@@ -68,6 +68,32 @@ def test_the_settle_closes_the_fingers_deeper_and_the_reach_is_judged_where_it_f
     assert settled.close_offset_m[2] < at_reach.close_offset_m[2] - 0.005
 
 
+def test_a_finger_on_a_neighbour_ends_the_settle_before_the_neighbour_is_knocked():
+    # A second cube 9.5 cm from the target along the fingers' closing axis, where the open
+    # finger (7 cm out, 1.2 cm thick) comes down on it: the gripper's encoders see the finger
+    # pushed and the fingers close there; with the stop off the settle knocks the neighbour over.
+    config = EpisodeConfig(settle_time=2.0)
+    with Scene(DATASET.sim) as scene:
+        run_episode(scene, above_cube(), oracle(), config, DATASET)
+        closing = scene.tcp_pose()[:2, 1]
+    crowded = above_cube()
+    crowded.cubes[1] = crowded.cubes[0]
+    crowded.cubes[1, :2] += 0.095 * closing / np.linalg.norm(closing)
+    crowded.present[1] = True
+    results = []
+    for contact in (config.settle_contact, 1.0):
+        with Scene(DATASET.sim) as scene:
+            results.append(
+                run_episode(
+                    scene, crowded, oracle(), EpisodeConfig(settle_time=2.0, settle_contact=contact), DATASET
+                )
+            )
+    stopped, blind = results
+    assert stopped.reached_cube == blind.reached_cube == 0 and stopped.reached and blind.reached
+    assert stopped.settle == "contact" and stopped.settle_steps < blind.settle_steps and stopped.grasped
+    assert blind.settle == "cube_knocked" and not blind.grasp_attempted and not blind.grasped
+
+
 def test_failures_are_recorded_by_kind():
     config = EpisodeConfig()
     into_table = above_cube(height=-0.04, tilt=0.0)

@@ -91,8 +91,11 @@ class EpisodeConfig:
     # The settle (real-robot practice, as the convergence stop): after a reach the servo goes on
     # until it converges (the test above) or for at most settle_time s, and only then do the
     # fingers close; the reach is judged where it first passed the test. 0: the fingers close at
-    # the first step inside the test (every figure before 2026-12-25).
+    # the first step inside the test (every figure before 2026-12-25). The settle also ends (in
+    # "contact") when the gripper's encoders show a finger pushed more than settle_contact m off
+    # its opening: a finger on a cube (a neighbour, or the target's edge), where going down knocks it.
     settle_time: float = 0.0
+    settle_contact: float = 0.003
 
     def check(self) -> None:
         if not (self.control_period > 0 and self.physics_substeps >= 1 and self.time_limit > 0):
@@ -107,8 +110,8 @@ class EpisodeConfig:
             raise ValueError(f"render_scale must be a positive integer, got {self.render_scale!r}")
         if not (self.table_barrier >= 0 and self.table_margin >= 0):
             raise ValueError("table_barrier (1/s) and table_margin (m) must be >= 0")
-        if not self.settle_time >= 0:
-            raise ValueError(f"settle_time must be >= 0 s, got {self.settle_time!r}")
+        if not (self.settle_time >= 0 and self.settle_contact > 0):
+            raise ValueError("settle_time must be >= 0 s and settle_contact > 0 m")
         lo, hi = self.start_height
         if not 0 < lo <= hi:
             raise ValueError(f"start_height {self.start_height} must be a positive range")
@@ -202,7 +205,8 @@ class EpisodeResult:
     decreasing_steps: int  # control steps in which the true V fell
     lift: float | None  # m the reached cube rose
     # The settle after a reach (``EpisodeConfig.settle_time``): how it ended ("converged", "settled"
-    # at its time limit, or a failure as above, after which nothing is grasped) and its steps.
+    # at its time limit, "contact" of a finger, or a failure as above, after which nothing is
+    # grasped) and its steps.
     settle: str | None = None
     settle_steps: int = 0
     # Where the grasped cube's centroid was in the tool frame when the fingers closed (m: x across
@@ -401,6 +405,12 @@ def _reach(
         stop = _stop_test(
             scene, theta, cubes, scenario.present, config, step, steps, dwell and settled >= dwell, settle
         )
+        if (
+            stop is None
+            and settle
+            and np.abs(scene.finger_openings() - dataset.sampling.half_opening).max() > config.settle_contact
+        ):
+            stop = _Stop("contact", step)
         if stop is not None:
             return stop
         V, velocity = yield from _control_step(

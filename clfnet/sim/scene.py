@@ -330,6 +330,10 @@ class Scene:
         """The arm's measured joint angles (rad, 6)."""
         return np.array([s[0] for s in self.client.getJointStates(self.robot, self.arm_joints)])
 
+    def finger_openings(self) -> np.ndarray:
+        """Each finger's measured distance from the tool axis (m, 2): the gripper's own encoders."""
+        return np.array([s[0] for s in self.client.getJointStates(self.robot, self.finger_joints)])
+
     def cube_poses(self) -> np.ndarray:
         """The cubes' current poses ``(3, 7)`` (x, y, z, qx, qy, qz, qw)."""
         return np.array([sum(self.client.getBasePositionAndOrientation(b), ()) for b in self.cubes])
