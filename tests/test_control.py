@@ -268,6 +268,23 @@ def test_the_yaw_seen_from_afar_is_held_while_the_tool_is_near():
         YawHold(far_m=-0.1)
 
 
+def test_a_cube_the_episode_saw_stays_present_when_one_step_says_it_is_gone():
+    import torch
+
+    from clfnet.control.fusion import PresenceHold
+    from clfnet.models.grasp import predicted_present
+
+    hold = PresenceHold()
+    assert hold(torch.tensor([4.0, -3.0, 2.0])).tolist() == [4.0, -3.0, 2.0]  # one step: its own
+    # cube 0 straddled by the fingers: this step says absent, the episode says present; cube 2's
+    # mean falls below zero with it, and cube 1 (never seen) stays absent
+    held = hold(torch.tensor([-2.0, -3.0, -4.0]))
+    assert held.tolist() == [1.0, -3.0, -1.0]
+    assert predicted_present(held[None]).tolist() == [[True, False, False]]
+    hold.reset()
+    assert hold(torch.tensor([-2.0, 1.0, 0.5])).tolist() == [-2.0, 1.0, 0.5]
+
+
 def test_wilson_interval():
     lo, hi = wilson(5, 10)
     assert lo == pytest.approx(0.2366, abs=1e-4) and hi == pytest.approx(0.7634, abs=1e-4)

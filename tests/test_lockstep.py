@@ -53,7 +53,7 @@ def counted(controller: LearnedController) -> list[int]:
     return batches
 
 
-@pytest.mark.parametrize("variant", ["plain", "fused", "far-yaw", "teacher"])
+@pytest.mark.parametrize("variant", ["plain", "fused", "far-yaw", "episode-presence", "teacher"])
 def test_a_learned_controller_in_lockstep_makes_one_call_per_step(tmp_path, variant):
     module = tiny_module()
     learned = LearnedController(module, DATASET)
@@ -61,6 +61,7 @@ def test_a_learned_controller_in_lockstep_makes_one_call_per_step(tmp_path, vari
         "plain": learned,
         "fused": learned.fused(FusionConfig()),
         "far-yaw": learned.holding_yaw("far", far_m=0.3),  # each lane holds its own cubes' yaws
+        "episode-presence": learned.holding_presence("episode"),  # and its own episode's logits
         "teacher": TeacherForced(learned, oracle()),
     }[variant]
     short = EpisodeConfig(time_limit=1.0)

@@ -166,6 +166,7 @@ def _learned(args, names: list[str]) -> list:
         list(dict.fromkeys(args.geometry or ["plane"])),
         list(dict.fromkeys(args.yaw or ["step"])),
         args.yaw_far,
+        list(dict.fromkeys(args.presence or ["step"])),
     )
 
 

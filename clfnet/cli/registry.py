@@ -80,6 +80,15 @@ def _grasp_head_options(p: argparse.ArgumentParser) -> None:
         "before the gripper enters the cube's glimpses); repeat to drive both on the same scenes",
     )
     p.add_argument(
+        "--presence",
+        action="append",
+        choices=("step", "episode"),  # clfnet.control.plan.PRESENCES
+        help="which cubes the learned grasp head's cLf is over: those this step's presence logits "
+        "say are on the table (step, the default) or those whose mean logit over the episode so far "
+        "does (episode: a cube the open fingers straddle stays a target); repeat to drive both on "
+        "the same scenes",
+    )
+    p.add_argument(
         "--yaw-far",
         type=float,
         metavar="M",

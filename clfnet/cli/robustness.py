@@ -91,6 +91,7 @@ def cmd_robustness(args) -> int:
             list(dict.fromkeys(args.geometry or ["plane"])),
             list(dict.fromkeys(args.yaw or ["step"])),
             args.yaw_far,
+            list(dict.fromkeys(args.presence or ["step"])),
         )
         if args.checkpoint
         else []

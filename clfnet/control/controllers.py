@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from clfnet.control.episode import Observation, Prediction, calibration_looks
-from clfnet.control.fusion import CubeFusion, FusionConfig, YawHold, hold_yaws
+from clfnet.control.fusion import CubeFusion, FusionConfig, PresenceHold, YawHold, hold_yaws
 from clfnet.control.recalibrate import HandEye, Recalibration, calibration_poses
 from clfnet.control.table import TableFit
 from clfnet.data.augment import AugmentConfig, prepare_images
@@ -109,6 +109,7 @@ class LearnedController:
         self.prediction: Prediction | None = None
         self.fusion: CubeFusion | None = None
         self.yaw_hold: YawHold | None = None  # each cube's yaw as seen from afar (holding_yaw)
+        self.presence_hold: PresenceHold | None = None  # the episode's presence (holding_presence)
         self.recalibration: Recalibration | HandEye | None = None
         self.calibration_poses: np.ndarray | None = None  # (K, 6) with a hand-eye calibration
         self.geometry = "plane"  # where its cubes' positions come from (clfnet.models.grasp.GEOMETRIES)
@@ -142,6 +143,24 @@ class LearnedController:
         other = copy.copy(self)
         other.yaw_hold = YawHold() if far_m is None else YawHold(far_m)
         other.name = f"{self.name}-far-yaw"
+        return other
+
+    def holding_presence(self, presence: str) -> LearnedController:
+        """This controller with its cLf over the cubes this step's presence logits say are on the
+        table (``step``) or those whose mean logit over the episode is positive (``episode``,
+        :class:`~clfnet.control.fusion.PresenceHold`). The weights are shared. Only a grasp head
+        with images estimates presence."""
+        if presence == "step":
+            return self
+        if presence != "episode":
+            raise ValueError(f"--presence must be step or episode, got {presence!r}")
+        if self.head != "grasp" or self.perception != "images":
+            raise ValueError(
+                f"--presence episode needs a grasp head that sees images; {self.name} has no logits"
+            )
+        other = copy.copy(self)
+        other.presence_hold = PresenceHold()
+        other.name = f"{self.name}-episode-presence"
         return other
 
     def recalibrated(self, calibration: str = "tool") -> LearnedController:
@@ -224,7 +243,7 @@ class LearnedController:
         return None if self.table is None else self.table.measured
 
     def reset(self) -> None:
-        for pooled in (self.fusion, self.yaw_hold):
+        for pooled in (self.fusion, self.yaw_hold, self.presence_hold):
             if pooled is not None:
                 pooled.reset()
         if self.recalibration is not None:
@@ -280,6 +299,8 @@ class LearnedController:
                 lane.fusion = CubeFusion(self.fusion.config, tuple(self.fusion.scale.tolist()))
             if self.yaw_hold is not None:
                 lane.yaw_hold = YawHold(self.yaw_hold.far_m)
+            if self.presence_hold is not None:
+                lane.presence_hold = PresenceHold()
             if self.recalibration is not None:
                 lane.recalibration = self.recalibration.fresh()
             if self.table is not None:
@@ -335,6 +356,9 @@ class LearnedController:
             pred = GraspPrediction(logit, xy, code)
         if first.yaw_hold is not None:
             pred = hold_yaws([lane.yaw_hold for lane in lanes], pred, model, joints)
+        if first.presence_hold is not None:
+            logit = torch.stack([lane.presence_hold(pred.logit[i].cpu()) for i, lane in enumerate(lanes)])
+            pred = pred._replace(logit=logit.to(pred.logit))
         mask = predicted_present(pred.logit).cpu()
         heights = None
         if first.table is not None:  # each lane's table as its episode has measured it

@@ -126,3 +126,25 @@ def hold_yaws(holds: list[YawHold], pred, model, joints: torch.Tensor):
     distance = (cubes - tool[:, None]).norm(dim=-1)
     code = torch.stack([hold(pred.yaw_code[i].cpu(), distance[i]) for i, hold in enumerate(holds)])
     return pred._replace(yaw_code=code.to(pred.yaw_code))
+
+
+class PresenceHold:
+    """Which cubes are on the table, from the whole episode: a cube is present while the mean of
+    its presence logits over the episode's steps so far is positive (the presence rule of
+    ``CubeFusion``, without pooling the positions). This step's logit alone drops below zero for
+    a cube the open fingers straddle (docs/results.md, "The settle's drift"): the cube leaves the
+    cLf's target set and the servo drives to another. Cubes do not leave the table until one is
+    grasped, which ends the servo."""
+
+    def __init__(self) -> None:
+        self.reset()
+
+    def reset(self) -> None:
+        self.sum, self.count = None, 0  # per cube, the sum of the logits so far
+
+    def __call__(self, logit: torch.Tensor) -> torch.Tensor:
+        """One step's logits ``(3,)`` -> the episode's mean logits (float64)."""
+        logit = logit.double()
+        self.sum = logit if self.sum is None else self.sum + logit
+        self.count += 1
+        return self.sum / self.count

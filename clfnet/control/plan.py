@@ -20,6 +20,8 @@ from clfnet.data.config import DatasetConfig
 CALIBRATIONS = ("config", "tool", "hand-eye", "hand-eye-twin", "hand-eye-focal")
 #: Where a learned grasp head's yaw comes from: this step's estimate, or held from afar.
 YAWS = ("step", "far")
+#: Which cubes a learned grasp head's cLf is over: this step's presence, or the episode's.
+PRESENCES = ("step", "episode")
 
 
 def learned_controllers(
@@ -33,6 +35,7 @@ def learned_controllers(
     geometries: list[str] = ("plane",),
     yaws: list[str] = ("step",),
     yaw_far_m: float | None = None,
+    presences: list[str] = ("step",),
 ) -> list[LearnedController]:
     """Each checkpoint (a path, ``latest``, a training config or ``models:/...``) once per fusion,
     per calibration (``config``: the scene config's cameras; ``tool``: corrected over each
@@ -41,14 +44,16 @@ def learned_controllers(
     ``hand-eye-focal``: the rotation and the focal length) and per geometry (``plane``: the table plane's rays, as
     trained; ``triangulated``: the views' rays met, no plane; ``fitted``: the plane at the height
     the pair measures; ``per-cube``: each cube's own) and per yaw (``step``: this step's estimate;
-    ``far``: held from the steps when the tool was at least ``yaw_far_m`` from the cube), its
-    network run by ``runtime``."""
+    ``far``: held from the steps when the tool was at least ``yaw_far_m`` from the cube) and
+    per presence (``step``: the cubes this step's logits say are there; ``episode``: the mean
+    logit over the episode so far), its network run by ``runtime``."""
     from clfnet.models.geometry import GEOMETRIES
 
     for name, given, known in (
         ("calibration", calibrations, CALIBRATIONS),
         ("geometry", geometries, GEOMETRIES),
         ("yaw", yaws, YAWS),
+        ("presence", presences, PRESENCES),
     ):
         for value in given:
             if value not in known:
@@ -60,10 +65,11 @@ def learned_controllers(
     for model in models:
         for f in fusions:
             for calibration in calibrations:
-                for geometry, yaw in itertools.product(geometries, yaws):
+                for geometry, yaw, presence in itertools.product(geometries, yaws, presences):
                     c = model.fused(f)
                     c = c if calibration == "config" else c.recalibrated(calibration)
-                    out.append(c.with_geometry(geometry).holding_yaw(yaw, yaw_far_m))
+                    c = c.with_geometry(geometry).holding_yaw(yaw, yaw_far_m)
+                    out.append(c.holding_presence(presence))
     return out
 
 
