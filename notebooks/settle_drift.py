@@ -2,7 +2,8 @@
 has reached during the settle (issue 37, ``EpisodeConfig.settle_time``).
 
 Per control step from the reach on: the true V, the controller's V, the tool's distance from the
-target cube, how far the controller's estimate of that cube is from it, and the presence mask
+target cube, how far the controller's estimate of that cube is from it (mm, and its yaw error in
+degrees modulo the cube's 90-degree symmetry), and the presence mask
 the cLf was built over (which cubes the network said were on the table). If the target drops
 out of the mask, the cLf's minimum moves to another cube and the servo follows it.
 
@@ -22,6 +23,12 @@ from clfnet.control.controllers import LearnedController
 from clfnet.control.episode import EpisodeConfig, run_episode
 from clfnet.control.perturb import Perturbation
 from clfnet.control.pool import Episodes
+
+
+def yaw_deg(pose: np.ndarray) -> float:
+    """A cube's yaw about the table's normal (degrees) from its pose (position, quaternion xyzw)."""
+    x, y, z, w = pose[3:7]
+    return float(np.degrees(np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))))
 
 
 def replay(episodes: Episodes, index: int, every: int) -> None:
@@ -51,9 +58,11 @@ def replay(episodes: Episodes, index: int, every: int) -> None:
         cubes = np.asarray(state["cubes"])
         pred = np.asarray(state["cubes_pred"]) if state["cubes_pred"] is not None else None
         error = np.nan if pred is None else 1000 * np.linalg.norm(pred[target, :3] - cubes[target, :3])
+        yaw = np.nan if pred is None else (yaw_deg(pred[target]) - yaw_deg(cubes[target]) + 45) % 90 - 45
         print(
             f"  step {step:4d}: V {result.V[step]:.4f}  V_pred {result.V_pred[step]:.4f}  tool-cube "
-            f"{1000 * np.linalg.norm(tool(state) - cubes[target, :3]):6.1f} mm  estimate off {error:5.1f} mm  "
+            f"{1000 * np.linalg.norm(tool(state) - cubes[target, :3]):6.1f} mm  estimate off {error:5.1f} mm "
+            f"{yaw:+5.1f} deg  "
             f"present {state['present_pred']} (target {target}, true {list(map(bool, scenario.present))})"
         )
 
@@ -65,9 +74,12 @@ def main() -> None:
     p.add_argument("--scene", type=int, action="append", required=True)
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="an EpisodeConfig field")
     p.add_argument("--presence", default="step", choices=("step", "episode"), help="as clfnet evaluate's")
+    p.add_argument("--yaw-far", type=float, metavar="M", help="as clfnet evaluate's --yaw far --yaw-far M")
     p.add_argument("--every", type=int, default=5, help="print every N-th step")
     args = p.parse_args()
     learned = LearnedController.load(args.checkpoint).holding_presence(args.presence)
+    if args.yaw_far is not None:
+        learned = learned.holding_yaw("far", args.yaw_far)
     dataset = plan.evaluation_scene([learned], None)
     config = build(EpisodeConfig, parse_overrides(args.set), where="episode")
     with tempfile.TemporaryDirectory() as out:
