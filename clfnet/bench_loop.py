@@ -26,7 +26,7 @@ def _observations(batch: int, gen) -> list:
     """``batch`` observations of random 256x192 stereo images at one arm configuration."""
     import numpy as np
 
-    from clfnet.control.episode import Observation
+    from clfnet.control.protocol import Observation
 
     theta = np.array([0.0, -1.2, 1.5, -1.9, -1.57, 0.0])
     views = ("left", "right")

@@ -141,7 +141,7 @@ def data_config(path, **kw):
 
 def above_cube(height=0.15, tilt=0.2, yaw_offset=0.4):
     """One red cube on the table; the tool ``height`` m above it, tilted and turned."""
-    from clfnet.control.episode import Scenario
+    from clfnet.control.protocol import Scenario
     from clfnet.kinematics import UR5_HOME, euler_to_matrix, nearest_ik
     from clfnet.sim.scene import PARKED_POSE, SceneConfig
 

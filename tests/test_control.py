@@ -548,7 +548,7 @@ def test_the_loop_feeds_the_network_exactly_what_validation_does(tiny_checkpoint
     import torch
     import zarr
 
-    from clfnet.control.episode import Observation
+    from clfnet.control.protocol import Observation
     from clfnet.data.datamodule import ClfDataModule
 
     controller = LearnedController.load(tiny_checkpoint.last_checkpoint)

@@ -12,7 +12,7 @@ import zarr
 from cli import clfnet
 
 from clfnet.control.controllers import LearnedController
-from clfnet.control.episode import Observation
+from clfnet.control.protocol import Observation
 from clfnet.data import store
 from clfnet.data.datamodule import split_indices
 from clfnet.lineage import ZarrStoreSource, model_name, register, resolve_model, set_alias, store_dataset

@@ -7,8 +7,9 @@ import numpy as np
 import pytest
 from helpers import DATASET, oracle
 
-from clfnet.control.episode import EpisodeConfig, Observation
+from clfnet.control.episode import EpisodeConfig
 from clfnet.control.perturb import FACTORS, Perturbation
+from clfnet.control.protocol import Observation
 from clfnet.control.runner import Evaluation
 from clfnet.control.scenes import draw_scenario
 from clfnet.sim.scene import Scene
@@ -207,7 +208,8 @@ def test_bad_perturbations_are_refused_before_anything_is_written(tmp_path, fact
 def test_the_open_loop_controller_looks_once(tmp_path, lockstep):
     from helpers import tiny_module
 
-    from clfnet.control.controllers import LearnedController, OpenLoopController
+    from clfnet.control.controllers import LearnedController
+    from clfnet.control.open_loop import OpenLoopController
 
     learned = LearnedController(tiny_module(), DATASET)
     calls, answer = [], LearnedController.answer

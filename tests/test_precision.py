@@ -21,8 +21,9 @@ from helpers import (
 )
 
 from clfnet.control.controllers import LearnedController, OracleController
-from clfnet.control.episode import EpisodeConfig, Observation, Prediction, run_episode
+from clfnet.control.episode import EpisodeConfig, run_episode
 from clfnet.control.fusion import CubeFusion, FusionConfig
+from clfnet.control.protocol import Observation, Prediction
 from clfnet.control.stats import paired, summarise
 from clfnet.lit.config import TrainerConfig, cpu_bf16
 from clfnet.lyapunov import cube_clf

@@ -7,8 +7,10 @@ import pytest
 import torch
 from helpers import DATASET, above_cube, grasp_regressor, random_cubes, tiny_module
 
-from clfnet.control.controllers import LearnedController, OpenLoopController
-from clfnet.control.episode import EpisodeConfig, Observation, episode, run_episode
+from clfnet.control.controllers import LearnedController
+from clfnet.control.episode import EpisodeConfig, episode, run_episode
+from clfnet.control.open_loop import OpenLoopController
+from clfnet.control.protocol import Observation
 from clfnet.control.recalibrate import HEIGHTS, POSES, HandEye, Recalibration, calibration_poses
 from clfnet.data.augment import pad_rows
 from clfnet.kinematics import rotation_matrices, tcp_pose

@@ -9,8 +9,9 @@ import torch
 from helpers import DATASET, tiny_module
 
 from clfnet.control.controllers import LearnedController
-from clfnet.control.episode import EpisodeConfig, Observation
+from clfnet.control.episode import EpisodeConfig
 from clfnet.control.fusion import FusionConfig
+from clfnet.control.protocol import Observation
 from clfnet.control.runner import Evaluation
 
 #: The grasp head with a tool keypoint runs recalibrated (its tool and placing points come out of ONNX

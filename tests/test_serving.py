@@ -70,7 +70,8 @@ def checkpoint_answers(checkpoint, batch) -> dict:
     path: the command through the table's barrier of the default episode)."""
     from clfnet.control.barrier import guard
     from clfnet.control.controllers import LearnedController
-    from clfnet.control.episode import EpisodeConfig, Observation
+    from clfnet.control.episode import EpisodeConfig
+    from clfnet.control.protocol import Observation
     from clfnet.lyapunov import velocity_command
 
     controller = LearnedController.load(checkpoint)

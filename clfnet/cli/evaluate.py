@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import re
 
-from clfnet.cli.registry import _grasp_head_options, _tracking_uri_option, command
+from clfnet.cli.registry import _grasp_head_choices, _grasp_head_options, _tracking_uri_option, command
 from clfnet.config import parse_overrides
 
 
@@ -162,11 +162,7 @@ def _learned(args, names: list[str]) -> list:
         args.device,
         args.mode,
         args.runtime,
-        list(dict.fromkeys(args.calibration or ["config"])),
-        list(dict.fromkeys(args.geometry or ["plane"])),
-        list(dict.fromkeys(args.yaw or ["step"])),
-        args.yaw_far,
-        list(dict.fromkeys(args.presence or ["step"])),
+        **_grasp_head_choices(args),
     )
 
 

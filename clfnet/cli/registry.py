@@ -42,17 +42,27 @@ def _train_config(args):
     return config
 
 
+def _grasp_head_choices(args) -> dict:
+    """The options of ``_grasp_head_options`` as ``clfnet.control.plan.learned_controllers``'
+    keywords: each repeated value once, in order, the default where none is given."""
+
+    def once(values, default):
+        return list(dict.fromkeys(values or [default]))
+
+    return {
+        "calibrations": once(args.calibration, "config"),
+        "geometries": once(args.geometry, "plane"),
+        "yaws": once(args.yaw, "step"),
+        "yaw_far_m": args.yaw_far,
+        "presences": once(args.presence, "step"),
+    }
+
+
 def _grasp_head_options(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--calibration",
         action="append",
-        choices=(
-            "config",
-            "tool",
-            "hand-eye",
-            "hand-eye-twin",
-            "hand-eye-focal",
-        ),  # clfnet.control.plan.CALIBRATIONS
+        choices=("config", "tool", "hand-eye", "hand-eye-twin", "hand-eye-focal"),  # plan.CALIBRATIONS
         help="the learned grasp head's cameras: as the scene config says (config, the default), "
         "corrected over each episode from where it sees the tool (tool), or once before each "
         "episode from the tool seen at 16 fixed arm poses (hand-eye), relative to the same "
@@ -83,10 +93,8 @@ def _grasp_head_options(p: argparse.ArgumentParser) -> None:
         "--presence",
         action="append",
         choices=("step", "episode"),  # clfnet.control.plan.PRESENCES
-        help="which cubes the learned grasp head's cLf is over: those this step's presence logits "
-        "say are on the table (step, the default) or those whose mean logit over the episode so far "
-        "does (episode: a cube the open fingers straddle stays a target); repeat to drive both on "
-        "the same scenes",
+        help="the learned grasp head's cubes on the table: by this step's presence logits (step, the "
+        "default) or their mean over the episode so far (episode); repeat to drive both",
     )
     p.add_argument(
         "--yaw-far",

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from clfnet.cli.registry import _grasp_head_options, _tracking_uri_option, command
+from clfnet.cli.registry import _grasp_head_choices, _grasp_head_options, _tracking_uri_option, command
 from clfnet.config import parse_overrides
 
 
@@ -64,8 +64,8 @@ def cmd_robustness(args) -> int:
     from clfnet import robustness
     from clfnet.config import build
     from clfnet.control import plan
-    from clfnet.control.controllers import OpenLoopController
     from clfnet.control.episode import EpisodeConfig
+    from clfnet.control.open_loop import OpenLoopController
     from clfnet.tracking import resolve_tracking_uri
 
     if args.list:
@@ -87,11 +87,7 @@ def cmd_robustness(args) -> int:
             "cpu",
             None,
             args.runtime,
-            list(dict.fromkeys(args.calibration or ["config"])),
-            list(dict.fromkeys(args.geometry or ["plane"])),
-            list(dict.fromkeys(args.yaw or ["step"])),
-            args.yaw_far,
-            list(dict.fromkeys(args.presence or ["step"])),
+            **_grasp_head_choices(args),
         )
         if args.checkpoint
         else []

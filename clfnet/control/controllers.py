@@ -6,7 +6,8 @@ or the true state) on the rendered images and the joint angles, exactly as in va
 (deterministic pad-and-resize, then the network); the grasp head's min runs over the cubes it
 predicts present. ``TeacherForced`` lets the oracle drive while the learned model only predicts:
 its shadow diagnostics are the model's accuracy on the oracle's own trajectories, which tells
-on-distribution error apart from the drift that compounds when the model drives.
+on-distribution error apart from the drift that compounds when the model drives. The open-loop
+controller, which looks once and then servoes blind, is :mod:`clfnet.control.open_loop`.
 
 A learned controller can also pool its cube estimates over the episode (``fused``,
 :mod:`clfnet.control.fusion`), correct its cameras from the tool it sees (``recalibrated``,
@@ -21,8 +22,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from clfnet.control.episode import Observation, Prediction, calibration_looks
-from clfnet.control.fusion import CubeFusion, FusionConfig, PresenceHold, YawHold, hold_yaws
+from clfnet.control.episode import calibration_looks
+from clfnet.control.fusion import CubeFusion, FusionConfig, PresenceHold, YawHold, hold_presences, hold_yaws
+from clfnet.control.protocol import Observation, Prediction
 from clfnet.control.recalibrate import HandEye, Recalibration, calibration_poses
 from clfnet.control.table import TableFit
 from clfnet.data.augment import AugmentConfig, prepare_images
@@ -35,7 +37,7 @@ from clfnet.sim.scene import views_of
 
 
 class OracleController:
-    """The exact cLf of the true state (a :class:`~clfnet.control.episode.Controller`)."""
+    """The exact cLf of the true state (a :class:`~clfnet.control.protocol.Controller`)."""
 
     name = "oracle"
     views: tuple[str, ...] = ()
@@ -323,13 +325,12 @@ class LearnedController:
             images = np.stack([np.stack([obs.images[v] for v in first.views]) for obs in observations])
             x = prepare_images(torch.from_numpy(images).to(first.device), first.augment, train=False)
         else:  # true-state perception: the ablation reads the simulator's cube poses
-            cubes = torch.from_numpy(
-                np.stack([np.asarray(obs.cubes, dtype=np.float64) for obs in observations])
+            cubes = np.stack([np.asarray(obs.cubes, dtype=np.float64) for obs in observations])
+            present = np.stack([np.asarray(obs.present, dtype=bool) for obs in observations])
+            cubes, present = (
+                torch.from_numpy(cubes).to(first.device),
+                torch.from_numpy(present).to(first.device),
             )
-            present = torch.from_numpy(
-                np.stack([np.asarray(obs.present, dtype=bool) for obs in observations])
-            )
-            cubes, present = cubes.to(first.device), present.to(first.device)
         joints = torch.from_numpy(np.stack([np.asarray(obs.theta, dtype=np.float64) for obs in observations]))
         if first.head == "thesis":  # V and dV from the network (its row 0: theta itself)
             out = first.module(x, joints.to(first.device), cubes, present)[0][:, 0].double().cpu()
@@ -357,8 +358,7 @@ class LearnedController:
         if first.yaw_hold is not None:
             pred = hold_yaws([lane.yaw_hold for lane in lanes], pred, model, joints)
         if first.presence_hold is not None:
-            logit = torch.stack([lane.presence_hold(pred.logit[i].cpu()) for i, lane in enumerate(lanes)])
-            pred = pred._replace(logit=logit.to(pred.logit))
+            pred = hold_presences([lane.presence_hold for lane in lanes], pred)
         mask = predicted_present(pred.logit).cpu()
         heights = None
         if first.table is not None:  # each lane's table as its episode has measured it
@@ -370,10 +370,9 @@ class LearnedController:
             pred = model.recast(pred, heights=heights.to(pred.xy.device))
         poses = model.cube_poses(pred, positions=first.geometry, heights=heights).cpu()
         r = cube_clf(joints, poses, mask, **first.module.clf_scales)
-        V, dV = r.V, r.dV
         poses, mask = poses.cpu().numpy(), mask.cpu().numpy()
         for i, lane in enumerate(lanes):
-            lane.prediction = Prediction(float(V[i]), dV[i].numpy(), poses[i], mask[i])
+            lane.prediction = Prediction(float(r.V[i]), r.dV[i].numpy(), poses[i], mask[i])
         return [(lane.prediction.V, lane.prediction.dV) for lane in lanes]
 
 
@@ -447,77 +446,3 @@ class TeacherForced:
     def answer(lanes: list[TeacherForced], observations) -> list[tuple[float, np.ndarray]]:
         LearnedController.answer([lane.learned for lane in lanes], observations)
         return OracleController.answer([lane.oracle for lane in lanes], observations)
-
-
-class OpenLoopController:
-    """Looks ``frames`` times, then servoes blind: the learned grasp head's estimate of the cubes
-    from the first ``frames`` observations (fused over them if ``learned`` fuses), then the exact
-    cLf of that fixed estimate, rendering nothing more. Beside the closed loop on the same scenes
-    it measures what looking again is worth (above all with a moving cube)."""
-
-    def __init__(self, learned: LearnedController, frames: int = 1):
-        if learned.head != "grasp" or learned.perception != "images":
-            raise ValueError(
-                f"the open-loop controller needs a grasp head that sees images, not {learned.name}"
-            )
-        if not (isinstance(frames, int) and frames >= 1):
-            raise ValueError(f"the open-loop controller looks at least once, got frames={frames!r}")
-        self.learned, self.frames = learned, frames
-        self.name = f"open-loop-{learned.name}"
-        self.checkpoint, self.weights_sha256 = learned.checkpoint, learned.weights_sha256
-        self.training_run_id, self.model_version = learned.training_run_id, learned.model_version
-        self.runtime = learned.runtime
-        self.clf_scales = learned.module.clf_scales
-        self.reset()
-
-    def reset(self) -> None:
-        self.seen, self.prediction = 0, None
-        self.learned.reset()
-
-    @property
-    def views(self) -> tuple[str, ...]:
-        return self.learned.views if self.seen < self.frames else ()
-
-    @property
-    def calibration_deg(self) -> list[float]:
-        return self.learned.calibration_deg
-
-    @property
-    def calibration_focal(self) -> list[float]:
-        return self.learned.calibration_focal
-
-    @property
-    def calibration_poses(self) -> np.ndarray | None:
-        return self.learned.calibration_poses
-
-    @property
-    def table_offset_m(self) -> float | None:
-        return self.learned.table_offset_m
-
-    def __call__(self, obs: Observation) -> tuple[float, np.ndarray]:
-        return self.answer([self], [obs])[0]
-
-    def lanes(self, k: int) -> list[OpenLoopController]:
-        return [OpenLoopController(learned, self.frames) for learned in self.learned.lanes(k)]
-
-    @staticmethod
-    def answer(lanes: list[OpenLoopController], observations) -> list[tuple[float, np.ndarray]]:
-        calibrating = [obs.calibrating for obs in observations]  # a calibration pose is not a look
-        looking = [i for i, lane in enumerate(lanes) if lane.seen < lane.frames or calibrating[i]]
-        if looking:
-            LearnedController.answer([lanes[i].learned for i in looking], [observations[i] for i in looking])
-        answers = []
-        for i, (lane, obs) in enumerate(zip(lanes, observations, strict=True)):
-            if calibrating[i]:
-                answers.append((0.0, np.zeros(6)))
-                continue
-            if i in looking:
-                lane.seen += 1
-                lane.prediction = lane.learned.prediction  # the estimate it keeps from here on
-                answers.append((lane.prediction.V, lane.prediction.dV))
-                continue
-            fixed = lane.prediction
-            r = cube_clf(obs.theta, fixed.cubes, fixed.present, **lane.clf_scales)
-            lane.prediction = Prediction(float(r.V), r.dV.numpy(), fixed.cubes, fixed.present)
-            answers.append((lane.prediction.V, lane.prediction.dV))
-        return answers

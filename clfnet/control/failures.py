@@ -87,7 +87,7 @@ def physical_failure(scene, theta: np.ndarray, cubes: np.ndarray, present: np.nd
 
 def shadow_metrics(theta, true: ClfResult, prediction, cubes, present, scales: dict) -> dict:
     """The shadow diagnostics of one step: the true cLf ``true`` at ``theta`` against a learned
-    model's ``prediction`` (a :class:`clfnet.control.episode.Prediction`; for the grasp head, its
+    model's ``prediction`` (a :class:`clfnet.control.protocol.Prediction`; for the grasp head, its
     cubes against the true ``cubes`` too)."""
     from clfnet.models.yaw import yaw_error_deg, yaw_of
 

@@ -148,3 +148,10 @@ class PresenceHold:
         self.sum = logit if self.sum is None else self.sum + logit
         self.count += 1
         return self.sum / self.count
+
+
+def hold_presences(holds: list[PresenceHold], pred):
+    """``pred`` (a grasp head's batch, one row per lane) with each lane's presence logits
+    averaged over its episode so far."""
+    logit = torch.stack([hold(pred.logit[i].cpu()) for i, hold in enumerate(holds)])
+    return pred._replace(logit=logit.to(pred.logit))

@@ -9,8 +9,8 @@ import itertools
 from pathlib import Path
 
 from clfnet.control.controllers import LearnedController, OracleController, TeacherForced
-from clfnet.control.episode import Controller
 from clfnet.control.fusion import FusionConfig
+from clfnet.control.protocol import Controller
 from clfnet.data.config import DatasetConfig
 
 #: Where a learned controller's cameras are: as the scene config says, or corrected from the tool

@@ -24,9 +24,10 @@ from pathlib import Path
 
 from clfnet import migrations
 from clfnet.config import build
-from clfnet.control.episode import Controller, EpisodeConfig
+from clfnet.control.episode import EpisodeConfig
 from clfnet.control.perturb import Perturbation
 from clfnet.control.pool import Episodes, rows_as_they_finish
+from clfnet.control.protocol import Controller
 from clfnet.control.report import plot_V
 from clfnet.control.scenes import SCENE_KINDS, draw_scenario
 from clfnet.control.stats import classify, summarise

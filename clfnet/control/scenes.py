@@ -12,7 +12,8 @@ import math
 
 import numpy as np
 
-from clfnet.control.episode import EpisodeConfig, Scenario
+from clfnet.control.episode import EpisodeConfig
+from clfnet.control.protocol import Scenario
 from clfnet.data import offplane
 from clfnet.data.config import DatasetConfig
 from clfnet.data.offplane import OffPlaneConfig

@@ -146,10 +146,8 @@ class SimConfig:
 
 
 def camera_poses(scene: SceneConfig, camera: CameraConfig) -> dict[str, np.ndarray]:
-    """World-from-camera poses (4 x 4) of the left and right cameras.
-
-    Camera axes follow the computer-vision convention: x right, y down, z forward (optical axis).
-    """
+    """World-from-camera poses (4 x 4) of the left and right cameras, in the computer-vision
+    convention: x right, y down, z forward (optical axis)."""
     pitch = math.radians(camera.pitch_deg)
     forward = np.array([math.cos(pitch), 0.0, -math.sin(pitch)])  # towards the robot (+x), down
     right = np.array([0.0, -1.0, 0.0])  # looking along +x, the image's right is world -y
