@@ -400,25 +400,12 @@ def _corrections(lanes: list[LearnedController], observations, model, tool, tcp)
     )
 
 
-class TeacherForced:
-    """The oracle drives; ``learned`` predicts at every step (``prediction``) and is not followed."""
+class LearnedWrapper:
+    """A controller built on a learned one (``self.learned``), which reads its cameras'
+    corrections, its table and its calibration poses through from it, and answers one
+    observation as its batched ``answer`` does."""
 
-    def __init__(self, learned: LearnedController, oracle: OracleController):
-        self.learned, self.oracle = learned, oracle
-        self.name = f"teacher-{learned.name}"
-        self.views = learned.views
-        self.checkpoint = learned.checkpoint
-        self.training_run_id = learned.training_run_id
-        self.weights_sha256 = learned.weights_sha256
-        self.model_version = learned.model_version
-        self.runtime = learned.runtime
-
-    def reset(self) -> None:
-        self.learned.reset()
-
-    @property
-    def prediction(self) -> Prediction | None:
-        return self.learned.prediction
+    learned: LearnedController
 
     @property
     def calibration_deg(self) -> list[float]:
@@ -438,6 +425,27 @@ class TeacherForced:
 
     def __call__(self, obs: Observation) -> tuple[float, np.ndarray]:
         return self.answer([self], [obs])[0]
+
+
+class TeacherForced(LearnedWrapper):
+    """The oracle drives; ``learned`` predicts at every step (``prediction``) and is not followed."""
+
+    def __init__(self, learned: LearnedController, oracle: OracleController):
+        self.learned, self.oracle = learned, oracle
+        self.name = f"teacher-{learned.name}"
+        self.views = learned.views
+        self.checkpoint = learned.checkpoint
+        self.training_run_id = learned.training_run_id
+        self.weights_sha256 = learned.weights_sha256
+        self.model_version = learned.model_version
+        self.runtime = learned.runtime
+
+    def reset(self) -> None:
+        self.learned.reset()
+
+    @property
+    def prediction(self) -> Prediction | None:
+        return self.learned.prediction
 
     def lanes(self, k: int) -> list[TeacherForced]:
         return [TeacherForced(learned, self.oracle) for learned in self.learned.lanes(k)]

@@ -7,12 +7,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from clfnet.control.controllers import LearnedController
-from clfnet.control.protocol import Observation, Prediction
+from clfnet.control.controllers import LearnedController, LearnedWrapper
+from clfnet.control.protocol import Prediction
 from clfnet.lyapunov import cube_clf
 
 
-class OpenLoopController:
+class OpenLoopController(LearnedWrapper):
     """Looks ``frames`` times, then servoes blind: the learned grasp head's estimate of the cubes
     from the first ``frames`` observations (fused over them if ``learned`` fuses), then the exact
     cLf of that fixed estimate, rendering nothing more. Beside the closed loop on the same scenes
@@ -40,25 +40,6 @@ class OpenLoopController:
     @property
     def views(self) -> tuple[str, ...]:
         return self.learned.views if self.seen < self.frames else ()
-
-    @property
-    def calibration_deg(self) -> list[float]:
-        return self.learned.calibration_deg
-
-    @property
-    def calibration_focal(self) -> list[float]:
-        return self.learned.calibration_focal
-
-    @property
-    def calibration_poses(self) -> np.ndarray | None:
-        return self.learned.calibration_poses
-
-    @property
-    def table_offset_m(self) -> float | None:
-        return self.learned.table_offset_m
-
-    def __call__(self, obs: Observation) -> tuple[float, np.ndarray]:
-        return self.answer([self], [obs])[0]
 
     def lanes(self, k: int) -> list[OpenLoopController]:
         return [OpenLoopController(learned, self.frames) for learned in self.learned.lanes(k)]
