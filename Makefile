@@ -115,11 +115,14 @@ evaluate: $(STAMP)
 # make learn-thesis: the thesis head with images and with the true cube poses (the reproduction,
 # about half of the old recipe's time, answering nothing new), driven on the same scenes.
 # Rerun: an interrupted step resumes, a finished one is reported. Figures in the README.
+# LEARN_DRIVE: more options of the drive, e.g. "--presence episode --set settle_time=2" (the settle
+# before the close and the episode's presence, off by default: docs/results.md).
 LEARN_EPISODES ?= 100
+LEARN_DRIVE    ?=
 learn-cpu: $(LEARN_DATA)
 	$(PY) -m clfnet fit --config $(RECIPE) --set trainer.progress_bar=false
 	$(PY) -m clfnet evaluate --controller oracle --controller learned --episodes $(LEARN_EPISODES) --record 3 --workers $(WORKERS) \
-		--checkpoint $(RECIPE) --out runs/learn-cpu/evaluate
+		--checkpoint $(RECIPE) $(LEARN_DRIVE) --out runs/learn-cpu/evaluate
 
 learn-thesis: data-learn
 	$(PY) -m clfnet fit --config configs/learn-thesis.yaml --set trainer.progress_bar=false
