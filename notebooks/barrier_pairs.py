@@ -36,10 +36,14 @@ from clfnet.compare.stats import paired_difference
 from clfnet.control.stats import wilson
 
 
+def episodes_path(path: str) -> str:
+    """An ``episodes.jsonl`` as it is, or a ``clfnet robustness`` cell's folder's nominal one."""
+    return path if path.endswith(".jsonl") else path + "/nominal/episodes.jsonl"
+
+
 def rows(path: str) -> dict[int, dict]:
     """An evaluation's episodes by scene index."""
-    path = path if path.endswith(".jsonl") else path + "/nominal/episodes.jsonl"
-    with open(path) as f:
+    with open(episodes_path(path)) as f:
         return {row["index"]: row for row in map(json.loads, list(f)[1:])}
 
 

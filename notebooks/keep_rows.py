@@ -4,7 +4,8 @@
 per-step traces. This writes its header and, per episode, all but those traces (outcome, reached,
 grasped, failure class, errors, settle, where the fingers closed, ...), the first true V (which
 ``notebooks/barrier_pairs.py`` checks to know two evaluations drove the same scenes) and the last
-step's error of the target's estimate: about 80 kB for 100 episodes, readable by ``barrier_pairs.py`` as it is.
+step's error of the target's estimate: about 80 kB for 100 episodes, readable by
+``barrier_pairs.py`` as it is.
 
     .venv/bin/python notebooks/keep_rows.py \\
         runs/robustness-512t1-s0/learned-grasp-stereo-7f277ccc docs/rows/512-7f277ccc-s0.jsonl
@@ -13,6 +14,8 @@ step's error of the target's estimate: about 80 kB for 100 episodes, readable by
 import argparse
 import json
 import os
+
+from barrier_pairs import episodes_path  # beside this script
 
 #: An episode row's per-step traces (``clfnet.control.episode.EpisodeResult``), dropped ...
 PER_STEP = ("V_pred", "shadow_cosine", "shadow_descent", "states")
@@ -32,7 +35,7 @@ def main() -> None:
     parser.add_argument("source", help="an episodes.jsonl, or a clfnet robustness cell's folder")
     parser.add_argument("out", help="the trimmed .jsonl to write")
     args = parser.parse_args()
-    path = args.source if args.source.endswith(".jsonl") else args.source + "/nominal/episodes.jsonl"
+    path = episodes_path(args.source)
     if not os.path.isfile(path):
         parser.error(f"no evaluation at {path}")
     with open(path) as f:
