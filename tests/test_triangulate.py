@@ -77,10 +77,11 @@ def test_clfnet_depth_splits_the_validation_errors_along_and_across_the_line_of_
     before = run("depth", "--config", str(tmp_path / "c.yaml"))
     assert before.returncode == 2 and "train it first" in before.stderr
     assert run("fit", "--config", str(tmp_path / "c.yaml")).returncode == 0
-    result = run("depth", "--config", str(tmp_path / "c.yaml"), "--out", str(tmp_path / "e.csv"))
+    out = tmp_path / "depth" / "e.csv"  # a folder not made yet
+    result = run("depth", "--config", str(tmp_path / "c.yaml"), "--out", str(out))
     assert result.returncode == 0, result.stderr
     assert "plane: along / across | triangulated: along / across" in result.stdout
-    errors = pd.read_csv(tmp_path / "e.csv")
+    errors = pd.read_csv(out)
     assert len(errors) > 0 and "| all (" in result.stdout
     # The plane's point differs from the true cube in x, y only (z is the prior, true to ~1e-5 m):
     # split along and across the line of sight, its length is the table error the head reports.

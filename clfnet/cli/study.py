@@ -145,6 +145,8 @@ def cmd_depth(args) -> int:
     checkpoint = resolve_checkpoint(args.checkpoint) if args.checkpoint else run_checkpoint_dir(config) / LAST
     if not Path(checkpoint).is_file():
         raise ValueError(f"{checkpoint}: no checkpoint; train it first (clfnet fit --config {args.config})")
+    if args.out:  # its folder made before the pass, not found missing after it
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     tables = validation_tables(config, str(checkpoint))  # one pass over the split
     errors = tables["cubes"]
     if args.out:
