@@ -176,13 +176,16 @@ def along_and_across(error: torch.Tensor, sight: torch.Tensor) -> tuple[np.ndarr
 
 
 def depth_table(errors) -> list[dict]:
-    """Per distance third of :func:`validation_errors`' cubes (and all of them): the mean absolute
-    error along the line of sight and the mean error across it, in mm, of each geometry it holds."""
-    labels = label_bins(errors.seen_left, errors.seen_right, errors.distance_m)["distance"]
+    """Per distance third of :func:`validation_errors`' cubes, per share of the cube the worse view
+    sees (the pair's depth needs the cube in both), and for all of them: the mean absolute error
+    along the line of sight and the mean error across it, in mm, of each geometry it holds."""
+    bins = label_bins(errors.seen_left, errors.seen_right, errors.distance_m)
     geometries = [c.removesuffix("_along_m") for c in errors.columns if c.endswith("_along_m")]
+    groups = [(label, bins["distance"] == label) for label in DISTANCE_BINS]
+    groups += [(label, bins["seen"] == label) for label in SEEN_BINS]
     out = []
-    for label in (*DISTANCE_BINS, "all"):
-        part = errors if label == "all" else errors[labels == label]
+    for label, mask in (*groups, ("all", None)):
+        part = errors if mask is None else errors[mask]
         row = {"bin": label, "cubes": len(part), "distance_m": (part.distance_m.min(), part.distance_m.max())}
         for g in geometries:
             row[f"{g}_along_mm"] = 1000 * float(part[f"{g}_along_m"].abs().mean())

@@ -82,7 +82,16 @@ def test_clfnet_depth_splits_the_validation_errors_along_and_across_the_line_of_
     assert result.returncode == 0, result.stderr
     assert "plane: along / across | triangulated: along / across" in result.stdout
     errors = pd.read_csv(out)
-    assert len(errors) > 0 and "| all (" in result.stdout
+    assert len(errors) > 0 and "| all (" in result.stdout and "| seen >= 90% (" in result.stdout
+    from clfnet.viewbins import DISTANCE_BINS, SEEN_BINS, depth_table
+
+    cubes = {r["bin"]: r["cubes"] for r in depth_table(errors)}  # each cube in one bin of each split
+    assert (
+        sum(cubes[b] for b in DISTANCE_BINS)
+        == sum(cubes[b] for b in SEEN_BINS)
+        == cubes["all"]
+        == len(errors)
+    )
     # The plane's point differs from the true cube in x, y only (z is the prior, true to ~1e-5 m):
     # split along and across the line of sight, its length is the table error the head reports.
     split = np.hypot(errors.plane_along_m, errors.plane_across_m)

@@ -156,7 +156,11 @@ def cmd_depth(args) -> int:
     print(
         f"{checkpoint}: {len(errors)} present cubes of the validation split; mm, mean |along| / mean across"
     )
-    print("| distance | cubes | " + " | ".join(f"{g}: along / across" for g in geometries) + " |")
+    print(
+        "| distance, or seen by the worse view | cubes | "
+        + " | ".join(f"{g}: along / across" for g in geometries)
+        + " |"
+    )
     print("|---|---|" + "---|" * len(geometries))
     for r in rows:
         low, high = r["distance_m"]
