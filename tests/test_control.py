@@ -343,6 +343,10 @@ def test_bad_evaluation_inputs_fail_clearly(tiny_checkpoint, tmp_path):
             ["--controller", "learned", "--checkpoint", tiny_checkpoint.last_checkpoint, "--yaw-far", "0.2"],
             "--yaw-far goes with --yaw far",
         ),
+        (
+            ["--controller", "learned", "--checkpoint", tiny_checkpoint.last_checkpoint, "--table-bias", "2"],
+            "--table-bias goes with --geometry fitted or per-cube",
+        ),
     ]
     junk = tmp_path / "junk.ckpt"
     junk.write_bytes(b"not a checkpoint")

@@ -220,6 +220,23 @@ def test_the_table_fit_keeps_a_calibrated_table_and_measures_one_that_is_off(gen
         TableFit(tolerance=-0.01)
 
 
+def test_the_table_fit_takes_the_heads_own_reading_of_a_calibrated_table_off():
+    """A head that reads a calibrated table 3 mm high: at 12 mm its reading leaves the trained plane
+    for one 12 mm up; less its bias, it keeps the plane, and a raised table is measured true."""
+    from clfnet.control.table import TableFit
+
+    present = torch.ones(3, dtype=torch.bool)
+    plain, unbiased = TableFit(), TableFit(bias=0.003)
+    for fit in (plain, unbiased):
+        fit(torch.full((3,), 0.012, dtype=torch.float64), present)
+    assert plain.offset == pytest.approx(0.012) and unbiased.offset == 0.0
+    assert unbiased.measured == pytest.approx(0.009)  # what the episode row records
+    unbiased.reset()
+    assert unbiased(torch.full((3,), 0.033, dtype=torch.float64), present) == pytest.approx(0.03)
+    with pytest.raises(ValueError, match="bias"):
+        TableFit(bias=0.02)  # a reading beyond the tolerance is no calibrated table
+
+
 def test_the_fitted_geometry_puts_cubes_on_a_raised_table_where_they_are(gen):
     """Cubes resting on a table 3 cm above the config's: the plane's rays put them centimetres away
     along their lines of sight; the table measured from the same keypoints' triangulation, and the
@@ -268,6 +285,9 @@ def test_a_fitting_controller_measures_the_table_per_lane_and_forgets_it_per_epi
     a.table.steps.append(0.03)
     a.reset()
     assert a.table.measured is None
+    biased = LearnedController(tiny_module(), DATASET).with_geometry("per-cube", 0.0025)
+    assert biased.name == "learned-grasp-stereo-per-cube-bias+2.5mm"  # its own cells
+    assert [lane.table.bias for lane in biased.lanes(2)] == [0.0025, 0.0025]
     with pytest.raises(ValueError, match="needs two views"):
         LearnedController(tiny_module(data={"mode": "mono"}), DATASET).with_geometry("fitted")
 

@@ -55,6 +55,7 @@ def _grasp_head_choices(args) -> dict:
         "yaws": once(args.yaw, "step"),
         "yaw_far_m": args.yaw_far,
         "presences": once(args.presence, "step"),
+        "table_bias_m": None if args.table_bias is None else args.table_bias / 1000,
     }
 
 
@@ -80,6 +81,14 @@ def _grasp_head_options(p: argparse.ArgumentParser) -> None:
         "closest, no plane (triangulated: stereo's depth), or the plane's at the table height the "
         "pair measures over the episode (fitted), or at each cube's own where it stands off the "
         "table (per-cube); repeat to drive several on the same scenes",
+    )
+    p.add_argument(
+        "--table-bias",
+        type=float,
+        metavar="MM",
+        help="with --geometry fitted or per-cube: the head's own reading of a calibrated table, "
+        "subtracted from every measured height (mm; clfnet depth prints it: the median over its "
+        "validation split)",
     )
     p.add_argument(
         "--yaw",

@@ -173,9 +173,9 @@ def cmd_depth(args) -> int:
         h = 1000 * table_heights(errors)
         print(
             f"the table's height from one image's triangulated cubes (median over each of {len(h)} "
-            f"samples' cubes), mm above the true: mean {h.mean():+.1f}, sd {h.std():.1f}, 95% within "
-            f"{np.quantile(np.abs(h), 0.95):.1f} (--geometry fitted keeps the config's table within "
-            f"{1000 * TABLE_TOLERANCE_M:.0f})"
+            f"samples' cubes), mm above the true: median {np.median(h):+.1f} (its --table-bias), mean "
+            f"{h.mean():+.1f}, sd {h.std():.1f}, 95% within {np.quantile(np.abs(h), 0.95):.1f} "
+            f"(--geometry fitted keeps the config's table within {1000 * TABLE_TOLERANCE_M:.0f})"
         )
     if "tool" in tables:
         tool = tables["tool"]

@@ -206,13 +206,15 @@ class LearnedController:
                 lane(obs)
         return lane.recalibration.corrections
 
-    def with_geometry(self, geometry: str) -> LearnedController:
+    def with_geometry(self, geometry: str, table_bias_m: float = 0.0) -> LearnedController:
         """This controller placing its cubes by ``geometry`` (:data:`clfnet.models.grasp.GEOMETRIES`);
         the weights are shared. ``triangulated``: where the two views' refined rays pass closest,
         no table plane and no MLP correction; ``fitted``: the plane's, at the table height the
         pair measures over each episode (:mod:`clfnet.control.table`); ``per-cube``: the same at
-        each cube's own measured height where it stands off the table. All need a stereo grasp
-        head with keypoints (issue 36)."""
+        each cube's own measured height where it stands off the table; these two subtract
+        ``table_bias_m``, the head's own reading of a calibrated table, from every height
+        (:class:`~clfnet.control.table.TableFit`). All need a stereo grasp head with keypoints
+        (issue 36)."""
         if geometry == "plane":
             return self
         if self.head != "grasp" or self.pool != "spatial_softmax" or self.perception != "images":
@@ -223,8 +225,10 @@ class LearnedController:
             raise ValueError(f"--geometry {geometry} is not built with --fusion or --calibration tool")
         other = copy.copy(self)
         other.geometry = geometry
-        other.table = TableFit() if geometry in FITTED else None
+        other.table = TableFit(bias=table_bias_m) if geometry in FITTED else None
         other.name = f"{self.name}-{geometry}"
+        if other.table is not None and table_bias_m:
+            other.name += f"-bias{1000 * table_bias_m:+g}mm"
         return other
 
     @property
@@ -306,7 +310,7 @@ class LearnedController:
             if self.recalibration is not None:
                 lane.recalibration = self.recalibration.fresh()
             if self.table is not None:
-                lane.table = TableFit(self.table.tolerance)
+                lane.table = TableFit(self.table.tolerance, self.table.bias)
         return lanes
 
     def __call__(self, obs: Observation) -> tuple[float, np.ndarray]:

@@ -36,6 +36,7 @@ def learned_controllers(
     yaws: list[str] = ("step",),
     yaw_far_m: float | None = None,
     presences: list[str] = ("step",),
+    table_bias_m: float | None = None,
 ) -> list[LearnedController]:
     """Each checkpoint (a path, ``latest``, a training config or ``models:/...``) once per fusion,
     per calibration (``config``: the scene config's cameras; ``tool``: corrected over each
@@ -46,8 +47,9 @@ def learned_controllers(
     the pair measures; ``per-cube``: each cube's own) and per yaw (``step``: this step's estimate;
     ``far``: held from the steps when the tool was at least ``yaw_far_m`` from the cube) and
     per presence (``step``: the cubes this step's logits say are there; ``episode``: the mean
-    logit over the episode so far), its network run by ``runtime``."""
-    from clfnet.models.geometry import GEOMETRIES
+    logit over the episode so far), its network run by ``runtime``; ``table_bias_m``: the
+    fitting geometries' reading of a calibrated table, subtracted (``TableFit``)."""
+    from clfnet.models.geometry import FITTED, GEOMETRIES
 
     for name, given, known in (
         ("calibration", calibrations, CALIBRATIONS),
@@ -60,6 +62,8 @@ def learned_controllers(
                 raise ValueError(f"--{name} must be one of {', '.join(known)}, got {value!r}")
     if yaw_far_m is not None and "far" not in yaws:
         raise ValueError("--yaw-far goes with --yaw far")
+    if table_bias_m is not None and not set(geometries) & set(FITTED):
+        raise ValueError(f"--table-bias goes with --geometry {' or '.join(FITTED)}")
     models = [LearnedController.from_spec(s, tracking_uri, device, mode, runtime) for s in specs]
     out = []
     for model in models:
@@ -68,7 +72,7 @@ def learned_controllers(
                 for geometry, yaw, presence in itertools.product(geometries, yaws, presences):
                     c = model.fused(f)
                     c = c if calibration == "config" else c.recalibrated(calibration)
-                    c = c.with_geometry(geometry).holding_yaw(yaw, yaw_far_m)
+                    c = c.with_geometry(geometry, table_bias_m or 0.0).holding_yaw(yaw, yaw_far_m)
                     out.append(c.holding_presence(presence))
     return out
 

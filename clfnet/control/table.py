@@ -20,6 +20,11 @@ One table height is wrong for cubes that stand each at its own height (on blocks
 cube). ``--geometry per-cube`` keeps the same median for each cube over the steps it is seen and
 casts that cube's rays at its own height where this differs from the table's by more than the
 tolerance (:meth:`TableFit.cube_offsets`); the other cubes keep the table's.
+
+The pair reads a calibrated table a few millimetres high (the head's triangulated cubes sit
+towards the rig: ``clfnet depth`` prints the median over its validation split), and near the
+tolerance that bias decides whether the trained plane is kept. ``bias`` (``--table-bias``) is
+that reading, subtracted from every height.
 """
 
 from __future__ import annotations
@@ -38,10 +43,12 @@ TABLE_TOLERANCE_M = 0.01
 class TableFit:
     """One episode's measured height of the table above the config's (module docstring)."""
 
-    def __init__(self, tolerance: float = TABLE_TOLERANCE_M):
+    def __init__(self, tolerance: float = TABLE_TOLERANCE_M, bias: float = 0.0):
         if not tolerance >= 0:
             raise ValueError(f"the table's tolerance is a distance >= 0 (m), got {tolerance!r}")
-        self.tolerance = tolerance
+        if not abs(bias) <= tolerance:
+            raise ValueError(f"the table's bias is a reading within its tolerance (m), got {bias!r}")
+        self.tolerance, self.bias = tolerance, bias
         self.reset()
 
     def reset(self) -> None:
@@ -51,9 +58,10 @@ class TableFit:
 
     def __call__(self, heights: torch.Tensor, present: torch.Tensor) -> float:
         """This step's triangulated cube heights above the config's plane ``(n,)`` (m) and which
-        cubes the head sees ``(n,)`` -> the table's offset to use now (m; 0 until a cube is seen)."""
+        cubes the head sees ``(n,)`` -> the table's offset to use now (m; 0 until a cube is seen),
+        each height less :attr:`bias`."""
         present = present.cpu()
-        seen = heights.double().cpu()[present].clamp(*TRIANGULATED_Z)
+        seen = (heights.double().cpu()[present] - self.bias).clamp(*TRIANGULATED_Z)
         if len(seen):
             self.steps.append(float(seen.quantile(0.5)))  # two cubes: their mean (median is the lower)
         for j, height in zip(present.nonzero()[:, 0].tolist(), seen.tolist(), strict=True):
